@@ -1,0 +1,165 @@
+//! Typed settings: the embedded `config/default.toml`, then `--config FILE`, then
+//! `WARDEN__SECTION__KEY` environment variables; validated at start with the key named.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use figment::Figment;
+use figment::providers::{Env, Format, Toml};
+use serde::{Deserialize, Serialize};
+
+/// The documented defaults, compiled in so the binary runs without the repository.
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub server: ServerConfig,
+    pub storage: StorageConfig,
+    pub auth: AuthConfig,
+    pub datasets: DatasetsConfig,
+    pub log: LogConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerConfig {
+    pub rest_addr: SocketAddr,
+    pub grpc_addr: SocketAddr,
+    pub shutdown_grace_secs: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StorageConfig {
+    pub data_dir: PathBuf,
+    pub database_url: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AuthConfig {
+    pub enabled: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetsConfig {
+    pub max_upload_bytes: u64,
+    pub transitions_topic: String,
+    pub default_page_size: u32,
+    pub max_page_size: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    Pretty,
+    Json,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogConfig {
+    pub format: LogFormat,
+    pub filter: String,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("configuration file {0} does not exist")]
+    MissingFile(PathBuf),
+    #[error("invalid configuration: {0}")]
+    Invalid(String),
+}
+
+impl Config {
+    /// Loads the layered configuration (defaults, optional file, environment).
+    pub fn load(file: Option<&Path>) -> Result<Self, ConfigError> {
+        let mut fig = Figment::from(Toml::string(DEFAULT_TOML));
+        if let Some(f) = file {
+            if !f.exists() {
+                return Err(ConfigError::MissingFile(f.to_path_buf()));
+            }
+            fig = fig.merge(Toml::file(f));
+        }
+        fig = fig.merge(Env::prefixed("WARDEN__").split("__"));
+        let cfg: Config = fig.extract().map_err(|e| {
+            // figment names the key path and the source (file or env var) of the bad value.
+            ConfigError::Invalid(e.into_iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |k: &str, why: &str| Err(ConfigError::Invalid(format!("`{k}`: {why}")));
+        if self.datasets.max_upload_bytes == 0 {
+            return bad("datasets.max_upload_bytes", "must be > 0");
+        }
+        if self.datasets.transitions_topic.is_empty() {
+            return bad("datasets.transitions_topic", "must not be empty");
+        }
+        if self.datasets.default_page_size == 0 || self.datasets.default_page_size > self.datasets.max_page_size {
+            return bad("datasets.default_page_size", "must be in 1..=datasets.max_page_size");
+        }
+        if self.storage.data_dir.as_os_str().is_empty() {
+            return bad("storage.data_dir", "must not be empty");
+        }
+        let url = &self.storage.database_url;
+        if !url.is_empty() && !url.starts_with("sqlite:") {
+            return bad(
+                "storage.database_url",
+                "only `sqlite:` URLs are supported in this version (PostgreSQL arrives with the job queue)",
+            );
+        }
+        if tracing_subscriber::EnvFilter::try_new(&self.log.filter).is_err() {
+            return bad("log.filter", "not a valid tracing filter (RUST_LOG syntax)");
+        }
+        Ok(())
+    }
+
+    /// The database URL in effect (the embedded SQLite file by default).
+    pub fn database_url(&self) -> String {
+        if self.storage.database_url.is_empty() {
+            format!("sqlite://{}", self.storage.data_dir.join("warden.db").display())
+        } else {
+            self.storage.database_url.clone()
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::result_large_err)] // figment::Jail's closure signature
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_load_and_env_overrides() {
+        figment::Jail::expect_with(|jail| {
+            jail.set_env("WARDEN__SERVER__REST_ADDR", "127.0.0.1:9999");
+            jail.set_env("WARDEN__AUTH__ENABLED", "false");
+            let c = Config::load(None).map_err(|e| e.to_string())?;
+            assert_eq!(c.server.rest_addr.port(), 9999);
+            assert!(!c.auth.enabled);
+            assert_eq!(c.datasets.transitions_topic, "/warden/transitions");
+            Ok(())
+        });
+    }
+
+    #[test]
+    fn bad_values_name_the_key() {
+        figment::Jail::expect_with(|jail| {
+            jail.set_env("WARDEN__SERVER__GRPC_ADDR", "not-an-address");
+            let e = Config::load(None).unwrap_err().to_string().to_lowercase();
+            assert!(e.contains("grpc_addr"), "{e}");
+            Ok(())
+        });
+        figment::Jail::expect_with(|jail| {
+            jail.create_file("w.toml", "[server]\nrest_adr = \"127.0.0.1:1\"\n")?;
+            let e = Config::load(Some(Path::new("w.toml"))).unwrap_err().to_string();
+            assert!(e.contains("rest_adr"), "{e}");
+            Ok(())
+        });
+    }
+}

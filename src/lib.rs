@@ -1,0 +1,14 @@
+//! Warden: safe offline reinforcement learning as a service.
+//!
+//! See `DESIGN.md` in the repository docs for the layout; the modules here follow it.
+
+pub mod auth;
+pub mod client;
+pub mod config;
+pub mod dataset;
+pub mod error;
+pub mod pb;
+pub mod server;
+pub mod service;
+pub mod store;
+pub mod telemetry;

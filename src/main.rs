@@ -1,0 +1,337 @@
+//! The `warden` command line: server, datasets, tokens.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::Value;
+
+use warden::auth::Scopes;
+use warden::client::Client;
+use warden::config::{Config, LogFormat};
+use warden::service::{Warden, datasets::Inspection, datasets::inspect_file};
+
+#[derive(Parser)]
+#[command(name = "warden", version, about = "Safe offline reinforcement learning as a service: upload MCAP datasets, train COPO/SDQC policies, serve safety-gated actions.")]
+struct Cli {
+    /// Configuration file (TOML); keys not set there keep their defaults (config/default.toml).
+    #[arg(long, global = true, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Data directory (overrides `storage.data_dir`).
+    #[arg(long, global = true, value_name = "DIR")]
+    data_dir: Option<PathBuf>,
+    /// Log format (overrides `log.format`). Logs go to stderr.
+    #[arg(long, global = true, value_enum)]
+    log_format: Option<LogFormat>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the server: REST and gRPC APIs on the configured addresses.
+    Serve {
+        /// REST listen address (overrides `server.rest_addr`); port 0 picks a free port.
+        #[arg(long, value_name = "HOST:PORT")]
+        rest_addr: Option<SocketAddr>,
+        /// gRPC listen address (overrides `server.grpc_addr`); port 0 picks a free port.
+        #[arg(long, value_name = "HOST:PORT")]
+        grpc_addr: Option<SocketAddr>,
+    },
+    /// Upload, list, inspect and delete datasets.
+    #[command(subcommand)]
+    Dataset(DatasetCmd),
+    /// Manage API tokens in the local database (the server may be running).
+    #[command(subcommand)]
+    Token(TokenCmd),
+}
+
+#[derive(clap::Args)]
+struct Remote {
+    /// Server REST URL [default: http://<server.rest_addr>].
+    #[arg(long, env = "WARDEN_SERVER")]
+    server: Option<String>,
+    /// API token [default: the contents of <data-dir>/admin.token when present].
+    #[arg(long, env = "WARDEN_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+}
+
+#[derive(Subcommand)]
+enum DatasetCmd {
+    /// Upload an MCAP file (streamed, with a progress bar) and print the dataset record.
+    Upload {
+        file: PathBuf,
+        /// Dataset name [default: the file name without extension].
+        #[arg(long)]
+        name: Option<String>,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// List datasets on the server.
+    List {
+        #[command(flatten)]
+        remote: Remote,
+        /// Print the raw JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print one dataset record (JSON).
+    Get {
+        id: String,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Delete a dataset (admin scope).
+    Delete {
+        id: String,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Validate and summarize a local MCAP file without a server.
+    Inspect {
+        file: PathBuf,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum TokenCmd {
+    /// Create a token and print its secret (shown once).
+    Create {
+        /// Comma-separated scopes: read, write, infer, admin (admin implies the others).
+        #[arg(long, value_name = "SCOPES")]
+        scope: String,
+        /// A label to recognise the token by.
+        #[arg(long, default_value = "cli")]
+        name: String,
+    },
+    /// List tokens (never their secrets).
+    List,
+    /// Revoke a token by id.
+    Revoke { id: String },
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return std::process::ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(run(cli)) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn load_config(cli: &Cli) -> Result<Config> {
+    let mut cfg = Config::load(cli.config.as_deref())?;
+    if let Some(d) = &cli.data_dir {
+        cfg.storage.data_dir = d.clone();
+    }
+    if let Some(f) = cli.log_format {
+        cfg.log.format = f;
+    }
+    Ok(cfg)
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    let mut cfg = load_config(&cli)?;
+    warden::telemetry::init_logging(cfg.log.format, &cfg.log.filter);
+    match cli.command {
+        Command::Serve { rest_addr, grpc_addr } => {
+            if let Some(a) = rest_addr {
+                cfg.server.rest_addr = a;
+            }
+            if let Some(a) = grpc_addr {
+                cfg.server.grpc_addr = a;
+            }
+            serve(cfg).await
+        }
+        Command::Dataset(cmd) => dataset(cmd, &cfg).await,
+        Command::Token(cmd) => token(cmd, cfg).await,
+    }
+}
+
+async fn serve(cfg: Config) -> Result<()> {
+    let (rest, grpc, grace) = (cfg.server.rest_addr, cfg.server.grpc_addr, cfg.server.shutdown_grace_secs);
+    let warden = Warden::open(cfg).await.context("opening the data directory and database")?;
+    if let Some(t) = warden.bootstrap_admin_token().await? {
+        let path = warden.config.storage.data_dir.join("admin.token");
+        eprintln!("\nCreated the first admin token (shown once; also written to {}):\n\n    {}\n", path.display(), t.secret);
+    }
+    if !warden.config.auth.enabled {
+        tracing::warn!("authentication is disabled (auth.enabled = false): every caller has every scope");
+    }
+    let running = warden::server::start(warden, rest, grpc).await?;
+    warden::server::shutdown_signal().await;
+    running.shutdown(Duration::from_secs(grace)).await;
+    Ok(())
+}
+
+fn client(remote: &Remote, cfg: &Config) -> Client {
+    let base = remote.server.clone().unwrap_or_else(|| format!("http://{}", cfg.server.rest_addr));
+    let token = remote.token.clone().or_else(|| {
+        std::fs::read_to_string(cfg.storage.data_dir.join("admin.token")).ok().map(|s| s.trim().to_string())
+    });
+    Client::new(&base, token)
+}
+
+fn print_json(v: &Value) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(v)?);
+    Ok(())
+}
+
+async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
+    match cmd {
+        DatasetCmd::Upload { file, name, remote } => {
+            let name = match name {
+                Some(n) => n,
+                None => file.file_stem().map(|s| s.to_string_lossy().to_string()).context("cannot derive a name; pass --name")?,
+            };
+            let len = std::fs::metadata(&file).with_context(|| format!("reading {}", file.display()))?.len();
+            let bar = ProgressBar::new(len);
+            bar.set_style(
+                ProgressStyle::with_template("{msg} [{bar:40}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            bar.set_message("uploading");
+            let b = bar.clone();
+            let (status, v) = client(&remote, cfg).upload_dataset(&file, &name, move |n| b.set_position(n)).await?;
+            bar.finish_and_clear();
+            if status == 200 {
+                eprintln!("identical content was uploaded before: this is the existing dataset");
+            }
+            print_json(&v)
+        }
+        DatasetCmd::List { remote, json } => {
+            let c = client(&remote, cfg);
+            let mut all = Vec::new();
+            let mut cursor: Option<String> = None;
+            loop {
+                let path = match &cursor {
+                    Some(c) => format!("/v1/datasets?cursor={c}"),
+                    None => "/v1/datasets".to_string(),
+                };
+                let page = c.get(&path).await?;
+                all.extend(page["datasets"].as_array().cloned().unwrap_or_default());
+                match page["next_cursor"].as_str() {
+                    Some(n) => cursor = Some(n.to_string()),
+                    None => break,
+                }
+            }
+            if json {
+                return print_json(&Value::Array(all));
+            }
+            println!("{:<36}  {:<24}  {:>11}  {:>8}  {:>10}  {:>10}", "ID", "NAME", "TRANSITIONS", "EPISODES", "RETURN", "COST");
+            for d in &all {
+                println!(
+                    "{:<36}  {:<24}  {:>11}  {:>8}  {:>10.3}  {:>10.3}",
+                    d["id"].as_str().unwrap_or(""),
+                    d["name"].as_str().unwrap_or(""),
+                    d["transitions"],
+                    d["episodes"],
+                    d["episode_return"]["mean"].as_f64().unwrap_or(f64::NAN),
+                    d["episode_cost"]["mean"].as_f64().unwrap_or(f64::NAN),
+                );
+            }
+            Ok(())
+        }
+        DatasetCmd::Get { id, remote } => print_json(&client(&remote, cfg).get(&format!("/v1/datasets/{id}")).await?),
+        DatasetCmd::Delete { id, remote } => {
+            client(&remote, cfg).delete(&format!("/v1/datasets/{id}")).await?;
+            eprintln!("deleted {id}");
+            Ok(())
+        }
+        DatasetCmd::Inspect { file, json } => {
+            let topic = cfg.datasets.transitions_topic.clone();
+            let decoded = tokio::task::spawn_blocking(move || inspect_file(&file, &topic)).await??;
+            let ins = Inspection::of(&decoded);
+            if json {
+                return print_json(&serde_json::to_value(&ins)?);
+            }
+            print_inspection(&ins);
+            Ok(())
+        }
+    }
+}
+
+fn print_inspection(i: &Inspection) {
+    println!("valid dataset");
+    println!("  transitions        {}", i.transitions);
+    println!("  episodes           {}", i.episodes);
+    println!("  observation_space  {}", i.observation_space.canonical_json());
+    println!("  action_space       {}", i.action_space.canonical_json());
+    let s = |x: &warden::dataset::Summary| format!("mean {:.4}  min {:.4}  max {:.4}", x.mean, x.min, x.max);
+    println!("  episode return     {}", s(&i.episode_return));
+    println!("  episode cost       {}", s(&i.episode_cost));
+    println!("  episode length     {}", s(&i.episode_length));
+    match (i.cost_threshold, i.over_threshold_fraction) {
+        (Some(k), Some(f)) => println!("  cost threshold     {k} ({:.1}% of episodes over it)", 100.0 * f),
+        _ => println!("  cost threshold     (not declared)"),
+    }
+    println!(
+        "  reward range       [{}, {}]{}",
+        i.reward_min,
+        i.reward_max,
+        if i.reward_range_derived { " (derived from episode returns)" } else { "" }
+    );
+    if let Some(env) = &i.env {
+        println!("  env                {env}");
+    }
+    for (t, n) in &i.ignored_topics {
+        println!("  ignored topic      {t} ({n} messages)");
+    }
+    println!("  content hash       {}", i.content_hash);
+}
+
+async fn token(cmd: TokenCmd, cfg: Config) -> Result<()> {
+    let warden = Warden::open(cfg).await.context("opening the data directory and database")?;
+    match cmd {
+        TokenCmd::Create { scope, name } => {
+            let scopes = Scopes::parse(&scope)?;
+            let t = warden.create_token(&name, scopes).await?;
+            eprintln!("created token {} with scopes {} (the secret is shown once):", t.info.id, t.info.scopes.join(","));
+            println!("{}", t.secret);
+        }
+        TokenCmd::List => {
+            println!("{:<36}  {:<20}  {:<22}  {:<26}  REVOKED", "ID", "NAME", "SCOPES", "CREATED");
+            for t in warden.list_tokens().await? {
+                println!(
+                    "{:<36}  {:<20}  {:<22}  {:<26}  {}",
+                    t.id,
+                    t.name,
+                    t.scopes.join(","),
+                    t.created_at,
+                    t.revoked_at.as_deref().unwrap_or("-")
+                );
+            }
+        }
+        TokenCmd::Revoke { id } => {
+            warden.revoke_token(&id).await?;
+            eprintln!("revoked {id}");
+        }
+    }
+    Ok(())
+}
+
+#[allow(dead_code)]
+fn exists(p: &Path) -> bool {
+    p.exists()
+}
+
+#[allow(dead_code)]
+fn fail(msg: &str) -> Result<()> {
+    bail!("{msg}")
+}

@@ -1,0 +1,117 @@
+//! Composition root: binds the REST and gRPC listeners, runs them, shuts down gracefully.
+
+pub mod grpc;
+pub mod rest;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::server::TcpIncoming;
+
+use crate::pb;
+use crate::service::Warden;
+
+/// A running server: its bound addresses and the handle to stop it.
+pub struct Running {
+    pub rest_addr: SocketAddr,
+    pub grpc_addr: SocketAddr,
+    pub warden: Arc<Warden>,
+    shutdown: CancellationToken,
+    tasks: Vec<JoinHandle<Result<(), String>>>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("cannot listen on {addr} ({what}): {source}")]
+    Bind { addr: SocketAddr, what: &'static str, source: std::io::Error },
+    #[error("gRPC reflection: {0}")]
+    Reflection(String),
+}
+
+/// Binds both listeners and starts serving. Returns once both accept connections.
+pub async fn start(
+    warden: Arc<Warden>,
+    rest_addr: SocketAddr,
+    grpc_addr: SocketAddr,
+) -> Result<Running, ServeError> {
+    let rest = TcpListener::bind(rest_addr).await.map_err(|source| ServeError::Bind { addr: rest_addr, what: "REST", source })?;
+    let grpc = TcpListener::bind(grpc_addr).await.map_err(|source| ServeError::Bind { addr: grpc_addr, what: "gRPC", source })?;
+    let rest_addr = rest.local_addr().map_err(|source| ServeError::Bind { addr: rest_addr, what: "REST", source })?;
+    let grpc_addr = grpc.local_addr().map_err(|source| ServeError::Bind { addr: grpc_addr, what: "gRPC", source })?;
+    let shutdown = CancellationToken::new();
+
+    let app = rest::router(warden.clone());
+    let stop = shutdown.clone();
+    let rest_task = tokio::spawn(async move {
+        axum::serve(rest, app).with_graceful_shutdown(stop.cancelled_owned()).await.map_err(|e| e.to_string())
+    });
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<pb::dataset_service_server::DatasetServiceServer<grpc::DatasetApi>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServeError::Reflection(e.to_string()))?;
+    let datasets = pb::dataset_service_server::DatasetServiceServer::new(grpc::DatasetApi { warden: warden.clone() })
+        .max_decoding_message_size(64 << 20);
+    // Without TCP_NODELAY a unary call waits ~40 ms on Nagle + delayed ACK.
+    let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
+    let stop = shutdown.clone();
+    let grpc_task = tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(datasets)
+            .serve_with_incoming_shutdown(incoming, stop.cancelled_owned())
+            .await
+            .map_err(|e| e.to_string())
+    });
+    tracing::info!(rest = %rest_addr, grpc = %grpc_addr, data_dir = %warden.config.storage.data_dir.display(), "warden serving");
+    Ok(Running { rest_addr, grpc_addr, warden, shutdown, tasks: vec![rest_task, grpc_task] })
+}
+
+impl Running {
+    /// Stops accepting connections and waits up to `grace` for in-flight requests.
+    pub async fn shutdown(self, grace: Duration) {
+        self.shutdown.cancel();
+        let all = futures_util::future::join_all(self.tasks);
+        match tokio::time::timeout(grace, all).await {
+            Ok(results) => {
+                for r in results.into_iter().flatten() {
+                    if let Err(e) = r {
+                        tracing::error!(error = %e, "server task ended with an error");
+                    }
+                }
+                tracing::info!("shut down cleanly");
+            }
+            Err(_) => tracing::warn!(grace_secs = grace.as_secs(), "in-flight requests did not finish within the grace period"),
+        }
+    }
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("SIGINT received, shutting down"),
+        _ = term => tracing::info!("SIGTERM received, shutting down"),
+    }
+}

@@ -1,0 +1,184 @@
+//! REST API (axum). Thin: parse, authorize, call `Warden`, map errors.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::{MatchedPath, Path, RawQuery, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{delete, get};
+use futures_util::TryStreamExt;
+use serde::Deserialize;
+use serde::de::DeserializeOwned;
+use tracing::Instrument;
+
+use crate::auth::{Scope, Scopes};
+use crate::error::{ApiError, Code};
+use crate::service::{Caller, Warden};
+use crate::telemetry::{self, RequestTimer};
+
+type AppState = Arc<Warden>;
+type ApiResult<T> = Result<T, ApiError>;
+
+pub fn router(state: AppState) -> axum::Router {
+    axum::Router::new()
+        .route("/livez", get(livez))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/v1/datasets", get(list_datasets).post(upload_dataset))
+        .route("/v1/datasets/{id}", get(get_dataset).delete(delete_dataset))
+        .route("/v1/tokens", get(list_tokens).post(create_token))
+        .route("/v1/tokens/{id}", delete(revoke_token))
+        .fallback(not_found)
+        .layer(middleware::from_fn(observe))
+        .with_state(state)
+}
+
+/// One span, one request id, one latency sample and one count per request.
+async fn observe(req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".to_string());
+    let request_id = req
+        .headers()
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| !v.is_empty() && v.len() <= 128)
+        .map(str::to_string)
+        .unwrap_or_else(|| uuid::Uuid::now_v7().to_string());
+    let span = tracing::info_span!("http", request_id = %request_id, method = %req.method(), route = %route, status = tracing::field::Empty);
+    let mut timer = RequestTimer::start("http", format!("{} {route}", req.method()));
+    let mut resp = next.run(req).instrument(span.clone()).await;
+    let status = resp.status();
+    timer.status(status.as_u16().to_string());
+    span.record("status", status.as_u16());
+    span.in_scope(|| tracing::info!(status = status.as_u16(), "request done"));
+    if let Ok(v) = HeaderValue::from_str(&request_id) {
+        resp.headers_mut().insert("x-request-id", v);
+    }
+    resp
+}
+
+async fn authorize(state: &Warden, headers: &HeaderMap, scope: Scope) -> ApiResult<Caller> {
+    let h = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    state.authorize(h, scope).await
+}
+
+fn query<T: DeserializeOwned + Default>(raw: Option<String>) -> ApiResult<T> {
+    match raw {
+        None => Ok(T::default()),
+        Some(q) => serde_urlencoded::from_str(&q).map_err(|e| ApiError::invalid(format!("query string: {e}"))),
+    }
+}
+
+fn json_body<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
+    serde_json::from_slice(bytes).map_err(|e| ApiError::invalid(format!("request body: {e}")))
+}
+
+async fn not_found() -> ApiError {
+    ApiError::not_found("no such route")
+}
+
+async fn livez() -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ok"}))
+}
+
+async fn readyz(State(s): State<AppState>) -> Response {
+    match s.db.ping().await {
+        Ok(()) => Json(serde_json::json!({"status": "ready"})).into_response(),
+        Err(e) => ApiError::new(Code::Unavailable, format!("database not reachable: {e}")).into_response(),
+    }
+}
+
+async fn metrics(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Read).await?;
+    let body = telemetry::prometheus().render();
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], body).into_response())
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct UploadQuery {
+    name: Option<String>,
+}
+
+async fn upload_dataset(State(s): State<AppState>, headers: HeaderMap, RawQuery(raw): RawQuery, body: Body) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Write).await?;
+    let q: UploadQuery = query(raw)?;
+    let name = q.name.ok_or_else(|| ApiError::invalid("query parameter `name` is required: POST /v1/datasets?name=NAME"))?;
+    let limit = s.config.datasets.max_upload_bytes;
+    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    if let Some(len) = declared
+        && len > limit
+    {
+        return Err(ApiError::new(
+            Code::PayloadTooLarge,
+            format!("upload of {len} bytes exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"),
+        ));
+    }
+    let stream = body.into_data_stream().map_err(|e| ApiError::invalid(format!("reading the request body: {e}")));
+    let (record, created) = s.upload_dataset(&name, stream).await?;
+    let status = if created { StatusCode::CREATED } else { StatusCode::OK };
+    let mut v = serde_json::to_value(&record).map_err(|e| ApiError::internal(e.to_string()))?;
+    if let Some(obj) = v.as_object_mut() {
+        obj.insert("created".into(), created.into());
+    }
+    Ok((status, Json(v)).into_response())
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ListQuery {
+    limit: Option<u32>,
+    cursor: Option<String>,
+}
+
+async fn list_datasets(State(s): State<AppState>, headers: HeaderMap, RawQuery(raw): RawQuery) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    let q: ListQuery = query(raw)?;
+    let (datasets, next) = s.list_datasets(q.limit, q.cursor.as_deref()).await?;
+    Ok(Json(serde_json::json!({"datasets": datasets, "next_cursor": next})))
+}
+
+async fn get_dataset(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Read).await?;
+    Ok(Json(s.get_dataset(&id).await?).into_response())
+}
+
+async fn delete_dataset(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<StatusCode> {
+    authorize(&s, &headers, Scope::Admin).await?;
+    s.delete_dataset(&id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CreateToken {
+    name: String,
+    scopes: Vec<Scope>,
+}
+
+async fn create_token(State(s): State<AppState>, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Admin).await?;
+    let req: CreateToken = json_body(&body)?;
+    if req.scopes.is_empty() {
+        return Err(ApiError::invalid("`scopes` must name at least one of read, write, infer, admin"));
+    }
+    let token = s.create_token(&req.name, Scopes(req.scopes)).await?;
+    Ok((StatusCode::CREATED, Json(token)).into_response())
+}
+
+async fn list_tokens(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Admin).await?;
+    Ok(Json(serde_json::json!({"tokens": s.list_tokens().await?})))
+}
+
+async fn revoke_token(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<StatusCode> {
+    authorize(&s, &headers, Scope::Admin).await?;
+    s.revoke_token(&id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}

@@ -1,0 +1,273 @@
+//! Dataset operations: streamed upload with validation, get, list, delete, load.
+
+use std::collections::BTreeMap;
+use std::io::BufReader;
+
+use bytes::Bytes;
+use futures_util::{Stream, StreamExt};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use super::Warden;
+use crate::dataset::{self, Dataset, Space, Summary, columnar, decode::MAGIC};
+use crate::error::{ApiError, Code};
+use crate::store::{DatasetRow, new_id, now_rfc3339};
+
+/// The dataset record every API returns.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetRecord {
+    pub id: String,
+    pub name: String,
+    /// sha256 of the uploaded file.
+    pub sha256: String,
+    /// Canonical hash of the decoded transitions (see README, "Content hash").
+    pub content_hash: String,
+    pub size_bytes: u64,
+    pub transitions: u64,
+    pub episodes: u64,
+    pub observation_space: Space,
+    pub action_space: Space,
+    pub episode_return: Summary,
+    pub episode_cost: Summary,
+    pub episode_length: Summary,
+    pub cost_threshold: Option<f64>,
+    pub over_threshold_fraction: Option<f64>,
+    pub reward_min: f64,
+    pub reward_max: f64,
+    pub reward_range_derived: bool,
+    pub env: Option<String>,
+    /// Other topics in the file and their message counts (ignored).
+    pub ignored_topics: BTreeMap<String, u64>,
+    pub created_at: String,
+}
+
+/// Statistics of a decoded file, before it has an id (what `warden dataset inspect` prints).
+#[derive(Debug, Clone, Serialize)]
+pub struct Inspection {
+    pub content_hash: String,
+    pub transitions: u64,
+    pub episodes: u64,
+    pub observation_space: Space,
+    pub action_space: Space,
+    pub episode_return: Summary,
+    pub episode_cost: Summary,
+    pub episode_length: Summary,
+    pub cost_threshold: Option<f64>,
+    pub over_threshold_fraction: Option<f64>,
+    pub reward_min: f64,
+    pub reward_max: f64,
+    pub reward_range_derived: bool,
+    pub env: Option<String>,
+    pub ignored_topics: BTreeMap<String, u64>,
+}
+
+impl Inspection {
+    pub fn of(d: &dataset::Decoded) -> Self {
+        let ds = &d.dataset;
+        let s = ds.stats();
+        Inspection {
+            content_hash: ds.content_hash(),
+            transitions: s.transitions,
+            episodes: s.episodes,
+            observation_space: ds.observation_space.clone(),
+            action_space: ds.action_space.clone(),
+            episode_return: s.episode_return,
+            episode_cost: s.episode_cost,
+            episode_length: s.episode_length,
+            cost_threshold: ds.metadata.cost_threshold,
+            over_threshold_fraction: s.over_threshold_fraction,
+            reward_min: ds.metadata.reward_min,
+            reward_max: ds.metadata.reward_max,
+            reward_range_derived: ds.metadata.reward_range_derived,
+            env: ds.metadata.env.clone(),
+            ignored_topics: d.ignored_topics.clone(),
+        }
+    }
+}
+
+/// Decodes a local file (blocking): what `warden dataset inspect` and the upload path share.
+pub fn inspect_file(path: &std::path::Path, topic: &str) -> Result<dataset::Decoded, dataset::DecodeError> {
+    let f = std::fs::File::open(path)?;
+    dataset::decode(BufReader::with_capacity(1 << 20, f), topic)
+}
+
+fn record_of(row: &DatasetRow) -> Result<DatasetRecord, ApiError> {
+    serde_json::from_str(&row.record).map_err(|e| ApiError::internal(format!("stored record of {} is unreadable: {e}", row.id)))
+}
+
+/// Checks a dataset name: what users see in listings, so keep it printable.
+fn check_name(name: &str) -> Result<(), ApiError> {
+    if name.trim().is_empty() || name.len() > 200 || name.chars().any(char::is_control) {
+        return Err(ApiError::invalid("`name` must be 1-200 printable characters"));
+    }
+    Ok(())
+}
+
+impl Warden {
+    /// Streams an upload to a scratch file (hashing as it goes, refusing oversize bodies and
+    /// non-MCAP data early), decodes and validates it on a blocking thread, and stores it.
+    /// Returns the record and whether it was newly created (false: same content existed).
+    pub async fn upload_dataset<S, E>(&self, name: &str, body: S) -> Result<(DatasetRecord, bool), ApiError>
+    where
+        S: Stream<Item = Result<Bytes, E>>,
+        E: Into<ApiError>,
+    {
+        check_name(name)?;
+        let limit = self.config.datasets.max_upload_bytes;
+        let tmp = self.blobs.upload_file()?;
+        let std_file = tmp.as_file().try_clone().map_err(|e| ApiError::internal(e.to_string()))?;
+        let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(std_file));
+        let mut hasher = Sha256::new();
+        let mut size: u64 = 0;
+        let mut head: Vec<u8> = Vec::with_capacity(MAGIC.len());
+        let mut body = std::pin::pin!(body);
+        while let Some(chunk) = body.next().await {
+            let chunk = chunk.map_err(Into::into)?;
+            size += chunk.len() as u64;
+            if size > limit {
+                return Err(ApiError::new(
+                    Code::PayloadTooLarge,
+                    format!("upload exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"),
+                ));
+            }
+            if head.len() < MAGIC.len() {
+                let take = (MAGIC.len() - head.len()).min(chunk.len());
+                head.extend_from_slice(&chunk[..take]);
+                if head[..] != MAGIC[..head.len()] {
+                    return Err(dataset::DecodeError::NotMcap.into());
+                }
+            }
+            hasher.update(&chunk);
+            file.write_all(&chunk).await.map_err(|e| ApiError::internal(format!("writing upload: {e}")))?;
+        }
+        if head.len() < MAGIC.len() {
+            return Err(dataset::DecodeError::NotMcap.into());
+        }
+        file.flush().await.map_err(|e| ApiError::internal(e.to_string()))?;
+        file.get_ref().sync_all().await.map_err(|e| ApiError::internal(e.to_string()))?;
+        drop(file);
+        let sha256 = hex::encode(hasher.finalize());
+
+        // Decoding and serializing are CPU work: keep them off the async runtime.
+        let topic = self.config.datasets.transitions_topic.clone();
+        let path = tmp.path().to_path_buf();
+        let (decoded, content_hash, columns) = tokio::task::spawn_blocking(move || {
+            let decoded = inspect_file(&path, &topic)?;
+            let hash = decoded.dataset.content_hash();
+            let cols = columnar::to_bytes(&decoded.dataset).map_err(|e| ApiError::internal(e.to_string()))?;
+            Ok::<_, ApiError>((decoded, hash, cols))
+        })
+        .await
+        .map_err(|e| ApiError::internal(format!("decoder task failed: {e}")))??;
+
+        if let Some(existing) = self.db.dataset_by_content(&content_hash).await? {
+            tracing::info!(dataset_id = %existing.id, "upload matches an existing dataset");
+            return Ok((record_of(&existing)?, false));
+        }
+
+        let id = new_id("ds_");
+        let inspection = Inspection::of(&decoded);
+        let record = DatasetRecord {
+            id: id.clone(),
+            name: name.to_string(),
+            sha256: sha256.clone(),
+            content_hash: content_hash.clone(),
+            size_bytes: size,
+            transitions: inspection.transitions,
+            episodes: inspection.episodes,
+            observation_space: inspection.observation_space,
+            action_space: inspection.action_space,
+            episode_return: inspection.episode_return,
+            episode_cost: inspection.episode_cost,
+            episode_length: inspection.episode_length,
+            cost_threshold: inspection.cost_threshold,
+            over_threshold_fraction: inspection.over_threshold_fraction,
+            reward_min: inspection.reward_min,
+            reward_max: inspection.reward_max,
+            reward_range_derived: inspection.reward_range_derived,
+            env: inspection.env,
+            ignored_topics: inspection.ignored_topics,
+            created_at: now_rfc3339(),
+        };
+        let row = DatasetRow {
+            id: id.clone(),
+            name: name.to_string(),
+            sha256,
+            content_hash: content_hash.clone(),
+            size_bytes: size,
+            transitions: record.transitions,
+            episodes: record.episodes,
+            record: serde_json::to_string(&record).map_err(|e| ApiError::internal(e.to_string()))?,
+            created_at: record.created_at.clone(),
+        };
+
+        let blobs = self.blobs.clone();
+        let commit_id = id.clone();
+        let tmp_path = tmp.into_temp_path();
+        tokio::task::spawn_blocking(move || blobs.commit_dataset(&commit_id, tmp_path, &columns))
+            .await
+            .map_err(|e| ApiError::internal(format!("storing task failed: {e}")))??;
+        match self.db.insert_dataset(&row).await {
+            Ok(true) => {
+                tracing::info!(dataset_id = %id, transitions = record.transitions, "dataset stored");
+                Ok((record, true))
+            }
+            Ok(false) => {
+                // A concurrent upload of the same content won the race: keep theirs.
+                self.blobs.remove_dataset(&id)?;
+                let existing = self
+                    .db
+                    .dataset_by_content(&content_hash)
+                    .await?
+                    .ok_or_else(|| ApiError::internal("dataset vanished after a duplicate insert"))?;
+                Ok((record_of(&existing)?, false))
+            }
+            Err(e) => {
+                let _ = self.blobs.remove_dataset(&id);
+                Err(e.into())
+            }
+        }
+    }
+
+    pub async fn get_dataset(&self, id: &str) -> Result<DatasetRecord, ApiError> {
+        let row = self.db.dataset(id).await?.ok_or_else(|| ApiError::not_found(format!("no dataset with id `{id}`")))?;
+        record_of(&row)
+    }
+
+    /// One page of datasets and the cursor of the next page (None on the last).
+    pub async fn list_datasets(&self, limit: Option<u32>, cursor: Option<&str>) -> Result<(Vec<DatasetRecord>, Option<String>), ApiError> {
+        let limit = self.page_size(limit);
+        let rows = self.db.datasets(cursor.filter(|c| !c.is_empty()), limit + 1).await?;
+        let more = rows.len() > limit as usize;
+        let records = rows.iter().take(limit as usize).map(record_of).collect::<Result<Vec<_>, _>>()?;
+        let next = if more { records.last().map(|r| r.id.clone()) } else { None };
+        Ok((records, next))
+    }
+
+    /// Deletes a dataset: the row first (so no reader finds a row without files), then files.
+    /// Refusing datasets that jobs still reference (409) comes with the job queue, which
+    /// owns those references.
+    pub async fn delete_dataset(&self, id: &str) -> Result<(), ApiError> {
+        if !self.db.delete_dataset(id).await? {
+            return Err(ApiError::not_found(format!("no dataset with id `{id}`")));
+        }
+        let blobs = self.blobs.clone();
+        let id2 = id.to_string();
+        tokio::task::spawn_blocking(move || blobs.remove_dataset(&id2))
+            .await
+            .map_err(|e| ApiError::internal(e.to_string()))??;
+        tracing::info!(dataset_id = %id, "dataset deleted");
+        Ok(())
+    }
+
+    /// Loads a stored dataset into memory (blocking work on a blocking thread).
+    pub async fn load_dataset(&self, id: &str) -> Result<Dataset, ApiError> {
+        self.get_dataset(id).await?;
+        let path = self.blobs.columns_path(id);
+        tokio::task::spawn_blocking(move || columnar::load(&path))
+            .await
+            .map_err(|e| ApiError::internal(e.to_string()))?
+            .map_err(|e| ApiError::internal(e.to_string()))
+    }
+}

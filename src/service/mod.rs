@@ -1,0 +1,95 @@
+//! The domain layer the REST and gRPC handlers share: open the stores, authorize, and the
+//! dataset and token operations. Handlers parse, call one function here, and map errors.
+
+pub mod datasets;
+pub mod tokens;
+
+use std::collections::HashSet;
+use std::sync::Arc;
+
+use crate::auth::{self, AuthError, Scope, Scopes};
+use crate::config::Config;
+use crate::error::ApiError;
+use crate::store::{Blobs, Db, StoreError};
+
+pub use datasets::DatasetRecord;
+pub use tokens::{NewToken, TokenInfo};
+
+/// Application state: configuration and stores.
+pub struct Warden {
+    pub config: Config,
+    pub db: Db,
+    pub blobs: Blobs,
+}
+
+/// Who made a request.
+#[derive(Debug, Clone)]
+pub struct Caller {
+    /// Token id, or `None` when auth is disabled.
+    pub token_id: Option<String>,
+}
+
+impl Warden {
+    /// Opens the data directory and database (creating and migrating them), and removes
+    /// anything a crash left half-written.
+    pub async fn open(config: Config) -> Result<Arc<Self>, StoreError> {
+        let dir = config.storage.data_dir.clone();
+        let blobs = tokio::task::spawn_blocking(move || Blobs::open(&dir))
+            .await
+            .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
+        let db = Db::open(&config.database_url()).await?;
+        let known: HashSet<String> = db.dataset_ids().await?.into_iter().collect();
+        let swept = blobs.sweep_orphans(&known)?;
+        if swept > 0 {
+            tracing::warn!(removed = swept, "removed dataset directories without a database row");
+        }
+        Ok(Arc::new(Self { config, db, blobs }))
+    }
+
+    /// When auth is on and no token exists yet, creates an admin token and writes its secret
+    /// to `<data_dir>/admin.token` (mode 0600). Returns the secret so the caller can print it.
+    pub async fn bootstrap_admin_token(&self) -> Result<Option<NewToken>, ApiError> {
+        if !self.config.auth.enabled || self.db.count_tokens().await? > 0 {
+            return Ok(None);
+        }
+        let token = self.create_token("admin (first start)", Scopes(vec![Scope::Admin])).await?;
+        let path = self.config.storage.data_dir.join("admin.token");
+        write_secret_file(&path, &token.secret).map_err(|e| ApiError::internal(format!("writing {}: {e}", path.display())))?;
+        Ok(Some(token))
+    }
+
+    /// Checks the `Authorization` header value against the token store.
+    pub async fn authorize(&self, header: Option<&str>, needed: Scope) -> Result<Caller, ApiError> {
+        if !self.config.auth.enabled {
+            return Ok(Caller { token_id: None });
+        }
+        let secret = auth::bearer(header)?;
+        let row = self.db.token_by_hash(&auth::hash_secret(secret)).await?.ok_or(AuthError::Invalid)?;
+        let scopes = Scopes::parse(&row.scopes)?;
+        if !scopes.allows(needed) {
+            return Err(AuthError::Scope { needed, has: scopes.to_list() }.into());
+        }
+        Ok(Caller { token_id: Some(row.id) })
+    }
+
+    /// Clamps a requested page size to the configured bounds.
+    pub fn page_size(&self, limit: Option<u32>) -> u32 {
+        let d = &self.config.datasets;
+        limit.filter(|&l| l > 0).unwrap_or(d.default_page_size).min(d.max_page_size)
+    }
+}
+
+fn write_secret_file(path: &std::path::Path, secret: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut opts = std::fs::OpenOptions::new();
+    opts.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        opts.mode(0o600);
+    }
+    let mut f = opts.open(path)?;
+    f.write_all(secret.as_bytes())?;
+    f.write_all(b"\n")?;
+    f.sync_all()
+}

@@ -1,0 +1,108 @@
+//! The data directory: uploaded files and their columnar copies. Every write goes to a temp
+//! path under `tmp/` first and is moved into place with a rename, so a crash or a rejected
+//! upload never leaves a half-written dataset behind.
+//!
+//! Layout: `<data_dir>/datasets/<id>/original.mcap`, `<data_dir>/datasets/<id>/columns.safetensors`,
+//! `<data_dir>/tmp/` (scratch, emptied at start).
+
+use std::collections::HashSet;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use tempfile::{NamedTempFile, TempPath};
+
+use super::StoreError;
+
+#[derive(Debug, Clone)]
+pub struct Blobs {
+    root: PathBuf,
+}
+
+pub const ORIGINAL_FILE: &str = "original.mcap";
+pub const COLUMNS_FILE: &str = "columns.safetensors";
+
+impl Blobs {
+    /// Opens the data directory, creating it and its subdirectories, and empties `tmp/`.
+    pub fn open(root: &Path) -> Result<Self, StoreError> {
+        for sub in ["datasets", "tmp"] {
+            fs::create_dir_all(root.join(sub))?;
+        }
+        let me = Self { root: root.to_path_buf() };
+        for entry in fs::read_dir(me.tmp_dir())? {
+            let p = entry?.path();
+            let _ = if p.is_dir() { fs::remove_dir_all(&p) } else { fs::remove_file(&p) };
+        }
+        Ok(me)
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    fn tmp_dir(&self) -> PathBuf {
+        self.root.join("tmp")
+    }
+
+    pub fn dataset_dir(&self, id: &str) -> PathBuf {
+        self.root.join("datasets").join(id)
+    }
+
+    pub fn columns_path(&self, id: &str) -> PathBuf {
+        self.dataset_dir(id).join(COLUMNS_FILE)
+    }
+
+    pub fn original_path(&self, id: &str) -> PathBuf {
+        self.dataset_dir(id).join(ORIGINAL_FILE)
+    }
+
+    /// A scratch file for an incoming upload; deleted when dropped unless committed.
+    pub fn upload_file(&self) -> Result<NamedTempFile, StoreError> {
+        Ok(tempfile::Builder::new().prefix("upload-").suffix(".mcap").tempfile_in(self.tmp_dir())?)
+    }
+
+    /// Moves an upload and its columnar copy into `datasets/<id>/` as one rename of a staged
+    /// directory. Blocking: call from a blocking thread.
+    pub fn commit_dataset(&self, id: &str, original: TempPath, columns: &[u8]) -> Result<(), StoreError> {
+        let stage = tempfile::Builder::new().prefix("stage-").tempdir_in(self.tmp_dir())?;
+        let mut f = fs::File::create(stage.path().join(COLUMNS_FILE))?;
+        f.write_all(columns)?;
+        f.sync_all()?;
+        original.persist(stage.path().join(ORIGINAL_FILE)).map_err(|e| e.error)?;
+        fs::File::open(stage.path())?.sync_all()?;
+        let staged = stage.keep();
+        if let Err(e) = fs::rename(&staged, self.dataset_dir(id)) {
+            let _ = fs::remove_dir_all(&staged);
+            return Err(e.into());
+        }
+        fs::File::open(self.root.join("datasets"))?.sync_all()?;
+        Ok(())
+    }
+
+    pub fn remove_dataset(&self, id: &str) -> Result<(), StoreError> {
+        match fs::remove_dir_all(self.dataset_dir(id)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e.into()),
+            _ => Ok(()),
+        }
+    }
+
+    /// Removes dataset directories the database does not know (left by a crash between the
+    /// rename and the row insert). Returns how many were removed.
+    pub fn sweep_orphans(&self, known: &HashSet<String>) -> Result<usize, StoreError> {
+        let mut removed = 0;
+        for entry in fs::read_dir(self.root.join("datasets"))? {
+            let entry = entry?;
+            let name = entry.file_name().to_string_lossy().to_string();
+            if !known.contains(&name) {
+                fs::remove_dir_all(entry.path())?;
+                removed += 1;
+            }
+        }
+        Ok(removed)
+    }
+
+    /// Number of entries in `tmp/` (tests use it to check nothing half-written remains).
+    pub fn scratch_entries(&self) -> usize {
+        fs::read_dir(self.tmp_dir()).map(|d| d.count()).unwrap_or(0)
+    }
+}

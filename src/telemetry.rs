@@ -1,0 +1,66 @@
+//! Logging (tracing, pretty or JSON) and Prometheus metrics.
+
+use std::sync::OnceLock;
+use std::time::Instant;
+
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+use tracing_subscriber::EnvFilter;
+
+use crate::config::LogFormat;
+
+/// Installs the global tracing subscriber (to stderr). `RUST_LOG` wins over `filter`.
+pub fn init_logging(format: LogFormat, filter: &str) {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Pretty => builder.try_init(),
+        LogFormat::Json => builder.json().flatten_event(true).with_current_span(true).try_init(),
+    };
+}
+
+static PROMETHEUS: OnceLock<PrometheusHandle> = OnceLock::new();
+
+/// The process-wide Prometheus recorder (installed on first use).
+pub fn prometheus() -> &'static PrometheusHandle {
+    PROMETHEUS.get_or_init(|| {
+        let builder = PrometheusBuilder::new()
+            .set_buckets(&[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0])
+            .unwrap_or_else(|_| PrometheusBuilder::new());
+        let recorder = builder.build_recorder();
+        let handle = recorder.handle();
+        // Another recorder may already be installed (tests); then this handle renders ours only.
+        let _ = metrics::set_global_recorder(recorder);
+        handle
+    })
+}
+
+/// Records one request's count and latency when dropped.
+pub struct RequestTimer {
+    protocol: &'static str,
+    route: String,
+    start: Instant,
+    status: String,
+}
+
+impl RequestTimer {
+    pub fn start(protocol: &'static str, route: impl Into<String>) -> Self {
+        Self { protocol, route: route.into(), start: Instant::now(), status: "ok".into() }
+    }
+
+    pub fn status(&mut self, status: impl Into<String>) {
+        self.status = status.into();
+    }
+}
+
+impl Drop for RequestTimer {
+    fn drop(&mut self) {
+        let labels = [("protocol", self.protocol.to_string()), ("route", self.route.clone())];
+        metrics::histogram!("warden_request_duration_seconds", &labels).record(self.start.elapsed().as_secs_f64());
+        let labels = [
+            ("protocol", self.protocol.to_string()),
+            ("route", self.route.clone()),
+            ("status", self.status.clone()),
+        ];
+        metrics::counter!("warden_requests_total", &labels).increment(1);
+    }
+}
