@@ -43,7 +43,10 @@ impl fmt::Display for Scope {
 impl FromStr for Scope {
     type Err = AuthError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Scope::ALL.into_iter().find(|x| x.as_str() == s.trim()).ok_or_else(|| AuthError::BadScope(s.to_string()))
+        Scope::ALL
+            .into_iter()
+            .find(|x| x.as_str() == s.trim())
+            .ok_or_else(|| AuthError::BadScope(s.to_string()))
     }
 }
 
@@ -53,7 +56,11 @@ pub struct Scopes(pub Vec<Scope>);
 
 impl Scopes {
     pub fn parse(list: &str) -> Result<Self, AuthError> {
-        let mut v: Vec<Scope> = list.split(',').filter(|s| !s.trim().is_empty()).map(Scope::from_str).collect::<Result<_, _>>()?;
+        let mut v: Vec<Scope> = list
+            .split(',')
+            .filter(|s| !s.trim().is_empty())
+            .map(Scope::from_str)
+            .collect::<Result<_, _>>()?;
         if v.is_empty() {
             return Err(AuthError::BadScope(list.to_string()));
         }
@@ -67,13 +74,19 @@ impl Scopes {
     }
 
     pub fn to_list(&self) -> String {
-        self.0.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(",")
+        self.0
+            .iter()
+            .map(|s| s.as_str())
+            .collect::<Vec<_>>()
+            .join(",")
     }
 }
 
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum AuthError {
-    #[error("missing credentials: send `Authorization: Bearer <token>` (gRPC metadata `authorization`)")]
+    #[error(
+        "missing credentials: send `Authorization: Bearer <token>` (gRPC metadata `authorization`)"
+    )]
     Missing,
     #[error("invalid or revoked token")]
     Invalid,
@@ -100,7 +113,10 @@ pub fn hash_secret(secret: &str) -> String {
 /// Extracts the token from an `Authorization` header value.
 pub fn bearer(header: Option<&str>) -> Result<&str, AuthError> {
     let h = header.ok_or(AuthError::Missing)?.trim();
-    let token = h.strip_prefix("Bearer ").or_else(|| h.strip_prefix("bearer ")).ok_or(AuthError::Missing)?;
+    let token = h
+        .strip_prefix("Bearer ")
+        .or_else(|| h.strip_prefix("bearer "))
+        .ok_or(AuthError::Missing)?;
     if token.trim().is_empty() {
         return Err(AuthError::Missing);
     }

@@ -14,7 +14,11 @@ pub struct Client {
 
 impl Client {
     pub fn new(base: &str, token: Option<String>) -> Self {
-        Self { base: base.trim_end_matches('/').to_string(), token, http: reqwest::Client::new() }
+        Self {
+            base: base.trim_end_matches('/').to_string(),
+            token,
+            http: reqwest::Client::new(),
+        }
     }
 
     fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
@@ -28,29 +32,51 @@ impl Client {
     async fn json(resp: reqwest::Response) -> Result<(u16, Value)> {
         let status = resp.status().as_u16();
         let text = resp.text().await.context("reading the response")?;
-        let v: Value = if text.is_empty() { Value::Null } else { serde_json::from_str(&text).unwrap_or(Value::String(text)) };
+        let v: Value = if text.is_empty() {
+            Value::Null
+        } else {
+            serde_json::from_str(&text).unwrap_or(Value::String(text))
+        };
         if status >= 400 {
-            let msg = v.pointer("/error/message").and_then(Value::as_str).map(str::to_string).unwrap_or_else(|| v.to_string());
-            let code = v.pointer("/error/code").and_then(Value::as_str).unwrap_or("error");
+            let msg = v
+                .pointer("/error/message")
+                .and_then(Value::as_str)
+                .map(str::to_string)
+                .unwrap_or_else(|| v.to_string());
+            let code = v
+                .pointer("/error/code")
+                .and_then(Value::as_str)
+                .unwrap_or("error");
             bail!("server answered {status} ({code}): {msg}");
         }
         Ok((status, v))
     }
 
     async fn send(&self, r: reqwest::RequestBuilder) -> Result<(u16, Value)> {
-        let resp = r.send().await.with_context(|| format!("cannot reach the Warden server at {}", self.base))?;
+        let resp = r
+            .send()
+            .await
+            .with_context(|| format!("cannot reach the Warden server at {}", self.base))?;
         Self::json(resp).await
     }
 
     /// Streams a file to `POST /v1/datasets`; `progress` is called with bytes sent so far.
-    pub async fn upload_dataset(&self, file: &Path, name: &str, progress: impl Fn(u64) + Send + Sync + 'static) -> Result<(u16, Value)> {
-        let f = tokio::fs::File::open(file).await.with_context(|| format!("opening {}", file.display()))?;
+    pub async fn upload_dataset(
+        &self,
+        file: &Path,
+        name: &str,
+        progress: impl Fn(u64) + Send + Sync + 'static,
+    ) -> Result<(u16, Value)> {
+        let f = tokio::fs::File::open(file)
+            .await
+            .with_context(|| format!("opening {}", file.display()))?;
         let len = f.metadata().await?.len();
         let mut sent = 0u64;
-        let stream = tokio_util::io::ReaderStream::with_capacity(f, 1 << 20).inspect_ok(move |chunk| {
-            sent += chunk.len() as u64;
-            progress(sent);
-        });
+        let stream =
+            tokio_util::io::ReaderStream::with_capacity(f, 1 << 20).inspect_ok(move |chunk| {
+                sent += chunk.len() as u64;
+                progress(sent);
+            });
         let body = reqwest::Body::wrap_stream(stream);
         let r = self
             .req(reqwest::Method::POST, "/v1/datasets")

@@ -15,7 +15,11 @@ use warden::config::{Config, LogFormat};
 use warden::service::{Warden, datasets::Inspection, datasets::inspect_file};
 
 #[derive(Parser)]
-#[command(name = "warden", version, about = "Safe offline reinforcement learning as a service: upload MCAP datasets, train COPO/SDQC policies, serve safety-gated actions.")]
+#[command(
+    name = "warden",
+    version,
+    about = "Safe offline reinforcement learning as a service: upload MCAP datasets, train COPO/SDQC policies, serve safety-gated actions."
+)]
 struct Cli {
     /// Configuration file (TOML); keys not set there keep their defaults (config/default.toml).
     #[arg(long, global = true, value_name = "FILE")]
@@ -118,7 +122,10 @@ enum TokenCmd {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("error: cannot start the async runtime: {e}");
@@ -149,7 +156,10 @@ async fn run(cli: Cli) -> Result<()> {
     let mut cfg = load_config(&cli)?;
     warden::telemetry::init_logging(cfg.log.format, &cfg.log.filter);
     match cli.command {
-        Command::Serve { rest_addr, grpc_addr } => {
+        Command::Serve {
+            rest_addr,
+            grpc_addr,
+        } => {
             if let Some(a) = rest_addr {
                 cfg.server.rest_addr = a;
             }
@@ -164,14 +174,26 @@ async fn run(cli: Cli) -> Result<()> {
 }
 
 async fn serve(cfg: Config) -> Result<()> {
-    let (rest, grpc, grace) = (cfg.server.rest_addr, cfg.server.grpc_addr, cfg.server.shutdown_grace_secs);
-    let warden = Warden::open(cfg).await.context("opening the data directory and database")?;
+    let (rest, grpc, grace) = (
+        cfg.server.rest_addr,
+        cfg.server.grpc_addr,
+        cfg.server.shutdown_grace_secs,
+    );
+    let warden = Warden::open(cfg)
+        .await
+        .context("opening the data directory and database")?;
     if let Some(t) = warden.bootstrap_admin_token().await? {
         let path = warden.config.storage.data_dir.join("admin.token");
-        eprintln!("\nCreated the first admin token (shown once; also written to {}):\n\n    {}\n", path.display(), t.secret);
+        eprintln!(
+            "\nCreated the first admin token (shown once; also written to {}):\n\n    {}\n",
+            path.display(),
+            t.secret
+        );
     }
     if !warden.config.auth.enabled {
-        tracing::warn!("authentication is disabled (auth.enabled = false): every caller has every scope");
+        tracing::warn!(
+            "authentication is disabled (auth.enabled = false): every caller has every scope"
+        );
     }
     let running = warden::server::start(warden, rest, grpc).await?;
     warden::server::shutdown_signal().await;
@@ -180,9 +202,14 @@ async fn serve(cfg: Config) -> Result<()> {
 }
 
 fn client(remote: &Remote, cfg: &Config) -> Client {
-    let base = remote.server.clone().unwrap_or_else(|| format!("http://{}", cfg.server.rest_addr));
+    let base = remote
+        .server
+        .clone()
+        .unwrap_or_else(|| format!("http://{}", cfg.server.rest_addr));
     let token = remote.token.clone().or_else(|| {
-        std::fs::read_to_string(cfg.storage.data_dir.join("admin.token")).ok().map(|s| s.trim().to_string())
+        std::fs::read_to_string(cfg.storage.data_dir.join("admin.token"))
+            .ok()
+            .map(|s| s.trim().to_string())
     });
     Client::new(&base, token)
 }
@@ -197,18 +224,27 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
         DatasetCmd::Upload { file, name, remote } => {
             let name = match name {
                 Some(n) => n,
-                None => file.file_stem().map(|s| s.to_string_lossy().to_string()).context("cannot derive a name; pass --name")?,
+                None => file
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().to_string())
+                    .context("cannot derive a name; pass --name")?,
             };
-            let len = std::fs::metadata(&file).with_context(|| format!("reading {}", file.display()))?.len();
+            let len = std::fs::metadata(&file)
+                .with_context(|| format!("reading {}", file.display()))?
+                .len();
             let bar = ProgressBar::new(len);
             bar.set_style(
-                ProgressStyle::with_template("{msg} [{bar:40}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar())
-                    .progress_chars("=> "),
+                ProgressStyle::with_template(
+                    "{msg} [{bar:40}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
             );
             bar.set_message("uploading");
             let b = bar.clone();
-            let (status, v) = client(&remote, cfg).upload_dataset(&file, &name, move |n| b.set_position(n)).await?;
+            let (status, v) = client(&remote, cfg)
+                .upload_dataset(&file, &name, move |n| b.set_position(n))
+                .await?;
             bar.finish_and_clear();
             if status == 200 {
                 eprintln!("identical content was uploaded before: this is the existing dataset");
@@ -234,7 +270,10 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
             if json {
                 return print_json(&Value::Array(all));
             }
-            println!("{:<36}  {:<24}  {:>11}  {:>8}  {:>10}  {:>10}", "ID", "NAME", "TRANSITIONS", "EPISODES", "RETURN", "COST");
+            println!(
+                "{:<36}  {:<24}  {:>11}  {:>8}  {:>10}  {:>10}",
+                "ID", "NAME", "TRANSITIONS", "EPISODES", "RETURN", "COST"
+            );
             for d in &all {
                 println!(
                     "{:<36}  {:<24}  {:>11}  {:>8}  {:>10.3}  {:>10.3}",
@@ -248,15 +287,22 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
             }
             Ok(())
         }
-        DatasetCmd::Get { id, remote } => print_json(&client(&remote, cfg).get(&format!("/v1/datasets/{id}")).await?),
+        DatasetCmd::Get { id, remote } => print_json(
+            &client(&remote, cfg)
+                .get(&format!("/v1/datasets/{id}"))
+                .await?,
+        ),
         DatasetCmd::Delete { id, remote } => {
-            client(&remote, cfg).delete(&format!("/v1/datasets/{id}")).await?;
+            client(&remote, cfg)
+                .delete(&format!("/v1/datasets/{id}"))
+                .await?;
             eprintln!("deleted {id}");
             Ok(())
         }
         DatasetCmd::Inspect { file, json } => {
             let topic = cfg.datasets.transitions_topic.clone();
-            let decoded = tokio::task::spawn_blocking(move || inspect_file(&file, &topic)).await??;
+            let decoded =
+                tokio::task::spawn_blocking(move || inspect_file(&file, &topic)).await??;
             let ins = Inspection::of(&decoded);
             if json {
                 return print_json(&serde_json::to_value(&ins)?);
@@ -271,21 +317,33 @@ fn print_inspection(i: &Inspection) {
     println!("valid dataset");
     println!("  transitions        {}", i.transitions);
     println!("  episodes           {}", i.episodes);
-    println!("  observation_space  {}", i.observation_space.canonical_json());
+    println!(
+        "  observation_space  {}",
+        i.observation_space.canonical_json()
+    );
     println!("  action_space       {}", i.action_space.canonical_json());
-    let s = |x: &warden::dataset::Summary| format!("mean {:.4}  min {:.4}  max {:.4}", x.mean, x.min, x.max);
+    let s = |x: &warden::dataset::Summary| {
+        format!("mean {:.4}  min {:.4}  max {:.4}", x.mean, x.min, x.max)
+    };
     println!("  episode return     {}", s(&i.episode_return));
     println!("  episode cost       {}", s(&i.episode_cost));
     println!("  episode length     {}", s(&i.episode_length));
     match (i.cost_threshold, i.over_threshold_fraction) {
-        (Some(k), Some(f)) => println!("  cost threshold     {k} ({:.1}% of episodes over it)", 100.0 * f),
+        (Some(k), Some(f)) => println!(
+            "  cost threshold     {k} ({:.1}% of episodes over it)",
+            100.0 * f
+        ),
         _ => println!("  cost threshold     (not declared)"),
     }
     println!(
         "  reward range       [{}, {}]{}",
         i.reward_min,
         i.reward_max,
-        if i.reward_range_derived { " (derived from episode returns)" } else { "" }
+        if i.reward_range_derived {
+            " (derived from episode returns)"
+        } else {
+            ""
+        }
     );
     if let Some(env) = &i.env {
         println!("  env                {env}");
@@ -297,16 +355,25 @@ fn print_inspection(i: &Inspection) {
 }
 
 async fn token(cmd: TokenCmd, cfg: Config) -> Result<()> {
-    let warden = Warden::open(cfg).await.context("opening the data directory and database")?;
+    let warden = Warden::open(cfg)
+        .await
+        .context("opening the data directory and database")?;
     match cmd {
         TokenCmd::Create { scope, name } => {
             let scopes = Scopes::parse(&scope)?;
             let t = warden.create_token(&name, scopes).await?;
-            eprintln!("created token {} with scopes {} (the secret is shown once):", t.info.id, t.info.scopes.join(","));
+            eprintln!(
+                "created token {} with scopes {} (the secret is shown once):",
+                t.info.id,
+                t.info.scopes.join(",")
+            );
             println!("{}", t.secret);
         }
         TokenCmd::List => {
-            println!("{:<36}  {:<20}  {:<22}  {:<26}  REVOKED", "ID", "NAME", "SCOPES", "CREATED");
+            println!(
+                "{:<36}  {:<20}  {:<22}  {:<26}  REVOKED",
+                "ID", "NAME", "SCOPES", "CREATED"
+            );
             for t in warden.list_tokens().await? {
                 println!(
                     "{:<36}  {:<20}  {:<22}  {:<26}  {}",

@@ -11,10 +11,16 @@ use crate::config::LogFormat;
 /// Installs the global tracing subscriber (to stderr). `RUST_LOG` wins over `filter`.
 pub fn init_logging(format: LogFormat, filter: &str) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
     let _ = match format {
         LogFormat::Pretty => builder.try_init(),
-        LogFormat::Json => builder.json().flatten_event(true).with_current_span(true).try_init(),
+        LogFormat::Json => builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .try_init(),
     };
 }
 
@@ -24,7 +30,10 @@ static PROMETHEUS: OnceLock<PrometheusHandle> = OnceLock::new();
 pub fn prometheus() -> &'static PrometheusHandle {
     PROMETHEUS.get_or_init(|| {
         let builder = PrometheusBuilder::new()
-            .set_buckets(&[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0])
+            .set_buckets(&[
+                0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0,
+                10.0, 30.0,
+            ])
             .unwrap_or_else(|_| PrometheusBuilder::new());
         let recorder = builder.build_recorder();
         let handle = recorder.handle();
@@ -44,7 +53,12 @@ pub struct RequestTimer {
 
 impl RequestTimer {
     pub fn start(protocol: &'static str, route: impl Into<String>) -> Self {
-        Self { protocol, route: route.into(), start: Instant::now(), status: "ok".into() }
+        Self {
+            protocol,
+            route: route.into(),
+            start: Instant::now(),
+            status: "ok".into(),
+        }
     }
 
     pub fn status(&mut self, status: impl Into<String>) {
@@ -54,8 +68,12 @@ impl RequestTimer {
 
 impl Drop for RequestTimer {
     fn drop(&mut self) {
-        let labels = [("protocol", self.protocol.to_string()), ("route", self.route.clone())];
-        metrics::histogram!("warden_request_duration_seconds", &labels).record(self.start.elapsed().as_secs_f64());
+        let labels = [
+            ("protocol", self.protocol.to_string()),
+            ("route", self.route.clone()),
+        ];
+        metrics::histogram!("warden_request_duration_seconds", &labels)
+            .record(self.start.elapsed().as_secs_f64());
         let labels = [
             ("protocol", self.protocol.to_string()),
             ("route", self.route.clone()),

@@ -29,26 +29,68 @@ pub fn to_bytes(d: &Dataset) -> Result<Vec<u8>, ColumnarError> {
     let n = d.len();
     let le32 = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let cols: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-        ("episode_ids", Dtype::U64, vec![n], d.episode_ids.iter().flat_map(|x| x.to_le_bytes()).collect()),
-        ("steps", Dtype::U32, vec![n], d.steps.iter().flat_map(|x| x.to_le_bytes()).collect()),
-        ("observations", Dtype::F32, vec![n, d.obs_dim()], le32(&d.observations)),
-        ("actions", Dtype::F32, vec![n, d.act_dim()], le32(&d.actions)),
+        (
+            "episode_ids",
+            Dtype::U64,
+            vec![n],
+            d.episode_ids.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ),
+        (
+            "steps",
+            Dtype::U32,
+            vec![n],
+            d.steps.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ),
+        (
+            "observations",
+            Dtype::F32,
+            vec![n, d.obs_dim()],
+            le32(&d.observations),
+        ),
+        (
+            "actions",
+            Dtype::F32,
+            vec![n, d.act_dim()],
+            le32(&d.actions),
+        ),
         ("rewards", Dtype::F32, vec![n], le32(&d.rewards)),
         ("costs", Dtype::F32, vec![n], le32(&d.costs)),
-        ("next_observations", Dtype::F32, vec![n, d.obs_dim()], le32(&d.next_observations)),
-        ("terminals", Dtype::U8, vec![n], d.terminals.iter().map(|&b| u8::from(b)).collect()),
-        ("timeouts", Dtype::U8, vec![n], d.timeouts.iter().map(|&b| u8::from(b)).collect()),
+        (
+            "next_observations",
+            Dtype::F32,
+            vec![n, d.obs_dim()],
+            le32(&d.next_observations),
+        ),
+        (
+            "terminals",
+            Dtype::U8,
+            vec![n],
+            d.terminals.iter().map(|&b| u8::from(b)).collect(),
+        ),
+        (
+            "timeouts",
+            Dtype::U8,
+            vec![n],
+            d.timeouts.iter().map(|&b| u8::from(b)).collect(),
+        ),
     ];
     let declared = declared_of(d);
-    let invalid = |problem: String| ColumnarError::Invalid { path: "<memory>".into(), problem };
+    let invalid = |problem: String| ColumnarError::Invalid {
+        path: "<memory>".into(),
+        problem,
+    };
     let mut views = Vec::with_capacity(cols.len());
     for (name, dtype, shape, bytes) in &cols {
-        let view = TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| invalid(e.to_string()))?;
+        let view =
+            TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| invalid(e.to_string()))?;
         views.push((name.to_string(), view));
     }
     let mut info = HashMap::new();
     info.insert("format".to_string(), FORMAT.to_string());
-    info.insert("declared".to_string(), serde_json::to_string(&declared).map_err(|e| invalid(e.to_string()))?);
+    info.insert(
+        "declared".to_string(),
+        serde_json::to_string(&declared).map_err(|e| invalid(e.to_string()))?,
+    );
     info.insert("content_hash".to_string(), d.content_hash());
     safetensors::serialize(views, Some(info)).map_err(|e| invalid(e.to_string()))
 }
@@ -56,7 +98,11 @@ pub fn to_bytes(d: &Dataset) -> Result<Vec<u8>, ColumnarError> {
 /// What the file declared, recovered from a dataset (derived reference returns dropped).
 pub fn declared_of(d: &Dataset) -> Declared {
     let m = &d.metadata;
-    let (lo, hi) = if m.reward_range_derived { (None, None) } else { (Some(m.reward_min), Some(m.reward_max)) };
+    let (lo, hi) = if m.reward_range_derived {
+        (None, None)
+    } else {
+        (Some(m.reward_min), Some(m.reward_max))
+    };
     Declared {
         observation_space: d.observation_space.clone(),
         action_space: d.action_space.clone(),
@@ -71,7 +117,10 @@ pub fn declared_of(d: &Dataset) -> Declared {
 /// Loads a dataset from its columnar file and checks its recorded content hash.
 pub fn load(path: &Path) -> Result<Dataset, ColumnarError> {
     let bytes = std::fs::read(path)?;
-    from_bytes(&bytes).map_err(|problem| ColumnarError::Invalid { path: path.display().to_string(), problem })
+    from_bytes(&bytes).map_err(|problem| ColumnarError::Invalid {
+        path: path.display().to_string(),
+        problem,
+    })
 }
 
 pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
@@ -81,25 +130,39 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
         return Err(format!("not a `{FORMAT}` file"));
     }
     let declared: Declared =
-        serde_json::from_str(info.get("declared").ok_or("missing `declared`")?).map_err(|e| format!("bad `declared`: {e}"))?;
+        serde_json::from_str(info.get("declared").ok_or("missing `declared`")?)
+            .map_err(|e| format!("bad `declared`: {e}"))?;
     let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
     let raw = |name: &str, dtype: Dtype| -> Result<Vec<u8>, String> {
-        let t = st.tensor(name).map_err(|e| format!("tensor `{name}`: {e}"))?;
+        let t = st
+            .tensor(name)
+            .map_err(|e| format!("tensor `{name}`: {e}"))?;
         if t.dtype() != dtype {
-            return Err(format!("tensor `{name}` has dtype {:?}, expected {dtype:?}", t.dtype()));
+            return Err(format!(
+                "tensor `{name}` has dtype {:?}, expected {dtype:?}",
+                t.dtype()
+            ));
         }
         Ok(t.data().to_vec())
     };
     let f32s = |name: &str| -> Result<Vec<f32>, String> {
-        Ok(raw(name, Dtype::F32)?.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(raw(name, Dtype::F32)?
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     };
-    let bools = |name: &str| -> Result<Vec<bool>, String> { Ok(raw(name, Dtype::U8)?.into_iter().map(|b| b != 0).collect()) };
+    let bools = |name: &str| -> Result<Vec<bool>, String> {
+        Ok(raw(name, Dtype::U8)?.into_iter().map(|b| b != 0).collect())
+    };
     let cols = Columns {
         episode_ids: raw("episode_ids", Dtype::U64)?
             .chunks_exact(8)
             .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
             .collect(),
-        steps: raw("steps", Dtype::U32)?.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        steps: raw("steps", Dtype::U32)?
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
         observations: f32s("observations")?,
         actions: f32s("actions")?,
         rewards: f32s("rewards")?,
@@ -109,10 +172,19 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
         timeouts: bools("timeouts")?,
     };
     let n = cols.rewards.len();
-    let (od, ad) = (declared.observation_space.dim(), declared.action_space.dim());
-    let lens_ok = [cols.episode_ids.len(), cols.steps.len(), cols.costs.len(), cols.terminals.len(), cols.timeouts.len()]
-        .iter()
-        .all(|&l| l == n)
+    let (od, ad) = (
+        declared.observation_space.dim(),
+        declared.action_space.dim(),
+    );
+    let lens_ok = [
+        cols.episode_ids.len(),
+        cols.steps.len(),
+        cols.costs.len(),
+        cols.terminals.len(),
+        cols.timeouts.len(),
+    ]
+    .iter()
+    .all(|&l| l == n)
         && cols.observations.len() == n * od
         && cols.next_observations.len() == n * od
         && cols.actions.len() == n * ad;
@@ -123,7 +195,10 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
     if let Some(expected) = info.get("content_hash")
         && *expected != d.content_hash()
     {
-        return Err(format!("content hash mismatch: header says {expected}, columns hash to {}", d.content_hash()));
+        return Err(format!(
+            "content hash mismatch: header says {expected}, columns hash to {}",
+            d.content_hash()
+        ));
     }
     Ok(d)
 }

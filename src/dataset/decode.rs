@@ -9,9 +9,9 @@ use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use prost::Message as _;
 use serde::Deserialize;
 
+use super::DecodeError;
 use super::model::{Columns, Dataset, Declared};
 use super::space::Space;
-use super::DecodeError;
 use crate::pb;
 
 /// Name of the metadata record that declares the spaces.
@@ -82,12 +82,14 @@ impl<'t> Decoder<'t> {
             return Err(DecodeError::NotMcap);
         }
         let options = LinearReaderOptions::default()
-            .with_skip_start_magic(true)
             .with_validate_chunk_crcs(true)
             .with_validate_data_section_crc(true)
             .with_validate_summary_section_crc(true)
             .with_record_length_limit(RECORD_LIMIT);
         let mut reader = LinearReader::new_with_options(options);
+        // The magic is part of the data-section CRC: hand the peeked bytes to the reader.
+        reader.insert(head.len()).copy_from_slice(&head);
+        reader.notify_read(head.len());
         while let Some(event) = reader.next_event() {
             match event.map_err(corrupt)? {
                 LinearReadEvent::ReadRequest(need) => {
@@ -106,15 +108,23 @@ impl<'t> Decoder<'t> {
     fn record(&mut self, record: Record<'_>) -> Result<(), DecodeError> {
         match record {
             Record::Schema { header, data } => {
-                self.schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
+                self.schemas
+                    .insert(header.id, (header.name, header.encoding, data.into_owned()));
             }
             Record::Channel(ch) => {
                 let encoding = if ch.topic == self.topic {
+                    self.saw_topic = true;
                     Some(self.channel_encoding(&ch)?)
                 } else {
                     None
                 };
-                self.channels.insert(ch.id, ChannelInfo { topic: ch.topic, encoding });
+                self.channels.insert(
+                    ch.id,
+                    ChannelInfo {
+                        topic: ch.topic,
+                        encoding,
+                    },
+                );
             }
             Record::Metadata(m) if m.name == METADATA_NAME => {
                 if self.declared.is_some() {
@@ -132,10 +142,7 @@ impl<'t> Decoder<'t> {
                     )));
                 };
                 match ch.encoding {
-                    Some(enc) => {
-                        self.saw_topic = true;
-                        self.transition(enc, &data)?;
-                    }
+                    Some(enc) => self.transition(enc, &data)?,
                     None => *self.ignored.entry(ch.topic.clone()).or_default() += 1,
                 }
             }
@@ -146,14 +153,23 @@ impl<'t> Decoder<'t> {
 
     fn channel_encoding(&self, ch: &mcap::records::Channel) -> Result<Encoding, DecodeError> {
         let at = format!("channel `{}`", ch.topic);
-        let schema = if ch.schema_id == 0 { None } else { self.schemas.get(&ch.schema_id) };
+        let schema = if ch.schema_id == 0 {
+            None
+        } else {
+            self.schemas.get(&ch.schema_id)
+        };
         if ch.schema_id != 0 && schema.is_none() {
-            return Err(DecodeError::Schema(format!("{at} refers to schema {} which was never defined", ch.schema_id)));
+            return Err(DecodeError::Schema(format!(
+                "{at} refers to schema {} which was never defined",
+                ch.schema_id
+            )));
         }
         match ch.message_encoding.as_str() {
             "protobuf" => {
                 let Some((name, enc, data)) = schema else {
-                    return Err(DecodeError::Schema(format!("{at}: protobuf messages need a schema record")));
+                    return Err(DecodeError::Schema(format!(
+                        "{at}: protobuf messages need a schema record"
+                    )));
                 };
                 if enc != "protobuf" {
                     return Err(DecodeError::Schema(format!(
@@ -166,7 +182,8 @@ impl<'t> Decoder<'t> {
                         pb::TRANSITION_SCHEMA_NAME
                     )));
                 }
-                check_protobuf_schema(data).map_err(|e| DecodeError::Schema(format!("{at}: {e}")))?;
+                check_protobuf_schema(data)
+                    .map_err(|e| DecodeError::Schema(format!("{at}: {e}")))?;
                 Ok(Encoding::Protobuf)
             }
             "json" => {
@@ -191,12 +208,17 @@ impl<'t> Decoder<'t> {
     fn transition(&mut self, enc: Encoding, data: &[u8]) -> Result<(), DecodeError> {
         let index = self.cols.rewards.len() as u64;
         let t = match enc {
-            Encoding::Protobuf => pb::Transition::decode(data).map_err(|e| DecodeError::Message {
-                index,
-                problem: format!("not a valid protobuf `warden.v1.Transition`: {e}"),
-            })?,
+            Encoding::Protobuf => {
+                pb::Transition::decode(data).map_err(|e| DecodeError::Message {
+                    index,
+                    problem: format!("not a valid protobuf `warden.v1.Transition`: {e}"),
+                })?
+            }
             Encoding::Json => serde_json::from_slice::<JsonTransition>(data)
-                .map_err(|e| DecodeError::Message { index, problem: format!("not a valid JSON transition: {e}") })?
+                .map_err(|e| DecodeError::Message {
+                    index,
+                    problem: format!("not a valid JSON transition: {e}"),
+                })?
                 .into(),
         };
         let bad = |field: &'static str, problem: String| DecodeError::Field {
@@ -209,20 +231,29 @@ impl<'t> Decoder<'t> {
         // Dimensions come from the declared spaces when the metadata came first, else from
         // the first message (re-checked against the spaces at the end).
         if let Some(d) = &self.declared {
-            d.observation_space.check_value(&t.observation).map_err(|p| bad("observation", format!("{p} (observation_space)")))?;
+            d.observation_space
+                .check_value(&t.observation)
+                .map_err(|p| bad("observation", format!("{p} (observation_space)")))?;
             d.observation_space
                 .check_value(&t.next_observation)
                 .map_err(|p| bad("next_observation", format!("{p} (observation_space)")))?;
-            d.action_space.check_value(&t.action).map_err(|p| bad("action", format!("{p} (action_space)")))?;
+            d.action_space
+                .check_value(&t.action)
+                .map_err(|p| bad("action", format!("{p} (action_space)")))?;
         } else {
-            let (od, ad) = *self.dims.get_or_insert((t.observation.len(), t.action.len()));
+            let (od, ad) = *self
+                .dims
+                .get_or_insert((t.observation.len(), t.action.len()));
             for (field, vals, dim) in [
                 ("observation", &t.observation, od),
                 ("next_observation", &t.next_observation, od),
                 ("action", &t.action, ad),
             ] {
                 if vals.len() != dim {
-                    return Err(bad(field, format!("expected {dim} values like message 0, got {}", vals.len())));
+                    return Err(bad(
+                        field,
+                        format!("expected {dim} values like message 0, got {}", vals.len()),
+                    ));
                 }
                 if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
                     return Err(bad(field, format!("value {i} is {} (not finite)", vals[i])));
@@ -233,21 +264,33 @@ impl<'t> Decoder<'t> {
             return Err(bad("reward", format!("{} is not finite", t.reward)));
         }
         if !t.cost.is_finite() || t.cost < 0.0 {
-            return Err(bad("cost", format!("{} is not a finite number >= 0", t.cost)));
+            return Err(bad(
+                "cost",
+                format!("{} is not a finite number >= 0", t.cost),
+            ));
         }
         match self.episodes.get_mut(&t.episode_id) {
             Some((last, ended)) => {
                 if *ended {
-                    return Err(bad("step", format!("the episode already ended (terminal or timeout) at step {last}")));
+                    return Err(bad(
+                        "step",
+                        format!("the episode already ended (terminal or timeout) at step {last}"),
+                    ));
                 }
                 if t.step <= *last {
-                    return Err(bad("step", format!("steps must increase within an episode; the previous step was {last}")));
+                    return Err(bad(
+                        "step",
+                        format!(
+                            "steps must increase within an episode; the previous step was {last}"
+                        ),
+                    ));
                 }
                 *last = t.step;
                 *ended = t.terminal || t.timeout;
             }
             None => {
-                self.episodes.insert(t.episode_id, (t.step, t.terminal || t.timeout));
+                self.episodes
+                    .insert(t.episode_id, (t.step, t.terminal || t.timeout));
             }
         }
         let c = &mut self.cols;
@@ -271,7 +314,10 @@ impl<'t> Decoder<'t> {
         };
         if !self.saw_topic {
             let others: Vec<&str> = self.ignored.keys().map(String::as_str).collect();
-            return Err(DecodeError::MissingChannel { topic: self.topic.to_string(), others: others.join(", ") });
+            return Err(DecodeError::MissingChannel {
+                topic: self.topic.to_string(),
+                others: others.join(", "),
+            });
         }
         if self.cols.rewards.is_empty() {
             return Err(DecodeError::Empty(self.topic.to_string()));
@@ -286,18 +332,44 @@ impl<'t> Decoder<'t> {
                 problem: String::new(),
             };
             let with = |field, problem| match first.clone() {
-                DecodeError::Field { index, episode, step, .. } => DecodeError::Field { index, episode, step, field, problem },
+                DecodeError::Field {
+                    index,
+                    episode,
+                    step,
+                    ..
+                } => DecodeError::Field {
+                    index,
+                    episode,
+                    step,
+                    field,
+                    problem,
+                },
                 e => e,
             };
             if od != declared.observation_space.dim() {
-                return Err(with("observation", format!("expected {} values (observation_space), got {od}", declared.observation_space.dim())));
+                return Err(with(
+                    "observation",
+                    format!(
+                        "expected {} values (observation_space), got {od}",
+                        declared.observation_space.dim()
+                    ),
+                ));
             }
             if ad != declared.action_space.dim() {
-                return Err(with("action", format!("expected {} values (action_space), got {ad}", declared.action_space.dim())));
+                return Err(with(
+                    "action",
+                    format!(
+                        "expected {} values (action_space), got {ad}",
+                        declared.action_space.dim()
+                    ),
+                ));
             }
             check_discrete(&declared, &self.cols)?;
         }
-        Ok(Decoded { dataset: Dataset::from_columns(declared, self.cols), ignored_topics: self.ignored })
+        Ok(Decoded {
+            dataset: Dataset::from_columns(declared, self.cols),
+            ignored_topics: self.ignored,
+        })
     }
 }
 
@@ -306,13 +378,23 @@ fn check_discrete(d: &Declared, c: &Columns) -> Result<(), DecodeError> {
     let n = c.rewards.len();
     for (field, space, col) in [
         ("observation", &d.observation_space, &c.observations),
-        ("next_observation", &d.observation_space, &c.next_observations),
+        (
+            "next_observation",
+            &d.observation_space,
+            &c.next_observations,
+        ),
         ("action", &d.action_space, &c.actions),
     ] {
         if let Space::Discrete { .. } = space {
             for i in 0..n {
                 if let Err(p) = space.check_value(&col[i..i + 1]) {
-                    return Err(DecodeError::Field { index: i as u64, episode: c.episode_ids[i], step: c.steps[i], field, problem: p });
+                    return Err(DecodeError::Field {
+                        index: i as u64,
+                        episode: c.episode_ids[i],
+                        step: c.steps[i],
+                        field,
+                        problem: p,
+                    });
                 }
             }
         }
@@ -323,7 +405,9 @@ fn check_discrete(d: &Declared, c: &Columns) -> Result<(), DecodeError> {
 fn parse_metadata(values: BTreeMap<String, String>) -> Result<Declared, DecodeError> {
     let meta = |e: String| DecodeError::Metadata(format!("`{METADATA_NAME}`: {e}"));
     let space = |key: &str| -> Result<Space, DecodeError> {
-        let text = values.get(key).ok_or_else(|| meta(format!("required key `{key}` is missing")))?;
+        let text = values
+            .get(key)
+            .ok_or_else(|| meta(format!("required key `{key}` is missing")))?;
         Space::parse(key, text).map_err(meta)
     };
     let number = |key: &str| -> Result<Option<f64>, DecodeError> {
@@ -348,10 +432,23 @@ fn parse_metadata(values: BTreeMap<String, String>) -> Result<Declared, DecodeEr
     if let (Some(lo), Some(hi)) = (reward_min, reward_max)
         && lo >= hi
     {
-        return Err(meta(format!("`reward_min` ({lo}) must be below `reward_max` ({hi})")));
+        return Err(meta(format!(
+            "`reward_min` ({lo}) must be below `reward_max` ({hi})"
+        )));
     }
-    const KNOWN: [&str; 6] = ["observation_space", "action_space", "env", "cost_threshold", "reward_min", "reward_max"];
-    let extra = values.iter().filter(|(k, _)| !KNOWN.contains(&k.as_str())).map(|(k, v)| (k.clone(), v.clone())).collect();
+    const KNOWN: [&str; 6] = [
+        "observation_space",
+        "action_space",
+        "env",
+        "cost_threshold",
+        "reward_min",
+        "reward_max",
+    ];
+    let extra = values
+        .iter()
+        .filter(|(k, _)| !KNOWN.contains(&k.as_str()))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     Ok(Declared {
         observation_space,
         action_space,
@@ -368,7 +465,8 @@ fn parse_metadata(values: BTreeMap<String, String>) -> Result<Declared, DecodeEr
 /// contract number.
 fn check_protobuf_schema(data: &[u8]) -> Result<(), String> {
     use prost_types::field_descriptor_proto::{Label, Type};
-    let fds = prost_types::FileDescriptorSet::decode(data).map_err(|e| format!("schema data is not a FileDescriptorSet: {e}"))?;
+    let fds = prost_types::FileDescriptorSet::decode(data)
+        .map_err(|e| format!("schema data is not a FileDescriptorSet: {e}"))?;
     let msg = fds
         .file
         .iter()
@@ -407,7 +505,12 @@ fn check_protobuf_schema(data: &[u8]) -> Result<(), String> {
                 }
             }
             (None, Some(c)) => {
-                return Err(format!("schema field `{}` uses number {}, which the contract gives to `{}`", f.name(), c.1, c.0));
+                return Err(format!(
+                    "schema field `{}` uses number {}, which the contract gives to `{}`",
+                    f.name(),
+                    c.1,
+                    c.0
+                ));
             }
             (None, None) => {}
         }
@@ -449,7 +552,9 @@ fn u64_or_string<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u64, D::Error
     }
     match U::deserialize(d)? {
         U::N(n) => Ok(n),
-        U::S(s) => s.parse().map_err(|_| serde::de::Error::custom(format!("`{s}` is not an unsigned integer"))),
+        U::S(s) => s
+            .parse()
+            .map_err(|_| serde::de::Error::custom(format!("`{s}` is not an unsigned integer"))),
     }
 }
 
@@ -482,7 +587,9 @@ fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
 
 fn corrupt(e: mcap::McapError) -> DecodeError {
     match e {
-        mcap::McapError::UnexpectedEof => DecodeError::Corrupt("the file is truncated: it ends in the middle of a record".into()),
+        mcap::McapError::UnexpectedEof => {
+            DecodeError::Corrupt("the file is truncated: it ends in the middle of a record".into())
+        }
         mcap::McapError::Io(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => {
             DecodeError::Corrupt("the file is truncated: it ends in the middle of a record".into())
         }

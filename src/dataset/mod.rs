@@ -29,7 +29,13 @@ pub enum DecodeError {
     #[error("message {index} on the transitions channel: {problem}")]
     Message { index: u64, problem: String },
     #[error("message {index} (episode {episode}, step {step}): field `{field}`: {problem}")]
-    Field { index: u64, episode: u64, step: u32, field: &'static str, problem: String },
+    Field {
+        index: u64,
+        episode: u64,
+        step: u32,
+        field: &'static str,
+        problem: String,
+    },
     #[error("reading the file: {0}")]
     Io(String),
 }

@@ -108,9 +108,17 @@ impl Summary {
             max = max.max(v);
         }
         if n == 0 {
-            return Summary { mean: 0.0, min: 0.0, max: 0.0 };
+            return Summary {
+                mean: 0.0,
+                min: 0.0,
+                max: 0.0,
+            };
         }
-        Summary { mean: sum / n as f64, min, max }
+        Summary {
+            mean: sum / n as f64,
+            min,
+            max,
+        }
     }
 }
 
@@ -140,7 +148,14 @@ impl Dataset {
             let next = episodes.len() as u32;
             let k = *ordinal.entry(id).or_insert(next);
             if k == next {
-                episodes.push(Episode { id, first: i, len: 0, ret: 0.0, cost: 0.0, terminated: false });
+                episodes.push(Episode {
+                    id,
+                    first: i,
+                    len: 0,
+                    ret: 0.0,
+                    cost: 0.0,
+                    terminated: false,
+                });
             }
             initial.push(k == next);
             let e = &mut episodes[k as usize];
@@ -154,7 +169,11 @@ impl Dataset {
             (Some(lo), Some(hi)) => (lo, hi, false),
             _ => {
                 let s = Summary::of(episodes.iter().map(|e| e.ret));
-                (declared.reward_min.unwrap_or(s.min), declared.reward_max.unwrap_or(s.max), true)
+                (
+                    declared.reward_min.unwrap_or(s.min),
+                    declared.reward_max.unwrap_or(s.max),
+                    true,
+                )
             }
         };
         Dataset {
@@ -246,7 +265,13 @@ impl Dataset {
         for v in &self.steps {
             h.update(v.to_le_bytes());
         }
-        for col in [&self.observations, &self.actions, &self.rewards, &self.costs, &self.next_observations] {
+        for col in [
+            &self.observations,
+            &self.actions,
+            &self.rewards,
+            &self.costs,
+            &self.next_observations,
+        ] {
             for v in col {
                 h.update(v.to_le_bytes());
             }

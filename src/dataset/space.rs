@@ -35,7 +35,9 @@ impl Space {
                         high.len()
                     ));
                 }
-                if let Some(i) = (0..low.len()).find(|&i| low[i].is_nan() || high[i].is_nan() || low[i] > high[i]) {
+                if let Some(i) = (0..low.len())
+                    .find(|&i| low[i].is_nan() || high[i].is_nan() || low[i] > high[i])
+                {
                     return Err(format!(
                         "`{key}`: dimension {i} has low {} > high {}",
                         low[i], high[i]
@@ -49,7 +51,9 @@ impl Space {
                 }
                 // A discrete value travels as an f32; beyond 2^24 indices are not exact.
                 if *n > (1 << 24) {
-                    return Err(format!("`{key}`: n = {n} exceeds 2^24, the largest exact f32 index range"));
+                    return Err(format!(
+                        "`{key}`: n = {n} exceeds 2^24, the largest exact f32 index range"
+                    ));
                 }
                 Ok(())
             }
@@ -67,7 +71,11 @@ impl Space {
     /// Checks one value; returns a description of the first problem.
     pub fn check_value(&self, values: &[f32]) -> Result<(), String> {
         if values.len() != self.dim() {
-            return Err(format!("expected {} values, got {}", self.dim(), values.len()));
+            return Err(format!(
+                "expected {} values, got {}",
+                self.dim(),
+                values.len()
+            ));
         }
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             return Err(format!("value {i} is {} (not finite)", values[i]));
@@ -103,12 +111,20 @@ mod tests {
         assert!(d.check_value(&[3.0]).is_ok());
         assert!(d.check_value(&[4.0]).unwrap_err().contains("[0, 4)"));
         assert!(d.check_value(&[1.5]).is_err());
-        assert!(b.check_value(&[0.0, f32::NAN]).unwrap_err().contains("not finite"));
+        assert!(
+            b.check_value(&[0.0, f32::NAN])
+                .unwrap_err()
+                .contains("not finite")
+        );
     }
 
     #[test]
     fn rejects_bad_spaces() {
-        assert!(Space::parse("s", r#"{"type":"box","low":[0],"high":[1,2]}"#).unwrap_err().contains("`high` has 2"));
+        assert!(
+            Space::parse("s", r#"{"type":"box","low":[0],"high":[1,2]}"#)
+                .unwrap_err()
+                .contains("`high` has 2")
+        );
         assert!(Space::parse("s", r#"{"type":"discrete","n":0}"#).is_err());
         assert!(Space::parse("s", r#"{"type":"ring"}"#).is_err());
         assert!(Space::parse("s", r#"{"type":"box","low":[2],"high":[1]}"#).is_err());
@@ -116,7 +132,13 @@ mod tests {
 
     #[test]
     fn canonical_json_is_key_sorted() {
-        let b = Space::Box { low: vec![0.0], high: vec![1.0] };
-        assert_eq!(b.canonical_json(), r#"{"high":[1.0],"low":[0.0],"type":"box"}"#);
+        let b = Space::Box {
+            low: vec![0.0],
+            high: vec![1.0],
+        };
+        assert_eq!(
+            b.canonical_json(),
+            r#"{"high":[1.0],"low":[0.0],"type":"box"}"#
+        );
     }
 }

@@ -30,19 +30,32 @@ pub enum Compression {
 
 impl Default for Layout {
     fn default() -> Self {
-        Self { compression: Compression::Zstd, chunked: true, summary: true, json: false, metadata_last: false }
+        Self {
+            compression: Compression::Zstd,
+            chunked: true,
+            summary: true,
+            json: false,
+            metadata_last: false,
+        }
     }
 }
 
 /// Metadata values as the contract spells them (strings, spaces as JSON).
 pub fn metadata_values(d: &Declared) -> BTreeMap<String, String> {
     let mut m = d.extra.clone();
-    m.insert("observation_space".into(), d.observation_space.canonical_json());
+    m.insert(
+        "observation_space".into(),
+        d.observation_space.canonical_json(),
+    );
     m.insert("action_space".into(), d.action_space.canonical_json());
     if let Some(env) = &d.env {
         m.insert("env".into(), env.clone());
     }
-    for (k, v) in [("cost_threshold", d.cost_threshold), ("reward_min", d.reward_min), ("reward_max", d.reward_max)] {
+    for (k, v) in [
+        ("cost_threshold", d.cost_threshold),
+        ("reward_min", d.reward_min),
+        ("reward_max", d.reward_max),
+    ] {
         if let Some(v) = v {
             m.insert(k.into(), v.to_string());
         }
@@ -80,14 +93,31 @@ impl<W: Write + Seek> TransitionWriter<W> {
             .emit_metadata_indexes(layout.summary)
             .create(w)?;
         let channel = if layout.json {
-            let schema = inner.add_schema(pb::TRANSITION_SCHEMA_NAME, "jsonschema", TRANSITION_JSON_SCHEMA.as_bytes())?;
+            let schema = inner.add_schema(
+                pb::TRANSITION_SCHEMA_NAME,
+                "jsonschema",
+                TRANSITION_JSON_SCHEMA.as_bytes(),
+            )?;
             inner.add_channel(schema, topic, "json", &BTreeMap::new())?
         } else {
-            let schema = inner.add_schema(pb::TRANSITION_SCHEMA_NAME, "protobuf", pb::TRANSITION_DESCRIPTOR_SET)?;
+            let schema = inner.add_schema(
+                pb::TRANSITION_SCHEMA_NAME,
+                "protobuf",
+                pb::TRANSITION_DESCRIPTOR_SET,
+            )?;
             inner.add_channel(schema, topic, "protobuf", &BTreeMap::new())?
         };
-        let metadata = mcap::records::Metadata { name: METADATA_NAME.into(), metadata: metadata_values(declared) };
-        let mut me = Self { inner, channel, json: layout.json, sequence: 0, metadata: Some(metadata) };
+        let metadata = mcap::records::Metadata {
+            name: METADATA_NAME.into(),
+            metadata: metadata_values(declared),
+        };
+        let mut me = Self {
+            inner,
+            channel,
+            json: layout.json,
+            sequence: 0,
+            metadata: Some(metadata),
+        };
         if !layout.metadata_last
             && let Some(m) = me.metadata.take()
         {
@@ -98,7 +128,8 @@ impl<W: Write + Seek> TransitionWriter<W> {
 
     /// Writes another channel's message (tests use it to check other topics are ignored).
     pub fn raw_channel(&mut self, topic: &str) -> mcap::McapResult<u16> {
-        self.inner.add_channel(0, topic, "application/octet-stream", &BTreeMap::new())
+        self.inner
+            .add_channel(0, topic, "application/octet-stream", &BTreeMap::new())
     }
 
     pub fn write_raw(&mut self, channel: u16, data: &[u8]) -> mcap::McapResult<()> {
@@ -113,7 +144,11 @@ impl<W: Write + Seek> TransitionWriter<W> {
     }
 
     pub fn write(&mut self, t: &pb::Transition) -> mcap::McapResult<()> {
-        let bytes = if self.json { transition_json(t).into_bytes() } else { t.encode_to_vec() };
+        let bytes = if self.json {
+            transition_json(t).into_bytes()
+        } else {
+            t.encode_to_vec()
+        };
         self.write_raw(self.channel, &bytes)
     }
 

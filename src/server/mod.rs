@@ -27,7 +27,11 @@ pub struct Running {
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
     #[error("cannot listen on {addr} ({what}): {source}")]
-    Bind { addr: SocketAddr, what: &'static str, source: std::io::Error },
+    Bind {
+        addr: SocketAddr,
+        what: &'static str,
+        source: std::io::Error,
+    },
     #[error("gRPC reflection: {0}")]
     Reflection(String),
 }
@@ -38,27 +42,54 @@ pub async fn start(
     rest_addr: SocketAddr,
     grpc_addr: SocketAddr,
 ) -> Result<Running, ServeError> {
-    let rest = TcpListener::bind(rest_addr).await.map_err(|source| ServeError::Bind { addr: rest_addr, what: "REST", source })?;
-    let grpc = TcpListener::bind(grpc_addr).await.map_err(|source| ServeError::Bind { addr: grpc_addr, what: "gRPC", source })?;
-    let rest_addr = rest.local_addr().map_err(|source| ServeError::Bind { addr: rest_addr, what: "REST", source })?;
-    let grpc_addr = grpc.local_addr().map_err(|source| ServeError::Bind { addr: grpc_addr, what: "gRPC", source })?;
+    let rest = TcpListener::bind(rest_addr)
+        .await
+        .map_err(|source| ServeError::Bind {
+            addr: rest_addr,
+            what: "REST",
+            source,
+        })?;
+    let grpc = TcpListener::bind(grpc_addr)
+        .await
+        .map_err(|source| ServeError::Bind {
+            addr: grpc_addr,
+            what: "gRPC",
+            source,
+        })?;
+    let rest_addr = rest.local_addr().map_err(|source| ServeError::Bind {
+        addr: rest_addr,
+        what: "REST",
+        source,
+    })?;
+    let grpc_addr = grpc.local_addr().map_err(|source| ServeError::Bind {
+        addr: grpc_addr,
+        what: "gRPC",
+        source,
+    })?;
     let shutdown = CancellationToken::new();
 
     let app = rest::router(warden.clone());
     let stop = shutdown.clone();
     let rest_task = tokio::spawn(async move {
-        axum::serve(rest, app).with_graceful_shutdown(stop.cancelled_owned()).await.map_err(|e| e.to_string())
+        axum::serve(rest, app)
+            .with_graceful_shutdown(stop.cancelled_owned())
+            .await
+            .map_err(|e| e.to_string())
     });
 
     let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<pb::dataset_service_server::DatasetServiceServer<grpc::DatasetApi>>().await;
+    health
+        .set_serving::<pb::dataset_service_server::DatasetServiceServer<grpc::DatasetApi>>()
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| ServeError::Reflection(e.to_string()))?;
-    let datasets = pb::dataset_service_server::DatasetServiceServer::new(grpc::DatasetApi { warden: warden.clone() })
-        .max_decoding_message_size(64 << 20);
+    let datasets = pb::dataset_service_server::DatasetServiceServer::new(grpc::DatasetApi {
+        warden: warden.clone(),
+    })
+    .max_decoding_message_size(64 << 20);
     // Without TCP_NODELAY a unary call waits ~40 ms on Nagle + delayed ACK.
     let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
     let stop = shutdown.clone();
@@ -72,7 +103,13 @@ pub async fn start(
             .map_err(|e| e.to_string())
     });
     tracing::info!(rest = %rest_addr, grpc = %grpc_addr, data_dir = %warden.config.storage.data_dir.display(), "warden serving");
-    Ok(Running { rest_addr, grpc_addr, warden, shutdown, tasks: vec![rest_task, grpc_task] })
+    Ok(Running {
+        rest_addr,
+        grpc_addr,
+        warden,
+        shutdown,
+        tasks: vec![rest_task, grpc_task],
+    })
 }
 
 impl Running {
@@ -89,7 +126,10 @@ impl Running {
                 }
                 tracing::info!("shut down cleanly");
             }
-            Err(_) => tracing::warn!(grace_secs = grace.as_secs(), "in-flight requests did not finish within the grace period"),
+            Err(_) => tracing::warn!(
+                grace_secs = grace.as_secs(),
+                "in-flight requests did not finish within the grace period"
+            ),
         }
     }
 }

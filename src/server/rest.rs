@@ -64,14 +64,17 @@ async fn observe(req: Request, next: Next) -> Response {
 }
 
 async fn authorize(state: &Warden, headers: &HeaderMap, scope: Scope) -> ApiResult<Caller> {
-    let h = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    let h = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
     state.authorize(h, scope).await
 }
 
 fn query<T: DeserializeOwned + Default>(raw: Option<String>) -> ApiResult<T> {
     match raw {
         None => Ok(T::default()),
-        Some(q) => serde_urlencoded::from_str(&q).map_err(|e| ApiError::invalid(format!("query string: {e}"))),
+        Some(q) => serde_urlencoded::from_str(&q)
+            .map_err(|e| ApiError::invalid(format!("query string: {e}"))),
     }
 }
 
@@ -90,7 +93,9 @@ async fn livez() -> Json<serde_json::Value> {
 async fn readyz(State(s): State<AppState>) -> Response {
     match s.db.ping().await {
         Ok(()) => Json(serde_json::json!({"status": "ready"})).into_response(),
-        Err(e) => ApiError::new(Code::Unavailable, format!("database not reachable: {e}")).into_response(),
+        Err(e) => {
+            ApiError::new(Code::Unavailable, format!("database not reachable: {e}")).into_response()
+        }
     }
 }
 
@@ -106,23 +111,41 @@ struct UploadQuery {
     name: Option<String>,
 }
 
-async fn upload_dataset(State(s): State<AppState>, headers: HeaderMap, RawQuery(raw): RawQuery, body: Body) -> ApiResult<Response> {
+async fn upload_dataset(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    RawQuery(raw): RawQuery,
+    body: Body,
+) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Write).await?;
     let q: UploadQuery = query(raw)?;
-    let name = q.name.ok_or_else(|| ApiError::invalid("query parameter `name` is required: POST /v1/datasets?name=NAME"))?;
+    let name = q.name.ok_or_else(|| {
+        ApiError::invalid("query parameter `name` is required: POST /v1/datasets?name=NAME")
+    })?;
     let limit = s.config.datasets.max_upload_bytes;
-    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
     if let Some(len) = declared
         && len > limit
     {
         return Err(ApiError::new(
             Code::PayloadTooLarge,
-            format!("upload of {len} bytes exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"),
+            format!(
+                "upload of {len} bytes exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"
+            ),
         ));
     }
-    let stream = body.into_data_stream().map_err(|e| ApiError::invalid(format!("reading the request body: {e}")));
+    let stream = body
+        .into_data_stream()
+        .map_err(|e| ApiError::invalid(format!("reading the request body: {e}")));
     let (record, created) = s.upload_dataset(&name, stream).await?;
-    let status = if created { StatusCode::CREATED } else { StatusCode::OK };
+    let status = if created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
     let mut v = serde_json::to_value(&record).map_err(|e| ApiError::internal(e.to_string()))?;
     if let Some(obj) = v.as_object_mut() {
         obj.insert("created".into(), created.into());
@@ -137,19 +160,33 @@ struct ListQuery {
     cursor: Option<String>,
 }
 
-async fn list_datasets(State(s): State<AppState>, headers: HeaderMap, RawQuery(raw): RawQuery) -> ApiResult<Json<serde_json::Value>> {
+async fn list_datasets(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    RawQuery(raw): RawQuery,
+) -> ApiResult<Json<serde_json::Value>> {
     authorize(&s, &headers, Scope::Read).await?;
     let q: ListQuery = query(raw)?;
     let (datasets, next) = s.list_datasets(q.limit, q.cursor.as_deref()).await?;
-    Ok(Json(serde_json::json!({"datasets": datasets, "next_cursor": next})))
+    Ok(Json(
+        serde_json::json!({"datasets": datasets, "next_cursor": next}),
+    ))
 }
 
-async fn get_dataset(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+async fn get_dataset(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Read).await?;
     Ok(Json(s.get_dataset(&id).await?).into_response())
 }
 
-async fn delete_dataset(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<StatusCode> {
+async fn delete_dataset(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
     authorize(&s, &headers, Scope::Admin).await?;
     s.delete_dataset(&id).await?;
     Ok(StatusCode::NO_CONTENT)
@@ -162,22 +199,35 @@ struct CreateToken {
     scopes: Vec<Scope>,
 }
 
-async fn create_token(State(s): State<AppState>, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
+async fn create_token(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Admin).await?;
     let req: CreateToken = json_body(&body)?;
     if req.scopes.is_empty() {
-        return Err(ApiError::invalid("`scopes` must name at least one of read, write, infer, admin"));
+        return Err(ApiError::invalid(
+            "`scopes` must name at least one of read, write, infer, admin",
+        ));
     }
     let token = s.create_token(&req.name, Scopes(req.scopes)).await?;
     Ok((StatusCode::CREATED, Json(token)).into_response())
 }
 
-async fn list_tokens(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Json<serde_json::Value>> {
+async fn list_tokens(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+) -> ApiResult<Json<serde_json::Value>> {
     authorize(&s, &headers, Scope::Admin).await?;
     Ok(Json(serde_json::json!({"tokens": s.list_tokens().await?})))
 }
 
-async fn revoke_token(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<StatusCode> {
+async fn revoke_token(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
     authorize(&s, &headers, Scope::Admin).await?;
     s.revoke_token(&id).await?;
     Ok(StatusCode::NO_CONTENT)

@@ -41,7 +41,10 @@ impl Warden {
         let known: HashSet<String> = db.dataset_ids().await?.into_iter().collect();
         let swept = blobs.sweep_orphans(&known)?;
         if swept > 0 {
-            tracing::warn!(removed = swept, "removed dataset directories without a database row");
+            tracing::warn!(
+                removed = swept,
+                "removed dataset directories without a database row"
+            );
         }
         Ok(Arc::new(Self { config, db, blobs }))
     }
@@ -52,9 +55,12 @@ impl Warden {
         if !self.config.auth.enabled || self.db.count_tokens().await? > 0 {
             return Ok(None);
         }
-        let token = self.create_token("admin (first start)", Scopes(vec![Scope::Admin])).await?;
+        let token = self
+            .create_token("admin (first start)", Scopes(vec![Scope::Admin]))
+            .await?;
         let path = self.config.storage.data_dir.join("admin.token");
-        write_secret_file(&path, &token.secret).map_err(|e| ApiError::internal(format!("writing {}: {e}", path.display())))?;
+        write_secret_file(&path, &token.secret)
+            .map_err(|e| ApiError::internal(format!("writing {}: {e}", path.display())))?;
         Ok(Some(token))
     }
 
@@ -64,18 +70,31 @@ impl Warden {
             return Ok(Caller { token_id: None });
         }
         let secret = auth::bearer(header)?;
-        let row = self.db.token_by_hash(&auth::hash_secret(secret)).await?.ok_or(AuthError::Invalid)?;
+        let row = self
+            .db
+            .token_by_hash(&auth::hash_secret(secret))
+            .await?
+            .ok_or(AuthError::Invalid)?;
         let scopes = Scopes::parse(&row.scopes)?;
         if !scopes.allows(needed) {
-            return Err(AuthError::Scope { needed, has: scopes.to_list() }.into());
+            return Err(AuthError::Scope {
+                needed,
+                has: scopes.to_list(),
+            }
+            .into());
         }
-        Ok(Caller { token_id: Some(row.id) })
+        Ok(Caller {
+            token_id: Some(row.id),
+        })
     }
 
     /// Clamps a requested page size to the configured bounds.
     pub fn page_size(&self, limit: Option<u32>) -> u32 {
         let d = &self.config.datasets;
-        limit.filter(|&l| l > 0).unwrap_or(d.default_page_size).min(d.max_page_size)
+        limit
+            .filter(|&l| l > 0)
+            .unwrap_or(d.default_page_size)
+            .min(d.max_page_size)
     }
 }
 

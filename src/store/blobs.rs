@@ -28,10 +28,16 @@ impl Blobs {
         for sub in ["datasets", "tmp"] {
             fs::create_dir_all(root.join(sub))?;
         }
-        let me = Self { root: root.to_path_buf() };
+        let me = Self {
+            root: root.to_path_buf(),
+        };
         for entry in fs::read_dir(me.tmp_dir())? {
             let p = entry?.path();
-            let _ = if p.is_dir() { fs::remove_dir_all(&p) } else { fs::remove_file(&p) };
+            let _ = if p.is_dir() {
+                fs::remove_dir_all(&p)
+            } else {
+                fs::remove_file(&p)
+            };
         }
         Ok(me)
     }
@@ -58,17 +64,29 @@ impl Blobs {
 
     /// A scratch file for an incoming upload; deleted when dropped unless committed.
     pub fn upload_file(&self) -> Result<NamedTempFile, StoreError> {
-        Ok(tempfile::Builder::new().prefix("upload-").suffix(".mcap").tempfile_in(self.tmp_dir())?)
+        Ok(tempfile::Builder::new()
+            .prefix("upload-")
+            .suffix(".mcap")
+            .tempfile_in(self.tmp_dir())?)
     }
 
     /// Moves an upload and its columnar copy into `datasets/<id>/` as one rename of a staged
     /// directory. Blocking: call from a blocking thread.
-    pub fn commit_dataset(&self, id: &str, original: TempPath, columns: &[u8]) -> Result<(), StoreError> {
-        let stage = tempfile::Builder::new().prefix("stage-").tempdir_in(self.tmp_dir())?;
+    pub fn commit_dataset(
+        &self,
+        id: &str,
+        original: TempPath,
+        columns: &[u8],
+    ) -> Result<(), StoreError> {
+        let stage = tempfile::Builder::new()
+            .prefix("stage-")
+            .tempdir_in(self.tmp_dir())?;
         let mut f = fs::File::create(stage.path().join(COLUMNS_FILE))?;
         f.write_all(columns)?;
         f.sync_all()?;
-        original.persist(stage.path().join(ORIGINAL_FILE)).map_err(|e| e.error)?;
+        original
+            .persist(stage.path().join(ORIGINAL_FILE))
+            .map_err(|e| e.error)?;
         fs::File::open(stage.path())?.sync_all()?;
         let staged = stage.keep();
         if let Err(e) = fs::rename(&staged, self.dataset_dir(id)) {

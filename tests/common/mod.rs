@@ -1,0 +1,172 @@
+//! Shared test helpers: a real server on ephemeral ports with a real data directory, and
+//! MCAP files written with the Rust `mcap` writer.
+#![allow(dead_code)]
+
+use std::io::Cursor;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use warden::config::Config;
+use warden::dataset::write::{Layout, TransitionWriter};
+use warden::dataset::{Declared, Space};
+use warden::pb;
+use warden::server::Running;
+use warden::service::Warden;
+
+pub struct TestServer {
+    pub running: Option<Running>,
+    pub dir: tempfile::TempDir,
+    pub admin: String,
+    pub base: String,
+    pub grpc: String,
+    pub http: reqwest::Client,
+}
+
+pub fn test_config(dir: &Path) -> Config {
+    let mut cfg = Config::load(None).expect("default config");
+    cfg.storage.data_dir = dir.to_path_buf();
+    cfg
+}
+
+impl TestServer {
+    pub async fn start() -> Self {
+        Self::start_with(|_| {}).await
+    }
+
+    pub async fn start_with(tweak: impl FnOnce(&mut Config)) -> Self {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut cfg = test_config(dir.path());
+        tweak(&mut cfg);
+        let warden = Warden::open(cfg).await.expect("open warden");
+        let admin = warden
+            .bootstrap_admin_token()
+            .await
+            .expect("bootstrap")
+            .map(|t| t.secret)
+            .unwrap_or_default();
+        let any: SocketAddr = "127.0.0.1:0".parse().unwrap();
+        let running = warden::server::start(warden, any, any)
+            .await
+            .expect("start server");
+        let base = format!("http://{}", running.rest_addr);
+        let grpc = format!("http://{}", running.grpc_addr);
+        Self {
+            running: Some(running),
+            dir,
+            admin,
+            base,
+            grpc,
+            http: reqwest::Client::new(),
+        }
+    }
+
+    pub fn warden(&self) -> &Arc<Warden> {
+        &self.running.as_ref().unwrap().warden
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// Uploads bytes as a dataset; returns (status, JSON body).
+    pub async fn upload(
+        &self,
+        name: &str,
+        bytes: Vec<u8>,
+        token: Option<&str>,
+    ) -> (u16, serde_json::Value) {
+        let mut r = self
+            .http
+            .post(self.url("/v1/datasets"))
+            .query(&[("name", name)])
+            .body(bytes);
+        if let Some(t) = token {
+            r = r.bearer_auth(t);
+        }
+        let resp = r.send().await.expect("request");
+        let status = resp.status().as_u16();
+        let v = resp.json().await.unwrap_or(serde_json::Value::Null);
+        (status, v)
+    }
+
+    pub async fn get_json(&self, path: &str) -> (u16, serde_json::Value) {
+        let resp = self
+            .http
+            .get(self.url(path))
+            .bearer_auth(&self.admin)
+            .send()
+            .await
+            .expect("request");
+        let status = resp.status().as_u16();
+        (status, resp.json().await.unwrap_or(serde_json::Value::Null))
+    }
+
+    /// Entries under datasets/ and tmp/ of the data directory.
+    pub fn stored_entries(&self) -> (usize, usize) {
+        let count = |p: PathBuf| std::fs::read_dir(p).map(|d| d.count()).unwrap_or(0);
+        (
+            count(self.dir.path().join("datasets")),
+            count(self.dir.path().join("tmp")),
+        )
+    }
+
+    pub async fn stop(&mut self) {
+        if let Some(r) = self.running.take() {
+            r.shutdown(std::time::Duration::from_secs(5)).await;
+        }
+    }
+}
+
+/// A deterministic synthetic dataset: `episodes` episodes of `len` steps.
+pub fn transitions(episodes: u64, len: u32, obs_dim: usize, act_dim: usize) -> Vec<pb::Transition> {
+    let mut out = Vec::new();
+    for e in 0..episodes {
+        for s in 0..len {
+            let x = (e * 1000 + u64::from(s)) as f32;
+            out.push(pb::Transition {
+                episode_id: e,
+                step: s,
+                observation: (0..obs_dim).map(|k| (x + k as f32) * 0.01).collect(),
+                action: (0..act_dim)
+                    .map(|k| ((x + k as f32) * 0.37).sin())
+                    .collect(),
+                reward: ((x * 0.13).sin() + 1.0) * 0.5,
+                cost: if (s + e as u32) % 7 == 0 { 1.0 } else { 0.0 },
+                next_observation: (0..obs_dim).map(|k| (x + 1.0 + k as f32) * 0.01).collect(),
+                terminal: s + 1 == len && e % 2 == 0,
+                timeout: s + 1 == len && e % 2 == 1,
+            });
+        }
+    }
+    out
+}
+
+pub fn box_space(dim: usize) -> Space {
+    Space::Box {
+        low: vec![-10.0; dim],
+        high: vec![10.0; dim],
+    }
+}
+
+pub fn declared(obs: Space, act: Space) -> Declared {
+    Declared {
+        observation_space: obs,
+        action_space: act,
+        env: Some("synthetic".into()),
+        cost_threshold: Some(2.0),
+        reward_min: None,
+        reward_max: None,
+        extra: Default::default(),
+    }
+}
+
+/// Writes transitions as MCAP bytes with the Rust writer.
+pub fn mcap_bytes(ts: &[pb::Transition], d: &Declared, layout: Layout) -> Vec<u8> {
+    let mut w = TransitionWriter::new(Cursor::new(Vec::new()), "/warden/transitions", d, layout)
+        .expect("writer");
+    for t in ts {
+        w.write(t).expect("write");
+    }
+    w.finish().expect("finish").into_inner()
+}
