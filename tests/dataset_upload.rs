@@ -307,3 +307,26 @@ async fn rest_delete_removes_row_and_files_and_pagination_walks_all() {
     assert_eq!(server.stored_entries(), (4, 0));
     assert!(!server.dir.path().join("datasets").join(&ids[0]).exists());
 }
+
+#[tokio::test]
+async fn leftovers_of_a_crash_are_removed_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("tmp")).unwrap();
+    std::fs::write(
+        dir.path().join("tmp/upload-half.mcap"),
+        b"\x89MCAP0\r\npartial",
+    )
+    .unwrap();
+    std::fs::create_dir_all(dir.path().join("datasets/ds_orphan")).unwrap();
+    std::fs::write(dir.path().join("datasets/ds_orphan/original.mcap"), b"x").unwrap();
+    let warden = warden::service::Warden::open(test_config(dir.path()))
+        .await
+        .unwrap();
+    // Opening alone (what side commands do) touches nothing.
+    assert!(dir.path().join("tmp/upload-half.mcap").exists());
+    let any = "127.0.0.1:0".parse().unwrap();
+    let running = warden::server::start(warden, any, any).await.unwrap();
+    assert!(!dir.path().join("tmp/upload-half.mcap").exists());
+    assert!(!dir.path().join("datasets/ds_orphan").exists());
+    running.shutdown(std::time::Duration::from_secs(5)).await;
+}

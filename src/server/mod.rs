@@ -32,6 +32,8 @@ pub enum ServeError {
         what: &'static str,
         source: std::io::Error,
     },
+    #[error("recovering the data directory: {0}")]
+    Recover(#[from] crate::store::StoreError),
     #[error("gRPC reflection: {0}")]
     Reflection(String),
 }
@@ -42,6 +44,7 @@ pub async fn start(
     rest_addr: SocketAddr,
     grpc_addr: SocketAddr,
 ) -> Result<Running, ServeError> {
+    warden.recover().await?;
     let rest = TcpListener::bind(rest_addr)
         .await
         .map_err(|source| ServeError::Bind {

@@ -30,23 +30,31 @@ pub struct Caller {
 }
 
 impl Warden {
-    /// Opens the data directory and database (creating and migrating them), and removes
-    /// anything a crash left half-written.
+    /// Opens the data directory and database, creating and migrating them.
     pub async fn open(config: Config) -> Result<Arc<Self>, StoreError> {
         let dir = config.storage.data_dir.clone();
         let blobs = tokio::task::spawn_blocking(move || Blobs::open(&dir))
             .await
             .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
         let db = Db::open(&config.database_url()).await?;
-        let known: HashSet<String> = db.dataset_ids().await?.into_iter().collect();
-        let swept = blobs.sweep_orphans(&known)?;
-        if swept > 0 {
-            tracing::warn!(
-                removed = swept,
-                "removed dataset directories without a database row"
-            );
-        }
         Ok(Arc::new(Self { config, db, blobs }))
+    }
+
+    /// Removes what a crash left half-written: scratch uploads and dataset directories
+    /// without a row. Called by the serving process before it accepts requests (never by
+    /// side commands such as `warden token`, which may run beside a live server).
+    pub async fn recover(&self) -> Result<(), StoreError> {
+        let known: HashSet<String> = self.db.dataset_ids().await?.into_iter().collect();
+        let blobs = self.blobs.clone();
+        let (scratch, orphans) = tokio::task::spawn_blocking(move || {
+            Ok::<_, StoreError>((blobs.clear_scratch()?, blobs.sweep_orphans(&known)?))
+        })
+        .await
+        .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
+        if scratch + orphans > 0 {
+            tracing::warn!(scratch, orphans, "removed leftovers of interrupted uploads");
+        }
+        Ok(())
     }
 
     /// When auth is on and no token exists yet, creates an admin token and writes its secret

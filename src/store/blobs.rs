@@ -23,23 +23,30 @@ pub const ORIGINAL_FILE: &str = "original.mcap";
 pub const COLUMNS_FILE: &str = "columns.safetensors";
 
 impl Blobs {
-    /// Opens the data directory, creating it and its subdirectories, and empties `tmp/`.
+    /// Opens the data directory, creating it and its subdirectories.
     pub fn open(root: &Path) -> Result<Self, StoreError> {
         for sub in ["datasets", "tmp"] {
             fs::create_dir_all(root.join(sub))?;
         }
-        let me = Self {
+        Ok(Self {
             root: root.to_path_buf(),
-        };
-        for entry in fs::read_dir(me.tmp_dir())? {
+        })
+    }
+
+    /// Empties `tmp/` (uploads a crash interrupted). Only the serving process may call this:
+    /// another process's in-flight upload lives there.
+    pub fn clear_scratch(&self) -> Result<usize, StoreError> {
+        let mut n = 0;
+        for entry in fs::read_dir(self.tmp_dir())? {
             let p = entry?.path();
-            let _ = if p.is_dir() {
-                fs::remove_dir_all(&p)
+            if p.is_dir() {
+                fs::remove_dir_all(&p)?
             } else {
-                fs::remove_file(&p)
-            };
+                fs::remove_file(&p)?
+            }
+            n += 1;
         }
-        Ok(me)
+        Ok(n)
     }
 
     pub fn root(&self) -> &Path {
