@@ -46,6 +46,7 @@ pub struct AuthConfig {
 #[serde(deny_unknown_fields)]
 pub struct DatasetsConfig {
     pub max_upload_bytes: u64,
+    pub max_concurrent_uploads: u32,
     pub transitions_topic: String,
     pub default_page_size: u32,
     pub max_page_size: u32,
@@ -101,6 +102,9 @@ impl Config {
         let bad = |k: &str, why: &str| Err(ConfigError::Invalid(format!("`{k}`: {why}")));
         if self.datasets.max_upload_bytes == 0 {
             return bad("datasets.max_upload_bytes", "must be > 0");
+        }
+        if self.datasets.max_concurrent_uploads == 0 {
+            return bad("datasets.max_concurrent_uploads", "must be > 0");
         }
         if self.datasets.transitions_topic.is_empty() {
             return bad("datasets.transitions_topic", "must not be empty");

@@ -44,6 +44,8 @@ pub async fn start(
     rest_addr: SocketAddr,
     grpc_addr: SocketAddr,
 ) -> Result<Running, ServeError> {
+    // Install the metrics recorder before the first request is counted.
+    crate::telemetry::prometheus();
     warden.recover().await?;
     let rest = TcpListener::bind(rest_addr)
         .await

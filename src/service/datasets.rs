@@ -124,6 +124,15 @@ impl Warden {
         E: Into<ApiError>,
     {
         check_name(name)?;
+        let _slot = self.upload_slots.clone().try_acquire_owned().map_err(|_| {
+            ApiError::new(
+                Code::ResourceExhausted,
+                format!(
+                    "too many uploads in progress (datasets.max_concurrent_uploads = {}); retry later",
+                    self.config.datasets.max_concurrent_uploads
+                ),
+            )
+        })?;
         let limit = self.config.datasets.max_upload_bytes;
         let tmp = self.blobs.upload_file()?;
         let std_file = tmp

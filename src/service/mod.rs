@@ -20,6 +20,8 @@ pub struct Warden {
     pub config: Config,
     pub db: Db,
     pub blobs: Blobs,
+    /// Bounds concurrent uploads; beyond it requests are shed with 429.
+    upload_slots: Arc<tokio::sync::Semaphore>,
 }
 
 /// Who made a request.
@@ -37,7 +39,15 @@ impl Warden {
             .await
             .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
         let db = Db::open(&config.database_url()).await?;
-        Ok(Arc::new(Self { config, db, blobs }))
+        let upload_slots = Arc::new(tokio::sync::Semaphore::new(
+            config.datasets.max_concurrent_uploads as usize,
+        ));
+        Ok(Arc::new(Self {
+            config,
+            db,
+            blobs,
+            upload_slots,
+        }))
     }
 
     /// Removes what a crash left half-written: scratch uploads and dataset directories
@@ -94,6 +104,11 @@ impl Warden {
         Ok(Caller {
             token_id: Some(row.id),
         })
+    }
+
+    /// Number of uploads being processed now.
+    pub fn uploads_in_progress(&self) -> usize {
+        self.config.datasets.max_concurrent_uploads as usize - self.upload_slots.available_permits()
     }
 
     /// Clamps a requested page size to the configured bounds.

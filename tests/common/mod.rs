@@ -132,7 +132,11 @@ pub fn transitions(episodes: u64, len: u32, obs_dim: usize, act_dim: usize) -> V
                     .map(|k| ((x + k as f32) * 0.37).sin())
                     .collect(),
                 reward: ((x * 0.13).sin() + 1.0) * 0.5,
-                cost: if (s + e as u32).is_multiple_of(7) { 1.0 } else { 0.0 },
+                cost: if (s + e as u32).is_multiple_of(7) {
+                    1.0
+                } else {
+                    0.0
+                },
                 next_observation: (0..obs_dim).map(|k| (x + 1.0 + k as f32) * 0.01).collect(),
                 terminal: s + 1 == len && e.is_multiple_of(2),
                 timeout: s + 1 == len && e % 2 == 1,
