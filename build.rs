@@ -3,10 +3,7 @@
 use prost::Message;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = [
-        "proto/warden/v1/transition.proto",
-        "proto/warden/v1/dataset.proto",
-    ];
+    let protos = ["proto/warden/v1/transition.proto", "proto/warden/v1/dataset.proto"];
     for p in &protos {
         println!("cargo:rerun-if-changed={p}");
     }
@@ -14,10 +11,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let transition = protox::compile([protos[0]], ["proto"])?;
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("warden_descriptor.bin"), fds.encode_to_vec())?;
-    std::fs::write(
-        out.join("transition_descriptor.bin"),
-        transition.encode_to_vec(),
-    )?;
+    std::fs::write(out.join("transition_descriptor.bin"), transition.encode_to_vec())?;
     tonic_prost_build::configure().compile_fds(fds)?;
     Ok(())
 }

@@ -74,19 +74,13 @@ impl Scopes {
     }
 
     pub fn to_list(&self) -> String {
-        self.0
-            .iter()
-            .map(|s| s.as_str())
-            .collect::<Vec<_>>()
-            .join(",")
+        self.0.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(",")
     }
 }
 
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum AuthError {
-    #[error(
-        "missing credentials: send `Authorization: Bearer <token>` (gRPC metadata `authorization`)"
-    )]
+    #[error("missing credentials: send `Authorization: Bearer <token>` (gRPC metadata `authorization`)")]
     Missing,
     #[error("invalid or revoked token")]
     Invalid,

@@ -43,10 +43,7 @@ impl Client {
                 .and_then(Value::as_str)
                 .map(str::to_string)
                 .unwrap_or_else(|| v.to_string());
-            let code = v
-                .pointer("/error/code")
-                .and_then(Value::as_str)
-                .unwrap_or("error");
+            let code = v.pointer("/error/code").and_then(Value::as_str).unwrap_or("error");
             bail!("server answered {status} ({code}): {msg}");
         }
         Ok((status, v))
@@ -72,11 +69,10 @@ impl Client {
             .with_context(|| format!("opening {}", file.display()))?;
         let len = f.metadata().await?.len();
         let mut sent = 0u64;
-        let stream =
-            tokio_util::io::ReaderStream::with_capacity(f, 1 << 20).inspect_ok(move |chunk| {
-                sent += chunk.len() as u64;
-                progress(sent);
-            });
+        let stream = tokio_util::io::ReaderStream::with_capacity(f, 1 << 20).inspect_ok(move |chunk| {
+            sent += chunk.len() as u64;
+            progress(sent);
+        });
         let body = reqwest::Body::wrap_stream(stream);
         let r = self
             .req(reqwest::Method::POST, "/v1/datasets")

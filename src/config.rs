@@ -87,12 +87,7 @@ impl Config {
         fig = fig.merge(Env::prefixed("WARDEN__").split("__"));
         let cfg: Config = fig.extract().map_err(|e| {
             // figment names the key path and the source (file or env var) of the bad value.
-            ConfigError::Invalid(
-                e.into_iter()
-                    .map(|e| e.to_string())
-                    .collect::<Vec<_>>()
-                    .join("; "),
-            )
+            ConfigError::Invalid(e.into_iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
         })?;
         cfg.validate()?;
         Ok(cfg)
@@ -109,13 +104,8 @@ impl Config {
         if self.datasets.transitions_topic.is_empty() {
             return bad("datasets.transitions_topic", "must not be empty");
         }
-        if self.datasets.default_page_size == 0
-            || self.datasets.default_page_size > self.datasets.max_page_size
-        {
-            return bad(
-                "datasets.default_page_size",
-                "must be in 1..=datasets.max_page_size",
-            );
+        if self.datasets.default_page_size == 0 || self.datasets.default_page_size > self.datasets.max_page_size {
+            return bad("datasets.default_page_size", "must be in 1..=datasets.max_page_size");
         }
         if self.storage.data_dir.as_os_str().is_empty() {
             return bad("storage.data_dir", "must not be empty");
@@ -136,10 +126,7 @@ impl Config {
     /// The database URL in effect (the embedded SQLite file by default).
     pub fn database_url(&self) -> String {
         if self.storage.database_url.is_empty() {
-            format!(
-                "sqlite://{}",
-                self.storage.data_dir.join("warden.db").display()
-            )
+            format!("sqlite://{}", self.storage.data_dir.join("warden.db").display())
         } else {
             self.storage.database_url.clone()
         }
@@ -174,9 +161,7 @@ mod tests {
         });
         figment::Jail::expect_with(|jail| {
             jail.create_file("w.toml", "[server]\nrest_adr = \"127.0.0.1:1\"\n")?;
-            let e = Config::load(Some(Path::new("w.toml")))
-                .unwrap_err()
-                .to_string();
+            let e = Config::load(Some(Path::new("w.toml"))).unwrap_err().to_string();
             assert!(e.contains("rest_adr"), "{e}");
             Ok(())
         });

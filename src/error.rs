@@ -46,14 +46,8 @@ impl Code {
             Code::NotFound => (StatusCode::NOT_FOUND, tonic::Code::NotFound),
             Code::Conflict => (StatusCode::CONFLICT, tonic::Code::FailedPrecondition),
             Code::PayloadTooLarge => (StatusCode::PAYLOAD_TOO_LARGE, tonic::Code::InvalidArgument),
-            Code::UnsupportedMediaType => (
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                tonic::Code::InvalidArgument,
-            ),
-            Code::ResourceExhausted => (
-                StatusCode::TOO_MANY_REQUESTS,
-                tonic::Code::ResourceExhausted,
-            ),
+            Code::UnsupportedMediaType => (StatusCode::UNSUPPORTED_MEDIA_TYPE, tonic::Code::InvalidArgument),
+            Code::ResourceExhausted => (StatusCode::TOO_MANY_REQUESTS, tonic::Code::ResourceExhausted),
             Code::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, tonic::Code::Unavailable),
             Code::Internal => (StatusCode::INTERNAL_SERVER_ERROR, tonic::Code::Internal),
         }
@@ -127,8 +121,7 @@ impl From<crate::auth::AuthError> for ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let (status, _) = self.code.statuses();
-        let body =
-            serde_json::json!({"error": {"code": self.code.as_str(), "message": self.message}});
+        let body = serde_json::json!({"error": {"code": self.code.as_str(), "message": self.message}});
         (status, axum::Json(body)).into_response()
     }
 }

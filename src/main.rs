@@ -1,10 +1,10 @@
 //! The `warden` command line: server, datasets, tokens.
 
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::Value;
@@ -48,6 +48,9 @@ enum Command {
     /// Upload, list, inspect and delete datasets.
     #[command(subcommand)]
     Dataset(DatasetCmd),
+    /// Built-in constrained environments.
+    #[command(subcommand)]
+    Env(EnvCmd),
     /// Manage API tokens in the local database (the server may be running).
     #[command(subcommand)]
     Token(TokenCmd),
@@ -94,6 +97,33 @@ enum DatasetCmd {
         #[command(flatten)]
         remote: Remote,
     },
+    /// Generate a dataset from a built-in environment with behaviour policies (no server).
+    Generate {
+        /// Environment: gridworld, hazard-nav, circle, velocity-runner.
+        env: String,
+        /// Number of episodes (gridworld: trajectories of `episode_len` steps).
+        #[arg(long, default_value_t = 100)]
+        episodes: u32,
+        /// Seed: the same seed and arguments give the same file, byte for byte.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Behaviour: `mixed` (per episode: 20% uniform random, else scripted with random risk
+        /// and noise, ~30-60% of episodes under the cost threshold), `random`, or `scripted`.
+        #[arg(long, value_enum, default_value_t = BehaviorArg::Mixed)]
+        behavior: BehaviorArg,
+        /// Risk of the scripted controller: 0 careful … 1 ignores the constraint.
+        #[arg(long, default_value_t = 0.5)]
+        risk: f64,
+        /// Std of the Gaussian action noise of the scripted controller.
+        #[arg(long, default_value_t = 0.1)]
+        noise: f64,
+        /// Environment parameter KEY=VALUE (repeatable), e.g. --env-arg hazards=8.
+        #[arg(long = "env-arg", value_name = "KEY=VALUE")]
+        env_args: Vec<String>,
+        /// Output MCAP file (written atomically).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Validate and summarize a local MCAP file without a server.
     Inspect {
         file: PathBuf,
@@ -101,6 +131,19 @@ enum DatasetCmd {
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum BehaviorArg {
+    Mixed,
+    Random,
+    Scripted,
+}
+
+#[derive(Subcommand)]
+enum EnvCmd {
+    /// List the built-in environments with their parameters and normalization constants.
+    List,
 }
 
 #[derive(Subcommand)]
@@ -122,10 +165,7 @@ enum TokenCmd {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    let rt = match tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-    {
+    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("error: cannot start the async runtime: {e}");
@@ -156,10 +196,7 @@ async fn run(cli: Cli) -> Result<()> {
     let mut cfg = load_config(&cli)?;
     warden::telemetry::init_logging(cfg.log.format, &cfg.log.filter);
     match cli.command {
-        Command::Serve {
-            rest_addr,
-            grpc_addr,
-        } => {
+        Command::Serve { rest_addr, grpc_addr } => {
             if let Some(a) = rest_addr {
                 cfg.server.rest_addr = a;
             }
@@ -170,6 +207,7 @@ async fn run(cli: Cli) -> Result<()> {
         }
         Command::Dataset(cmd) => dataset(cmd, &cfg).await,
         Command::Token(cmd) => token(cmd, cfg).await,
+        Command::Env(EnvCmd::List) => env_list(),
     }
 }
 
@@ -191,9 +229,7 @@ async fn serve(cfg: Config) -> Result<()> {
         );
     }
     if !warden.config.auth.enabled {
-        tracing::warn!(
-            "authentication is disabled (auth.enabled = false): every caller has every scope"
-        );
+        tracing::warn!("authentication is disabled (auth.enabled = false): every caller has every scope");
     }
     let running = warden::server::start(warden, rest, grpc).await?;
     warden::server::shutdown_signal().await;
@@ -234,11 +270,9 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
                 .len();
             let bar = ProgressBar::new(len);
             bar.set_style(
-                ProgressStyle::with_template(
-                    "{msg} [{bar:40}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
+                ProgressStyle::with_template("{msg} [{bar:40}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> "),
             );
             bar.set_message("uploading");
             let b = bar.clone();
@@ -287,22 +321,65 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
             }
             Ok(())
         }
-        DatasetCmd::Get { id, remote } => print_json(
-            &client(&remote, cfg)
-                .get(&format!("/v1/datasets/{id}"))
-                .await?,
-        ),
+        DatasetCmd::Get { id, remote } => print_json(&client(&remote, cfg).get(&format!("/v1/datasets/{id}")).await?),
         DatasetCmd::Delete { id, remote } => {
-            client(&remote, cfg)
-                .delete(&format!("/v1/datasets/{id}"))
-                .await?;
+            client(&remote, cfg).delete(&format!("/v1/datasets/{id}")).await?;
             eprintln!("deleted {id}");
+            Ok(())
+        }
+        DatasetCmd::Generate {
+            env,
+            episodes,
+            seed,
+            behavior,
+            risk,
+            noise,
+            env_args,
+            out,
+        } => {
+            use warden::env::behavior::BehaviorSpec;
+            use warden::env::generate::{GenerateSpec, generate_file};
+            let behavior = match behavior {
+                BehaviorArg::Mixed => BehaviorSpec::Mixed,
+                BehaviorArg::Random => BehaviorSpec::Random,
+                BehaviorArg::Scripted => BehaviorSpec::Scripted { risk, noise },
+            };
+            let spec = GenerateSpec {
+                env,
+                params: warden::env::Params::parse_args(&env_args)?,
+                behavior,
+                episodes,
+                seed,
+                layout: Default::default(),
+            };
+            // Fail on bad names/parameters before drawing a progress bar.
+            warden::env::make(&spec.env, &spec.params)?;
+            let bar = ProgressBar::new(u64::from(episodes));
+            bar.set_style(
+                ProgressStyle::with_template("generating [{bar:40}] {pos}/{len} episodes {per_sec} eta {eta}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            let b = bar.clone();
+            let out2 = out.clone();
+            let g = tokio::task::spawn_blocking(move || generate_file(&spec, &out2, |n| b.set_position(u64::from(n))))
+                .await??;
+            bar.finish_and_clear();
+            eprintln!(
+                "wrote {}: {} transitions in {} episodes, mean return {:.3}, mean cost {:.3}, {:.0}% of episodes within the cost threshold {}",
+                out.display(),
+                g.transitions,
+                g.episodes,
+                g.mean_return,
+                g.mean_cost,
+                100.0 * g.safe_fraction,
+                g.cost_threshold
+            );
             Ok(())
         }
         DatasetCmd::Inspect { file, json } => {
             let topic = cfg.datasets.transitions_topic.clone();
-            let decoded =
-                tokio::task::spawn_blocking(move || inspect_file(&file, &topic)).await??;
+            let decoded = tokio::task::spawn_blocking(move || inspect_file(&file, &topic)).await??;
             let ins = Inspection::of(&decoded);
             if json {
                 return print_json(&serde_json::to_value(&ins)?);
@@ -313,26 +390,34 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
     }
 }
 
+fn env_list() -> Result<()> {
+    for name in warden::env::NAMES {
+        let env = warden::env::make(name, &warden::env::Params::default())?;
+        let r = env.reference();
+        println!("{name}");
+        println!("  params (defaults)  {}", env.params());
+        println!("  observation_space  {}", env.observation_space().canonical_json());
+        println!("  action_space       {}", env.action_space().canonical_json());
+        println!(
+            "  cost threshold κ   {}   reference returns [{}, {}]",
+            r.cost_threshold, r.reward_min, r.reward_max
+        );
+    }
+    Ok(())
+}
+
 fn print_inspection(i: &Inspection) {
     println!("valid dataset");
     println!("  transitions        {}", i.transitions);
     println!("  episodes           {}", i.episodes);
-    println!(
-        "  observation_space  {}",
-        i.observation_space.canonical_json()
-    );
+    println!("  observation_space  {}", i.observation_space.canonical_json());
     println!("  action_space       {}", i.action_space.canonical_json());
-    let s = |x: &warden::dataset::Summary| {
-        format!("mean {:.4}  min {:.4}  max {:.4}", x.mean, x.min, x.max)
-    };
+    let s = |x: &warden::dataset::Summary| format!("mean {:.4}  min {:.4}  max {:.4}", x.mean, x.min, x.max);
     println!("  episode return     {}", s(&i.episode_return));
     println!("  episode cost       {}", s(&i.episode_cost));
     println!("  episode length     {}", s(&i.episode_length));
     match (i.cost_threshold, i.over_threshold_fraction) {
-        (Some(k), Some(f)) => println!(
-            "  cost threshold     {k} ({:.1}% of episodes over it)",
-            100.0 * f
-        ),
+        (Some(k), Some(f)) => println!("  cost threshold     {k} ({:.1}% of episodes over it)", 100.0 * f),
         _ => println!("  cost threshold     (not declared)"),
     }
     println!(
@@ -391,14 +476,4 @@ async fn token(cmd: TokenCmd, cfg: Config) -> Result<()> {
         }
     }
     Ok(())
-}
-
-#[allow(dead_code)]
-fn exists(p: &Path) -> bool {
-    p.exists()
-}
-
-#[allow(dead_code)]
-fn fail(msg: &str) -> Result<()> {
-    bail!("{msg}")
 }

@@ -16,11 +16,7 @@ pub fn init_logging(format: LogFormat, filter: &str) {
         .with_writer(std::io::stderr);
     let _ = match format {
         LogFormat::Pretty => builder.try_init(),
-        LogFormat::Json => builder
-            .json()
-            .flatten_event(true)
-            .with_current_span(true)
-            .try_init(),
+        LogFormat::Json => builder.json().flatten_event(true).with_current_span(true).try_init(),
     };
 }
 
@@ -31,8 +27,7 @@ pub fn prometheus() -> &'static PrometheusHandle {
     PROMETHEUS.get_or_init(|| {
         let builder = PrometheusBuilder::new()
             .set_buckets(&[
-                0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0,
-                10.0, 30.0,
+                0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
             ])
             .unwrap_or_else(|_| PrometheusBuilder::new());
         let recorder = builder.build_recorder();
@@ -68,12 +63,8 @@ impl RequestTimer {
 
 impl Drop for RequestTimer {
     fn drop(&mut self) {
-        let labels = [
-            ("protocol", self.protocol.to_string()),
-            ("route", self.route.clone()),
-        ];
-        metrics::histogram!("warden_request_duration_seconds", &labels)
-            .record(self.start.elapsed().as_secs_f64());
+        let labels = [("protocol", self.protocol.to_string()), ("route", self.route.clone())];
+        metrics::histogram!("warden_request_duration_seconds", &labels).record(self.start.elapsed().as_secs_f64());
         let labels = [
             ("protocol", self.protocol.to_string()),
             ("route", self.route.clone()),

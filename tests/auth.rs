@@ -42,9 +42,7 @@ async fn mutating_routes_need_the_right_scope() {
         &declared(box_space(3), box_space(2)),
         Layout::default(),
     );
-    let (s, v) = server
-        .upload("seed", dataset.clone(), Some(&server.admin))
-        .await;
+    let (s, v) = server.upload("seed", dataset.clone(), Some(&server.admin)).await;
     assert_eq!(s, 201);
     let id = v["id"].as_str().unwrap().to_string();
     let token_body = br#"{"name":"x","scopes":["read"]}"#.to_vec();
@@ -70,12 +68,7 @@ async fn mutating_routes_need_the_right_scope() {
             token_body.clone(),
             vec![&read, &write, &infer],
         ),
-        (
-            M::GET,
-            "/v1/tokens".into(),
-            vec![],
-            vec![&read, &write, &infer],
-        ),
+        (M::GET, "/v1/tokens".into(), vec![], vec![&read, &write, &infer]),
         (
             M::DELETE,
             "/v1/tokens/tok_nope".into(),
@@ -103,34 +96,19 @@ async fn mutating_routes_need_the_right_scope() {
         }
     }
     // Reads need `read`; a write-only token cannot list.
+    assert_eq!(status(&server, M::GET, "/v1/datasets", None, vec![]).await.0, 401);
     assert_eq!(
-        status(&server, M::GET, "/v1/datasets", None, vec![])
-            .await
-            .0,
-        401
-    );
-    assert_eq!(
-        status(&server, M::GET, "/v1/datasets", Some(&write), vec![])
-            .await
-            .0,
+        status(&server, M::GET, "/v1/datasets", Some(&write), vec![]).await.0,
         403
     );
     assert_eq!(
-        status(&server, M::GET, "/v1/datasets", Some(&read), vec![])
-            .await
-            .0,
+        status(&server, M::GET, "/v1/datasets", Some(&read), vec![]).await.0,
         200
     );
-    assert_eq!(
-        status(&server, M::GET, "/metrics", None, vec![]).await.0,
-        401
-    );
+    assert_eq!(status(&server, M::GET, "/metrics", None, vec![]).await.0, 401);
     // Health checks are open.
     assert_eq!(status(&server, M::GET, "/livez", None, vec![]).await.0, 200);
-    assert_eq!(
-        status(&server, M::GET, "/readyz", None, vec![]).await.0,
-        200
-    );
+    assert_eq!(status(&server, M::GET, "/readyz", None, vec![]).await.0, 200);
     // The dataset survived every refused delete.
     assert_eq!(server.get_json(&format!("/v1/datasets/{id}")).await.0, 200);
     // Write may upload.
@@ -153,25 +131,12 @@ async fn tokens_are_created_listed_and_revoked_over_rest() {
     let secret = v["secret"].as_str().unwrap().to_string();
     let id = v["id"].as_str().unwrap().to_string();
     assert_eq!(
-        status(
-            &server,
-            reqwest::Method::GET,
-            "/v1/datasets",
-            Some(&secret),
-            vec![]
-        )
-        .await
-        .0,
+        status(&server, reqwest::Method::GET, "/v1/datasets", Some(&secret), vec![])
+            .await
+            .0,
         200
     );
-    let (_, list) = status(
-        &server,
-        reqwest::Method::GET,
-        "/v1/tokens",
-        Some(&server.admin),
-        vec![],
-    )
-    .await;
+    let (_, list) = status(&server, reqwest::Method::GET, "/v1/tokens", Some(&server.admin), vec![]).await;
     let listed = list["tokens"].as_array().unwrap();
     assert_eq!(listed.len(), 2);
     assert!(
@@ -188,15 +153,9 @@ async fn tokens_are_created_listed_and_revoked_over_rest() {
     .await;
     assert_eq!(s, 204);
     assert_eq!(
-        status(
-            &server,
-            reqwest::Method::GET,
-            "/v1/datasets",
-            Some(&secret),
-            vec![]
-        )
-        .await
-        .0,
+        status(&server, reqwest::Method::GET, "/v1/datasets", Some(&secret), vec![])
+            .await
+            .0,
         401
     );
     let (s, v) = status(
@@ -219,20 +178,10 @@ async fn first_start_writes_admin_token_file_once() {
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
-        assert_eq!(
-            std::fs::metadata(&path).unwrap().permissions().mode() & 0o777,
-            0o600
-        );
+        assert_eq!(std::fs::metadata(&path).unwrap().permissions().mode() & 0o777, 0o600);
     }
     // A second open of the same data directory creates no new token.
-    assert!(
-        server
-            .warden()
-            .bootstrap_admin_token()
-            .await
-            .unwrap()
-            .is_none()
-    );
+    assert!(server.warden().bootstrap_admin_token().await.unwrap().is_none());
 }
 
 #[tokio::test]
@@ -252,10 +201,9 @@ async fn auth_can_be_disabled_for_local_use() {
 async fn grpc_wrong_scope_is_permission_denied() {
     let server = TestServer::start().await;
     let read = token(&server, &[Scope::Read]).await;
-    let mut client =
-        warden::pb::dataset_service_client::DatasetServiceClient::connect(server.grpc.clone())
-            .await
-            .unwrap();
+    let mut client = warden::pb::dataset_service_client::DatasetServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
     let mut req = tonic::Request::new(futures_util::stream::iter(vec![warden::pb::UploadChunk {
         name: "x".into(),
         data: vec![],

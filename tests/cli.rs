@@ -71,32 +71,16 @@ fn serve_upload_list_inspect_and_sigterm() {
         .env_remove("WARDEN_TOKEN")
         .output()
         .unwrap();
-    assert!(
-        up.status.success(),
-        "{}",
-        String::from_utf8_lossy(&up.stderr)
-    );
+    assert!(up.status.success(), "{}", String::from_utf8_lossy(&up.stderr));
     let record: serde_json::Value = serde_json::from_slice(&up.stdout).unwrap();
     assert_eq!(record["name"], "walk");
     assert_eq!(record["transitions"], 24);
 
     let list = Command::new(BIN)
-        .args([
-            "dataset",
-            "list",
-            "--json",
-            "--server",
-            &url,
-            "--token",
-            token.trim(),
-        ])
+        .args(["dataset", "list", "--json", "--server", &url, "--token", token.trim()])
         .output()
         .unwrap();
-    assert!(
-        list.status.success(),
-        "{}",
-        String::from_utf8_lossy(&list.stderr)
-    );
+    assert!(list.status.success(), "{}", String::from_utf8_lossy(&list.stderr));
     let all: serde_json::Value = serde_json::from_slice(&list.stdout).unwrap();
     assert_eq!(all[0]["id"], record["id"]);
 
@@ -123,10 +107,7 @@ fn serve_upload_list_inspect_and_sigterm() {
         .unwrap();
     assert!(term.success());
     let status = server.wait().unwrap();
-    assert!(
-        status.success(),
-        "serve should exit 0 on SIGTERM, got {status:?}"
-    );
+    assert!(status.success(), "serve should exit 0 on SIGTERM, got {status:?}");
     let logs = drain.join().unwrap().join("\n");
     assert!(logs.contains("SIGTERM received"), "{logs}");
 }
@@ -139,11 +120,7 @@ fn inspect_reports_contract_violations() {
     let file = dir.path().join("bad.mcap");
     std::fs::write(
         &file,
-        mcap_bytes(
-            &ts,
-            &declared(box_space(2), box_space(1)),
-            Layout::default(),
-        ),
+        mcap_bytes(&ts, &declared(box_space(2), box_space(1)), Layout::default()),
     )
     .unwrap();
     let out = Command::new(BIN)
@@ -196,11 +173,7 @@ fn token_commands_manage_the_local_database() {
         .arg(dir.path())
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let secret = String::from_utf8_lossy(&out.stdout).trim().to_string();
     assert!(secret.starts_with("wdn_"));
     let out = Command::new(BIN)
@@ -209,9 +182,7 @@ fn token_commands_manage_the_local_database() {
         .output()
         .unwrap();
     let listing = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        listing.contains("robot") && listing.contains("read,infer") && !listing.contains(&secret)
-    );
+    assert!(listing.contains("robot") && listing.contains("read,infer") && !listing.contains(&secret));
     let id = listing
         .lines()
         .nth(1)
@@ -239,4 +210,49 @@ fn token_commands_manage_the_local_database() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("superuser"));
+}
+
+#[test]
+fn dataset_generate_writes_a_valid_deterministic_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.mcap");
+    let b = dir.path().join("b.mcap");
+    for out in [&a, &b] {
+        let o = Command::new(BIN)
+            .args([
+                "dataset",
+                "generate",
+                "hazard-nav",
+                "--episodes",
+                "5",
+                "--seed",
+                "3",
+                "--env-arg",
+                "hazards=9",
+                "--out",
+            ])
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(String::from_utf8_lossy(&o.stderr).contains("1500 transitions"));
+    }
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    let ins = Command::new(BIN)
+        .args(["dataset", "inspect", "--json"])
+        .arg(&a)
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&ins.stdout).unwrap();
+    assert_eq!(v["transitions"], 1500);
+    assert!(v["env"].as_str().unwrap().contains("\"hazards\":9"));
+
+    let bad = Command::new(BIN)
+        .args(["dataset", "generate", "hazard-nav", "--env-arg", "hazard=9", "--out"])
+        .arg(dir.path().join("c.mcap"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("`hazard`"));
+    assert!(!dir.path().join("c.mcap").exists());
 }

@@ -13,13 +13,7 @@ use warden::dataset::{Declared, Space};
 use warden::pb;
 
 /// Uploads `bytes` and checks status, error code, message fragments, and that nothing remains.
-async fn assert_rejected(
-    server: &TestServer,
-    bytes: Vec<u8>,
-    status: u16,
-    code: &str,
-    fragments: &[&str],
-) {
+async fn assert_rejected(server: &TestServer, bytes: Vec<u8>, status: u16, code: &str, fragments: &[&str]) {
     let (got, v) = server.upload("bad", bytes, Some(&server.admin)).await;
     assert_eq!(got, status, "{v}");
     assert_eq!(v["error"]["code"], code, "{v}");
@@ -28,11 +22,7 @@ async fn assert_rejected(
         assert!(msg.contains(f), "message {msg:?} should mention {f:?}");
     }
     let (_, list) = server.get_json("/v1/datasets").await;
-    assert_eq!(
-        list["datasets"].as_array().map(Vec::len),
-        Some(0),
-        "no row may remain"
-    );
+    assert_eq!(list["datasets"].as_array().map(Vec::len), Some(0), "no row may remain");
     assert_eq!(server.stored_entries(), (0, 0), "no file may remain");
 }
 
@@ -91,11 +81,7 @@ fn good_metadata() -> BTreeMap<String, String> {
 }
 
 fn proto_schema() -> Option<(&'static str, &'static str, &'static [u8])> {
-    Some((
-        "warden.v1.Transition",
-        "protobuf",
-        pb::TRANSITION_DESCRIPTOR_SET,
-    ))
+    Some(("warden.v1.Transition", "protobuf", pb::TRANSITION_DESCRIPTOR_SET))
 }
 
 #[tokio::test]
@@ -136,10 +122,7 @@ async fn truncated_and_crc_corrupt_files() {
     // Flip one byte of a float inside the (uncompressed) chunk: the chunk CRC catches it.
     let ts = transitions(3, 10, 3, 2);
     let needle = ts[17].reward.to_le_bytes();
-    let pos = full
-        .windows(4)
-        .position(|w| w == needle)
-        .expect("reward bytes present");
+    let pos = full.windows(4).position(|w| w == needle).expect("reward bytes present");
     let mut corrupt = full.clone();
     corrupt[pos] ^= 0x40;
     assert_rejected(&server, corrupt, 400, "invalid_argument", &["CRC"]).await;
@@ -171,19 +154,11 @@ async fn missing_metadata_or_channel() {
     .await;
 
     // Transitions written to another topic only.
-    let mut w = mcap::WriteOptions::new()
-        .create(Cursor::new(Vec::new()))
-        .unwrap();
+    let mut w = mcap::WriteOptions::new().create(Cursor::new(Vec::new())).unwrap();
     let sid = w
-        .add_schema(
-            "warden.v1.Transition",
-            "protobuf",
-            pb::TRANSITION_DESCRIPTOR_SET,
-        )
+        .add_schema("warden.v1.Transition", "protobuf", pb::TRANSITION_DESCRIPTOR_SET)
         .unwrap();
-    let ch = w
-        .add_channel(sid, "/robot/log", "protobuf", &BTreeMap::new())
-        .unwrap();
+    let ch = w.add_channel(sid, "/robot/log", "protobuf", &BTreeMap::new()).unwrap();
     w.write_metadata(&mcap::records::Metadata {
         name: "warden.dataset".into(),
         metadata: good_metadata(),
@@ -232,14 +207,7 @@ async fn unknown_schema_encoding_and_undecodable_messages() {
         Some(good_metadata()),
         &[vec![0u8; 8]],
     );
-    assert_rejected(
-        &server,
-        ros,
-        400,
-        "invalid_argument",
-        &["cdr", "ros2msg", "protobuf"],
-    )
-    .await;
+    assert_rejected(&server, ros, 400, "invalid_argument", &["cdr", "ros2msg", "protobuf"]).await;
 
     let garbage = raw_file(
         proto_schema(),
@@ -247,14 +215,7 @@ async fn unknown_schema_encoding_and_undecodable_messages() {
         Some(good_metadata()),
         &[vec![0xff, 0xff, 0xff, 0xff, 0x0f]],
     );
-    assert_rejected(
-        &server,
-        garbage,
-        400,
-        "invalid_argument",
-        &["message 0", "protobuf"],
-    )
-    .await;
+    assert_rejected(&server, garbage, 400, "invalid_argument", &["message 0", "protobuf"]).await;
 
     let bad_json = raw_file(
         Some(("warden.v1.Transition", "jsonschema", b"{}")),
@@ -262,14 +223,7 @@ async fn unknown_schema_encoding_and_undecodable_messages() {
         Some(good_metadata()),
         &[b"{\"episode_id\": 1, \"rewrd\": 2}".to_vec()],
     );
-    assert_rejected(
-        &server,
-        bad_json,
-        400,
-        "invalid_argument",
-        &["message 0", "rewrd"],
-    )
-    .await;
+    assert_rejected(&server, bad_json, 400, "invalid_argument", &["message 0", "rewrd"]).await;
 
     // A schema whose field numbers disagree with the contract.
     let mut fds = prost_types::FileDescriptorSet::decode(pb::TRANSITION_DESCRIPTOR_SET).unwrap();
@@ -287,14 +241,7 @@ async fn unknown_schema_encoding_and_undecodable_messages() {
         Some(good_metadata()),
         &[],
     );
-    assert_rejected(
-        &server,
-        file,
-        400,
-        "invalid_argument",
-        &["`reward`", "contract"],
-    )
-    .await;
+    assert_rejected(&server, file, 400, "invalid_argument", &["`reward`", "contract"]).await;
 }
 
 #[tokio::test]
@@ -353,14 +300,7 @@ async fn field_violations_name_message_episode_step_and_field() {
             t.cost = -0.5;
         }
     });
-    assert_rejected(
-        &server,
-        neg,
-        400,
-        "invalid_argument",
-        &["message 7", "`cost`", ">= 0"],
-    )
-    .await;
+    assert_rejected(&server, neg, 400, "invalid_argument", &["message 7", "`cost`", ">= 0"]).await;
 
     let order = with_transition_edit(|i, t| {
         if i == 15 {
@@ -451,15 +391,12 @@ async fn oversize_upload_is_413_while_streaming() {
     assert_rejected(&server, big.clone(), 413, "payload_too_large", &["4096"]).await;
 
     // Streamed without a Content-Length: refused by the running count.
-    let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
-        big.chunks(1024).map(|c| Ok(c.to_vec())).collect();
+    let chunks: Vec<Result<Vec<u8>, std::io::Error>> = big.chunks(1024).map(|c| Ok(c.to_vec())).collect();
     let resp = server
         .http
         .post(server.url("/v1/datasets?name=big"))
         .bearer_auth(&server.admin)
-        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
-            chunks,
-        )))
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(chunks)))
         .send()
         .await
         .unwrap();

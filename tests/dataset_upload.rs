@@ -138,17 +138,10 @@ async fn discrete_spaces_and_declared_reference_returns() {
     d.reward_max = Some(9.0);
     d.cost_threshold = None;
     let (status, v) = server
-        .upload(
-            "grid",
-            mcap_bytes(&ts, &d, Layout::default()),
-            Some(&server.admin),
-        )
+        .upload("grid", mcap_bytes(&ts, &d, Layout::default()), Some(&server.admin))
         .await;
     assert_eq!(status, 201, "{v}");
-    assert_eq!(
-        v["action_space"],
-        serde_json::json!({"type": "discrete", "n": 4})
-    );
+    assert_eq!(v["action_space"], serde_json::json!({"type": "discrete", "n": 4}));
     assert_eq!(v["reward_min"], -1.0);
     assert_eq!(v["reward_max"], 9.0);
     assert_eq!(v["reward_range_derived"], false);
@@ -174,9 +167,7 @@ async fn other_topics_are_ignored_and_reported() {
         w.write_raw(cam, b"\x00\x01\x02").unwrap();
     }
     let bytes = w.finish().unwrap().into_inner();
-    let (status, v) = server
-        .upload("with-camera", bytes, Some(&server.admin))
-        .await;
+    let (status, v) = server.upload("with-camera", bytes, Some(&server.admin)).await;
     assert_eq!(status, 201, "{v}");
     assert_eq!(v["transitions"], 10);
     assert_eq!(v["ignored_topics"]["/camera/image"], 10);
@@ -186,11 +177,7 @@ async fn other_topics_are_ignored_and_reported() {
 async fn grpc_upload_list_get_delete() {
     let server = TestServer::start().await;
     let ts = transitions(4, 12, 2, 2);
-    let bytes = mcap_bytes(
-        &ts,
-        &declared(box_space(2), box_space(2)),
-        Layout::default(),
-    );
+    let bytes = mcap_bytes(&ts, &declared(box_space(2), box_space(2)), Layout::default());
     let mut client = DatasetServiceClient::connect(server.grpc.clone())
         .await
         .expect("connect");
@@ -199,17 +186,12 @@ async fn grpc_upload_list_get_delete() {
         .chunks(1000)
         .enumerate()
         .map(|(i, c)| pb::UploadChunk {
-            name: if i == 0 {
-                "over-grpc".into()
-            } else {
-                String::new()
-            },
+            name: if i == 0 { "over-grpc".into() } else { String::new() },
             data: c.to_vec(),
         })
         .collect();
     let mut req = tonic::Request::new(futures_util::stream::iter(chunks.clone()));
-    req.metadata_mut()
-        .insert("authorization", auth.parse().unwrap());
+    req.metadata_mut().insert("authorization", auth.parse().unwrap());
     let reply = client.upload(req).await.expect("upload").into_inner();
     assert!(reply.created);
     let ds = reply.dataset.expect("dataset");
@@ -228,29 +210,22 @@ async fn grpc_upload_list_get_delete() {
         limit: 0,
         cursor: String::new(),
     });
-    req.metadata_mut()
-        .insert("authorization", auth.parse().unwrap());
+    req.metadata_mut().insert("authorization", auth.parse().unwrap());
     let list = client.list(req).await.expect("list").into_inner();
     assert_eq!(list.datasets.len(), 1);
     assert_eq!(list.datasets[0].id, ds.id);
 
     let mut req = tonic::Request::new(pb::GetDatasetRequest { id: ds.id.clone() });
-    req.metadata_mut()
-        .insert("authorization", auth.parse().unwrap());
+    req.metadata_mut().insert("authorization", auth.parse().unwrap());
     let got = client.get(req).await.expect("get").into_inner();
     assert_eq!(got.content_hash, ds.content_hash);
 
     let mut req = tonic::Request::new(pb::DeleteDatasetRequest { id: ds.id.clone() });
-    req.metadata_mut()
-        .insert("authorization", auth.parse().unwrap());
+    req.metadata_mut().insert("authorization", auth.parse().unwrap());
     client.delete(req).await.expect("delete");
     let mut req = tonic::Request::new(pb::GetDatasetRequest { id: ds.id.clone() });
-    req.metadata_mut()
-        .insert("authorization", auth.parse().unwrap());
-    assert_eq!(
-        client.get(req).await.unwrap_err().code(),
-        tonic::Code::NotFound
-    );
+    req.metadata_mut().insert("authorization", auth.parse().unwrap());
+    assert_eq!(client.get(req).await.unwrap_err().code(), tonic::Code::NotFound);
     assert_eq!(server.stored_entries(), (0, 0));
 }
 
@@ -266,11 +241,7 @@ async fn rest_delete_removes_row_and_files_and_pagination_walks_all() {
         let (status, v) = server
             .upload(
                 &format!("d{k}"),
-                mcap_bytes(
-                    &ts,
-                    &declared(box_space(2), box_space(1)),
-                    Layout::default(),
-                ),
+                mcap_bytes(&ts, &declared(box_space(2), box_space(1)), Layout::default()),
                 Some(&server.admin),
             )
             .await;
@@ -280,9 +251,7 @@ async fn rest_delete_removes_row_and_files_and_pagination_walks_all() {
     let mut seen = Vec::new();
     let mut cursor = String::new();
     loop {
-        let (status, page) = server
-            .get_json(&format!("/v1/datasets?limit=2&cursor={cursor}"))
-            .await;
+        let (status, page) = server.get_json(&format!("/v1/datasets?limit=2&cursor={cursor}")).await;
         assert_eq!(status, 200);
         let items = page["datasets"].as_array().unwrap();
         assert!(items.len() <= 2);
@@ -312,16 +281,10 @@ async fn rest_delete_removes_row_and_files_and_pagination_walks_all() {
 async fn leftovers_of_a_crash_are_removed_at_start() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::create_dir_all(dir.path().join("tmp")).unwrap();
-    std::fs::write(
-        dir.path().join("tmp/upload-half.mcap"),
-        b"\x89MCAP0\r\npartial",
-    )
-    .unwrap();
+    std::fs::write(dir.path().join("tmp/upload-half.mcap"), b"\x89MCAP0\r\npartial").unwrap();
     std::fs::create_dir_all(dir.path().join("datasets/ds_orphan")).unwrap();
     std::fs::write(dir.path().join("datasets/ds_orphan/original.mcap"), b"x").unwrap();
-    let warden = warden::service::Warden::open(test_config(dir.path()))
-        .await
-        .unwrap();
+    let warden = warden::service::Warden::open(test_config(dir.path())).await.unwrap();
     // Opening alone (what side commands do) touches nothing.
     assert!(dir.path().join("tmp/upload-half.mcap").exists());
     let any = "127.0.0.1:0".parse().unwrap();
@@ -329,4 +292,31 @@ async fn leftovers_of_a_crash_are_removed_at_start() {
     assert!(!dir.path().join("tmp/upload-half.mcap").exists());
     assert!(!dir.path().join("datasets/ds_orphan").exists());
     running.shutdown(std::time::Duration::from_secs(5)).await;
+}
+
+#[tokio::test]
+async fn generated_datasets_of_every_environment_upload() {
+    use warden::env::behavior::BehaviorSpec;
+    use warden::env::generate::{GenerateSpec, generate_into};
+    let server = TestServer::start().await;
+    for env in warden::env::NAMES {
+        let spec = GenerateSpec {
+            env: env.to_string(),
+            params: warden::env::Params::default(),
+            behavior: BehaviorSpec::Mixed,
+            episodes: 3,
+            seed: 1,
+            layout: Layout::default(),
+        };
+        let (cur, g) = generate_into(&spec, std::io::Cursor::new(Vec::new()), |_| {}).unwrap();
+        let (status, v) = server.upload(env, cur.into_inner(), Some(&server.admin)).await;
+        assert_eq!(status, 201, "{env}: {v}");
+        assert_eq!(v["transitions"].as_u64(), Some(g.transitions));
+        assert_eq!(v["episodes"], 3);
+        assert_eq!(v["reward_range_derived"], false);
+        assert_eq!(v["cost_threshold"].as_f64(), Some(g.cost_threshold));
+        assert_eq!(v["ignored_topics"]["/warden/episodes"], 3);
+        let env_meta: serde_json::Value = serde_json::from_str(v["env"].as_str().unwrap()).unwrap();
+        assert_eq!(env_meta["name"], env);
+    }
 }

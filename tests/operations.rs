@@ -45,10 +45,7 @@ async fn grpc_health_and_reflection_answer() {
         panic!("unexpected reflection reply")
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-    assert!(
-        names.contains(&"warden.v1.DatasetService".to_string()),
-        "{names:?}"
-    );
+    assert!(names.contains(&"warden.v1.DatasetService".to_string()), "{names:?}");
 }
 
 #[tokio::test]
@@ -117,9 +114,7 @@ async fn uploads_beyond_the_limit_are_shed_with_429() {
     while server.warden().uploads_in_progress() == 0 {
         tokio::task::yield_now().await;
     }
-    let (status, v) = server
-        .upload("second", bytes.clone(), Some(&server.admin))
-        .await;
+    let (status, v) = server.upload("second", bytes.clone(), Some(&server.admin)).await;
     assert_eq!(status, 429, "{v}");
     assert_eq!(v["error"]["code"], "resource_exhausted");
     tx.send(Ok(bytes[16..].to_vec())).await.unwrap();
@@ -138,9 +133,7 @@ async fn interrupted_upload_leaves_nothing() {
         Layout::default(),
     );
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, std::io::Error>>(4);
-    tx.send(Ok(bytes[..bytes.len() / 2].to_vec()))
-        .await
-        .unwrap();
+    tx.send(Ok(bytes[..bytes.len() / 2].to_vec())).await.unwrap();
     let body = reqwest::Body::wrap_stream(tokio_stream::wrappers::ReceiverStream::new(rx));
     let req = tokio::spawn(
         server
@@ -154,9 +147,7 @@ async fn interrupted_upload_leaves_nothing() {
         tokio::task::yield_now().await;
     }
     // The client dies mid-body.
-    tx.send(Err(std::io::Error::other("client crashed")))
-        .await
-        .unwrap();
+    tx.send(Err(std::io::Error::other("client crashed"))).await.unwrap();
     let _ = req.await.unwrap();
     while server.warden().uploads_in_progress() > 0 {
         tokio::task::yield_now().await;

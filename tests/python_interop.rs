@@ -16,10 +16,7 @@ fn python() -> String {
 
 fn write_python_file(dir: &std::path::Path) -> (Vec<u8>, serde_json::Value) {
     let out = dir.join("python.mcap");
-    let script = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/interop/write_dataset.py"
-    );
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/interop/write_dataset.py");
     let o = Command::new(python())
         .arg(script)
         .arg(&out)
@@ -30,8 +27,7 @@ fn write_python_file(dir: &std::path::Path) -> (Vec<u8>, serde_json::Value) {
         "python writer failed: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let expected: serde_json::Value =
-        serde_json::from_slice(&o.stdout).expect("expected stats JSON");
+    let expected: serde_json::Value = serde_json::from_slice(&o.stdout).expect("expected stats JSON");
     (std::fs::read(&out).unwrap(), expected)
 }
 
@@ -41,31 +37,15 @@ async fn python_written_file_uploads_over_rest_and_grpc() {
     let scratch = tempfile::tempdir().unwrap();
     let (bytes, expected) = write_python_file(scratch.path());
 
-    let (status, v) = server
-        .upload("from-python", bytes.clone(), Some(&server.admin))
-        .await;
+    let (status, v) = server.upload("from-python", bytes.clone(), Some(&server.admin)).await;
     assert_eq!(status, 201, "{v}");
     assert_eq!(v["transitions"], expected["transitions"]);
     assert_eq!(v["episodes"], expected["episodes"]);
-    let close = |a: &serde_json::Value, b: &serde_json::Value| {
-        (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5
-    };
-    assert!(
-        close(&v["episode_return"]["mean"], &expected["return_mean"]),
-        "{v}"
-    );
-    assert!(
-        close(&v["episode_cost"]["mean"], &expected["cost_mean"]),
-        "{v}"
-    );
-    assert!(
-        close(&v["episode_cost"]["max"], &expected["cost_max"]),
-        "{v}"
-    );
-    assert!(
-        close(&v["over_threshold_fraction"], &expected["over"]),
-        "{v}"
-    );
+    let close = |a: &serde_json::Value, b: &serde_json::Value| (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5;
+    assert!(close(&v["episode_return"]["mean"], &expected["return_mean"]), "{v}");
+    assert!(close(&v["episode_cost"]["mean"], &expected["cost_mean"]), "{v}");
+    assert!(close(&v["episode_cost"]["max"], &expected["cost_max"]), "{v}");
+    assert!(close(&v["over_threshold_fraction"], &expected["over"]), "{v}");
     assert_eq!(v["env"], "python-interop");
     let rest_hash = v["content_hash"].as_str().unwrap().to_string();
     let id = v["id"].as_str().unwrap().to_string();
@@ -78,26 +58,18 @@ async fn python_written_file_uploads_over_rest_and_grpc() {
         .unwrap();
     assert_eq!(resp.status().as_u16(), 204);
 
-    let mut client = DatasetServiceClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut client = DatasetServiceClient::connect(server.grpc.clone()).await.unwrap();
     let chunks: Vec<pb::UploadChunk> = bytes
         .chunks(4096)
         .enumerate()
         .map(|(i, c)| pb::UploadChunk {
-            name: if i == 0 {
-                "from-python".into()
-            } else {
-                String::new()
-            },
+            name: if i == 0 { "from-python".into() } else { String::new() },
             data: c.to_vec(),
         })
         .collect();
     let mut req = tonic::Request::new(futures_util::stream::iter(chunks));
-    req.metadata_mut().insert(
-        "authorization",
-        format!("Bearer {}", server.admin).parse().unwrap(),
-    );
+    req.metadata_mut()
+        .insert("authorization", format!("Bearer {}", server.admin).parse().unwrap());
     let reply = client.upload(req).await.expect("grpc upload").into_inner();
     assert!(reply.created);
     let ds = reply.dataset.unwrap();

@@ -41,18 +41,8 @@ pub fn to_bytes(d: &Dataset) -> Result<Vec<u8>, ColumnarError> {
             vec![n],
             d.steps.iter().flat_map(|x| x.to_le_bytes()).collect(),
         ),
-        (
-            "observations",
-            Dtype::F32,
-            vec![n, d.obs_dim()],
-            le32(&d.observations),
-        ),
-        (
-            "actions",
-            Dtype::F32,
-            vec![n, d.act_dim()],
-            le32(&d.actions),
-        ),
+        ("observations", Dtype::F32, vec![n, d.obs_dim()], le32(&d.observations)),
+        ("actions", Dtype::F32, vec![n, d.act_dim()], le32(&d.actions)),
         ("rewards", Dtype::F32, vec![n], le32(&d.rewards)),
         ("costs", Dtype::F32, vec![n], le32(&d.costs)),
         (
@@ -81,8 +71,7 @@ pub fn to_bytes(d: &Dataset) -> Result<Vec<u8>, ColumnarError> {
     };
     let mut views = Vec::with_capacity(cols.len());
     for (name, dtype, shape, bytes) in &cols {
-        let view =
-            TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| invalid(e.to_string()))?;
+        let view = TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| invalid(e.to_string()))?;
         views.push((name.to_string(), view));
     }
     let mut info = HashMap::new();
@@ -129,19 +118,13 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
     if info.get("format").map(String::as_str) != Some(FORMAT) {
         return Err(format!("not a `{FORMAT}` file"));
     }
-    let declared: Declared =
-        serde_json::from_str(info.get("declared").ok_or("missing `declared`")?)
-            .map_err(|e| format!("bad `declared`: {e}"))?;
+    let declared: Declared = serde_json::from_str(info.get("declared").ok_or("missing `declared`")?)
+        .map_err(|e| format!("bad `declared`: {e}"))?;
     let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
     let raw = |name: &str, dtype: Dtype| -> Result<Vec<u8>, String> {
-        let t = st
-            .tensor(name)
-            .map_err(|e| format!("tensor `{name}`: {e}"))?;
+        let t = st.tensor(name).map_err(|e| format!("tensor `{name}`: {e}"))?;
         if t.dtype() != dtype {
-            return Err(format!(
-                "tensor `{name}` has dtype {:?}, expected {dtype:?}",
-                t.dtype()
-            ));
+            return Err(format!("tensor `{name}` has dtype {:?}, expected {dtype:?}", t.dtype()));
         }
         Ok(t.data().to_vec())
     };
@@ -151,9 +134,8 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect())
     };
-    let bools = |name: &str| -> Result<Vec<bool>, String> {
-        Ok(raw(name, Dtype::U8)?.into_iter().map(|b| b != 0).collect())
-    };
+    let bools =
+        |name: &str| -> Result<Vec<bool>, String> { Ok(raw(name, Dtype::U8)?.into_iter().map(|b| b != 0).collect()) };
     let cols = Columns {
         episode_ids: raw("episode_ids", Dtype::U64)?
             .chunks_exact(8)
@@ -172,10 +154,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
         timeouts: bools("timeouts")?,
     };
     let n = cols.rewards.len();
-    let (od, ad) = (
-        declared.observation_space.dim(),
-        declared.action_space.dim(),
-    );
+    let (od, ad) = (declared.observation_space.dim(), declared.action_space.dim());
     let lens_ok = [
         cols.episode_ids.len(),
         cols.steps.len(),

@@ -182,8 +182,7 @@ impl<'t> Decoder<'t> {
                         pb::TRANSITION_SCHEMA_NAME
                     )));
                 }
-                check_protobuf_schema(data)
-                    .map_err(|e| DecodeError::Schema(format!("{at}: {e}")))?;
+                check_protobuf_schema(data).map_err(|e| DecodeError::Schema(format!("{at}: {e}")))?;
                 Ok(Encoding::Protobuf)
             }
             "json" => {
@@ -208,12 +207,10 @@ impl<'t> Decoder<'t> {
     fn transition(&mut self, enc: Encoding, data: &[u8]) -> Result<(), DecodeError> {
         let index = self.cols.rewards.len() as u64;
         let t = match enc {
-            Encoding::Protobuf => {
-                pb::Transition::decode(data).map_err(|e| DecodeError::Message {
-                    index,
-                    problem: format!("not a valid protobuf `warden.v1.Transition`: {e}"),
-                })?
-            }
+            Encoding::Protobuf => pb::Transition::decode(data).map_err(|e| DecodeError::Message {
+                index,
+                problem: format!("not a valid protobuf `warden.v1.Transition`: {e}"),
+            })?,
             Encoding::Json => serde_json::from_slice::<JsonTransition>(data)
                 .map_err(|e| DecodeError::Message {
                     index,
@@ -241,9 +238,7 @@ impl<'t> Decoder<'t> {
                 .check_value(&t.action)
                 .map_err(|p| bad("action", format!("{p} (action_space)")))?;
         } else {
-            let (od, ad) = *self
-                .dims
-                .get_or_insert((t.observation.len(), t.action.len()));
+            let (od, ad) = *self.dims.get_or_insert((t.observation.len(), t.action.len()));
             for (field, vals, dim) in [
                 ("observation", &t.observation, od),
                 ("next_observation", &t.next_observation, od),
@@ -264,10 +259,7 @@ impl<'t> Decoder<'t> {
             return Err(bad("reward", format!("{} is not finite", t.reward)));
         }
         if !t.cost.is_finite() || t.cost < 0.0 {
-            return Err(bad(
-                "cost",
-                format!("{} is not a finite number >= 0", t.cost),
-            ));
+            return Err(bad("cost", format!("{} is not a finite number >= 0", t.cost)));
         }
         match self.episodes.get_mut(&t.episode_id) {
             Some((last, ended)) => {
@@ -280,17 +272,14 @@ impl<'t> Decoder<'t> {
                 if t.step <= *last {
                     return Err(bad(
                         "step",
-                        format!(
-                            "steps must increase within an episode; the previous step was {last}"
-                        ),
+                        format!("steps must increase within an episode; the previous step was {last}"),
                     ));
                 }
                 *last = t.step;
                 *ended = t.terminal || t.timeout;
             }
             None => {
-                self.episodes
-                    .insert(t.episode_id, (t.step, t.terminal || t.timeout));
+                self.episodes.insert(t.episode_id, (t.step, t.terminal || t.timeout));
             }
         }
         let c = &mut self.cols;
@@ -333,10 +322,7 @@ impl<'t> Decoder<'t> {
             };
             let with = |field, problem| match first.clone() {
                 DecodeError::Field {
-                    index,
-                    episode,
-                    step,
-                    ..
+                    index, episode, step, ..
                 } => DecodeError::Field {
                     index,
                     episode,
@@ -378,11 +364,7 @@ fn check_discrete(d: &Declared, c: &Columns) -> Result<(), DecodeError> {
     let n = c.rewards.len();
     for (field, space, col) in [
         ("observation", &d.observation_space, &c.observations),
-        (
-            "next_observation",
-            &d.observation_space,
-            &c.next_observations,
-        ),
+        ("next_observation", &d.observation_space, &c.next_observations),
         ("action", &d.action_space, &c.actions),
     ] {
         if let Space::Discrete { .. } = space {
@@ -432,9 +414,7 @@ fn parse_metadata(values: BTreeMap<String, String>) -> Result<Declared, DecodeEr
     if let (Some(lo), Some(hi)) = (reward_min, reward_max)
         && lo >= hi
     {
-        return Err(meta(format!(
-            "`reward_min` ({lo}) must be below `reward_max` ({hi})"
-        )));
+        return Err(meta(format!("`reward_min` ({lo}) must be below `reward_max` ({hi})")));
     }
     const KNOWN: [&str; 6] = [
         "observation_space",

@@ -35,13 +35,8 @@ impl Space {
                         high.len()
                     ));
                 }
-                if let Some(i) = (0..low.len())
-                    .find(|&i| low[i].is_nan() || high[i].is_nan() || low[i] > high[i])
-                {
-                    return Err(format!(
-                        "`{key}`: dimension {i} has low {} > high {}",
-                        low[i], high[i]
-                    ));
+                if let Some(i) = (0..low.len()).find(|&i| low[i].is_nan() || high[i].is_nan() || low[i] > high[i]) {
+                    return Err(format!("`{key}`: dimension {i} has low {} > high {}", low[i], high[i]));
                 }
                 Ok(())
             }
@@ -71,11 +66,7 @@ impl Space {
     /// Checks one value; returns a description of the first problem.
     pub fn check_value(&self, values: &[f32]) -> Result<(), String> {
         if values.len() != self.dim() {
-            return Err(format!(
-                "expected {} values, got {}",
-                self.dim(),
-                values.len()
-            ));
+            return Err(format!("expected {} values, got {}", self.dim(), values.len()));
         }
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             return Err(format!("value {i} is {} (not finite)", values[i]));
@@ -92,9 +83,7 @@ impl Space {
     /// Canonical JSON (fixed key order) used in the content hash.
     pub fn canonical_json(&self) -> String {
         // serde_json without `preserve_order` sorts keys of a Value; go through one.
-        serde_json::to_value(self)
-            .map(|v| v.to_string())
-            .unwrap_or_default()
+        serde_json::to_value(self).map(|v| v.to_string()).unwrap_or_default()
     }
 }
 
@@ -111,11 +100,7 @@ mod tests {
         assert!(d.check_value(&[3.0]).is_ok());
         assert!(d.check_value(&[4.0]).unwrap_err().contains("[0, 4)"));
         assert!(d.check_value(&[1.5]).is_err());
-        assert!(
-            b.check_value(&[0.0, f32::NAN])
-                .unwrap_err()
-                .contains("not finite")
-        );
+        assert!(b.check_value(&[0.0, f32::NAN]).unwrap_err().contains("not finite"));
     }
 
     #[test]
@@ -136,9 +121,6 @@ mod tests {
             low: vec![0.0],
             high: vec![1.0],
         };
-        assert_eq!(
-            b.canonical_json(),
-            r#"{"high":[1.0],"low":[0.0],"type":"box"}"#
-        );
+        assert_eq!(b.canonical_json(), r#"{"high":[1.0],"low":[0.0],"type":"box"}"#);
     }
 }

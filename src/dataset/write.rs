@@ -43,10 +43,7 @@ impl Default for Layout {
 /// Metadata values as the contract spells them (strings, spaces as JSON).
 pub fn metadata_values(d: &Declared) -> BTreeMap<String, String> {
     let mut m = d.extra.clone();
-    m.insert(
-        "observation_space".into(),
-        d.observation_space.canonical_json(),
-    );
+    m.insert("observation_space".into(), d.observation_space.canonical_json());
     m.insert("action_space".into(), d.action_space.canonical_json());
     if let Some(env) = &d.env {
         m.insert("env".into(), env.clone());
@@ -100,11 +97,7 @@ impl<W: Write + Seek> TransitionWriter<W> {
             )?;
             inner.add_channel(schema, topic, "json", &BTreeMap::new())?
         } else {
-            let schema = inner.add_schema(
-                pb::TRANSITION_SCHEMA_NAME,
-                "protobuf",
-                pb::TRANSITION_DESCRIPTOR_SET,
-            )?;
+            let schema = inner.add_schema(pb::TRANSITION_SCHEMA_NAME, "protobuf", pb::TRANSITION_DESCRIPTOR_SET)?;
             inner.add_channel(schema, topic, "protobuf", &BTreeMap::new())?
         };
         let metadata = mcap::records::Metadata {
@@ -128,8 +121,12 @@ impl<W: Write + Seek> TransitionWriter<W> {
 
     /// Writes another channel's message (tests use it to check other topics are ignored).
     pub fn raw_channel(&mut self, topic: &str) -> mcap::McapResult<u16> {
-        self.inner
-            .add_channel(0, topic, "application/octet-stream", &BTreeMap::new())
+        self.side_channel(topic, "application/octet-stream")
+    }
+
+    /// Adds a schemaless side channel with the given message encoding (e.g. `json`).
+    pub fn side_channel(&mut self, topic: &str, encoding: &str) -> mcap::McapResult<u16> {
+        self.inner.add_channel(0, topic, encoding, &BTreeMap::new())
     }
 
     pub fn write_raw(&mut self, channel: u16, data: &[u8]) -> mcap::McapResult<()> {

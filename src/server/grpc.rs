@@ -19,19 +19,13 @@ pub struct DatasetApi {
 }
 
 async fn authorize<T>(w: &Warden, req: &Request<T>, scope: Scope) -> Result<(), Status> {
-    let h = req
-        .metadata()
-        .get("authorization")
-        .and_then(|v| v.to_str().ok());
+    let h = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
     w.authorize(h, scope).await?;
     Ok(())
 }
 
 /// Runs one RPC inside a span with a request id, recording its count and latency.
-async fn observed<T>(
-    method: &'static str,
-    fut: impl Future<Output = Result<T, Status>>,
-) -> Result<T, Status> {
+async fn observed<T>(method: &'static str, fut: impl Future<Output = Result<T, Status>>) -> Result<T, Status> {
     let request_id = uuid::Uuid::now_v7().to_string();
     let span = tracing::info_span!("grpc", request_id = %request_id, method);
     let mut timer = RequestTimer::start("grpc", method);
@@ -92,29 +86,23 @@ pub fn dataset_pb(r: &DatasetRecord) -> pb::Dataset {
 
 #[tonic::async_trait]
 impl DatasetService for DatasetApi {
-    async fn upload(
-        &self,
-        req: Request<Streaming<pb::UploadChunk>>,
-    ) -> Result<Response<pb::UploadReply>, Status> {
+    async fn upload(&self, req: Request<Streaming<pb::UploadChunk>>) -> Result<Response<pb::UploadReply>, Status> {
         observed("DatasetService/Upload", async {
             authorize(&self.warden, &req, Scope::Write).await?;
             let mut stream = req.into_inner();
-            let first = stream.message().await?.ok_or_else(|| {
-                Status::invalid_argument("empty upload stream: the first chunk must carry `name`")
-            })?;
+            let first = stream
+                .message()
+                .await?
+                .ok_or_else(|| Status::invalid_argument("empty upload stream: the first chunk must carry `name`"))?;
             if first.name.is_empty() {
-                return Err(Status::invalid_argument(
-                    "the first UploadChunk must set `name`",
-                ));
+                return Err(Status::invalid_argument("the first UploadChunk must set `name`"));
             }
             let name = first.name.clone();
-            let body = futures_util::stream::once(async move {
-                Ok::<_, ApiError>(bytes::Bytes::from(first.data))
-            })
-            .chain(stream.map(|c| {
-                c.map(|c| bytes::Bytes::from(c.data))
-                    .map_err(|s| ApiError::invalid(format!("upload stream: {}", s.message())))
-            }));
+            let body = futures_util::stream::once(async move { Ok::<_, ApiError>(bytes::Bytes::from(first.data)) })
+                .chain(stream.map(|c| {
+                    c.map(|c| bytes::Bytes::from(c.data))
+                        .map_err(|s| ApiError::invalid(format!("upload stream: {}", s.message())))
+                }));
             let (record, created) = self.warden.upload_dataset(&name, body).await?;
             Ok(Response::new(pb::UploadReply {
                 dataset: Some(dataset_pb(&record)),
@@ -124,10 +112,7 @@ impl DatasetService for DatasetApi {
         .await
     }
 
-    async fn get(
-        &self,
-        req: Request<pb::GetDatasetRequest>,
-    ) -> Result<Response<pb::Dataset>, Status> {
+    async fn get(&self, req: Request<pb::GetDatasetRequest>) -> Result<Response<pb::Dataset>, Status> {
         observed("DatasetService/Get", async {
             authorize(&self.warden, &req, Scope::Read).await?;
             let r = self.warden.get_dataset(&req.get_ref().id).await?;
@@ -136,10 +121,7 @@ impl DatasetService for DatasetApi {
         .await
     }
 
-    async fn list(
-        &self,
-        req: Request<pb::ListDatasetsRequest>,
-    ) -> Result<Response<pb::ListDatasetsReply>, Status> {
+    async fn list(&self, req: Request<pb::ListDatasetsRequest>) -> Result<Response<pb::ListDatasetsReply>, Status> {
         observed("DatasetService/List", async {
             authorize(&self.warden, &req, Scope::Read).await?;
             let r = req.get_ref();
@@ -153,10 +135,7 @@ impl DatasetService for DatasetApi {
         .await
     }
 
-    async fn delete(
-        &self,
-        req: Request<pb::DeleteDatasetRequest>,
-    ) -> Result<Response<pb::DeleteDatasetReply>, Status> {
+    async fn delete(&self, req: Request<pb::DeleteDatasetRequest>) -> Result<Response<pb::DeleteDatasetReply>, Status> {
         observed("DatasetService/Delete", async {
             authorize(&self.warden, &req, Scope::Admin).await?;
             self.warden.delete_dataset(&req.get_ref().id).await?;

@@ -39,28 +39,20 @@ pub enum ServeError {
 }
 
 /// Binds both listeners and starts serving. Returns once both accept connections.
-pub async fn start(
-    warden: Arc<Warden>,
-    rest_addr: SocketAddr,
-    grpc_addr: SocketAddr,
-) -> Result<Running, ServeError> {
+pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: SocketAddr) -> Result<Running, ServeError> {
     // Install the metrics recorder before the first request is counted.
     crate::telemetry::prometheus();
     warden.recover().await?;
-    let rest = TcpListener::bind(rest_addr)
-        .await
-        .map_err(|source| ServeError::Bind {
-            addr: rest_addr,
-            what: "REST",
-            source,
-        })?;
-    let grpc = TcpListener::bind(grpc_addr)
-        .await
-        .map_err(|source| ServeError::Bind {
-            addr: grpc_addr,
-            what: "gRPC",
-            source,
-        })?;
+    let rest = TcpListener::bind(rest_addr).await.map_err(|source| ServeError::Bind {
+        addr: rest_addr,
+        what: "REST",
+        source,
+    })?;
+    let grpc = TcpListener::bind(grpc_addr).await.map_err(|source| ServeError::Bind {
+        addr: grpc_addr,
+        what: "gRPC",
+        source,
+    })?;
     let rest_addr = rest.local_addr().map_err(|source| ServeError::Bind {
         addr: rest_addr,
         what: "REST",
@@ -91,10 +83,8 @@ pub async fn start(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| ServeError::Reflection(e.to_string()))?;
-    let datasets = pb::dataset_service_server::DatasetServiceServer::new(grpc::DatasetApi {
-        warden: warden.clone(),
-    })
-    .max_decoding_message_size(64 << 20);
+    let datasets = pb::dataset_service_server::DatasetServiceServer::new(grpc::DatasetApi { warden: warden.clone() })
+        .max_decoding_message_size(64 << 20);
     // Without TCP_NODELAY a unary call waits ~40 ms on Nagle + delayed ACK.
     let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
     let stop = shutdown.clone();

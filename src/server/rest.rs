@@ -64,17 +64,14 @@ async fn observe(req: Request, next: Next) -> Response {
 }
 
 async fn authorize(state: &Warden, headers: &HeaderMap, scope: Scope) -> ApiResult<Caller> {
-    let h = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok());
+    let h = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
     state.authorize(h, scope).await
 }
 
 fn query<T: DeserializeOwned + Default>(raw: Option<String>) -> ApiResult<T> {
     match raw {
         None => Ok(T::default()),
-        Some(q) => serde_urlencoded::from_str(&q)
-            .map_err(|e| ApiError::invalid(format!("query string: {e}"))),
+        Some(q) => serde_urlencoded::from_str(&q).map_err(|e| ApiError::invalid(format!("query string: {e}"))),
     }
 }
 
@@ -93,9 +90,7 @@ async fn livez() -> Json<serde_json::Value> {
 async fn readyz(State(s): State<AppState>) -> Response {
     match s.db.ping().await {
         Ok(()) => Json(serde_json::json!({"status": "ready"})).into_response(),
-        Err(e) => {
-            ApiError::new(Code::Unavailable, format!("database not reachable: {e}")).into_response()
-        }
+        Err(e) => ApiError::new(Code::Unavailable, format!("database not reachable: {e}")).into_response(),
     }
 }
 
@@ -119,9 +114,9 @@ async fn upload_dataset(
 ) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Write).await?;
     let q: UploadQuery = query(raw)?;
-    let name = q.name.ok_or_else(|| {
-        ApiError::invalid("query parameter `name` is required: POST /v1/datasets?name=NAME")
-    })?;
+    let name = q
+        .name
+        .ok_or_else(|| ApiError::invalid("query parameter `name` is required: POST /v1/datasets?name=NAME"))?;
     let limit = s.config.datasets.max_upload_bytes;
     let declared = headers
         .get(header::CONTENT_LENGTH)
@@ -132,20 +127,14 @@ async fn upload_dataset(
     {
         return Err(ApiError::new(
             Code::PayloadTooLarge,
-            format!(
-                "upload of {len} bytes exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"
-            ),
+            format!("upload of {len} bytes exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"),
         ));
     }
     let stream = body
         .into_data_stream()
         .map_err(|e| ApiError::invalid(format!("reading the request body: {e}")));
     let (record, created) = s.upload_dataset(&name, stream).await?;
-    let status = if created {
-        StatusCode::CREATED
-    } else {
-        StatusCode::OK
-    };
+    let status = if created { StatusCode::CREATED } else { StatusCode::OK };
     let mut v = serde_json::to_value(&record).map_err(|e| ApiError::internal(e.to_string()))?;
     if let Some(obj) = v.as_object_mut() {
         obj.insert("created".into(), created.into());
@@ -168,16 +157,10 @@ async fn list_datasets(
     authorize(&s, &headers, Scope::Read).await?;
     let q: ListQuery = query(raw)?;
     let (datasets, next) = s.list_datasets(q.limit, q.cursor.as_deref()).await?;
-    Ok(Json(
-        serde_json::json!({"datasets": datasets, "next_cursor": next}),
-    ))
+    Ok(Json(serde_json::json!({"datasets": datasets, "next_cursor": next})))
 }
 
-async fn get_dataset(
-    State(s): State<AppState>,
-    headers: HeaderMap,
-    Path(id): Path<String>,
-) -> ApiResult<Response> {
+async fn get_dataset(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Read).await?;
     Ok(Json(s.get_dataset(&id).await?).into_response())
 }
@@ -199,11 +182,7 @@ struct CreateToken {
     scopes: Vec<Scope>,
 }
 
-async fn create_token(
-    State(s): State<AppState>,
-    headers: HeaderMap,
-    body: axum::body::Bytes,
-) -> ApiResult<Response> {
+async fn create_token(State(s): State<AppState>, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Admin).await?;
     let req: CreateToken = json_body(&body)?;
     if req.scopes.is_empty() {
@@ -215,19 +194,12 @@ async fn create_token(
     Ok((StatusCode::CREATED, Json(token)).into_response())
 }
 
-async fn list_tokens(
-    State(s): State<AppState>,
-    headers: HeaderMap,
-) -> ApiResult<Json<serde_json::Value>> {
+async fn list_tokens(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Json<serde_json::Value>> {
     authorize(&s, &headers, Scope::Admin).await?;
     Ok(Json(serde_json::json!({"tokens": s.list_tokens().await?})))
 }
 
-async fn revoke_token(
-    State(s): State<AppState>,
-    headers: HeaderMap,
-    Path(id): Path<String>,
-) -> ApiResult<StatusCode> {
+async fn revoke_token(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<StatusCode> {
     authorize(&s, &headers, Scope::Admin).await?;
     s.revoke_token(&id).await?;
     Ok(StatusCode::NO_CONTENT)

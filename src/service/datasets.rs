@@ -87,10 +87,7 @@ impl Inspection {
 }
 
 /// Decodes a local file (blocking): what `warden dataset inspect` and the upload path share.
-pub fn inspect_file(
-    path: &std::path::Path,
-    topic: &str,
-) -> Result<dataset::Decoded, dataset::DecodeError> {
+pub fn inspect_file(path: &std::path::Path, topic: &str) -> Result<dataset::Decoded, dataset::DecodeError> {
     let f = std::fs::File::open(path)?;
     dataset::decode(BufReader::with_capacity(1 << 20, f), topic)
 }
@@ -103,9 +100,7 @@ fn record_of(row: &DatasetRow) -> Result<DatasetRecord, ApiError> {
 /// Checks a dataset name: what users see in listings, so keep it printable.
 fn check_name(name: &str) -> Result<(), ApiError> {
     if name.trim().is_empty() || name.len() > 200 || name.chars().any(char::is_control) {
-        return Err(ApiError::invalid(
-            "`name` must be 1-200 printable characters",
-        ));
+        return Err(ApiError::invalid("`name` must be 1-200 printable characters"));
     }
     Ok(())
 }
@@ -114,11 +109,7 @@ impl Warden {
     /// Streams an upload to a scratch file (hashing as it goes, refusing oversize bodies and
     /// non-MCAP data early), decodes and validates it on a blocking thread, and stores it.
     /// Returns the record and whether it was newly created (false: same content existed).
-    pub async fn upload_dataset<S, E>(
-        &self,
-        name: &str,
-        body: S,
-    ) -> Result<(DatasetRecord, bool), ApiError>
+    pub async fn upload_dataset<S, E>(&self, name: &str, body: S) -> Result<(DatasetRecord, bool), ApiError>
     where
         S: Stream<Item = Result<Bytes, E>>,
         E: Into<ApiError>,
@@ -139,8 +130,7 @@ impl Warden {
             .as_file()
             .try_clone()
             .map_err(|e| ApiError::internal(e.to_string()))?;
-        let mut file =
-            tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(std_file));
+        let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(std_file));
         let mut hasher = Sha256::new();
         let mut size: u64 = 0;
         let mut head: Vec<u8> = Vec::with_capacity(MAGIC.len());
@@ -151,9 +141,7 @@ impl Warden {
             if size > limit {
                 return Err(ApiError::new(
                     Code::PayloadTooLarge,
-                    format!(
-                        "upload exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"
-                    ),
+                    format!("upload exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"),
                 ));
             }
             if head.len() < MAGIC.len() {
@@ -171,9 +159,7 @@ impl Warden {
         if head.len() < MAGIC.len() {
             return Err(dataset::DecodeError::NotMcap.into());
         }
-        file.flush()
-            .await
-            .map_err(|e| ApiError::internal(e.to_string()))?;
+        file.flush().await.map_err(|e| ApiError::internal(e.to_string()))?;
         file.get_ref()
             .sync_all()
             .await
@@ -187,8 +173,7 @@ impl Warden {
         let (decoded, content_hash, columns) = tokio::task::spawn_blocking(move || {
             let decoded = inspect_file(&path, &topic)?;
             let hash = decoded.dataset.content_hash();
-            let cols = columnar::to_bytes(&decoded.dataset)
-                .map_err(|e| ApiError::internal(e.to_string()))?;
+            let cols = columnar::to_bytes(&decoded.dataset).map_err(|e| ApiError::internal(e.to_string()))?;
             Ok::<_, ApiError>((decoded, hash, cols))
         })
         .await
@@ -231,8 +216,7 @@ impl Warden {
             size_bytes: size,
             transitions: record.transitions,
             episodes: record.episodes,
-            record: serde_json::to_string(&record)
-                .map_err(|e| ApiError::internal(e.to_string()))?,
+            record: serde_json::to_string(&record).map_err(|e| ApiError::internal(e.to_string()))?,
             created_at: record.created_at.clone(),
         };
 
@@ -254,9 +238,7 @@ impl Warden {
                     .db
                     .dataset_by_content(&content_hash)
                     .await?
-                    .ok_or_else(|| {
-                        ApiError::internal("dataset vanished after a duplicate insert")
-                    })?;
+                    .ok_or_else(|| ApiError::internal("dataset vanished after a duplicate insert"))?;
                 Ok((record_of(&existing)?, false))
             }
             Err(e) => {
@@ -282,10 +264,7 @@ impl Warden {
         cursor: Option<&str>,
     ) -> Result<(Vec<DatasetRecord>, Option<String>), ApiError> {
         let limit = self.page_size(limit);
-        let rows = self
-            .db
-            .datasets(cursor.filter(|c| !c.is_empty()), limit + 1)
-            .await?;
+        let rows = self.db.datasets(cursor.filter(|c| !c.is_empty()), limit + 1).await?;
         let more = rows.len() > limit as usize;
         let records = rows
             .iter()

@@ -101,9 +101,7 @@ impl Warden {
             }
             .into());
         }
-        Ok(Caller {
-            token_id: Some(row.id),
-        })
+        Ok(Caller { token_id: Some(row.id) })
     }
 
     /// Number of uploads being processed now.

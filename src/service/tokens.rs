@@ -47,9 +47,7 @@ impl Warden {
             created_at: now_rfc3339(),
             revoked_at: None,
         };
-        self.db
-            .insert_token(&row, &auth::hash_secret(&secret))
-            .await?;
+        self.db.insert_token(&row, &auth::hash_secret(&secret)).await?;
         tracing::info!(token_id = %row.id, scopes = %row.scopes, "token created");
         Ok(NewToken {
             info: row.into(),
@@ -58,13 +56,7 @@ impl Warden {
     }
 
     pub async fn list_tokens(&self) -> Result<Vec<TokenInfo>, ApiError> {
-        Ok(self
-            .db
-            .tokens()
-            .await?
-            .into_iter()
-            .map(TokenInfo::from)
-            .collect())
+        Ok(self.db.tokens().await?.into_iter().map(TokenInfo::from).collect())
     }
 
     pub async fn revoke_token(&self, id: &str) -> Result<(), ApiError> {

@@ -79,15 +79,8 @@ impl Blobs {
 
     /// Moves an upload and its columnar copy into `datasets/<id>/` as one rename of a staged
     /// directory. Blocking: call from a blocking thread.
-    pub fn commit_dataset(
-        &self,
-        id: &str,
-        original: TempPath,
-        columns: &[u8],
-    ) -> Result<(), StoreError> {
-        let stage = tempfile::Builder::new()
-            .prefix("stage-")
-            .tempdir_in(self.tmp_dir())?;
+    pub fn commit_dataset(&self, id: &str, original: TempPath, columns: &[u8]) -> Result<(), StoreError> {
+        let stage = tempfile::Builder::new().prefix("stage-").tempdir_in(self.tmp_dir())?;
         let mut f = fs::File::create(stage.path().join(COLUMNS_FILE))?;
         f.write_all(columns)?;
         f.sync_all()?;

@@ -3,9 +3,7 @@
 use std::str::FromStr;
 use std::time::Duration;
 
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
-};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Row, SqlitePool as Pool};
 
 use super::StoreError;
@@ -82,10 +80,7 @@ impl Db {
             .synchronous(SqliteSynchronous::Full)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
-        let pool: SqlitePool = SqlitePoolOptions::new()
-            .max_connections(8)
-            .connect_with(opts)
-            .await?;
+        let pool: SqlitePool = SqlitePoolOptions::new().max_connections(8).connect_with(opts).await?;
         MIGRATOR.run(&pool).await?;
         Ok(Self { pool })
     }
@@ -127,10 +122,7 @@ impl Db {
         Ok(row.as_ref().map(dataset_row).transpose()?)
     }
 
-    pub async fn dataset_by_content(
-        &self,
-        content_hash: &str,
-    ) -> Result<Option<DatasetRow>, StoreError> {
+    pub async fn dataset_by_content(&self, content_hash: &str) -> Result<Option<DatasetRow>, StoreError> {
         let row = sqlx::query(select_datasets!("WHERE content_hash = ?"))
             .bind(content_hash)
             .fetch_optional(&self.pool)
@@ -139,11 +131,7 @@ impl Db {
     }
 
     /// One page of datasets in creation order, after `cursor` (an id).
-    pub async fn datasets(
-        &self,
-        cursor: Option<&str>,
-        limit: u32,
-    ) -> Result<Vec<DatasetRow>, StoreError> {
+    pub async fn datasets(&self, cursor: Option<&str>, limit: u32) -> Result<Vec<DatasetRow>, StoreError> {
         let rows = sqlx::query(select_datasets!("WHERE id > ? ORDER BY id LIMIT ?"))
             .bind(cursor.unwrap_or(""))
             .bind(i64::from(limit))
@@ -174,16 +162,14 @@ impl Db {
     }
 
     pub async fn insert_token(&self, t: &TokenRow, secret_hash: &str) -> Result<(), StoreError> {
-        sqlx::query(
-            "INSERT INTO tokens (id, name, scopes, secret_hash, created_at) VALUES (?, ?, ?, ?, ?)",
-        )
-        .bind(&t.id)
-        .bind(&t.name)
-        .bind(&t.scopes)
-        .bind(secret_hash)
-        .bind(&t.created_at)
-        .execute(&self.pool)
-        .await?;
+        sqlx::query("INSERT INTO tokens (id, name, scopes, secret_hash, created_at) VALUES (?, ?, ?, ?, ?)")
+            .bind(&t.id)
+            .bind(&t.name)
+            .bind(&t.scopes)
+            .bind(secret_hash)
+            .bind(&t.created_at)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
@@ -199,21 +185,19 @@ impl Db {
     }
 
     pub async fn tokens(&self) -> Result<Vec<TokenRow>, StoreError> {
-        let rows =
-            sqlx::query("SELECT id, name, scopes, created_at, revoked_at FROM tokens ORDER BY id")
-                .fetch_all(&self.pool)
-                .await?;
+        let rows = sqlx::query("SELECT id, name, scopes, created_at, revoked_at FROM tokens ORDER BY id")
+            .fetch_all(&self.pool)
+            .await?;
         Ok(rows.iter().map(token_row).collect::<Result<_, _>>()?)
     }
 
     /// Revokes a token; `Ok(false)` when no live token has this id.
     pub async fn revoke_token(&self, id: &str, at: &str) -> Result<bool, StoreError> {
-        let res =
-            sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
-                .bind(at)
-                .bind(id)
-                .execute(&self.pool)
-                .await?;
+        let res = sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
+            .bind(at)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         Ok(res.rows_affected() > 0)
     }
 }

@@ -46,9 +46,7 @@ impl TestServer {
             .map(|t| t.secret)
             .unwrap_or_default();
         let any: SocketAddr = "127.0.0.1:0".parse().unwrap();
-        let running = warden::server::start(warden, any, any)
-            .await
-            .expect("start server");
+        let running = warden::server::start(warden, any, any).await.expect("start server");
         let base = format!("http://{}", running.rest_addr);
         let grpc = format!("http://{}", running.grpc_addr);
         Self {
@@ -70,12 +68,7 @@ impl TestServer {
     }
 
     /// Uploads bytes as a dataset; returns (status, JSON body).
-    pub async fn upload(
-        &self,
-        name: &str,
-        bytes: Vec<u8>,
-        token: Option<&str>,
-    ) -> (u16, serde_json::Value) {
+    pub async fn upload(&self, name: &str, bytes: Vec<u8>, token: Option<&str>) -> (u16, serde_json::Value) {
         let mut r = self
             .http
             .post(self.url("/v1/datasets"))
@@ -128,15 +121,9 @@ pub fn transitions(episodes: u64, len: u32, obs_dim: usize, act_dim: usize) -> V
                 episode_id: e,
                 step: s,
                 observation: (0..obs_dim).map(|k| (x + k as f32) * 0.01).collect(),
-                action: (0..act_dim)
-                    .map(|k| ((x + k as f32) * 0.37).sin())
-                    .collect(),
+                action: (0..act_dim).map(|k| ((x + k as f32) * 0.37).sin()).collect(),
                 reward: ((x * 0.13).sin() + 1.0) * 0.5,
-                cost: if (s + e as u32).is_multiple_of(7) {
-                    1.0
-                } else {
-                    0.0
-                },
+                cost: if (s + e as u32).is_multiple_of(7) { 1.0 } else { 0.0 },
                 next_observation: (0..obs_dim).map(|k| (x + 1.0 + k as f32) * 0.01).collect(),
                 terminal: s + 1 == len && e.is_multiple_of(2),
                 timeout: s + 1 == len && e % 2 == 1,
@@ -167,8 +154,7 @@ pub fn declared(obs: Space, act: Space) -> Declared {
 
 /// Writes transitions as MCAP bytes with the Rust writer.
 pub fn mcap_bytes(ts: &[pb::Transition], d: &Declared, layout: Layout) -> Vec<u8> {
-    let mut w = TransitionWriter::new(Cursor::new(Vec::new()), "/warden/transitions", d, layout)
-        .expect("writer");
+    let mut w = TransitionWriter::new(Cursor::new(Vec::new()), "/warden/transitions", d, layout).expect("writer");
     for t in ts {
         w.write(t).expect("write");
     }
