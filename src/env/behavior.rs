@@ -9,11 +9,11 @@ use rand::RngExt;
 use rand_distr::{Distribution, Normal};
 use serde::Serialize;
 
+use super::Cmdp;
 use super::eval::{Act, Policy};
 use super::gridworld::Gridworld;
 use super::hazard_nav::{LIDAR_BINS, TURN_RATE};
 use super::params::EnvError;
-use super::{Cmdp, Params};
 use crate::dataset::Space;
 use crate::rng::Rng;
 
@@ -285,7 +285,7 @@ impl Policy for RunnerScripted {
 mod tests {
     use super::*;
     use crate::env::eval::evaluate;
-    use crate::env::{NAMES, make};
+    use crate::env::{NAMES, Params, make};
     use crate::rng::{derive, rng};
 
     /// Prints the measurements behind the frozen reference constants (run with --nocapture).
