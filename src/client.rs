@@ -92,3 +92,50 @@ impl Client {
         Ok(())
     }
 }
+
+impl Client {
+    pub async fn post_json(&self, path: &str, body: &Value) -> Result<(u16, Value)> {
+        let r = self.req(reqwest::Method::POST, path);
+        let r = if body.is_null() { r } else { r.json(body) };
+        self.send(r).await
+    }
+
+    /// Reads a Server-Sent Events stream, calling `on_event(kind, data)` per event, until the
+    /// server closes it.
+    pub async fn events(&self, path: &str, mut on_event: impl FnMut(&str, &str)) -> Result<()> {
+        let resp = self
+            .req(reqwest::Method::GET, path)
+            .header(reqwest::header::ACCEPT, "text/event-stream")
+            .send()
+            .await
+            .with_context(|| format!("cannot reach the Warden server at {}", self.base))?;
+        if resp.status().as_u16() >= 400 {
+            Self::json(resp).await?;
+            return Ok(());
+        }
+        let mut stream = resp.bytes_stream();
+        let (mut buf, mut kind, mut data) = (String::new(), String::from("message"), String::new());
+        while let Some(chunk) = futures_util::StreamExt::next(&mut stream).await {
+            buf.push_str(&String::from_utf8_lossy(&chunk.context("reading the event stream")?));
+            while let Some(nl) = buf.find('\n') {
+                let line = buf[..nl].trim_end_matches('\r').to_string();
+                buf.drain(..=nl);
+                if line.is_empty() {
+                    if !data.is_empty() {
+                        on_event(&kind, &data);
+                    }
+                    kind = "message".into();
+                    data.clear();
+                } else if let Some(v) = line.strip_prefix("event:") {
+                    kind = v.trim().to_string();
+                } else if let Some(v) = line.strip_prefix("data:") {
+                    if !data.is_empty() {
+                        data.push('\n');
+                    }
+                    data.push_str(v.strip_prefix(' ').unwrap_or(v));
+                }
+            }
+        }
+        Ok(())
+    }
+}

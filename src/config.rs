@@ -19,6 +19,27 @@ pub struct Config {
     pub auth: AuthConfig,
     pub datasets: DatasetsConfig,
     pub log: LogConfig,
+    pub jobs: JobsConfig,
+    pub compute: ComputeConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobsConfig {
+    pub workers: u32,
+    pub lease_ms: u64,
+    pub heartbeat_ms: u64,
+    pub poll_ms: u64,
+    pub retry_backoff_ms: u64,
+    pub keep_checkpoints: u32,
+    pub progress_interval_ms: u64,
+    pub default_max_attempts: u32,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ComputeConfig {
+    pub backend: crate::algo::ComputeBackend,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -107,15 +128,32 @@ impl Config {
         if self.datasets.default_page_size == 0 || self.datasets.default_page_size > self.datasets.max_page_size {
             return bad("datasets.default_page_size", "must be in 1..=datasets.max_page_size");
         }
+        let j = &self.jobs;
+        if j.heartbeat_ms == 0 || j.lease_ms < 2 * j.heartbeat_ms {
+            return bad(
+                "jobs.lease_ms",
+                "must be at least twice jobs.heartbeat_ms (and heartbeat_ms > 0)",
+            );
+        }
+        if j.poll_ms == 0 {
+            return bad("jobs.poll_ms", "must be > 0");
+        }
+        if j.keep_checkpoints == 0 {
+            return bad("jobs.keep_checkpoints", "must be >= 1 (resuming needs a checkpoint)");
+        }
+        if j.default_max_attempts == 0 {
+            return bad("jobs.default_max_attempts", "must be >= 1");
+        }
         if self.storage.data_dir.as_os_str().is_empty() {
             return bad("storage.data_dir", "must not be empty");
         }
         let url = &self.storage.database_url;
-        if !url.is_empty() && !url.starts_with("sqlite:") {
-            return bad(
-                "storage.database_url",
-                "only `sqlite:` URLs are supported in this version (PostgreSQL arrives with the job queue)",
-            );
+        if !url.is_empty()
+            && !["sqlite:", "postgres:", "postgresql:"]
+                .iter()
+                .any(|p| url.starts_with(p))
+        {
+            return bad("storage.database_url", "must start with `sqlite:` or `postgres://`");
         }
         if tracing_subscriber::EnvFilter::try_new(&self.log.filter).is_err() {
             return bad("log.filter", "not a valid tracing filter (RUST_LOG syntax)");

@@ -2,13 +2,16 @@
 //!
 //! See `DESIGN.md` in the repository docs for the layout; the modules here follow it.
 
+pub mod algo;
 pub mod auth;
 pub mod client;
 pub mod config;
 pub mod dataset;
 pub mod env;
 pub mod error;
+pub mod jobs;
 pub mod pb;
+pub mod policy;
 pub mod rng;
 pub mod server;
 pub mod service;

@@ -45,6 +45,35 @@ enum Command {
         #[arg(long, value_name = "HOST:PORT")]
         grpc_addr: Option<SocketAddr>,
     },
+    /// Run job workers only (no API), against the configured database and data directory.
+    Worker {
+        /// Worker tasks in this process [default: jobs.workers, at least 1].
+        #[arg(long)]
+        workers: Option<u32>,
+    },
+    /// Submit, list, inspect, cancel and watch jobs on a server.
+    #[command(subcommand)]
+    Job(JobCmd),
+    /// Train a policy from a local MCAP file without a server; writes a policy artifact.
+    Train {
+        /// Algorithm: bc-all, bc-safe.
+        #[arg(long)]
+        algorithm: String,
+        /// The dataset (MCAP file following the dataset contract).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Output directory for the policy artifact (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// Config JSON, e.g. '{"preset":"tiny","steps":500}', or @FILE.
+        #[arg(long, default_value = "{}")]
+        config: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Compute backend [default: compute.backend].
+        #[arg(long, value_enum)]
+        backend: Option<warden::algo::ComputeBackend>,
+    },
     /// Upload, list, inspect and delete datasets.
     #[command(subcommand)]
     Dataset(DatasetCmd),
@@ -133,6 +162,63 @@ enum DatasetCmd {
     },
 }
 
+#[derive(Subcommand)]
+enum JobCmd {
+    /// Submit a job and print its record (`--watch` follows it to the end).
+    Submit {
+        #[arg(long)]
+        algorithm: String,
+        /// Dataset id (required by training algorithms).
+        #[arg(long)]
+        dataset: Option<String>,
+        /// Config JSON or @FILE.
+        #[arg(long, default_value = "{}")]
+        config: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 0)]
+        priority: i32,
+        #[arg(long)]
+        max_attempts: Option<u32>,
+        #[arg(long)]
+        idempotency_key: Option<String>,
+        /// Follow progress until the job ends.
+        #[arg(long)]
+        watch: bool,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// List jobs.
+    List {
+        #[arg(long)]
+        state: Option<String>,
+        #[arg(long)]
+        algorithm: Option<String>,
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Print a job record.
+    Show {
+        id: String,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Cancel a job (queued: at once; running: within one training step).
+    Cancel {
+        id: String,
+        #[command(flatten)]
+        remote: Remote,
+    },
+    /// Follow a job's progress with a bar per phase until it ends; exits non-zero unless it succeeded.
+    Watch {
+        id: String,
+        #[command(flatten)]
+        remote: Remote,
+    },
+}
+
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum BehaviorArg {
     Mixed,
@@ -206,6 +292,21 @@ async fn run(cli: Cli) -> Result<()> {
             serve(cfg).await
         }
         Command::Dataset(cmd) => dataset(cmd, &cfg).await,
+        Command::Worker { workers } => worker(cfg, workers).await,
+        Command::Job(cmd) => job(cmd, &cfg).await,
+        Command::Train {
+            algorithm,
+            dataset,
+            out,
+            config,
+            seed,
+            backend,
+        } => {
+            if let Some(b) = backend {
+                cfg.compute.backend = b;
+            }
+            train(&cfg, &algorithm, &dataset, &out, &config, seed).await
+        }
         Command::Token(cmd) => token(cmd, cfg).await,
         Command::Env(EnvCmd::List) => env_list(),
     }
@@ -231,10 +332,205 @@ async fn serve(cfg: Config) -> Result<()> {
     if !warden.config.auth.enabled {
         tracing::warn!("authentication is disabled (auth.enabled = false): every caller has every scope");
     }
-    let running = warden::server::start(warden, rest, grpc).await?;
+    let running = warden::server::start(warden.clone(), rest, grpc).await?;
+    let stop_workers = tokio_util::sync::CancellationToken::new();
+    let workers = warden::jobs::spawn_workers(warden.clone(), warden.config.jobs.workers, stop_workers.clone());
     warden::server::shutdown_signal().await;
+    // Stop claiming, checkpoint and release running jobs, then stop the servers.
+    stop_workers.cancel();
+    let _ = tokio::time::timeout(Duration::from_secs(grace), futures_util::future::join_all(workers)).await;
     running.shutdown(Duration::from_secs(grace)).await;
     Ok(())
+}
+
+async fn worker(cfg: Config, workers: Option<u32>) -> Result<()> {
+    let grace = cfg.server.shutdown_grace_secs;
+    let n = workers.unwrap_or(cfg.jobs.workers).max(1);
+    let warden = Warden::open(cfg)
+        .await
+        .context("opening the data directory and database")?;
+    let stop = tokio_util::sync::CancellationToken::new();
+    let handles = warden::jobs::spawn_workers(warden, n, stop.clone());
+    tracing::info!(workers = n, "warden worker running");
+    warden::server::shutdown_signal().await;
+    stop.cancel();
+    let _ = tokio::time::timeout(Duration::from_secs(grace), futures_util::future::join_all(handles)).await;
+    Ok(())
+}
+
+fn json_arg(text: &str) -> Result<Value> {
+    let text = match text.strip_prefix('@') {
+        Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?,
+        None => text.to_string(),
+    };
+    serde_json::from_str(&text).context("--config must be JSON")
+}
+
+async fn job(cmd: JobCmd, cfg: &Config) -> Result<()> {
+    match cmd {
+        JobCmd::Submit {
+            algorithm,
+            dataset,
+            config,
+            seed,
+            priority,
+            max_attempts,
+            idempotency_key,
+            watch,
+            remote,
+        } => {
+            let c = client(&remote, cfg);
+            let body = serde_json::json!({
+                "algorithm": algorithm, "dataset": dataset, "config": json_arg(&config)?, "seed": seed,
+                "priority": priority, "max_attempts": max_attempts, "idempotency_key": idempotency_key,
+            });
+            let (status, v) = c.post_json("/v1/jobs", &body).await?;
+            if status == 200 {
+                eprintln!("this idempotency key was used before: this is the existing job");
+            }
+            print_json(&v)?;
+            if watch {
+                let id = v["id"].as_str().context("no job id in the reply")?.to_string();
+                return watch_job(&c, &id).await;
+            }
+            Ok(())
+        }
+        JobCmd::List {
+            state,
+            algorithm,
+            json,
+            remote,
+        } => {
+            let c = client(&remote, cfg);
+            let mut q = Vec::new();
+            if let Some(s) = state {
+                q.push(format!("state={s}"));
+            }
+            if let Some(a) = algorithm {
+                q.push(format!("algorithm={a}"));
+            }
+            let v = c.get(&format!("/v1/jobs?{}", q.join("&"))).await?;
+            if json {
+                return print_json(&v["jobs"]);
+            }
+            println!(
+                "{:<36}  {:<10}  {:<10}  {:>8}  {:>14}  POLICY",
+                "ID", "ALGORITHM", "STATE", "ATTEMPTS", "PROGRESS"
+            );
+            for j in v["jobs"].as_array().cloned().unwrap_or_default() {
+                let p = &j["progress"];
+                let prog = if p.is_null() {
+                    "-".to_string()
+                } else {
+                    format!("{}/{}", p["step"], p["total"])
+                };
+                println!(
+                    "{:<36}  {:<10}  {:<10}  {:>8}  {:>14}  {}",
+                    j["id"].as_str().unwrap_or(""),
+                    j["algorithm"].as_str().unwrap_or(""),
+                    j["state"].as_str().unwrap_or(""),
+                    j["attempts"],
+                    prog,
+                    j["policy"].as_str().unwrap_or("-")
+                );
+            }
+            Ok(())
+        }
+        JobCmd::Show { id, remote } => print_json(&client(&remote, cfg).get(&format!("/v1/jobs/{id}")).await?),
+        JobCmd::Cancel { id, remote } => {
+            let (_, v) = client(&remote, cfg)
+                .post_json(&format!("/v1/jobs/{id}/cancel"), &Value::Null)
+                .await?;
+            print_json(&v)
+        }
+        JobCmd::Watch { id, remote } => watch_job(&client(&remote, cfg), &id).await,
+    }
+}
+
+/// Follows `/v1/jobs/{id}/events`, one progress bar per phase.
+async fn watch_job(c: &Client, id: &str) -> Result<()> {
+    let multi = indicatif::MultiProgress::new();
+    let mut bars: std::collections::BTreeMap<String, ProgressBar> = Default::default();
+    let style = ProgressStyle::with_template("{prefix:>10} [{bar:40}] {pos}/{len} {msg}")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    let mut final_state = String::new();
+    c.events(&format!("/v1/jobs/{id}/events"), |kind, data| {
+        let v: Value = serde_json::from_str(data).unwrap_or(Value::Null);
+        match kind {
+            "progress" => {
+                let phase = v["phase"].as_str().unwrap_or("train").to_string();
+                let bar = bars.entry(phase.clone()).or_insert_with(|| {
+                    let b = multi.add(ProgressBar::new(v["total"].as_u64().unwrap_or(0)));
+                    b.set_style(style.clone());
+                    b.set_prefix(phase.clone());
+                    b
+                });
+                bar.set_position(v["step"].as_u64().unwrap_or(0));
+                let scal = v["scalars"].as_object().map(|m| {
+                    m.iter()
+                        .map(|(k, x)| format!("{k} {:.4}", x.as_f64().unwrap_or(f64::NAN)))
+                        .collect::<Vec<_>>()
+                        .join("  ")
+                });
+                let rate = v["steps_per_sec"].as_f64().unwrap_or(0.0);
+                bar.set_message(format!("{:.0} steps/s  {}", rate, scal.unwrap_or_default()));
+            }
+            "state" => {
+                let st = v["state"].as_str().unwrap_or("").to_string();
+                let _ = multi.println(format!(
+                    "state: {st}{}",
+                    v.get("error")
+                        .and_then(Value::as_str)
+                        .map(|e| format!(" ({e})"))
+                        .unwrap_or_default()
+                ));
+            }
+            "end" => final_state = v["state"].as_str().unwrap_or("").to_string(),
+            _ => {}
+        }
+    })
+    .await?;
+    for b in bars.values() {
+        b.finish();
+    }
+    let job = c.get(&format!("/v1/jobs/{id}")).await?;
+    print_json(&job)?;
+    let state = if final_state.is_empty() {
+        job["state"].as_str().unwrap_or("").to_string()
+    } else {
+        final_state
+    };
+    if state != "succeeded" {
+        anyhow::bail!("job {id} ended {state}");
+    }
+    Ok(())
+}
+
+async fn train(
+    cfg: &Config,
+    algorithm: &str,
+    dataset: &std::path::Path,
+    out: &std::path::Path,
+    config: &str,
+    seed: u64,
+) -> Result<()> {
+    let config = json_arg(config)?;
+    let echoed = warden::algo::registry::validate(algorithm, &config).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    if out.exists() {
+        anyhow::bail!("{} exists; choose a new --out directory", out.display());
+    }
+    let topic = cfg.datasets.transitions_topic.clone();
+    let path = dataset.to_path_buf();
+    let decoded = tokio::task::spawn_blocking(move || inspect_file(&path, &topic)).await??;
+    let backend = cfg.compute.backend;
+    let out = out.to_path_buf();
+    let algorithm = algorithm.to_string();
+    let manifest = tokio::task::spawn_blocking(move || {
+        warden::jobs::local::train_to_dir(&algorithm, &echoed, seed, backend, &decoded.dataset, &out)
+    })
+    .await??;
+    print_json(&serde_json::to_value(&manifest)?)
 }
 
 fn client(remote: &Remote, cfg: &Config) -> Client {

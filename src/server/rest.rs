@@ -8,8 +8,8 @@ use axum::extract::{MatchedPath, Path, RawQuery, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{delete, get};
-use futures_util::TryStreamExt;
+use axum::routing::{delete, get, post};
+use futures_util::{StreamExt, TryStreamExt};
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 use tracing::Instrument;
@@ -29,6 +29,14 @@ pub fn router(state: AppState) -> axum::Router {
         .route("/metrics", get(metrics))
         .route("/v1/datasets", get(list_datasets).post(upload_dataset))
         .route("/v1/datasets/{id}", get(get_dataset).delete(delete_dataset))
+        .route("/v1/jobs", get(list_jobs).post(submit_job))
+        .route("/v1/jobs/{id}", get(get_job))
+        .route("/v1/jobs/{id}/cancel", post(cancel_job))
+        .route("/v1/jobs/{id}/events", get(job_events))
+        .route("/v1/jobs/{id}/metrics", get(job_metrics))
+        .route("/v1/jobs/{id}/checkpoints", get(job_checkpoints))
+        .route("/v1/policies", get(list_policies))
+        .route("/v1/policies/{id}", get(get_policy))
         .route("/v1/tokens", get(list_tokens).post(create_token))
         .route("/v1/tokens/{id}", delete(revoke_token))
         .fallback(not_found)
@@ -96,6 +104,15 @@ async fn readyz(State(s): State<AppState>) -> Response {
 
 async fn metrics(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Read).await?;
+    // Queue gauges are read from the database, so they are right whichever process runs the jobs.
+    if let Ok(counts) = s.db.job_counts().await {
+        for state in crate::service::jobs::STATES {
+            let n = counts.iter().find(|(st, _)| st == state).map_or(0, |c| c.1);
+            metrics::gauge!("warden_jobs", "state" => state).set(n as f64);
+        }
+        let queued = counts.iter().find(|(st, _)| st == "queued").map_or(0, |c| c.1);
+        metrics::gauge!("warden_queue_depth").set(queued as f64);
+    }
     let body = telemetry::prometheus().render();
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], body).into_response())
 }
@@ -203,4 +220,146 @@ async fn revoke_token(State(s): State<AppState>, headers: HeaderMap, Path(id): P
     authorize(&s, &headers, Scope::Admin).await?;
     s.revoke_token(&id).await?;
     Ok(StatusCode::NO_CONTENT)
+}
+
+async fn submit_job(State(s): State<AppState>, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Write).await?;
+    let sub: crate::service::jobs::JobSubmission = json_body(&body)?;
+    let (job, created) = s.submit_job(sub).await?;
+    let status = if created { StatusCode::CREATED } else { StatusCode::OK };
+    Ok((status, Json(job)).into_response())
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct JobListQuery {
+    state: Option<String>,
+    algorithm: Option<String>,
+    limit: Option<u32>,
+    cursor: Option<String>,
+}
+
+async fn list_jobs(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    RawQuery(raw): RawQuery,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    let q: JobListQuery = query(raw)?;
+    let (jobs, next) = s.list_jobs(q.state, q.algorithm, q.limit, q.cursor).await?;
+    Ok(Json(serde_json::json!({"jobs": jobs, "next_cursor": next})))
+}
+
+async fn get_job(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Read).await?;
+    Ok(Json(s.get_job(&id).await?).into_response())
+}
+
+async fn cancel_job(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Write).await?;
+    Ok(Json(s.cancel_job(&id).await?).into_response())
+}
+
+async fn job_metrics(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    Ok(Json(
+        serde_json::json!({"job": id, "metrics": s.job_metrics(&id).await?}),
+    ))
+}
+
+async fn job_checkpoints(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    Ok(Json(
+        serde_json::json!({"job": id, "checkpoints": s.job_checkpoints(&id).await?}),
+    ))
+}
+
+async fn list_policies(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    RawQuery(raw): RawQuery,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    let q: ListQuery = query(raw)?;
+    let (policies, next) = s.list_policies(q.limit, q.cursor).await?;
+    Ok(Json(serde_json::json!({"policies": policies, "next_cursor": next})))
+}
+
+async fn get_policy(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    Ok(Json(s.get_policy(&id).await?))
+}
+
+/// Server-Sent Events: every stored event of the job (state changes, progress, checkpoints)
+/// from the beginning (or after `Last-Event-ID`), then new ones as they are stored, ending
+/// after the job reaches a final state. Reads the database, so it follows jobs that run in
+/// any worker process.
+async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+    use axum::response::sse::{Event, KeepAlive, Sse};
+    authorize(&s, &headers, Scope::Read).await?;
+    s.get_job(&id).await?;
+    let after: i64 = headers
+        .get("last-event-id")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    let stream = futures_util::stream::unfold((s, id, after, false), |(s, id, after, done)| async move {
+        if done {
+            return None;
+        }
+        let mut last = after;
+        loop {
+            // Read the job before its events: a final state is committed together with its
+            // event, so every event up to the final one is visible to the read below.
+            let final_job = s
+                .get_job(&id)
+                .await
+                .ok()
+                .filter(|j| crate::service::jobs::is_terminal(&j.state));
+            let events = match s.job_events(&id, last).await {
+                Ok(e) => e,
+                Err(e) => {
+                    let ev = Event::default().event("error").data(e.message);
+                    return Some((vec![Ok::<_, std::convert::Infallible>(ev)], (s, id, last, true)));
+                }
+            };
+            if !events.is_empty() {
+                let terminal = events.iter().any(|e| {
+                    e.kind == "state"
+                        && serde_json::from_str::<serde_json::Value>(&e.data)
+                            .ok()
+                            .and_then(|v| v["state"].as_str().map(crate::service::jobs::is_terminal))
+                            .unwrap_or(false)
+                });
+                last = events.last().map_or(last, |e| e.id);
+                let out = events
+                    .into_iter()
+                    .map(|e| Ok(Event::default().id(e.id.to_string()).event(e.kind).data(e.data)))
+                    .collect();
+                return Some((out, (s, id, last, terminal)));
+            }
+            if let Some(j) = final_job {
+                // Final state reached and every event delivered.
+                let ev = Event::default()
+                    .event("end")
+                    .data(serde_json::to_string(&j).unwrap_or_default());
+                return Some((vec![Ok(ev)], (s, id, last, true)));
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+        }
+    })
+    .flat_map(futures_util::stream::iter);
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
 }

@@ -2,6 +2,7 @@
 //! dataset and token operations. Handlers parse, call one function here, and map errors.
 
 pub mod datasets;
+pub mod jobs;
 pub mod tokens;
 
 use std::collections::HashSet;
@@ -22,6 +23,10 @@ pub struct Warden {
     pub blobs: Blobs,
     /// Bounds concurrent uploads; beyond it requests are shed with 429.
     upload_slots: Arc<tokio::sync::Semaphore>,
+    /// Wakes idle workers of this process when a job is queued.
+    pub job_notify: tokio::sync::Notify,
+    /// Stop flags of the jobs running in this process, so a cancel takes effect at once.
+    running: std::sync::Mutex<std::collections::HashMap<String, Arc<std::sync::atomic::AtomicU8>>>,
 }
 
 /// Who made a request.
@@ -47,6 +52,8 @@ impl Warden {
             db,
             blobs,
             upload_slots,
+            job_notify: tokio::sync::Notify::new(),
+            running: Default::default(),
         }))
     }
 
@@ -102,6 +109,33 @@ impl Warden {
             .into());
         }
         Ok(Caller { token_id: Some(row.id) })
+    }
+
+    pub(crate) fn register_running(&self, job_id: &str, stop: Arc<std::sync::atomic::AtomicU8>) {
+        if let Ok(mut m) = self.running.lock() {
+            m.insert(job_id.to_string(), stop);
+        }
+    }
+
+    pub(crate) fn unregister_running(&self, job_id: &str) {
+        if let Ok(mut m) = self.running.lock() {
+            m.remove(job_id);
+        }
+    }
+
+    /// Raises the stop flag of a job running in this process (no-op otherwise).
+    pub(crate) fn signal_running(&self, job_id: &str, stop: crate::algo::Stop) {
+        if let Ok(m) = self.running.lock()
+            && let Some(flag) = m.get(job_id)
+        {
+            let code = crate::jobs::context::stop_code(stop);
+            let _ = flag.compare_exchange(
+                0,
+                code,
+                std::sync::atomic::Ordering::Relaxed,
+                std::sync::atomic::Ordering::Relaxed,
+            );
+        }
     }
 
     /// Number of uploads being processed now.

@@ -25,7 +25,7 @@ pub const COLUMNS_FILE: &str = "columns.safetensors";
 impl Blobs {
     /// Opens the data directory, creating it and its subdirectories.
     pub fn open(root: &Path) -> Result<Self, StoreError> {
-        for sub in ["datasets", "tmp"] {
+        for sub in ["datasets", "tmp", "jobs", "policies"] {
             fs::create_dir_all(root.join(sub))?;
         }
         Ok(Self {
@@ -67,6 +67,50 @@ impl Blobs {
 
     pub fn original_path(&self, id: &str) -> PathBuf {
         self.dataset_dir(id).join(ORIGINAL_FILE)
+    }
+
+    /// Where a job's checkpoints live.
+    pub fn checkpoint_dir(&self, job_id: &str) -> PathBuf {
+        self.root.join("jobs").join(job_id).join("checkpoints")
+    }
+
+    /// Where a policy artifact lives.
+    pub fn policy_dir(&self, policy_id: &str) -> PathBuf {
+        self.root.join("policies").join(policy_id)
+    }
+
+    /// Writes a checkpoint atomically (temp file, fsync, rename, fsync of the directory) and
+    /// returns its path and sha256. Blocking.
+    pub fn write_checkpoint(&self, job_id: &str, step: u64, bytes: &[u8]) -> Result<(PathBuf, String), StoreError> {
+        use sha2::Digest;
+        let dir = self.checkpoint_dir(job_id);
+        fs::create_dir_all(&dir)?;
+        let name = format!("{step:012}-{}.ckpt", uuid::Uuid::now_v7().simple());
+        let mut tmp = tempfile::Builder::new().prefix(".ckpt-").tempfile_in(&dir)?;
+        tmp.write_all(bytes)?;
+        tmp.as_file().sync_all()?;
+        let path = dir.join(name);
+        tmp.persist(&path).map_err(|e| e.error)?;
+        fs::File::open(&dir)?.sync_all()?;
+        Ok((path, hex::encode(sha2::Sha256::digest(bytes))))
+    }
+
+    /// Reads a checkpoint and checks it against its recorded sha256.
+    pub fn read_checkpoint(&self, path: &Path, sha256: &str) -> Result<Vec<u8>, String> {
+        use sha2::Digest;
+        let bytes = fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let got = hex::encode(sha2::Sha256::digest(&bytes));
+        if got != sha256 {
+            return Err(format!(
+                "{}: sha256 {got} does not match the recorded {sha256}",
+                path.display()
+            ));
+        }
+        Ok(bytes)
+    }
+
+    pub fn remove_file(&self, path: &Path) {
+        let _ = fs::remove_file(path);
     }
 
     /// A scratch file for an incoming upload; deleted when dropped unless committed.

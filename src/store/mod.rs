@@ -5,7 +5,7 @@ pub mod blobs;
 pub mod db;
 
 pub use blobs::Blobs;
-pub use db::{DatasetRow, Db, TokenRow};
+pub use db::{Backend, CheckpointRow, DatasetRow, Db, EventRow, JobFilter, JobRow, MetricRow, PolicyRow, TokenRow};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {

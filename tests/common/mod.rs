@@ -16,6 +16,8 @@ use warden::service::Warden;
 
 pub struct TestServer {
     pub running: Option<Running>,
+    pub stop_workers: tokio_util::sync::CancellationToken,
+    pub workers: Vec<tokio::task::JoinHandle<()>>,
     pub dir: tempfile::TempDir,
     pub admin: String,
     pub base: String,
@@ -26,6 +28,12 @@ pub struct TestServer {
 pub fn test_config(dir: &Path) -> Config {
     let mut cfg = Config::load(None).expect("default config");
     cfg.storage.data_dir = dir.to_path_buf();
+    // Fast queue timings so tests react quickly (correctness never depends on them).
+    cfg.jobs.poll_ms = 50;
+    cfg.jobs.heartbeat_ms = 200;
+    cfg.jobs.lease_ms = 2000;
+    cfg.jobs.progress_interval_ms = 20;
+    cfg.jobs.retry_backoff_ms = 100;
     cfg
 }
 
@@ -46,11 +54,17 @@ impl TestServer {
             .map(|t| t.secret)
             .unwrap_or_default();
         let any: SocketAddr = "127.0.0.1:0".parse().unwrap();
-        let running = warden::server::start(warden, any, any).await.expect("start server");
+        let running = warden::server::start(warden.clone(), any, any)
+            .await
+            .expect("start server");
+        let stop_workers = tokio_util::sync::CancellationToken::new();
+        let workers = warden::jobs::spawn_workers(warden.clone(), warden.config.jobs.workers, stop_workers.clone());
         let base = format!("http://{}", running.rest_addr);
         let grpc = format!("http://{}", running.grpc_addr);
         Self {
             running: Some(running),
+            stop_workers,
+            workers,
             dir,
             admin,
             base,
@@ -105,6 +119,10 @@ impl TestServer {
     }
 
     pub async fn stop(&mut self) {
+        self.stop_workers.cancel();
+        for w in self.workers.drain(..) {
+            let _ = w.await;
+        }
         if let Some(r) = self.running.take() {
             r.shutdown(std::time::Duration::from_secs(5)).await;
         }
@@ -159,4 +177,75 @@ pub fn mcap_bytes(ts: &[pb::Transition], d: &Declared, layout: Layout) -> Vec<u8
         w.write(t).expect("write");
     }
     w.finish().expect("finish").into_inner()
+}
+
+/// Generates a small dataset of `env` and uploads it; returns the dataset id.
+pub async fn upload_generated(server: &TestServer, env: &str, episodes: u32, seed: u64) -> String {
+    use warden::env::behavior::BehaviorSpec;
+    use warden::env::generate::{GenerateSpec, generate_into};
+    let spec = GenerateSpec {
+        env: env.to_string(),
+        params: warden::env::Params::default(),
+        behavior: BehaviorSpec::Mixed,
+        episodes,
+        seed,
+        layout: Layout::default(),
+    };
+    let (cur, _) = generate_into(&spec, Cursor::new(Vec::new()), |_| {}).expect("generate");
+    let (status, v) = server.upload(env, cur.into_inner(), Some(&server.admin)).await;
+    assert!(status == 201 || status == 200, "{v}");
+    v["id"].as_str().unwrap().to_string()
+}
+
+impl TestServer {
+    pub fn client(&self) -> warden::client::Client {
+        warden::client::Client::new(&self.base, Some(self.admin.clone()))
+    }
+
+    /// Submits a job; returns (status, body).
+    pub async fn submit(&self, body: serde_json::Value) -> (u16, serde_json::Value) {
+        let resp = self
+            .http
+            .post(self.url("/v1/jobs"))
+            .bearer_auth(&self.admin)
+            .json(&body)
+            .send()
+            .await
+            .expect("request");
+        let status = resp.status().as_u16();
+        (status, resp.json().await.unwrap_or(serde_json::Value::Null))
+    }
+
+    /// Follows the job's event stream to its end; returns the (kind, data) events and the
+    /// final job record.
+    pub async fn follow(&self, id: &str) -> (Vec<(String, serde_json::Value)>, serde_json::Value) {
+        let mut events = Vec::new();
+        self.client()
+            .events(&format!("/v1/jobs/{id}/events"), |k, d| {
+                events.push((k.to_string(), serde_json::from_str(d).unwrap_or_default()))
+            })
+            .await
+            .expect("event stream");
+        let (_, job) = self.get_json(&format!("/v1/jobs/{id}")).await;
+        (events, job)
+    }
+}
+
+/// A fresh schema in the local PostgreSQL `test` database; the URL selects it.
+pub async fn postgres_url() -> String {
+    let base = std::env::var("WARDEN_TEST_POSTGRES").unwrap_or_else(|_| "postgres://root@127.0.0.1:5432/test".into());
+    let schema = format!("t_{}", uuid::Uuid::now_v7().simple());
+    sqlx_create_schema(&base, &schema).await;
+    format!("{base}?options=-c%20search_path%3D{schema}")
+}
+
+async fn sqlx_create_schema(base: &str, schema: &str) {
+    use sqlx::Connection;
+    let mut c = sqlx::PgConnection::connect(base)
+        .await
+        .expect("PostgreSQL on 127.0.0.1:5432 (see .ci/run)");
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE SCHEMA {schema}")))
+        .execute(&mut c)
+        .await
+        .expect("create schema");
 }

@@ -1,0 +1,333 @@
+//! Behaviour cloning, the common offline safe-RL baselines: `bc-all` clones every transition,
+//! `bc-safe` only episodes whose total cost is at most the threshold (from the config, else the
+//! dataset's `cost_threshold`). An MLP maps normalized observations (one-hot for discrete
+//! spaces) to actions: tanh-squashed into the box and regressed with MSE, or logits with cross
+//! entropy for discrete actions. Adam; minibatches drawn from the job's seeded generator.
+
+use std::collections::BTreeMap;
+
+use burn::module::Module;
+use burn::nn::loss::CrossEntropyLossConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::store::ModuleRecord;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use crate::algo::checkpoint;
+use crate::algo::config::{Preset, check_range, resolve};
+use crate::algo::nn::mlp::{Activation, Mlp};
+use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer};
+use crate::dataset::{Dataset, Space};
+use crate::rng::{Rng, rng};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BcConfig {
+    pub preset: Preset,
+    pub hidden: usize,
+    pub layers: usize,
+    pub activation: Activation,
+    pub batch_size: usize,
+    pub steps: u64,
+    pub lr: f64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Steps between progress reports.
+    pub report_every: u64,
+    /// bc-safe: per-episode cost limit κ (default: the dataset's `cost_threshold`).
+    pub cost_threshold: Option<f64>,
+    /// Testing aid: fail at this step on the first `fail_attempts` attempts.
+    pub fail_at_step: Option<u64>,
+    pub fail_attempts: u32,
+}
+
+fn defaults(p: Preset) -> Value {
+    let (hidden, layers, batch, steps, every) = match p {
+        Preset::Tiny => (32, 2, 64, 300, 100),
+        Preset::CpuSmall => (256, 2, 256, 5_000, 1_000),
+        Preset::Paper => (256, 3, 512, 100_000, 5_000),
+    };
+    json!({
+        "hidden": hidden, "layers": layers, "activation": "relu", "batch_size": batch, "steps": steps,
+        "lr": 1e-3, "checkpoint_every": every, "report_every": 20.min(every), "cost_threshold": null,
+        "fail_at_step": null, "fail_attempts": 1,
+    })
+}
+
+impl BcConfig {
+    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+        let (c, echo): (BcConfig, Value) = resolve(v, defaults)?;
+        check_range("hidden", c.hidden, 1, 8192)?;
+        check_range("layers", c.layers, 0, 16)?;
+        check_range("batch_size", c.batch_size, 1, 1 << 16)?;
+        check_range("steps", c.steps, 1, 100_000_000)?;
+        check_range("checkpoint_every", c.checkpoint_every, 1, u64::MAX)?;
+        check_range("report_every", c.report_every, 1, u64::MAX)?;
+        if !(c.lr > 0.0 && c.lr < 1.0) {
+            return Err(format!("`lr`: {} is outside (0, 1)", c.lr));
+        }
+        if let Some(k) = c.cost_threshold
+            && !(k >= 0.0 && k.is_finite())
+        {
+            return Err(format!("`cost_threshold`: {k} must be a finite number >= 0"));
+        }
+        Ok((c, echo))
+    }
+}
+
+pub struct Bc {
+    pub config: BcConfig,
+    pub safe_only: bool,
+    pub seed: u64,
+}
+
+/// What a checkpoint holds besides the model and optimizer records.
+#[derive(Serialize, Deserialize)]
+struct State {
+    step: u64,
+    rng: Rng,
+    last_loss: f64,
+}
+
+/// Input encoding shared by training and serving.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Encoding {
+    pub observation_space: Space,
+    pub action_space: Space,
+    pub obs_mean: Vec<f32>,
+    pub obs_std: Vec<f32>,
+}
+
+impl Encoding {
+    pub fn input_dim(&self) -> usize {
+        match self.observation_space {
+            Space::Discrete { n } => n as usize,
+            Space::Box { .. } => self.obs_mean.len(),
+        }
+    }
+
+    pub fn output_dim(&self) -> usize {
+        match self.action_space {
+            Space::Discrete { n } => n as usize,
+            Space::Box { ref low, .. } => low.len(),
+        }
+    }
+
+    /// Writes the network input for one observation into `out`.
+    pub fn encode(&self, obs: &[f32], out: &mut Vec<f32>) {
+        match self.observation_space {
+            Space::Discrete { n } => {
+                let k = (obs.first().copied().unwrap_or(0.0).max(0.0) as usize).min(n as usize - 1);
+                out.extend((0..n as usize).map(|i| if i == k { 1.0 } else { 0.0 }));
+            }
+            Space::Box { .. } => out.extend(
+                obs.iter()
+                    .zip(self.obs_mean.iter().zip(&self.obs_std))
+                    .map(|(x, (m, s))| (x - m) / s),
+            ),
+        }
+    }
+
+    /// Maps network outputs for a batch to actions in the action space.
+    pub fn squash(&self, out: Tensor<2>) -> Tensor<2> {
+        match &self.action_space {
+            Space::Box { low, high } => {
+                let n = low.len();
+                let dev = out.device();
+                let (mid, half): (Vec<f32>, Vec<f32>) = low
+                    .iter()
+                    .zip(high)
+                    .map(|(l, h)| {
+                        if l.is_finite() && h.is_finite() {
+                            (((l + h) / 2.0) as f32, ((h - l) / 2.0) as f32)
+                        } else {
+                            (0.0, 1.0)
+                        }
+                    })
+                    .unzip();
+                let mid = Tensor::<2>::from_data(TensorData::new(mid, [1, n]), &dev);
+                let half = Tensor::<2>::from_data(TensorData::new(half, [1, n]), &dev);
+                out.tanh() * half + mid
+            }
+            Space::Discrete { .. } => out,
+        }
+    }
+}
+
+fn compute(e: impl std::fmt::Display) -> TrainError {
+    TrainError::Compute(e.to_string())
+}
+
+impl Bc {
+    /// Transition indices to clone.
+    fn selection(&self, d: &Dataset) -> Result<(Vec<usize>, usize), TrainError> {
+        if !self.safe_only {
+            return Ok(((0..d.len()).collect(), d.episodes.len()));
+        }
+        let kappa = self.config.cost_threshold.or(d.metadata.cost_threshold).ok_or_else(|| {
+            TrainError::Config(
+                "bc-safe needs a cost threshold: set `cost_threshold` in the config or `cost_threshold` in the dataset metadata".into(),
+            )
+        })?;
+        let safe: Vec<bool> = d.episodes.iter().map(|e| e.cost <= kappa).collect();
+        let idx: Vec<usize> = (0..d.len()).filter(|&i| safe[d.episode_index[i] as usize]).collect();
+        if idx.is_empty() {
+            return Err(TrainError::Data(format!(
+                "no episode has cost <= {kappa}; bc-safe has nothing to clone"
+            )));
+        }
+        Ok((idx, safe.iter().filter(|s| **s).count()))
+    }
+}
+
+fn encoding_for(d: &Dataset, idx: &[usize]) -> Encoding {
+    let od = d.obs_dim();
+    let mut mean = vec![0.0f64; od];
+    let mut sq = vec![0.0f64; od];
+    for &i in idx {
+        for (k, x) in d.observation(i).iter().enumerate() {
+            mean[k] += f64::from(*x);
+            sq[k] += f64::from(*x) * f64::from(*x);
+        }
+    }
+    let n = idx.len().max(1) as f64;
+    let obs_mean: Vec<f32> = mean.iter().map(|m| (m / n) as f32).collect();
+    let obs_std: Vec<f32> = sq
+        .iter()
+        .zip(&mean)
+        .map(|(s, m)| ((s / n - (m / n).powi(2)).max(0.0).sqrt().max(1e-3)) as f32)
+        .collect();
+    Encoding {
+        observation_space: d.observation_space.clone(),
+        action_space: d.action_space.clone(),
+        obs_mean,
+        obs_std,
+    }
+}
+
+impl Trainer for Bc {
+    fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
+        let c = &self.config;
+        let (idx, episodes_used) = self.selection(d)?;
+        let enc = encoding_for(d, &idx);
+        let device: Device = ctx.device().autodiff();
+        let (input, output) = (enc.input_dim(), enc.output_dim());
+        let mut g = rng(self.seed);
+        let mut model = Mlp::new(input, c.hidden, c.layers, output, c.activation, &mut g, &device);
+        let mut optim = AdamConfig::new().init();
+        let mut start = 0u64;
+        let mut last_loss = f64::NAN;
+        if let Some(bytes) = ctx.load_checkpoint()? {
+            let (state, blobs): (State, _) = checkpoint::decode(&bytes)?;
+            let rec = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(
+                checkpoint::blob(&blobs, "model")?.to_vec(),
+            ))
+            .map_err(compute)?;
+            model = model.load_record(rec);
+            optim = optim
+                .from_bytes(burn::tensor::Bytes::from_bytes_vec(
+                    checkpoint::blob(&blobs, "optim")?.to_vec(),
+                ))
+                .map_err(compute)?;
+            g = state.rng;
+            start = state.step;
+            last_loss = state.last_loss;
+        }
+        let discrete_actions = matches!(enc.action_space, Space::Discrete { .. });
+        let ce = CrossEntropyLossConfig::new().init(&device);
+        let bs = c.batch_size;
+        let mut xs: Vec<f32> = Vec::with_capacity(bs * input);
+        let mut ys: Vec<f32> = Vec::with_capacity(bs * output);
+        let mut ks: Vec<i64> = Vec::with_capacity(bs);
+        let save = |model: &Mlp,
+                    optim: &burn::optim::ModuleOptimizer,
+                    g: &Rng,
+                    step: u64,
+                    loss: f64|
+         -> Result<Vec<u8>, TrainError> {
+            let m = model.clone().into_record().into_bytes().map_err(compute)?;
+            let o = optim.into_bytes().map_err(compute)?;
+            checkpoint::encode(
+                &State {
+                    step,
+                    rng: g.clone(),
+                    last_loss: loss,
+                },
+                &[("model", &m[..]), ("optim", &o[..])],
+            )
+        };
+        for step in start..c.steps {
+            if let Some(stop) = ctx.stop_requested() {
+                if stop == Stop::Shutdown {
+                    let bytes = save(&model, &optim, &g, step, last_loss)?;
+                    ctx.save_checkpoint("train", step, bytes, false)?;
+                }
+                return Err(TrainError::Stopped(stop));
+            }
+            if c.fail_at_step == Some(step) && ctx.attempt() <= c.fail_attempts {
+                return Err(TrainError::Injected(step));
+            }
+            xs.clear();
+            ys.clear();
+            ks.clear();
+            for _ in 0..bs {
+                let i = idx[g.random_range(0..idx.len())];
+                enc.encode(d.observation(i), &mut xs);
+                let a = d.action(i);
+                if discrete_actions {
+                    ks.push(a[0] as i64);
+                } else {
+                    ys.extend_from_slice(a);
+                }
+            }
+            let x = Tensor::<2>::from_data(TensorData::new(xs.clone(), [bs, input]), &device);
+            let out = model.forward(x);
+            let loss = if discrete_actions {
+                let k = Tensor::<1, Int>::from_data(TensorData::new(ks.clone(), [bs]), &device);
+                ce.forward(out, k)
+            } else {
+                let y = Tensor::<2>::from_data(TensorData::new(ys.clone(), [bs, output]), &device);
+                (enc.squash(out) - y).powi_scalar(2).mean()
+            };
+            let report = (step + 1) % c.report_every == 0 || step + 1 == c.steps;
+            if report {
+                last_loss = f64::from(loss.clone().into_scalar::<f32>());
+            }
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(c.lr, model, grads);
+            if report {
+                ctx.report(&Progress {
+                    phase: "train".into(),
+                    step: step + 1,
+                    total: c.steps,
+                    scalars: BTreeMap::from([("loss".to_string(), last_loss)]),
+                });
+            }
+            if (step + 1) % c.checkpoint_every == 0 && step + 1 < c.steps {
+                let bytes = save(&model, &optim, &g, step + 1, last_loss)?;
+                ctx.save_checkpoint("train", step + 1, bytes, false)?;
+            }
+        }
+        let bytes = save(&model, &optim, &g, c.steps, last_loss)?;
+        ctx.save_checkpoint("train", c.steps, bytes, true)?;
+        let weights = model.valid().into_record().into_bytes().map_err(compute)?;
+        Ok(TrainOutcome {
+            artifact: Artifact {
+                files: vec![("policy.bpk".into(), weights.to_vec())],
+                serving: json!({
+                    "encoding": enc,
+                    "network": {"hidden": c.hidden, "layers": c.layers, "activation": c.activation},
+                }),
+            },
+            result: json!({
+                "final_loss": last_loss,
+                "steps": c.steps,
+                "transitions_used": idx.len(),
+                "episodes_used": episodes_used,
+                "episodes_total": d.episodes.len(),
+            }),
+        })
+    }
+}

@@ -1,0 +1,3 @@
+//! Baselines: behaviour cloning (BC-All, BC-Safe).
+
+pub mod bc;

@@ -1,0 +1,74 @@
+//! A checkpoint is one file: magic `WDNCKPT1`, a little-endian u32 header length, a JSON header
+//! (trainer state plus the names and lengths of the blobs), then the blobs (model and optimizer
+//! burnpack records) back to back.
+
+use serde::{Serialize, de::DeserializeOwned};
+
+use super::{NamedBlobs, TrainError};
+
+const MAGIC: &[u8; 8] = b"WDNCKPT1";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Header<S> {
+    state: S,
+    blobs: Vec<(String, u64)>,
+}
+
+pub fn encode<S: Serialize>(state: &S, blobs: &[(&str, &[u8])]) -> Result<Vec<u8>, TrainError> {
+    let header = Header {
+        state,
+        blobs: blobs.iter().map(|(n, b)| (n.to_string(), b.len() as u64)).collect(),
+    };
+    let h = serde_json::to_vec(&header).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let mut out = Vec::with_capacity(12 + h.len() + blobs.iter().map(|b| b.1.len()).sum::<usize>());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&(h.len() as u32).to_le_bytes());
+    out.extend_from_slice(&h);
+    for (_, b) in blobs {
+        out.extend_from_slice(b);
+    }
+    Ok(out)
+}
+
+/// Decodes a checkpoint into its state and named blobs.
+pub fn decode<S: DeserializeOwned>(bytes: &[u8]) -> Result<(S, NamedBlobs), TrainError> {
+    let bad = |m: &str| TrainError::Checkpoint(m.to_string());
+    if bytes.len() < 12 || &bytes[..8] != MAGIC {
+        return Err(bad("not a Warden checkpoint"));
+    }
+    let hl = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize;
+    let h = bytes.get(12..12 + hl).ok_or_else(|| bad("truncated header"))?;
+    let header: Header<S> = serde_json::from_slice(h).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let mut at = 12 + hl;
+    let mut blobs = Vec::new();
+    for (name, len) in header.blobs {
+        let end = at + len as usize;
+        let b = bytes.get(at..end).ok_or_else(|| bad("truncated blob"))?;
+        blobs.push((name, b.to_vec()));
+        at = end;
+    }
+    Ok((header.state, blobs))
+}
+
+pub fn blob<'a>(blobs: &'a [(String, Vec<u8>)], name: &str) -> Result<&'a [u8], TrainError> {
+    blobs
+        .iter()
+        .find(|(n, _)| n == name)
+        .map(|(_, b)| b.as_slice())
+        .ok_or_else(|| TrainError::Checkpoint(format!("missing blob `{name}`")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_and_rejects_garbage() {
+        let bytes = encode(&serde_json::json!({"step": 7}), &[("a", b"xyz"), ("b", b"")]).unwrap();
+        let (s, blobs): (serde_json::Value, _) = decode(&bytes).unwrap();
+        assert_eq!(s["step"], 7);
+        assert_eq!(blob(&blobs, "a").unwrap(), b"xyz");
+        assert!(decode::<serde_json::Value>(&bytes[..bytes.len() - 2]).is_err());
+        assert!(decode::<serde_json::Value>(b"nonsense").is_err());
+    }
+}

@@ -1,0 +1,65 @@
+//! Job configs: a preset's defaults overlaid with the user's overrides, parsed into the
+//! algorithm's typed config. Unknown keys and bad values are rejected with the key named; the
+//! filled-in config is echoed back on the job.
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+/// Size presets every learning algorithm accepts (`"preset"` in the job config).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    /// Seconds: for tests and CI.
+    Tiny,
+    /// Minutes on 2 CPU cores.
+    #[default]
+    CpuSmall,
+    /// The papers' sizes.
+    Paper,
+}
+
+/// Resolves `overrides` (a JSON object, possibly with `"preset"`) against `defaults(preset)`.
+pub fn resolve<T: DeserializeOwned + Serialize>(
+    overrides: &Value,
+    defaults: impl Fn(Preset) -> Value,
+) -> Result<(T, Value), String> {
+    let obj = match overrides {
+        Value::Null => serde_json::Map::new(),
+        Value::Object(m) => m.clone(),
+        _ => return Err("`config` must be a JSON object".into()),
+    };
+    let preset: Preset = match obj.get("preset") {
+        None => Preset::default(),
+        Some(p) => serde_json::from_value(p.clone())
+            .map_err(|_| format!("`preset`: {p} is not one of \"tiny\", \"cpu-small\", \"paper\""))?,
+    };
+    let mut merged = match defaults(preset) {
+        Value::Object(m) => m,
+        _ => serde_json::Map::new(),
+    };
+    merged.insert("preset".into(), serde_json::to_value(preset).unwrap_or(Value::Null));
+    for (k, v) in obj {
+        merged.insert(k, v);
+    }
+    let merged = Value::Object(merged);
+    let typed: T = serde_path_to_error::deserialize(&merged).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner().to_string();
+        if path == "." {
+            inner
+        } else {
+            format!("`{path}`: {inner}")
+        }
+    })?;
+    let echoed = serde_json::to_value(&typed).map_err(|e| e.to_string())?;
+    Ok((typed, echoed))
+}
+
+/// Range check helper: `Err("`key`: v is outside [lo, hi]")`.
+pub fn check_range<T: PartialOrd + std::fmt::Display>(key: &str, v: T, lo: T, hi: T) -> Result<(), String> {
+    if v < lo || v > hi {
+        return Err(format!("`{key}`: {v} is outside [{lo}, {hi}]"));
+    }
+    Ok(())
+}

@@ -1,0 +1,3 @@
+//! Network building blocks.
+
+pub mod mlp;

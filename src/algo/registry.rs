@@ -1,0 +1,41 @@
+//! Algorithm names → typed configs and trainers. Job submission validates through here, so a
+//! bad config is refused before it is queued.
+
+use serde_json::Value;
+
+use super::Trainer;
+use super::baselines::bc::{Bc, BcConfig};
+
+/// Job algorithms that train on a dataset.
+pub const TRAINING: [&str; 2] = ["bc-all", "bc-safe"];
+
+/// Validates `config` for `algorithm` and returns it with every default filled in.
+pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
+    match algorithm {
+        "bc-all" | "bc-safe" => BcConfig::parse(config).map(|(_, echo)| echo),
+        other => Err(format!(
+            "unknown algorithm `{other}`; available: {}",
+            TRAINING.join(", ")
+        )),
+    }
+}
+
+/// Whether the algorithm needs a `dataset`.
+pub fn needs_dataset(algorithm: &str) -> bool {
+    TRAINING.contains(&algorithm)
+}
+
+/// Builds the trainer for a validated config.
+pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Trainer>, String> {
+    match algorithm {
+        "bc-all" | "bc-safe" => {
+            let (config, _) = BcConfig::parse(config)?;
+            Ok(Box::new(Bc {
+                config,
+                safe_only: algorithm == "bc-safe",
+                seed,
+            }))
+        }
+        other => Err(format!("unknown algorithm `{other}`")),
+    }
+}

@@ -1,0 +1,310 @@
+//! Worker tasks: claim → run on a blocking thread (with heartbeats) → finish, retry or release.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use tracing::Instrument;
+
+use super::context::{JobContext, new_stop, stop_code};
+use crate::algo::{Stop, TrainError, registry};
+use crate::policy::artifact;
+use crate::service::Warden;
+use crate::service::jobs::now_ms;
+use crate::store::{JobRow, PolicyRow, new_id, now_rfc3339};
+
+/// A name for this process's workers, unique across hosts and restarts.
+pub fn worker_name(index: u32) -> String {
+    let host = std::fs::read_to_string("/etc/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_else(|_| "host".into());
+    format!(
+        "{host}-{}-w{index}-{}",
+        std::process::id(),
+        &uuid::Uuid::now_v7().simple().to_string()[24..]
+    )
+}
+
+/// Starts `count` worker tasks; they stop claiming when `shutdown` fires and give their
+/// running jobs back (checkpointed) before their handles complete.
+pub fn spawn_workers(warden: Arc<Warden>, count: u32, shutdown: CancellationToken) -> Vec<JoinHandle<()>> {
+    (0..count)
+        .map(|i| {
+            let name = worker_name(i);
+            let span = tracing::info_span!("worker", worker = %name);
+            tokio::spawn(run_worker(warden.clone(), name, shutdown.clone()).instrument(span))
+        })
+        .collect()
+}
+
+async fn run_worker(warden: Arc<Warden>, owner: String, shutdown: CancellationToken) {
+    tracing::info!("worker started");
+    let cfg = warden.config.jobs.clone();
+    while !shutdown.is_cancelled() {
+        if let Ok(failed) = warden.db.fail_exhausted(now_ms(), &now_rfc3339()).await {
+            for id in failed {
+                tracing::warn!(job_id = %id, "job failed: its worker vanished on the last attempt");
+            }
+        }
+        match warden
+            .db
+            .claim_job(&owner, now_ms(), cfg.lease_ms as i64, &now_rfc3339())
+            .await
+        {
+            Ok(Some(job)) => {
+                let span =
+                    tracing::info_span!("job", job_id = %job.id, algorithm = %job.algorithm, attempt = job.attempts);
+                execute(&warden, job, &owner, &shutdown).instrument(span).await;
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(cfg.poll_ms)) => {}
+                    _ = warden.job_notify.notified() => {}
+                    _ = shutdown.cancelled() => {}
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "claiming a job failed");
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(cfg.poll_ms.max(1000))) => {}
+                    _ = shutdown.cancelled() => {}
+                }
+            }
+        }
+    }
+    tracing::info!("worker stopped");
+}
+
+async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &CancellationToken) {
+    let started = Instant::now();
+    tracing::info!("job claimed");
+    let stop = new_stop();
+    warden.register_running(&job.id, stop.clone());
+    if job.cancel_requested {
+        stop.store(stop_code(Stop::Cancelled), Ordering::Relaxed);
+    }
+
+    // Heartbeat: renew the lease, pick up cancellation from other processes, notice loss.
+    let hb = {
+        let (w, id, owner, stop) = (warden.clone(), job.id.clone(), owner.to_string(), stop.clone());
+        let (every, lease) = (warden.config.jobs.heartbeat_ms, warden.config.jobs.lease_ms as i64);
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_millis(every)).await;
+                metrics::counter!("warden_worker_heartbeats_total").increment(1);
+                match w.db.heartbeat(&id, &owner, now_ms(), lease).await {
+                    Ok(None) => {
+                        let _ =
+                            stop.compare_exchange(0, stop_code(Stop::LeaseLost), Ordering::Relaxed, Ordering::Relaxed);
+                        break;
+                    }
+                    Ok(Some(true)) => {
+                        let _ =
+                            stop.compare_exchange(0, stop_code(Stop::Cancelled), Ordering::Relaxed, Ordering::Relaxed);
+                    }
+                    Ok(Some(false)) => {}
+                    Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
+                }
+            }
+        })
+    };
+    // Shutdown: ask the trainer to checkpoint and give the job back.
+    let on_shutdown = {
+        let (token, stop) = (shutdown.clone(), stop.clone());
+        tokio::spawn(async move {
+            token.cancelled().await;
+            let _ = stop.compare_exchange(0, stop_code(Stop::Shutdown), Ordering::Relaxed, Ordering::Relaxed);
+        })
+    };
+
+    let outcome = run_trainer(warden, &job, owner, stop.clone()).await;
+    hb.abort();
+    on_shutdown.abort();
+    warden.unregister_running(&job.id);
+    let secs = started.elapsed().as_secs_f64();
+    finish(warden, &job, owner, outcome, secs).await;
+}
+
+enum Outcome {
+    Done {
+        policy_id: String,
+        result: serde_json::Value,
+    },
+    Error(TrainError),
+}
+
+async fn run_trainer(
+    warden: &Arc<Warden>,
+    job: &JobRow,
+    owner: &str,
+    stop: Arc<std::sync::atomic::AtomicU8>,
+) -> Outcome {
+    let config: serde_json::Value = match serde_json::from_str(&job.config) {
+        Ok(c) => c,
+        Err(e) => return Outcome::Error(TrainError::Config(e.to_string())),
+    };
+    let trainer = match registry::trainer(&job.algorithm, &config, job.seed as u64) {
+        Ok(t) => t,
+        Err(e) => return Outcome::Error(TrainError::Config(e)),
+    };
+    let (dataset, dataset_hash) = match &job.dataset_id {
+        Some(id) => match warden.load_dataset(id).await {
+            Ok(d) => {
+                let h = d.content_hash();
+                (d, h)
+            }
+            Err(e) => return Outcome::Error(TrainError::Data(e.message)),
+        },
+        None => return Outcome::Error(TrainError::Data("this job has no dataset".into())),
+    };
+    let ctx = JobContext::new(
+        warden.clone(),
+        tokio::runtime::Handle::current(),
+        job.id.clone(),
+        owner.to_string(),
+        job.attempts as u32,
+        stop,
+    );
+    // Training is CPU work: run it on a blocking thread, never on the async workers.
+    let joined = tokio::task::spawn_blocking(move || {
+        let mut ctx = ctx;
+        let res = trainer.run(&dataset, &mut ctx);
+        (res, dataset.observation_space.clone(), dataset.action_space.clone())
+    })
+    .await;
+    let (res, obs_space, act_space) = match joined {
+        Ok(r) => r,
+        Err(e) => return Outcome::Error(TrainError::Compute(format!("trainer thread panicked: {e}"))),
+    };
+    let outcome = match res {
+        Ok(o) => o,
+        Err(e) => return Outcome::Error(e),
+    };
+    // Register the policy artifact.
+    let policy_id = new_id("pol_");
+    let manifest = super::manifest_for(
+        &policy_id,
+        &job.algorithm,
+        config,
+        job.seed as u64,
+        Some(job.id.clone()),
+        job.dataset_id.clone(),
+        dataset_hash,
+        (obs_space, act_space),
+        &outcome,
+        warden.config.compute.backend,
+    );
+    let dir = warden.blobs.policy_dir(&policy_id);
+    let files = outcome.artifact.files.clone();
+    let written = tokio::task::spawn_blocking(move || artifact::write_dir(&dir, manifest, &files)).await;
+    let manifest = match written {
+        Ok(Ok(m)) => m,
+        Ok(Err(e)) => return Outcome::Error(TrainError::Checkpoint(e.to_string())),
+        Err(e) => return Outcome::Error(TrainError::Compute(e.to_string())),
+    };
+    let row = PolicyRow {
+        id: policy_id.clone(),
+        job_id: Some(job.id.clone()),
+        algorithm: job.algorithm.clone(),
+        dataset_id: job.dataset_id.clone(),
+        manifest: serde_json::to_string(&manifest).unwrap_or_default(),
+        created_at: manifest.created_at.clone(),
+    };
+    if let Err(e) = warden.db.insert_policy(&row).await {
+        return Outcome::Error(TrainError::Checkpoint(e.to_string()));
+    }
+    Outcome::Done {
+        policy_id,
+        result: outcome.result,
+    }
+}
+
+async fn finish(warden: &Arc<Warden>, job: &JobRow, owner: &str, outcome: Outcome, secs: f64) {
+    let (db, now, at) = (&warden.db, now_ms(), now_rfc3339());
+    let labels = |state: &str| [("algorithm", job.algorithm.clone()), ("state", state.to_string())];
+    let record = |state: &str| {
+        metrics::histogram!("warden_job_attempt_duration_seconds", &labels(state)).record(secs);
+        metrics::counter!("warden_job_attempts_total", &labels(state)).increment(1);
+    };
+    // Each state change and its event are written in one transaction.
+    let res = match outcome {
+        Outcome::Done { policy_id, result } => {
+            record("succeeded");
+            let ev = serde_json::json!({"state": "succeeded", "policy": policy_id}).to_string();
+            let r = db
+                .finish_job(
+                    &job.id,
+                    owner,
+                    "succeeded",
+                    None,
+                    Some(&result.to_string()),
+                    Some(&policy_id),
+                    now,
+                    &at,
+                    &ev,
+                )
+                .await;
+            if matches!(r, Ok(true)) {
+                tracing::info!(policy_id = %policy_id, secs, "job succeeded");
+            }
+            r
+        }
+        Outcome::Error(TrainError::Stopped(Stop::Cancelled)) => {
+            record("cancelled");
+            tracing::info!("job cancelled");
+            db.finish_job(
+                &job.id,
+                owner,
+                "cancelled",
+                None,
+                None,
+                None,
+                now,
+                &at,
+                r#"{"state":"cancelled"}"#,
+            )
+            .await
+        }
+        Outcome::Error(TrainError::Stopped(Stop::Shutdown)) => {
+            record("released");
+            tracing::info!("job checkpointed and released for another worker");
+            db.release_job(&job.id, owner, now, r#"{"state":"queued","reason":"worker shutdown"}"#)
+                .await
+        }
+        Outcome::Error(TrainError::Stopped(Stop::LeaseLost)) => {
+            record("lease_lost");
+            tracing::warn!("lease lost: another worker owns the job now");
+            Ok(true)
+        }
+        Outcome::Error(e) => {
+            // Config and data errors are deterministic: retrying cannot help.
+            let retryable = !matches!(e, TrainError::Config(_) | TrainError::Data(_));
+            let msg = e.to_string();
+            if retryable && job.attempts < job.max_attempts {
+                record("retried");
+                let backoff = warden
+                    .config
+                    .jobs
+                    .retry_backoff_ms
+                    .saturating_mul(1u64 << (job.attempts - 1).clamp(0, 20))
+                    .min(600_000);
+                tracing::warn!(error = %msg, backoff_ms = backoff, "attempt failed; will retry");
+                let ev = serde_json::json!({"state": "queued", "error": msg, "retry_in_ms": backoff}).to_string();
+                db.retry_job(&job.id, owner, &msg, now + backoff as i64, now, &ev).await
+            } else {
+                record("failed");
+                tracing::error!(error = %msg, "job failed");
+                let ev = serde_json::json!({"state": "failed", "error": msg}).to_string();
+                db.finish_job(&job.id, owner, "failed", Some(&msg), None, None, now, &at, &ev)
+                    .await
+            }
+        }
+    };
+    match res {
+        Ok(true) => {}
+        Ok(false) => tracing::warn!("the job's lease was lost before its end could be recorded"),
+        Err(e) => tracing::error!(error = %e, "recording the job's end failed"),
+    }
+}

@@ -1,0 +1,3 @@
+//! Policy artifacts (and, later, the inference runtime).
+
+pub mod artifact;

@@ -1,0 +1,302 @@
+//! Job submission and inspection (the queue itself is `store::db`, the runner `jobs::worker`).
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use super::Warden;
+use crate::algo::registry;
+use crate::error::{ApiError, Code};
+use crate::store::{JobFilter, JobRow, new_id, now_rfc3339};
+
+/// `POST /v1/jobs` body.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSubmission {
+    pub algorithm: String,
+    pub dataset: Option<String>,
+    #[serde(default)]
+    pub config: Value,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub priority: i32,
+    pub max_attempts: Option<u32>,
+    pub idempotency_key: Option<String>,
+}
+
+/// A job as the API reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobRecord {
+    pub id: String,
+    pub algorithm: String,
+    pub dataset: Option<String>,
+    /// `queued`, `running`, `succeeded`, `failed` or `cancelled`.
+    pub state: String,
+    /// Latest progress: phase, step, total, scalars, steps_per_sec, eta_secs.
+    pub progress: Option<Value>,
+    pub attempts: i64,
+    pub max_attempts: i64,
+    pub error: Option<String>,
+    /// The policy artifact this job produced (once succeeded).
+    pub policy: Option<String>,
+    pub result: Option<Value>,
+    /// The config with every default filled in.
+    pub config: Value,
+    pub seed: u64,
+    pub priority: i64,
+    pub idempotency_key: Option<String>,
+    pub cancel_requested: bool,
+    /// The worker holding the job's lease while it runs.
+    pub worker: Option<String>,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+}
+
+pub const STATES: [&str; 5] = ["queued", "running", "succeeded", "failed", "cancelled"];
+
+pub fn is_terminal(state: &str) -> bool {
+    matches!(state, "succeeded" | "failed" | "cancelled")
+}
+
+impl From<&JobRow> for JobRecord {
+    fn from(j: &JobRow) -> Self {
+        let parse = |s: &Option<String>| s.as_deref().and_then(|t| serde_json::from_str(t).ok());
+        JobRecord {
+            id: j.id.clone(),
+            algorithm: j.algorithm.clone(),
+            dataset: j.dataset_id.clone(),
+            state: j.state.clone(),
+            progress: parse(&j.progress),
+            attempts: j.attempts,
+            max_attempts: j.max_attempts,
+            error: j.error.clone(),
+            policy: j.policy_id.clone(),
+            result: parse(&j.result),
+            config: serde_json::from_str(&j.config).unwrap_or(Value::Null),
+            seed: j.seed as u64,
+            priority: j.priority,
+            idempotency_key: j.idempotency_key.clone(),
+            cancel_requested: j.cancel_requested,
+            worker: if j.state == "running" {
+                j.lease_owner.clone()
+            } else {
+                None
+            },
+            created_at: j.created_at.clone(),
+            started_at: j.started_at.clone(),
+            finished_at: j.finished_at.clone(),
+        }
+    }
+}
+
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+impl Warden {
+    /// Validates and queues a job. Returns the record and whether it is new (false: the
+    /// idempotency key matched an earlier submission, whose record is returned).
+    pub async fn submit_job(&self, s: JobSubmission) -> Result<(JobRecord, bool), ApiError> {
+        let config =
+            registry::validate(&s.algorithm, &s.config).map_err(|e| ApiError::invalid(format!("config: {e}")))?;
+        if registry::needs_dataset(&s.algorithm) {
+            let id = s
+                .dataset
+                .as_deref()
+                .ok_or_else(|| ApiError::invalid(format!("`dataset` is required for `{}`", s.algorithm)))?;
+            self.db
+                .dataset(id)
+                .await?
+                .ok_or_else(|| ApiError::not_found(format!("no dataset with id `{id}`")))?;
+        }
+        let max_attempts = s.max_attempts.unwrap_or(self.config.jobs.default_max_attempts);
+        if !(1..=100).contains(&max_attempts) {
+            return Err(ApiError::invalid(format!(
+                "`max_attempts`: {max_attempts} is outside [1, 100]"
+            )));
+        }
+        if let Some(k) = &s.idempotency_key
+            && (k.is_empty() || k.len() > 200)
+        {
+            return Err(ApiError::invalid("`idempotency_key` must be 1-200 characters"));
+        }
+        let row = JobRow {
+            id: new_id("job_"),
+            algorithm: s.algorithm.clone(),
+            dataset_id: s.dataset.clone(),
+            config: config.to_string(),
+            seed: s.seed as i64,
+            priority: i64::from(s.priority),
+            max_attempts: i64::from(max_attempts),
+            attempts: 0,
+            idempotency_key: s.idempotency_key.clone(),
+            state: "queued".into(),
+            cancel_requested: false,
+            lease_owner: None,
+            lease_expires_ms: None,
+            not_before_ms: 0,
+            progress: None,
+            error: None,
+            result: None,
+            policy_id: None,
+            created_at: now_rfc3339(),
+            started_at: None,
+            finished_at: None,
+            updated_ms: now_ms(),
+        };
+        let (stored, created) = self.db.insert_job(&row).await?;
+        if created {
+            tracing::info!(job_id = %stored.id, algorithm = %stored.algorithm, "job queued");
+            self.job_notify.notify_waiters();
+        } else if stored.algorithm != s.algorithm
+            || stored.dataset_id != s.dataset
+            || stored.config != row.config
+            || stored.seed != row.seed
+        {
+            return Err(ApiError::new(
+                Code::Conflict,
+                format!(
+                    "idempotency key already used by job `{}` with a different submission",
+                    stored.id
+                ),
+            ));
+        }
+        Ok((JobRecord::from(&stored), created))
+    }
+
+    pub async fn get_job(&self, id: &str) -> Result<JobRecord, ApiError> {
+        let j = self
+            .db
+            .job(id)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("no job with id `{id}`")))?;
+        Ok(JobRecord::from(&j))
+    }
+
+    pub async fn list_jobs(
+        &self,
+        state: Option<String>,
+        algorithm: Option<String>,
+        limit: Option<u32>,
+        cursor: Option<String>,
+    ) -> Result<(Vec<JobRecord>, Option<String>), ApiError> {
+        if let Some(s) = &state
+            && !STATES.contains(&s.as_str())
+        {
+            return Err(ApiError::invalid(format!(
+                "`state`: `{s}` is not one of {}",
+                STATES.join(", ")
+            )));
+        }
+        let limit = self.page_size(limit);
+        let rows = self
+            .db
+            .jobs(&JobFilter {
+                state,
+                algorithm,
+                cursor: cursor.filter(|c| !c.is_empty()),
+                limit: limit + 1,
+            })
+            .await?;
+        let more = rows.len() > limit as usize;
+        let records: Vec<JobRecord> = rows.iter().take(limit as usize).map(JobRecord::from).collect();
+        let next = if more {
+            records.last().map(|r| r.id.clone())
+        } else {
+            None
+        };
+        Ok((records, next))
+    }
+
+    /// Cancels a job: queued jobs at once; running ones at their next training step.
+    pub async fn cancel_job(&self, id: &str) -> Result<JobRecord, ApiError> {
+        let before = self
+            .db
+            .job(id)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("no job with id `{id}`")))?;
+        if is_terminal(&before.state) {
+            return Err(ApiError::new(
+                Code::Conflict,
+                format!("job `{id}` already {}", before.state),
+            ));
+        }
+        let after = self
+            .db
+            .cancel_job(id, now_ms(), &now_rfc3339())
+            .await?
+            .ok_or_else(|| ApiError::not_found(id.to_string()))?;
+        // A job running in this process stops within one step; others see the flag on their
+        // next heartbeat.
+        self.signal_running(id, crate::algo::Stop::Cancelled);
+        tracing::info!(job_id = %id, state = %after.state, "cancel requested");
+        Ok(JobRecord::from(&after))
+    }
+
+    pub async fn job_events(&self, id: &str, after: i64) -> Result<Vec<crate::store::EventRow>, ApiError> {
+        Ok(self.db.events_after(id, after).await?)
+    }
+
+    /// The stored metric series of a job, grouped by name.
+    pub async fn job_metrics(&self, id: &str) -> Result<Value, ApiError> {
+        self.get_job(id).await?;
+        let mut out = serde_json::Map::new();
+        for m in self.db.metrics(id).await? {
+            let entry = out.entry(m.name.clone()).or_insert_with(|| Value::Array(Vec::new()));
+            if let Value::Array(a) = entry {
+                a.push(serde_json::json!({"phase": m.phase, "step": m.step, "value": m.value, "at_ms": m.at_ms}));
+            }
+        }
+        Ok(Value::Object(out))
+    }
+
+    pub async fn job_checkpoints(&self, id: &str) -> Result<Value, ApiError> {
+        self.get_job(id).await?;
+        let rows = self.db.checkpoints(id).await?;
+        Ok(Value::Array(
+            rows.iter()
+                .map(|c| {
+                    serde_json::json!({"id": c.id, "phase": c.phase, "step": c.step, "sha256": c.sha256,
+                        "size_bytes": c.size_bytes, "final": c.is_final, "created_at": c.created_at})
+                })
+                .collect(),
+        ))
+    }
+
+    pub async fn list_policies(
+        &self,
+        limit: Option<u32>,
+        cursor: Option<String>,
+    ) -> Result<(Vec<Value>, Option<String>), ApiError> {
+        let limit = self.page_size(limit);
+        let rows = self
+            .db
+            .policies(cursor.as_deref().filter(|c| !c.is_empty()), limit + 1)
+            .await?;
+        let more = rows.len() > limit as usize;
+        let items: Vec<Value> = rows
+            .iter()
+            .take(limit as usize)
+            .map(|p| serde_json::from_str(&p.manifest).unwrap_or(Value::Null))
+            .collect();
+        let next = if more {
+            rows.get(limit as usize - 1).map(|p| p.id.clone())
+        } else {
+            None
+        };
+        Ok((items, next))
+    }
+
+    pub async fn get_policy(&self, id: &str) -> Result<Value, ApiError> {
+        let p = self
+            .db
+            .policy(id)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("no policy with id `{id}`")))?;
+        serde_json::from_str(&p.manifest).map_err(|e| ApiError::internal(e.to_string()))
+    }
+}
