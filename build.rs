@@ -3,7 +3,11 @@
 use prost::Message;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["proto/warden/v1/transition.proto", "proto/warden/v1/dataset.proto"];
+    let protos = [
+        "proto/warden/v1/transition.proto",
+        "proto/warden/v1/dataset.proto",
+        "proto/warden/v1/job.proto",
+    ];
     for p in &protos {
         println!("cargo:rerun-if-changed={p}");
     }

@@ -284,3 +284,162 @@ async fn failures_exhaust_attempts_and_data_errors_fail_at_once() {
     assert_eq!(job["attempts"], 1, "{job}");
     assert!(job["error"].as_str().unwrap().contains("cost threshold"), "{job}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_job_service_submits_and_watches_to_the_end() {
+    use warden::pb;
+    let server = TestServer::start().await;
+    let ds = upload_generated(&server, "gridworld", 4, 3).await;
+    let mut client = pb::job_service_client::JobServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let auth: tonic::metadata::MetadataValue<_> = format!("Bearer {}", server.admin).parse().unwrap();
+    let mut req = tonic::Request::new(pb::SubmitJobRequest {
+        algorithm: "bc-all".into(),
+        dataset: Some(ds),
+        config_json: r#"{"preset":"tiny","steps":120}"#.into(),
+        seed: 1,
+        priority: 0,
+        max_attempts: None,
+        idempotency_key: None,
+    });
+    req.metadata_mut().insert("authorization", auth.clone());
+    let job = client.submit(req).await.unwrap().into_inner();
+    assert!(job.created);
+    assert_eq!(job.state, "queued");
+    let mut req = tonic::Request::new(pb::WatchJobRequest {
+        id: job.id.clone(),
+        after_event: 0,
+    });
+    req.metadata_mut().insert("authorization", auth.clone());
+    let mut stream = client.watch_job(req).await.unwrap().into_inner();
+    let mut kinds = Vec::new();
+    let mut end = None;
+    while let Some(ev) = stream.message().await.unwrap() {
+        if ev.kind == "end" {
+            end = Some(ev.data_json.clone());
+        }
+        kinds.push(ev.kind);
+    }
+    let end: serde_json::Value = serde_json::from_str(&end.expect("an end message")).unwrap();
+    assert_eq!(end["state"], "succeeded");
+    assert!(kinds.contains(&"progress".to_string()) && kinds.contains(&"checkpoint".to_string()));
+    // Discrete gridworld actions: BC trains a classifier, so the loss is a cross-entropy.
+    assert!(end["result"]["final_loss"].as_f64().unwrap() > 0.0);
+    let mut req = tonic::Request::new(pb::ListJobsRequest {
+        state: "succeeded".into(),
+        algorithm: String::new(),
+        limit: 0,
+        cursor: String::new(),
+    });
+    req.metadata_mut().insert("authorization", auth.clone());
+    assert_eq!(client.list(req).await.unwrap().into_inner().jobs.len(), 1);
+    // Write scope is needed to submit.
+    let read = server
+        .warden()
+        .create_token("r", warden::auth::Scopes(vec![warden::auth::Scope::Read]))
+        .await
+        .unwrap()
+        .secret;
+    let mut req = tonic::Request::new(pb::SubmitJobRequest {
+        algorithm: "bc-all".into(),
+        ..Default::default()
+    });
+    req.metadata_mut()
+        .insert("authorization", format!("Bearer {read}").parse().unwrap());
+    assert_eq!(
+        client.submit(req).await.unwrap_err().code(),
+        tonic::Code::PermissionDenied
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_checkpoints_and_releases_and_a_corrupt_checkpoint_falls_back() {
+    let mut server = TestServer::start().await;
+    let ds = upload_generated(&server, "velocity-runner", 3, 5).await;
+    let id = submit_ok(
+        &server,
+        json!({"algorithm": "bc-all", "dataset": ds, "config": {"preset": "tiny", "steps": 10_000_000, "checkpoint_every": 40}}),
+    )
+    .await;
+    // Wait for two periodic checkpoints.
+    let client = server.client();
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, serde_json::Value)>();
+    let path = format!("/v1/jobs/{id}/events");
+    let follower = tokio::spawn(async move {
+        client
+            .events(&path, |k, d| {
+                let _ = tx.send((k.to_string(), serde_json::from_str(d).unwrap_or_default()));
+            })
+            .await
+    });
+    let mut seen = 0;
+    while let Some((k, _)) = rx.recv().await {
+        if k == "checkpoint" {
+            seen += 1;
+            if seen == 2 {
+                break;
+            }
+        }
+    }
+    // Graceful worker shutdown: checkpoint, release the lease, back to the queue.
+    server.stop_workers.cancel();
+    for w in server.workers.drain(..) {
+        w.await.unwrap();
+    }
+    let (_, job) = server.get_json(&format!("/v1/jobs/{id}")).await;
+    assert_eq!(job["state"], "queued", "{job}");
+    assert_eq!(job["attempts"], 0, "a released job does not spend an attempt");
+    assert!(job["worker"].is_null());
+    let cps = server.warden().db.checkpoints(&id).await.unwrap();
+    assert!(cps.len() >= 2);
+    let newest = &cps[0];
+    assert!(
+        newest.step >= 80,
+        "the shutdown checkpoint is the newest: step {}",
+        newest.step
+    );
+    // Corrupt the newest checkpoint on disk: the next attempt must fall back to the previous.
+    let mut bytes = std::fs::read(&newest.path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&newest.path, bytes).unwrap();
+    let previous_step = cps[1].step;
+
+    let stop = tokio_util::sync::CancellationToken::new();
+    let workers = warden::jobs::spawn_workers(server.warden().clone(), 1, stop.clone());
+    let mut corrupt_seen = false;
+    let mut resumed_at = None;
+    while let Some((k, d)) = rx.recv().await {
+        if k == "checkpoint_corrupt" {
+            corrupt_seen = true;
+            assert_eq!(d["step"].as_i64(), Some(newest.step));
+        }
+        if k == "resumed" {
+            resumed_at = d["step"].as_i64();
+            break;
+        }
+    }
+    assert!(corrupt_seen, "the corrupt checkpoint is reported");
+    assert_eq!(
+        resumed_at,
+        Some(previous_step),
+        "resumed from the previous intact checkpoint"
+    );
+    let resp = server
+        .http
+        .post(server.url(&format!("/v1/jobs/{id}/cancel")))
+        .bearer_auth(&server.admin)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    while rx.recv().await.is_some() {}
+    follower.await.unwrap().unwrap();
+    let (_, job) = server.get_json(&format!("/v1/jobs/{id}")).await;
+    assert_eq!(job["state"], "cancelled");
+    stop.cancel();
+    for w in workers {
+        w.await.unwrap();
+    }
+}

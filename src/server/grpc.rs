@@ -144,3 +144,127 @@ impl DatasetService for DatasetApi {
         .await
     }
 }
+
+pub struct JobApi {
+    pub warden: Arc<Warden>,
+}
+
+fn job_pb(j: &crate::service::jobs::JobRecord, created: bool) -> pb::Job {
+    pb::Job {
+        id: j.id.clone(),
+        algorithm: j.algorithm.clone(),
+        dataset: j.dataset.clone(),
+        state: j.state.clone(),
+        attempts: j.attempts,
+        max_attempts: j.max_attempts,
+        error: j.error.clone(),
+        policy: j.policy.clone(),
+        progress_json: serde_json::to_string(&j.progress).unwrap_or_default(),
+        result_json: serde_json::to_string(&j.result).unwrap_or_default(),
+        config_json: j.config.to_string(),
+        created,
+        json: serde_json::to_string(j).unwrap_or_default(),
+    }
+}
+
+type JobEventStream = std::pin::Pin<Box<dyn futures_util::Stream<Item = Result<pb::JobEvent, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl pb::job_service_server::JobService for JobApi {
+    async fn submit(&self, req: Request<pb::SubmitJobRequest>) -> Result<Response<pb::Job>, Status> {
+        observed("JobService/Submit", async {
+            authorize(&self.warden, &req, Scope::Write).await?;
+            let r = req.into_inner();
+            let config = if r.config_json.trim().is_empty() {
+                serde_json::Value::Null
+            } else {
+                serde_json::from_str(&r.config_json)
+                    .map_err(|e| Status::invalid_argument(format!("config_json: {e}")))?
+            };
+            let sub = crate::service::jobs::JobSubmission {
+                algorithm: r.algorithm,
+                dataset: r.dataset,
+                config,
+                seed: r.seed,
+                priority: r.priority,
+                max_attempts: r.max_attempts,
+                idempotency_key: r.idempotency_key,
+            };
+            let (job, created) = self.warden.submit_job(sub).await?;
+            Ok(Response::new(job_pb(&job, created)))
+        })
+        .await
+    }
+
+    async fn get(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        observed("JobService/Get", async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            Ok(Response::new(job_pb(
+                &self.warden.get_job(&req.get_ref().id).await?,
+                false,
+            )))
+        })
+        .await
+    }
+
+    async fn list(&self, req: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsReply>, Status> {
+        observed("JobService/List", async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            let r = req.into_inner();
+            let nonempty = |s: String| (!s.is_empty()).then_some(s);
+            let (jobs, next) = self
+                .warden
+                .list_jobs(
+                    nonempty(r.state),
+                    nonempty(r.algorithm),
+                    (r.limit > 0).then_some(r.limit),
+                    nonempty(r.cursor),
+                )
+                .await?;
+            Ok(Response::new(pb::ListJobsReply {
+                jobs: jobs.iter().map(|j| job_pb(j, false)).collect(),
+                next_cursor: next.unwrap_or_default(),
+            }))
+        })
+        .await
+    }
+
+    async fn cancel(&self, req: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {
+        observed("JobService/Cancel", async {
+            authorize(&self.warden, &req, Scope::Write).await?;
+            Ok(Response::new(job_pb(
+                &self.warden.cancel_job(&req.get_ref().id).await?,
+                false,
+            )))
+        })
+        .await
+    }
+
+    type WatchJobStream = JobEventStream;
+
+    async fn watch_job(&self, req: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {
+        use crate::service::jobs::WatchItem;
+        observed("JobService/WatchJob", async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            let r = req.into_inner();
+            self.warden.get_job(&r.id).await?;
+            let stream = self.warden.watch_job(r.id, r.after_event).map(|item| match item {
+                Ok(WatchItem::Event(e)) => Ok(pb::JobEvent {
+                    id: e.id,
+                    kind: e.kind,
+                    data_json: e.data,
+                    at: e.at,
+                }),
+                Ok(WatchItem::End(j)) => Ok(pb::JobEvent {
+                    id: 0,
+                    kind: "end".into(),
+                    data_json: serde_json::to_string(&j).unwrap_or_default(),
+                    at: crate::store::now_rfc3339(),
+                }),
+                Err(e) => Err(Status::from(e)),
+            });
+            Ok(Response::new(Box::pin(stream) as JobEventStream))
+        })
+        .await
+    }
+}

@@ -78,6 +78,9 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
     health
         .set_serving::<pb::dataset_service_server::DatasetServiceServer<grpc::DatasetApi>>()
         .await;
+    health
+        .set_serving::<pb::job_service_server::JobServiceServer<grpc::JobApi>>()
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -85,6 +88,7 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
         .map_err(|e| ServeError::Reflection(e.to_string()))?;
     let datasets = pb::dataset_service_server::DatasetServiceServer::new(grpc::DatasetApi { warden: warden.clone() })
         .max_decoding_message_size(64 << 20);
+    let jobs_warden = warden.clone();
     // Without TCP_NODELAY a unary call waits ~40 ms on Nagle + delayed ACK.
     let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
     let stop = shutdown.clone();
@@ -93,6 +97,9 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
             .add_service(health_service)
             .add_service(reflection)
             .add_service(datasets)
+            .add_service(pb::job_service_server::JobServiceServer::new(grpc::JobApi {
+                warden: jobs_warden,
+            }))
             .serve_with_incoming_shutdown(incoming, stop.cancelled_owned())
             .await
             .map_err(|e| e.to_string())

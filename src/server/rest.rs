@@ -303,10 +303,10 @@ async fn get_policy(
 }
 
 /// Server-Sent Events: every stored event of the job (state changes, progress, checkpoints)
-/// from the beginning (or after `Last-Event-ID`), then new ones as they are stored, ending
-/// after the job reaches a final state. Reads the database, so it follows jobs that run in
-/// any worker process.
+/// from the beginning (or after `Last-Event-ID`), then new ones, then `end` with the final
+/// record once the job is final.
 async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+    use crate::service::jobs::WatchItem;
     use axum::response::sse::{Event, KeepAlive, Sse};
     authorize(&s, &headers, Scope::Read).await?;
     s.get_job(&id).await?;
@@ -315,51 +315,14 @@ async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Pat
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse().ok())
         .unwrap_or(0);
-    let stream = futures_util::stream::unfold((s, id, after, false), |(s, id, after, done)| async move {
-        if done {
-            return None;
-        }
-        let mut last = after;
-        loop {
-            // Read the job before its events: a final state is committed together with its
-            // event, so every event up to the final one is visible to the read below.
-            let final_job = s
-                .get_job(&id)
-                .await
-                .ok()
-                .filter(|j| crate::service::jobs::is_terminal(&j.state));
-            let events = match s.job_events(&id, last).await {
-                Ok(e) => e,
-                Err(e) => {
-                    let ev = Event::default().event("error").data(e.message);
-                    return Some((vec![Ok::<_, std::convert::Infallible>(ev)], (s, id, last, true)));
-                }
-            };
-            if !events.is_empty() {
-                let terminal = events.iter().any(|e| {
-                    e.kind == "state"
-                        && serde_json::from_str::<serde_json::Value>(&e.data)
-                            .ok()
-                            .and_then(|v| v["state"].as_str().map(crate::service::jobs::is_terminal))
-                            .unwrap_or(false)
-                });
-                last = events.last().map_or(last, |e| e.id);
-                let out = events
-                    .into_iter()
-                    .map(|e| Ok(Event::default().id(e.id.to_string()).event(e.kind).data(e.data)))
-                    .collect();
-                return Some((out, (s, id, last, terminal)));
-            }
-            if let Some(j) = final_job {
-                // Final state reached and every event delivered.
-                let ev = Event::default()
-                    .event("end")
-                    .data(serde_json::to_string(&j).unwrap_or_default());
-                return Some((vec![Ok(ev)], (s, id, last, true)));
-            }
-            tokio::time::sleep(std::time::Duration::from_millis(250)).await;
-        }
-    })
-    .flat_map(futures_util::stream::iter);
+    let stream = s.watch_job(id, after).map(|item| {
+        Ok::<_, std::convert::Infallible>(match item {
+            Ok(WatchItem::Event(e)) => Event::default().id(e.id.to_string()).event(e.kind).data(e.data),
+            Ok(WatchItem::End(j)) => Event::default()
+                .event("end")
+                .data(serde_json::to_string(&j).unwrap_or_default()),
+            Err(e) => Event::default().event("error").data(e.message),
+        })
+    });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
 }

@@ -1,5 +1,6 @@
 //! Job submission and inspection (the queue itself is `store::db`, the runner `jobs::worker`).
 
+use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
@@ -298,5 +299,53 @@ impl Warden {
             .await?
             .ok_or_else(|| ApiError::not_found(format!("no policy with id `{id}`")))?;
         serde_json::from_str(&p.manifest).map_err(|e| ApiError::internal(e.to_string()))
+    }
+}
+
+/// One item of a job watch: a stored event, or the end with the final record.
+#[derive(Debug, Clone)]
+pub enum WatchItem {
+    Event(crate::store::EventRow),
+    End(Box<JobRecord>),
+}
+
+impl Warden {
+    /// Every event of a job after `after`, then new ones as they are stored, then `End` once
+    /// the job is final. Reads the database, so it follows jobs run by any worker process.
+    pub fn watch_job(
+        self: &std::sync::Arc<Self>,
+        id: String,
+        after: i64,
+    ) -> impl futures_util::Stream<Item = Result<WatchItem, ApiError>> + Send + 'static {
+        let w = self.clone();
+        futures_util::stream::unfold((w, id, after, false), |(w, id, last, done)| async move {
+            if done {
+                return None;
+            }
+            loop {
+                // Read the job before its events: a final state is committed together with its
+                // event, so every event up to the final one is visible to the read below.
+                let final_job = match w.get_job(&id).await {
+                    Ok(j) => Some(j).filter(|j| is_terminal(&j.state)),
+                    Err(e) => return Some((vec![Err(e)], (w, id, last, true))),
+                };
+                let events = match w.job_events(&id, last).await {
+                    Ok(e) => e,
+                    Err(e) => return Some((vec![Err(e)], (w, id, last, true))),
+                };
+                if let Some(l) = events.last() {
+                    let next = l.id;
+                    return Some((
+                        events.into_iter().map(|e| Ok(WatchItem::Event(e))).collect(),
+                        (w, id, next, false),
+                    ));
+                }
+                if let Some(j) = final_job {
+                    return Some((vec![Ok(WatchItem::End(Box::new(j)))], (w, id, last, true)));
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            }
+        })
+        .flat_map(futures_util::stream::iter)
     }
 }
