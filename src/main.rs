@@ -66,8 +66,8 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Config JSON, e.g. '{"preset":"tiny","steps":500}', or @FILE.
-        #[arg(long, default_value = "{}")]
-        config: String,
+        #[arg(long = "algo-config", value_name = "JSON", default_value = "{}")]
+        algo_config: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Compute backend [default: compute.backend].
@@ -172,8 +172,8 @@ enum JobCmd {
         #[arg(long)]
         dataset: Option<String>,
         /// Config JSON or @FILE.
-        #[arg(long, default_value = "{}")]
-        config: String,
+        #[arg(long = "algo-config", value_name = "JSON", default_value = "{}")]
+        algo_config: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, default_value_t = 0)]
@@ -298,14 +298,14 @@ async fn run(cli: Cli) -> Result<()> {
             algorithm,
             dataset,
             out,
-            config,
+            algo_config,
             seed,
             backend,
         } => {
             if let Some(b) = backend {
                 cfg.compute.backend = b;
             }
-            train(&cfg, &algorithm, &dataset, &out, &config, seed).await
+            train(&cfg, &algorithm, &dataset, &out, &algo_config, seed).await
         }
         Command::Token(cmd) => token(cmd, cfg).await,
         Command::Env(EnvCmd::List) => env_list(),
@@ -363,7 +363,7 @@ fn json_arg(text: &str) -> Result<Value> {
         Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?,
         None => text.to_string(),
     };
-    serde_json::from_str(&text).context("--config must be JSON")
+    serde_json::from_str(&text).context("--algo-config must be JSON (or @FILE)")
 }
 
 async fn job(cmd: JobCmd, cfg: &Config) -> Result<()> {
@@ -371,7 +371,7 @@ async fn job(cmd: JobCmd, cfg: &Config) -> Result<()> {
         JobCmd::Submit {
             algorithm,
             dataset,
-            config,
+            algo_config,
             seed,
             priority,
             max_attempts,
@@ -381,7 +381,7 @@ async fn job(cmd: JobCmd, cfg: &Config) -> Result<()> {
         } => {
             let c = client(&remote, cfg);
             let body = serde_json::json!({
-                "algorithm": algorithm, "dataset": dataset, "config": json_arg(&config)?, "seed": seed,
+                "algorithm": algorithm, "dataset": dataset, "config": json_arg(&algo_config)?, "seed": seed,
                 "priority": priority, "max_attempts": max_attempts, "idempotency_key": idempotency_key,
             });
             let (status, v) = c.post_json("/v1/jobs", &body).await?;

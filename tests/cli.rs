@@ -84,6 +84,37 @@ fn serve_upload_list_inspect_and_sigterm() {
     let all: serde_json::Value = serde_json::from_slice(&list.stdout).unwrap();
     assert_eq!(all[0]["id"], record["id"]);
 
+    // Train on it: submit and watch to the end from the CLI.
+    let job = Command::new(BIN)
+        .args([
+            "job",
+            "submit",
+            "--algorithm",
+            "bc-all",
+            "--algo-config",
+            r#"{"preset":"tiny","steps":60}"#,
+            "--watch",
+        ])
+        .args([
+            "--dataset",
+            record["id"].as_str().unwrap(),
+            "--server",
+            &url,
+            "--token",
+            token.trim(),
+        ])
+        .output()
+        .unwrap();
+    assert!(job.status.success(), "{}", String::from_utf8_lossy(&job.stderr));
+    let out = String::from_utf8_lossy(&job.stdout);
+    assert!(out.contains("\"succeeded\""), "{out}");
+    let jobs = Command::new(BIN)
+        .args(["job", "list", "--json", "--server", &url, "--token", token.trim()])
+        .output()
+        .unwrap();
+    let jobs: serde_json::Value = serde_json::from_slice(&jobs.stdout).unwrap();
+    assert_eq!(jobs[0]["state"], "succeeded");
+
     // A wrong token is refused with the server's message.
     let bad = Command::new(BIN)
         .args(["dataset", "list", "--server", &url, "--token", "wdn_wrong"])
