@@ -7,6 +7,8 @@ pub mod backend;
 pub mod baselines;
 pub mod checkpoint;
 pub mod config;
+pub mod fisor;
+pub mod iql;
 pub mod nn;
 pub mod registry;
 

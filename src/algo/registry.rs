@@ -5,14 +5,16 @@ use serde_json::Value;
 
 use super::Trainer;
 use super::baselines::bc::{Bc, BcConfig};
+use super::fisor::{Fisor, FisorConfig};
 
 /// Job algorithms that train on a dataset.
-pub const TRAINING: [&str; 2] = ["bc-all", "bc-safe"];
+pub const TRAINING: [&str; 3] = ["bc-all", "bc-safe", "fisor"];
 
 /// Validates `config` for `algorithm` and returns it with every default filled in.
 pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
     match algorithm {
         "bc-all" | "bc-safe" => BcConfig::parse(config).map(|(_, echo)| echo),
+        "fisor" => FisorConfig::parse(config).map(|(_, echo)| echo),
         other => Err(format!(
             "unknown algorithm `{other}`; available: {}",
             TRAINING.join(", ")
@@ -35,6 +37,10 @@ pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Tra
                 safe_only: algorithm == "bc-safe",
                 seed,
             }))
+        }
+        "fisor" => {
+            let (config, _) = FisorConfig::parse(config)?;
+            Ok(Box::new(Fisor { config, seed }))
         }
         other => Err(format!("unknown algorithm `{other}`")),
     }

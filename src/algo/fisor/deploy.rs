@@ -1,0 +1,144 @@
+//! FISOR deployment: sample N candidates from the EMA actor with the DDPM sampler (dropout
+//! off), score each with the target safety critic (max over the ensemble) and return the one
+//! with the lowest Q_h (ties: the first).
+
+use burn::tensor::{Device, Tensor};
+use serde_json::Value;
+
+use super::nets::Critics;
+use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
+use crate::algo::nn::mlp::Activation;
+use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
+use crate::algo::nn::{host, normal, tensor2};
+use crate::env::eval::{Act, Policy};
+use crate::rng::{Rng, rng};
+
+/// A loaded FISOR policy on a plain (inference) device.
+pub struct FisorRuntime {
+    device: Device,
+    actor: EpsNet,
+    critics: Critics,
+    schedule: VpSchedule,
+    noise: SamplerNoise,
+    obs_dim: usize,
+    act_dim: usize,
+    action_mid: Vec<f32>,
+    action_half: Vec<f32>,
+    pub candidates: usize,
+}
+
+/// What deployment decided for one observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Deployed {
+    pub action: Vec<f32>,
+    /// Q_h of the chosen candidate.
+    pub q_h: f32,
+    /// Every candidate (in action units) with its Q_h.
+    pub candidates: Vec<(Vec<f32>, f32)>,
+}
+
+/// Index of the smallest value; ties go to the first.
+pub fn argmin(values: &[f32]) -> usize {
+    (0..values.len()).fold(0, |best, i| if values[i] < values[best] { i } else { best })
+}
+
+fn field<T: serde::de::DeserializeOwned>(serving: &Value, key: &str) -> Result<T, String> {
+    serde_json::from_value(serving.get(key).cloned().unwrap_or(Value::Null)).map_err(|e| format!("serving.{key}: {e}"))
+}
+
+impl FisorRuntime {
+    /// Builds the runtime from an artifact's `serving` section and its weight files.
+    pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
+        let file = |name: &str| {
+            files
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|f| f.1.clone())
+                .ok_or(format!("missing {name}"))
+        };
+        let (od, ad): (usize, usize) = (field(serving, "obs_dim")?, field(serving, "act_dim")?);
+        let shape: EpsNetShape = field(serving, "actor")?;
+        let act_fn: Activation = field(serving, "critic_activation")?;
+        let mut g = rng(0); // shapes only; the weights come from the records
+        let actor = EpsNet::new(ad, od, &shape, &mut g, device);
+        let critics = Critics::new(
+            od,
+            ad,
+            field(serving, "critic_hidden")?,
+            field(serving, "critic_layers")?,
+            act_fn,
+            &mut g,
+            device,
+        );
+        let rec = |b: Vec<u8>| {
+            burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(b)).map_err(|e| e.to_string())
+        };
+        use burn::module::Module;
+        Ok(Self {
+            device: device.clone(),
+            actor: actor.load_record(rec(file("actor.bpk")?)?),
+            critics: critics.load_record(rec(file("target_critics.bpk")?)?),
+            schedule: VpSchedule::new(field(serving, "diffusion_steps")?),
+            noise: field(serving, "sampler_noise")?,
+            obs_dim: od,
+            act_dim: ad,
+            action_mid: field(serving, "action_mid")?,
+            action_half: field(serving, "action_half")?,
+            candidates: field(serving, "candidates")?,
+        })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Runs deployment for one observation with `n` candidates.
+    pub fn deploy(&self, obs: &[f32], n: usize, g: &mut Rng) -> Deployed {
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let s_rep: Vec<f32> = (0..n).flat_map(|_| obs.iter().copied()).collect();
+        let s = tensor2(s_rep, [n, od], &self.device);
+        let mut x = normal(n * ad, g);
+        for j in (0..self.schedule.steps()).rev() {
+            let t = tensor2(vec![j as f32; n], [n, 1], &self.device);
+            let eps = host(
+                self.actor
+                    .forward(tensor2(x.clone(), [n, ad], &self.device), s.clone(), t, &None),
+            );
+            let z = if j > 0 { normal(n * ad, g) } else { vec![0.0; n * ad] };
+            self.schedule.ddpm_step(&mut x, &eps, &z, j, self.noise);
+        }
+        let sa = Tensor::cat(vec![s, tensor2(x.clone(), [n, ad], &self.device)], 1);
+        let q = host(self.critics.q_h_max(sa));
+        let best = argmin(&q);
+        let unscale = |row: &[f32]| {
+            row.iter()
+                .enumerate()
+                .map(|(k, v)| v * self.action_half[k] + self.action_mid[k])
+                .collect::<Vec<f32>>()
+        };
+        let candidates: Vec<(Vec<f32>, f32)> = (0..n).map(|i| (unscale(&x[i * ad..(i + 1) * ad]), q[i])).collect();
+        Deployed {
+            action: candidates[best].0.clone(),
+            q_h: q[best],
+            candidates,
+        }
+    }
+}
+
+impl Policy for FisorRuntime {
+    fn act(&mut self, observation: &[f32], rng: &mut Rng) -> Act {
+        let d = self.deploy(observation, self.candidates, rng);
+        Act::plain(d.action)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::argmin;
+
+    #[test]
+    fn argmin_picks_the_lowest_and_the_first_on_ties() {
+        assert_eq!(argmin(&[3.0, -1.0, 2.0, -1.0]), 1);
+        assert_eq!(argmin(&[0.5]), 0);
+    }
+}

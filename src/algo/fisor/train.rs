@@ -1,0 +1,286 @@
+//! The FISOR training loop (critics and actor trained together, as its code does).
+
+use std::collections::BTreeMap;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device, Tensor};
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::config::FisorConfig;
+use super::nets::{Critics, Prepared};
+use crate::algo::iql::{expectile_loss, fisor_weight, safe_expectile_loss};
+use crate::algo::nn::diffusion::VpSchedule;
+use crate::algo::nn::resnet::{EpsNet, masks};
+use crate::algo::nn::{ema, host, normal, tensor2};
+use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer, checkpoint};
+use crate::dataset::Dataset;
+use crate::rng::{Rng, rng};
+
+pub struct Fisor {
+    pub config: FisorConfig,
+    pub seed: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    step: u64,
+    actor_updates: u64,
+    rng: Rng,
+    scalars: BTreeMap<String, f64>,
+}
+
+fn compute(e: impl std::fmt::Display) -> TrainError {
+    TrainError::Compute(e.to_string())
+}
+
+fn bytes_of<M: Module>(m: &M) -> Result<Vec<u8>, TrainError> {
+    Ok(m.clone().into_record().into_bytes().map_err(compute)?.to_vec())
+}
+
+fn load<M: Module>(m: M, blob: &[u8]) -> Result<M, TrainError> {
+    Ok(m.load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)?))
+}
+
+/// All mutable training state.
+struct Nets {
+    critics: Critics,
+    target: Critics,
+    actor: EpsNet,
+    actor_ema: EpsNet,
+    critic_optim: ModuleOptimizer,
+    actor_optim: ModuleOptimizer,
+}
+
+impl Nets {
+    fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
+        let (c, t, a, e) = (
+            bytes_of(&self.critics)?,
+            bytes_of(&self.target)?,
+            bytes_of(&self.actor)?,
+            bytes_of(&self.actor_ema)?,
+        );
+        let co = self.critic_optim.into_bytes().map_err(compute)?.to_vec();
+        let ao = self.actor_optim.into_bytes().map_err(compute)?.to_vec();
+        checkpoint::encode(
+            state,
+            &[
+                ("critics", &c),
+                ("target", &t),
+                ("actor", &a),
+                ("actor_ema", &e),
+                ("critic_optim", &co),
+                ("actor_optim", &ao),
+            ],
+        )
+    }
+}
+
+/// Batch tensors for one critic update.
+fn critic_loss(
+    c: &FisorConfig,
+    nets: &Nets,
+    p: &Prepared,
+    idx: &[usize],
+    dev: &Device,
+    buf: &mut Vec<f32>,
+) -> (Tensor<1>, [f64; 4]) {
+    let (b, od, ad) = (idx.len(), p.obs_dim, p.act_dim);
+    Prepared::gather(&p.observations, od, idx, buf);
+    let s = tensor2(buf.clone(), [b, od], dev);
+    Prepared::gather(&p.next_observations, od, idx, buf);
+    let s2 = tensor2(buf.clone(), [b, od], dev);
+    Prepared::gather(&p.actions, ad, idx, buf);
+    let a = tensor2(buf.clone(), [b, ad], dev);
+    let col = |v: &[f32]| tensor2(idx.iter().map(|&i| v[i]).collect(), [b, 1], dev);
+    let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
+    let sa = Tensor::cat(vec![s.clone(), a], 1);
+    let gamma = c.gamma;
+
+    let q_r_bar = nets.target.q_r_min(sa.clone()).detach();
+    let l_vr = expectile_loss(q_r_bar - nets.critics.v_r.forward(s.clone()), c.expectile);
+    let y_r = (r + mask.clone() * nets.critics.v_r.forward(s2.clone()).detach() * gamma).detach();
+    let l_qr = (nets.critics.q_r[0].forward(sa.clone()) - y_r.clone())
+        .powi_scalar(2)
+        .mean()
+        + (nets.critics.q_r[1].forward(sa.clone()) - y_r).powi_scalar(2).mean();
+
+    let q_h_bar = nets.target.q_h_max(sa.clone()).detach();
+    let l_vh = safe_expectile_loss(q_h_bar - nets.critics.v_h.forward(s), c.cost_expectile);
+    let v_next = nets.critics.v_h.forward(s2).detach();
+    let y_h = ((h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * mask.clone()
+        + h * (mask.neg() + 1.0))
+        .detach();
+    let l_qh = (nets.critics.q_h[0].forward(sa.clone()) - y_h.clone())
+        .powi_scalar(2)
+        .mean()
+        + (nets.critics.q_h[1].forward(sa) - y_h).powi_scalar(2).mean();
+    let (l_qr, l_qh) = (l_qr * 0.5, l_qh * 0.5);
+    let parts = [&l_vr, &l_qr, &l_vh, &l_qh].map(|t| f64::from(t.clone().into_scalar::<f32>()));
+    (l_vr + l_qr + l_vh + l_qh, parts)
+}
+
+impl Trainer for Fisor {
+    fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
+        let c = &self.config;
+        let p = Prepared::new(d, c.cost_scale as f32, c.normalize_rewards).map_err(TrainError::Config)?;
+        let dev = ctx.device().autodiff();
+        let (od, ad, n) = (p.obs_dim, p.act_dim, p.len());
+        let mut g = rng(self.seed);
+        let critics = Critics::new(
+            od,
+            ad,
+            c.critic_hidden,
+            c.critic_layers,
+            c.critic_activation,
+            &mut g,
+            &dev,
+        );
+        let target = critics.clone();
+        let actor = EpsNet::new(ad, od, &c.actor, &mut g, &dev);
+        let actor_ema = actor.clone();
+        let mut nets = Nets {
+            critics,
+            target,
+            actor,
+            actor_ema,
+            critic_optim: AdamConfig::new().init(),
+            actor_optim: AdamConfig::new().init(),
+        };
+        let mut state = State {
+            step: 0,
+            actor_updates: 0,
+            rng: g,
+            scalars: BTreeMap::new(),
+        };
+        if let Some(bytes) = ctx.load_checkpoint()? {
+            let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
+            let b = |name| checkpoint::blob(&blobs, name);
+            nets.critics = load(nets.critics, b("critics")?)?;
+            nets.target = load(nets.target, b("target")?)?;
+            nets.actor = load(nets.actor, b("actor")?)?;
+            nets.actor_ema = load(nets.actor_ema, b("actor_ema")?)?;
+            nets.critic_optim = nets
+                .critic_optim
+                .from_bytes(Bytes::from_bytes_vec(b("critic_optim")?.to_vec()))
+                .map_err(compute)?;
+            nets.actor_optim = nets
+                .actor_optim
+                .from_bytes(Bytes::from_bytes_vec(b("actor_optim")?.to_vec()))
+                .map_err(compute)?;
+            state = s;
+        }
+        let schedule = VpSchedule::new(c.diffusion_steps);
+        let mut buf = Vec::new();
+        let mut noisy = Vec::new();
+        while state.step < c.steps {
+            if let Some(stop) = ctx.stop_requested() {
+                if stop == Stop::Shutdown {
+                    ctx.save_checkpoint("train", state.step, nets.encode(&state)?, false)?;
+                }
+                return Err(TrainError::Stopped(stop));
+            }
+            if c.fail_at_step == Some(state.step) && ctx.attempt() <= c.fail_attempts {
+                return Err(TrainError::Injected(state.step));
+            }
+            let g = &mut state.rng;
+            // Actor first: it reads the critics from before this iteration's critic update.
+            let mut actor_loss = 0.0;
+            for _ in 0..c.actor_updates {
+                let bs = c.actor_batch;
+                let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
+                Prepared::gather(&p.observations, od, &idx, &mut buf);
+                let s = tensor2(buf.clone(), [bs, od], &dev);
+                Prepared::gather(&p.actions, ad, &idx, &mut buf);
+                let a_host = buf.clone();
+                let a = tensor2(a_host.clone(), [bs, ad], &dev);
+                let sa = Tensor::cat(vec![s.clone(), a], 1);
+                let (v_h, q_h) = (
+                    host(nets.critics.v_h.forward(s.clone()).detach()),
+                    host(nets.target.q_h_max(sa.clone()).detach()),
+                );
+                let (v_r, q_r) = (
+                    host(nets.critics.v_r.forward(s.clone()).detach()),
+                    host(nets.target.q_r_min(sa).detach()),
+                );
+                let w: Vec<f32> = (0..bs)
+                    .map(|i| {
+                        fisor_weight(
+                            v_h[i],
+                            q_h[i],
+                            q_r[i],
+                            v_r[i],
+                            c.reward_temperature as f32,
+                            c.cost_temperature as f32,
+                            c.reward_weight_clip as f32,
+                            c.cost_weight_clip as f32,
+                        )
+                    })
+                    .collect();
+                let zeta = normal(bs * ad, g);
+                let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..schedule.steps())).collect();
+                schedule.noise(&a_host, &zeta, &j, ad, &mut noisy);
+                let t = tensor2(j.iter().map(|&x| x as f32).collect(), [bs, 1], &dev);
+                let m = masks(nets.actor.blocks(), bs, c.actor.hidden, c.actor.dropout, g, &dev);
+                let eps = nets.actor.forward(tensor2(noisy.clone(), [bs, ad], &dev), s, t, &m);
+                let err = (eps - tensor2(zeta, [bs, ad], &dev)).powi_scalar(2).sum_dim(1);
+                let loss = (err * tensor2(w, [bs, 1], &dev)).mean();
+                actor_loss = f64::from(loss.clone().into_scalar::<f32>());
+                let grads = GradientsParams::from_grads(loss.backward(), &nets.actor);
+                let k = state.actor_updates.min(c.actor_lr_decay_steps) as f64 / c.actor_lr_decay_steps.max(1) as f64;
+                let lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * k).cos());
+                nets.actor = nets.actor_optim.step(lr, nets.actor, grads);
+                nets.actor_ema = ema::update(nets.actor_ema, &nets.actor, c.actor_tau);
+                state.actor_updates += 1;
+            }
+            let idx: Vec<usize> = (0..c.critic_batch).map(|_| g.random_range(0..n)).collect();
+            let (loss, parts) = critic_loss(c, &nets, &p, &idx, &dev, &mut buf);
+            let grads = GradientsParams::from_grads(loss.backward(), &nets.critics);
+            nets.critics = nets.critic_optim.step(c.lr, nets.critics, grads);
+            nets.target = ema::update(nets.target, &nets.critics, c.tau);
+            state.step += 1;
+            if state.step.is_multiple_of(c.report_every) || state.step == c.steps {
+                state.scalars = BTreeMap::from([
+                    ("actor_loss".to_string(), actor_loss),
+                    ("v_r_loss".to_string(), parts[0]),
+                    ("q_r_loss".to_string(), parts[1]),
+                    ("v_h_loss".to_string(), parts[2]),
+                    ("q_h_loss".to_string(), parts[3]),
+                ]);
+                ctx.report(&Progress {
+                    phase: "train".into(),
+                    step: state.step,
+                    total: c.steps,
+                    scalars: state.scalars.clone(),
+                });
+            }
+            if state.step.is_multiple_of(c.checkpoint_every) && state.step < c.steps {
+                ctx.save_checkpoint("train", state.step, nets.encode(&state)?, false)?;
+            }
+        }
+        ctx.save_checkpoint("train", state.step, nets.encode(&state)?, true)?;
+        let actor = bytes_of(&nets.actor_ema.valid())?;
+        let critics = bytes_of(&nets.target.valid())?;
+        let values = bytes_of(&nets.critics.valid())?;
+        Ok(TrainOutcome {
+            artifact: Artifact {
+                files: vec![
+                    ("actor.bpk".into(), actor),
+                    ("target_critics.bpk".into(), critics),
+                    ("critics.bpk".into(), values),
+                ],
+                serving: json!({
+                    "obs_dim": od, "act_dim": ad,
+                    "actor": c.actor, "critic_hidden": c.critic_hidden, "critic_layers": c.critic_layers,
+                    "critic_activation": c.critic_activation, "diffusion_steps": c.diffusion_steps,
+                    "sampler_noise": c.sampler_noise, "candidates": c.candidates,
+                    "action_mid": p.action_mid, "action_half": p.action_half, "reward_scale": p.reward_scale,
+                }),
+            },
+            result: json!({"steps": state.step, "actor_updates": state.actor_updates, "final": state.scalars, "transitions": n}),
+        })
+    }
+}

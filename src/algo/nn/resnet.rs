@@ -1,0 +1,103 @@
+//! FISOR's LayerNorm residual ε-network (`ln_resnet`):
+//! t → learnable Fourier features → MLP(cond, cond) with Mish; x = [a_t, s, cond] → Dense(H);
+//! blocks × { r = x; dropout; LayerNorm; Dense(4H); Mish; Dense(H); x = r + x } → Mish → Dense(A).
+
+use burn::module::Module;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::tensor::activation::mish;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::fourier::FourierFeatures;
+use super::mlp::linear;
+use super::{param1, tensor2};
+use crate::rng::Rng;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpsNetShape {
+    pub hidden: usize,
+    pub blocks: usize,
+    /// Width of the Fourier time features (learnable, std 0.2).
+    pub time_dim: usize,
+    /// Width of the time-conditioning MLP.
+    pub cond_dim: usize,
+    pub dropout: f64,
+}
+
+#[derive(Module, Debug)]
+struct Block {
+    norm: LayerNorm,
+    up: Linear,
+    down: Linear,
+}
+
+#[derive(Module, Debug)]
+pub struct EpsNet {
+    time: FourierFeatures,
+    cond1: Linear,
+    cond2: Linear,
+    input: Linear,
+    blocks: Vec<Block>,
+    out: Linear,
+}
+
+/// Per-forward dropout masks (one per block, [B, hidden]); `None` = dropout off.
+pub type Masks = Option<Vec<Tensor<2>>>;
+
+impl EpsNet {
+    pub fn new(action_dim: usize, state_dim: usize, shape: &EpsNetShape, rng: &mut Rng, device: &Device) -> Self {
+        let h = shape.hidden;
+        let blocks = (0..shape.blocks)
+            .map(|_| {
+                let mut norm = LayerNormConfig::new(h).with_epsilon(1e-6).init(device);
+                norm.gamma = param1(vec![1.0; h], rng, device);
+                norm.beta = Some(param1(vec![0.0; h], rng, device));
+                Block {
+                    norm,
+                    up: linear(h, 4 * h, rng, device),
+                    down: linear(4 * h, h, rng, device),
+                }
+            })
+            .collect();
+        Self {
+            time: FourierFeatures::new(shape.time_dim, 0.2, rng, device),
+            cond1: linear(shape.time_dim, shape.cond_dim, rng, device),
+            cond2: linear(shape.cond_dim, shape.cond_dim, rng, device),
+            input: linear(action_dim + state_dim + shape.cond_dim, h, rng, device),
+            blocks,
+            out: linear(h, action_dim, rng, device),
+        }
+    }
+
+    pub fn blocks(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// ε prediction for noisy actions `a_t` [B, A], conditioning `s` [B, D], step `t` [B, 1].
+    pub fn forward(&self, a_t: Tensor<2>, s: Tensor<2>, t: Tensor<2>, masks: &Masks) -> Tensor<2> {
+        let cond = self.cond2.forward(mish(self.cond1.forward(self.time.forward(t))));
+        let mut x = self.input.forward(Tensor::cat(vec![a_t, s, cond], 1));
+        for (i, b) in self.blocks.iter().enumerate() {
+            let r = x.clone();
+            if let Some(m) = masks {
+                x = x * m[i].clone();
+            }
+            x = b.down.forward(mish(b.up.forward(b.norm.forward(x))));
+            x = r + x;
+        }
+        self.out.forward(mish(x))
+    }
+}
+
+/// Dropout masks for a batch of `rows`, drawn from `rng`.
+pub fn masks(net_blocks: usize, rows: usize, hidden: usize, p: f64, rng: &mut Rng, device: &Device) -> Masks {
+    if p <= 0.0 {
+        return None;
+    }
+    Some(
+        (0..net_blocks)
+            .map(|_| tensor2(super::dropout_mask(rows * hidden, p, rng), [rows, hidden], device))
+            .collect(),
+    )
+}
