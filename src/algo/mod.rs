@@ -11,6 +11,7 @@ pub mod fisor;
 pub mod iql;
 pub mod nn;
 pub mod registry;
+pub mod sdqc;
 
 use std::collections::BTreeMap;
 

@@ -4,6 +4,7 @@
 
 pub mod diffusion;
 pub mod ema;
+pub mod encoder;
 pub mod fourier;
 pub mod mlp;
 pub mod resnet;
