@@ -118,7 +118,7 @@ mod tests {
     fn loss_is_non_negative_vanishes_without_negatives_and_falls_as_the_positive_approaches() {
         let (m, zd) = (5, 4);
         let z = normal(m * zd, &mut rng(2));
-        let qg = normal(1 * 3 * m, &mut rng(3));
+        let qg = normal(3 * m, &mut rng(3)); // I = 1, K = 3
         let nb = neighbourhood(&qg, &[0], 3, m);
         let l = loss_of(&z, m, zd, &[0], &nb);
         assert!(l >= 0.0, "{l}");
