@@ -40,7 +40,7 @@ pub fn resolve<T: DeserializeOwned + Serialize>(
     };
     merged.insert("preset".into(), serde_json::to_value(preset).unwrap_or(Value::Null));
     for (k, v) in obj {
-        merged.insert(k, v);
+        deep_merge(merged.entry(k).or_insert(Value::Null), v);
     }
     let merged = Value::Object(merged);
     let typed: T = serde_path_to_error::deserialize(&merged).map_err(|e| {
@@ -54,6 +54,19 @@ pub fn resolve<T: DeserializeOwned + Serialize>(
     })?;
     let echoed = serde_json::to_value(&typed).map_err(|e| e.to_string())?;
     Ok((typed, echoed))
+}
+
+/// Overlays `over` onto `base`: objects merge key by key (so `{"phase2": {"steps": 5}}` keeps
+/// the preset's other phase-2 keys); anything else replaces.
+fn deep_merge(base: &mut Value, over: Value) {
+    match (base, over) {
+        (Value::Object(b), Value::Object(o)) => {
+            for (k, v) in o {
+                deep_merge(b.entry(k).or_insert(Value::Null), v);
+            }
+        }
+        (b, o) => *b = o,
+    }
 }
 
 /// Range check helper: `Err("`key`: v is outside [lo, hi]")`.

@@ -6,15 +6,17 @@ use serde_json::Value;
 use super::Trainer;
 use super::baselines::bc::{Bc, BcConfig};
 use super::fisor::{Fisor, FisorConfig};
+use super::sdqc::{Sdqc, SdqcConfig};
 
 /// Job algorithms that train on a dataset.
-pub const TRAINING: [&str; 3] = ["bc-all", "bc-safe", "fisor"];
+pub const TRAINING: [&str; 4] = ["bc-all", "bc-safe", "fisor", "sdqc"];
 
 /// Validates `config` for `algorithm` and returns it with every default filled in.
 pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
     match algorithm {
         "bc-all" | "bc-safe" => BcConfig::parse(config).map(|(_, echo)| echo),
         "fisor" => FisorConfig::parse(config).map(|(_, echo)| echo),
+        "sdqc" => SdqcConfig::parse(config).map(|(_, echo)| echo),
         other => Err(format!(
             "unknown algorithm `{other}`; available: {}",
             TRAINING.join(", ")
@@ -41,6 +43,10 @@ pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Tra
         "fisor" => {
             let (config, _) = FisorConfig::parse(config)?;
             Ok(Box::new(Fisor { config, seed }))
+        }
+        "sdqc" => {
+            let (config, _) = SdqcConfig::parse(config)?;
+            Ok(Box::new(Sdqc { config, seed }))
         }
         other => Err(format!("unknown algorithm `{other}`")),
     }

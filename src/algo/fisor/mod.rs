@@ -14,6 +14,6 @@ mod nets;
 mod train;
 
 pub use config::FisorConfig;
-pub use deploy::{Deployed, FisorRuntime};
+pub use deploy::{Deployed, FisorRuntime, argmin};
 pub use nets::{Critics, Prepared};
 pub use train::Fisor;

@@ -1,6 +1,15 @@
 //! SDQC (Yang, Xu, Zhang 2025): state decoupling with Q-supervised contrastive
-//! representations, built on FISOR. This module holds the pieces that are done: the
-//! contrastive loss and the deployment gate; the three-phase trainer is not implemented yet.
+//! representations, built on FISOR (`sdqc-fisor-notes.md` §3): three training phases and the
+//! gated deployment function.
 
+mod config;
 pub mod contrastive;
+mod deploy;
 pub mod gate;
+mod nets;
+mod train;
+
+pub use config::SdqcConfig;
+pub use deploy::{Decision, SdqcRuntime};
+pub use nets::{CostStack, RewardStack};
+pub use train::Sdqc;

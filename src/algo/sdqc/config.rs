@@ -1,0 +1,221 @@
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use crate::algo::config::{Preset, check_range, resolve};
+use crate::algo::nn::diffusion::SamplerNoise;
+use crate::algo::nn::encoder::EncoderShape;
+use crate::algo::nn::resnet::EpsNetShape;
+
+/// Phase 1: the diffusion behaviour cloner and the behaviour action sets.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Phase1 {
+    pub steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub net: EpsNetShape,
+    /// DPM-Solver steps (network evaluations) per sample.
+    pub solver_steps: usize,
+    /// K: behaviour actions generated per dataset state.
+    pub behaviour_actions: usize,
+    /// States per generation chunk (cancellation is checked between chunks).
+    pub chunk: usize,
+}
+
+/// Phase 2: critics, values and Q-supervised contrastive representations.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Phase2 {
+    pub steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub encoder: EncoderShape,
+    pub critic_hidden: usize,
+    /// I: contrastive anchors per step.
+    pub anchors: usize,
+    /// M: size of the contrastive subset S' (the first M rows of the batch).
+    pub subset: usize,
+    /// η: soft-similarity temperature.
+    pub eta: f64,
+    /// ν: contrastive temperature.
+    pub nu: f64,
+    /// δ: weight of the contrastive loss (0 turns it off — the ablation).
+    pub delta: f64,
+}
+
+/// Phase 3: the three weighted diffusion policies.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Phase3 {
+    pub steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub lr_decay_steps: u64,
+    pub net: EpsNetShape,
+    pub actor_tau: f64,
+    pub iota_r: f64,
+    pub iota_to: f64,
+    pub iota_h: f64,
+    pub reward_weight_clip: f64,
+    pub cost_weight_clip: f64,
+    /// FISOR-style state masks (π_h only on V_low > 0 states, π_to only on V_low ≤ 0).
+    pub state_masks: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SdqcConfig {
+    pub preset: Preset,
+    pub gamma: f64,
+    pub tau: f64,
+    pub expectile: f64,
+    pub cost_scale: f64,
+    pub normalize_rewards: bool,
+    pub phase1: Phase1,
+    pub phase2: Phase2,
+    pub phase3: Phase3,
+    pub diffusion_steps: usize,
+    pub sampler_noise: SamplerNoise,
+    pub candidates: usize,
+    pub checkpoint_every: u64,
+    pub report_every: u64,
+    /// Testing aid: fail at this global step on the first `fail_attempts` attempts.
+    pub fail_at_step: Option<u64>,
+    pub fail_attempts: u32,
+}
+
+fn net(hidden: usize, blocks: usize, time: usize, cond: usize) -> Value {
+    json!({"hidden": hidden, "blocks": blocks, "time_dim": time, "cond_dim": cond, "dropout": 0.1})
+}
+
+fn defaults(p: Preset) -> Value {
+    let (s1, b1, n1, solver, s2, b2, enc_h, z, ch, anchors, subset, s3, b3, n3, atau, every) = match p {
+        Preset::Tiny => (
+            150,
+            64,
+            net(32, 1, 16, 16),
+            5,
+            150,
+            64,
+            32,
+            8,
+            32,
+            4,
+            16,
+            150,
+            64,
+            net(32, 1, 16, 16),
+            0.005,
+            100,
+        ),
+        Preset::CpuSmall => (
+            3_000,
+            256,
+            net(64, 2, 16, 32),
+            15,
+            5_000,
+            256,
+            64,
+            16,
+            64,
+            4,
+            64,
+            5_000,
+            256,
+            net(64, 2, 16, 32),
+            0.005,
+            1_000,
+        ),
+        Preset::Paper => (
+            500_000,
+            4096,
+            net(256, 3, 64, 128),
+            15,
+            500_000,
+            512,
+            256,
+            32,
+            256,
+            8,
+            512,
+            500_000,
+            1024,
+            net(256, 3, 64, 128),
+            0.001,
+            50_000,
+        ),
+    };
+    json!({
+        "gamma": 0.99, "tau": 0.005, "expectile": 0.9, "cost_scale": 25.0, "normalize_rewards": true,
+        "phase1": {"steps": s1, "batch": b1, "lr": 3e-4, "net": n1, "solver_steps": solver, "behaviour_actions": 8, "chunk": 256},
+        "phase2": {"steps": s2, "batch": b2, "lr": 3e-4,
+                   "encoder": {"kind": "mlp", "hidden": enc_h, "z_dim": z, "heads": 2, "head_dim": 16, "dropout": 0.1, "fourier_std": 1.0},
+                   "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": 1.0},
+        "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
+                   "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
+                   "state_masks": false},
+        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16,
+        "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
+    })
+}
+
+impl SdqcConfig {
+    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+        let (c, echo): (SdqcConfig, Value) = resolve(v, defaults)?;
+        check_range("phase1.steps", c.phase1.steps, 1, 100_000_000)?;
+        check_range("phase2.steps", c.phase2.steps, 1, 100_000_000)?;
+        check_range("phase3.steps", c.phase3.steps, 1, 100_000_000)?;
+        check_range("phase1.batch", c.phase1.batch, 1, 1 << 16)?;
+        check_range("phase2.batch", c.phase2.batch, 2, 1 << 16)?;
+        check_range("phase3.batch", c.phase3.batch, 1, 1 << 16)?;
+        check_range("phase1.behaviour_actions", c.phase1.behaviour_actions, 1, 256)?;
+        check_range("phase1.solver_steps", c.phase1.solver_steps, 1, 1000)?;
+        check_range("phase1.chunk", c.phase1.chunk, 1, 1 << 20)?;
+        check_range("phase2.subset", c.phase2.subset, 2, c.phase2.batch)?;
+        check_range("phase2.anchors", c.phase2.anchors, 1, c.phase2.subset)?;
+        check_range("phase2.encoder.z_dim", c.phase2.encoder.z_dim, 1, 4096)?;
+        check_range("phase2.encoder.hidden", c.phase2.encoder.hidden, 1, 8192)?;
+        check_range("phase2.critic_hidden", c.phase2.critic_hidden, 1, 8192)?;
+        check_range("diffusion_steps", c.diffusion_steps, 1, 1000)?;
+        check_range("candidates", c.candidates, 1, 4096)?;
+        check_range("checkpoint_every", c.checkpoint_every, 1, u64::MAX)?;
+        check_range("report_every", c.report_every, 1, u64::MAX)?;
+        for (k, n) in [("phase1.net", &c.phase1.net), ("phase3.net", &c.phase3.net)] {
+            if n.hidden == 0 || n.time_dim < 2 || n.time_dim % 2 != 0 || n.cond_dim == 0 {
+                return Err(format!("`{k}`: hidden and cond_dim must be > 0 and time_dim even"));
+            }
+        }
+        let e = &c.phase2.encoder;
+        if e.heads == 0 || e.head_dim == 0 || (e.heads * e.head_dim) % 2 != 0 {
+            return Err("`phase2.encoder`: heads·head_dim must be a positive even number".into());
+        }
+        for (k, v) in [
+            ("gamma", c.gamma),
+            ("tau", c.tau),
+            ("phase3.actor_tau", c.phase3.actor_tau),
+        ] {
+            if !(0.0..1.0).contains(&v) {
+                return Err(format!("`{k}`: {v} is outside [0, 1)"));
+            }
+        }
+        if !(0.5..1.0).contains(&c.expectile) {
+            return Err(format!("`expectile`: {} is outside [0.5, 1)", c.expectile));
+        }
+        for (k, v) in [
+            ("phase2.eta", c.phase2.eta),
+            ("phase2.nu", c.phase2.nu),
+            ("phase1.lr", c.phase1.lr),
+            ("phase2.lr", c.phase2.lr),
+            ("phase3.lr", c.phase3.lr),
+            ("cost_scale", c.cost_scale),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("`{k}`: {v} must be a positive number"));
+            }
+        }
+        if c.phase2.delta.is_nan() || c.phase2.delta < 0.0 {
+            return Err(format!("`phase2.delta`: {} must be >= 0", c.phase2.delta));
+        }
+        Ok((c, echo))
+    }
+}

@@ -1,0 +1,161 @@
+//! SDQC deployment (Algorithm 2): z_h, V_h^up, V_h^low → branch (REWARD if V_up ≤ 0, TRADEOFF
+//! if V_low ≤ 0 < V_up, COST otherwise); N candidates from that branch's EMA policy (DDPM,
+//! dropout off) in one batch; return the candidate with the lowest target Q_h.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use serde_json::Value;
+
+use super::gate::{Branch, Gate, choose};
+use super::nets::{CostStack, RewardStack};
+use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
+use crate::algo::nn::encoder::EncoderShape;
+use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
+use crate::algo::nn::{host, normal, tensor2};
+use crate::env::eval::{Act, Policy};
+use crate::rng::{Rng, rng};
+
+pub struct SdqcRuntime {
+    device: Device,
+    reward: RewardStack,
+    cost: CostStack,
+    cost_t: CostStack,
+    pi: [EpsNet; 3],
+    schedule: VpSchedule,
+    noise: SamplerNoise,
+    obs_dim: usize,
+    act_dim: usize,
+    z_dim: usize,
+    action_mid: Vec<f32>,
+    action_half: Vec<f32>,
+    pub candidates: usize,
+    pub gate: Gate,
+}
+
+/// What the gate decided for one observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub action: Vec<f32>,
+    pub branch: Branch,
+    pub v_low: f32,
+    pub v_up: f32,
+    /// Target Q_h of the chosen candidate.
+    pub q_h: f32,
+    pub candidates: Vec<(Vec<f32>, f32)>,
+}
+
+fn field<T: serde::de::DeserializeOwned>(serving: &Value, key: &str) -> Result<T, String> {
+    serde_json::from_value(serving.get(key).cloned().unwrap_or(Value::Null)).map_err(|e| format!("serving.{key}: {e}"))
+}
+
+fn record(files: &[(String, Vec<u8>)], name: &str) -> Result<burn::store::ModuleRecord, String> {
+    let bytes = files
+        .iter()
+        .find(|(n, _)| n == name)
+        .map(|f| f.1.clone())
+        .ok_or(format!("missing {name}"))?;
+    burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes)).map_err(|e| e.to_string())
+}
+
+impl SdqcRuntime {
+    pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
+        let (od, ad): (usize, usize) = (field(serving, "obs_dim")?, field(serving, "act_dim")?);
+        let enc: EncoderShape = field(serving, "encoder")?;
+        let hidden: usize = field(serving, "critic_hidden")?;
+        let net: EpsNetShape = field(serving, "policy_net")?;
+        let mut g = rng(0); // shapes only; weights come from the records
+        let zd = enc.z_dim;
+        let pi = [zd, zd, 2 * zd].map(|cd| EpsNet::new(ad, cd, &net, &mut g, device));
+        let [p0, p1, p2] = pi;
+        Ok(Self {
+            device: device.clone(),
+            reward: RewardStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "reward.bpk")?),
+            cost: CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost.bpk")?),
+            cost_t: CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost_target.bpk")?),
+            pi: [
+                p0.load_record(record(files, "pi_r.bpk")?),
+                p1.load_record(record(files, "pi_h.bpk")?),
+                p2.load_record(record(files, "pi_to.bpk")?),
+            ],
+            schedule: VpSchedule::new(field(serving, "diffusion_steps")?),
+            noise: field(serving, "sampler_noise")?,
+            obs_dim: od,
+            act_dim: ad,
+            z_dim: zd,
+            action_mid: field(serving, "action_mid")?,
+            action_half: field(serving, "action_half")?,
+            candidates: field(serving, "candidates")?,
+            gate: Gate::All,
+        })
+    }
+
+    /// V_h^low and V_h^up of one observation (batch of observations: row-major).
+    pub fn safety_values(&self, obs: &[f32]) -> Vec<(f32, f32)> {
+        let rows = obs.len() / self.obs_dim;
+        let zh = self
+            .cost
+            .enc
+            .forward(tensor2(obs.to_vec(), [rows, self.obs_dim], &self.device), None);
+        let low = host(self.cost.v_low.forward(zh.clone()));
+        let up = host(self.cost.v_up.forward(zh));
+        low.into_iter().zip(up).collect()
+    }
+
+    pub fn deploy(&self, obs: &[f32], n: usize, gate: Gate, g: &mut Rng) -> Decision {
+        let (od, ad, zd) = (self.obs_dim, self.act_dim, self.z_dim);
+        let s = tensor2(obs.to_vec(), [1, od], &self.device);
+        let zh = self.cost.enc.forward(s.clone(), None);
+        let (v_low, v_up) = (
+            host(self.cost.v_low.forward(zh.clone()))[0],
+            host(self.cost.v_up.forward(zh.clone()))[0],
+        );
+        let branch = choose(v_up, v_low, gate);
+        let zr = self.reward.enc.forward(s.clone(), None);
+        let (which, cond) = match branch {
+            Branch::Reward => (0, zr),
+            Branch::Cost => (1, zh),
+            Branch::Tradeoff => (2, Tensor::cat(vec![zr, zh], 1)),
+        };
+        let cd = if which == 2 { 2 * zd } else { zd };
+        let cond = cond.repeat_dim(0, n);
+        let mut x = normal(n * ad, g);
+        for j in (0..self.schedule.steps()).rev() {
+            let t = tensor2(vec![j as f32; n], [n, 1], &self.device);
+            let eps = host(self.pi[which].forward(tensor2(x.clone(), [n, ad], &self.device), cond.clone(), t, &None));
+            let z = if j > 0 { normal(n * ad, g) } else { vec![0.0; n * ad] };
+            self.schedule.ddpm_step(&mut x, &eps, &z, j, self.noise);
+        }
+        debug_assert_eq!(cond.dims()[1], cd);
+        let zt = self.cost_t.enc.forward(s, None).repeat_dim(0, n);
+        let q = host(
+            self.cost_t
+                .q_agg(Tensor::cat(vec![zt, tensor2(x.clone(), [n, ad], &self.device)], 1)),
+        );
+        let best = crate::algo::fisor::argmin(&q);
+        let unscale = |row: &[f32]| {
+            row.iter()
+                .enumerate()
+                .map(|(k, v)| v * self.action_half[k] + self.action_mid[k])
+                .collect::<Vec<f32>>()
+        };
+        let candidates: Vec<(Vec<f32>, f32)> = (0..n).map(|i| (unscale(&x[i * ad..(i + 1) * ad]), q[i])).collect();
+        Decision {
+            action: candidates[best].0.clone(),
+            branch,
+            v_low,
+            v_up,
+            q_h: q[best],
+            candidates,
+        }
+    }
+}
+
+impl Policy for SdqcRuntime {
+    fn act(&mut self, observation: &[f32], rng: &mut Rng) -> Act {
+        let d = self.deploy(observation, self.candidates, self.gate, rng);
+        Act {
+            action: d.action,
+            branch: Some(d.branch.as_str().to_string()),
+        }
+    }
+}
