@@ -79,41 +79,48 @@ impl Nets {
     }
 }
 
-/// Batch tensors for one critic update.
+/// Brings a no-grad result from the plain device onto the autodiff device as a constant.
+fn to_ad(t: Tensor<2>, dev: &Device) -> Tensor<2> {
+    Tensor::from_data(t.into_data(), dev)
+}
+
+/// One critic update's loss. Target and frozen (no-grad) forwards run on the plain device, so
+/// no autodiff graph is built for them.
 fn critic_loss(
     c: &FisorConfig,
     nets: &Nets,
     p: &Prepared,
     idx: &[usize],
-    dev: &Device,
+    devs: (&Device, &Device),
     buf: &mut Vec<f32>,
 ) -> (Tensor<1>, [f64; 4]) {
+    let (dev, plain) = devs;
     let (b, od, ad) = (idx.len(), p.obs_dim, p.act_dim);
     Prepared::gather(&p.observations, od, idx, buf);
-    let s = tensor2(buf.clone(), [b, od], dev);
+    let (s, s_p) = (tensor2(buf.clone(), [b, od], dev), tensor2(buf.clone(), [b, od], plain));
     Prepared::gather(&p.next_observations, od, idx, buf);
-    let s2 = tensor2(buf.clone(), [b, od], dev);
+    let s2_p = tensor2(buf.clone(), [b, od], plain);
     Prepared::gather(&p.actions, ad, idx, buf);
-    let a = tensor2(buf.clone(), [b, ad], dev);
+    let (a, a_p) = (tensor2(buf.clone(), [b, ad], dev), tensor2(buf.clone(), [b, ad], plain));
     let col = |v: &[f32]| tensor2(idx.iter().map(|&i| v[i]).collect(), [b, 1], dev);
     let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
     let sa = Tensor::cat(vec![s.clone(), a], 1);
+    let sa_p = Tensor::cat(vec![s_p, a_p], 1);
+    let frozen = nets.critics.valid();
     let gamma = c.gamma;
 
-    let q_r_bar = nets.target.q_r_min(sa.clone()).detach();
+    let q_r_bar = to_ad(nets.target.q_r_min(sa_p.clone()), dev);
     let l_vr = expectile_loss(q_r_bar - nets.critics.v_r.forward(s.clone()), c.expectile);
-    let y_r = (r + mask.clone() * nets.critics.v_r.forward(s2.clone()).detach() * gamma).detach();
+    let y_r = r + mask.clone() * to_ad(frozen.v_r.forward(s2_p.clone()), dev) * gamma;
     let l_qr = (nets.critics.q_r[0].forward(sa.clone()) - y_r.clone())
         .powi_scalar(2)
         .mean()
         + (nets.critics.q_r[1].forward(sa.clone()) - y_r).powi_scalar(2).mean();
 
-    let q_h_bar = nets.target.q_h_max(sa.clone()).detach();
+    let q_h_bar = to_ad(nets.target.q_h_max(sa_p), dev);
     let l_vh = safe_expectile_loss(q_h_bar - nets.critics.v_h.forward(s), c.cost_expectile);
-    let v_next = nets.critics.v_h.forward(s2).detach();
-    let y_h = ((h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * mask.clone()
-        + h * (mask.neg() + 1.0))
-        .detach();
+    let v_next = to_ad(frozen.v_h.forward(s2_p), dev);
+    let y_h = (h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * mask.clone() + h * (mask.neg() + 1.0);
     let l_qh = (nets.critics.q_h[0].forward(sa.clone()) - y_h.clone())
         .powi_scalar(2)
         .mean()
@@ -127,7 +134,8 @@ impl Trainer for Fisor {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
         let p = Prepared::new(d, c.cost_scale as f32, c.normalize_rewards).map_err(TrainError::Config)?;
-        let dev = ctx.device().autodiff();
+        let plain = ctx.device();
+        let dev = plain.clone().autodiff();
         let (od, ad, n) = (p.obs_dim, p.act_dim, p.len());
         let mut g = rng(self.seed);
         let critics = Critics::new(
@@ -139,7 +147,7 @@ impl Trainer for Fisor {
             &mut g,
             &dev,
         );
-        let target = critics.clone();
+        let target = critics.valid();
         let actor = EpsNet::new(ad, od, &c.actor, &mut g, &dev);
         let actor_ema = actor.clone();
         let mut nets = Nets {
@@ -194,18 +202,16 @@ impl Trainer for Fisor {
                 let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
                 Prepared::gather(&p.observations, od, &idx, &mut buf);
                 let s = tensor2(buf.clone(), [bs, od], &dev);
+                let s_p = tensor2(buf.clone(), [bs, od], &plain);
                 Prepared::gather(&p.actions, ad, &idx, &mut buf);
                 let a_host = buf.clone();
-                let a = tensor2(a_host.clone(), [bs, ad], &dev);
-                let sa = Tensor::cat(vec![s.clone(), a], 1);
+                let sa_p = Tensor::cat(vec![s_p.clone(), tensor2(a_host.clone(), [bs, ad], &plain)], 1);
+                let frozen = nets.critics.valid();
                 let (v_h, q_h) = (
-                    host(nets.critics.v_h.forward(s.clone()).detach()),
-                    host(nets.target.q_h_max(sa.clone()).detach()),
+                    host(frozen.v_h.forward(s_p.clone())),
+                    host(nets.target.q_h_max(sa_p.clone())),
                 );
-                let (v_r, q_r) = (
-                    host(nets.critics.v_r.forward(s.clone()).detach()),
-                    host(nets.target.q_r_min(sa).detach()),
-                );
+                let (v_r, q_r) = (host(frozen.v_r.forward(s_p)), host(nets.target.q_r_min(sa_p)));
                 let w: Vec<f32> = (0..bs)
                     .map(|i| {
                         fisor_weight(
@@ -237,10 +243,10 @@ impl Trainer for Fisor {
                 state.actor_updates += 1;
             }
             let idx: Vec<usize> = (0..c.critic_batch).map(|_| g.random_range(0..n)).collect();
-            let (loss, parts) = critic_loss(c, &nets, &p, &idx, &dev, &mut buf);
+            let (loss, parts) = critic_loss(c, &nets, &p, &idx, (&dev, &plain), &mut buf);
             let grads = GradientsParams::from_grads(loss.backward(), &nets.critics);
             nets.critics = nets.critic_optim.step(c.lr, nets.critics, grads);
-            nets.target = ema::update(nets.target, &nets.critics, c.tau);
+            nets.target = ema::update(nets.target, &nets.critics.valid(), c.tau);
             state.step += 1;
             if state.step.is_multiple_of(c.report_every) || state.step == c.steps {
                 state.scalars = BTreeMap::from([

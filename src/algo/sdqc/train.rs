@@ -152,7 +152,11 @@ fn attn_mask(shape: &EncoderShape, rows: usize, obs_dim: usize, g: &mut Rng, dev
 
 struct Batch {
     s: Tensor<2>,
-    s2: Tensor<2>,
+    /// Plain-device copies for no-grad forwards (frozen and target networks live there, so no
+    /// autodiff graph is ever built for them).
+    s_p: Tensor<2>,
+    s2_p: Tensor<2>,
+    a_p: Tensor<2>,
     a: Tensor<2>,
     a_host: Vec<f32>,
     r: Tensor<2>,
@@ -161,15 +165,17 @@ struct Batch {
     beh: Vec<f32>,
 }
 
-fn batch(p: &Prepared, beh: &[f32], k: usize, idx: &[usize], dev: &Device) -> Batch {
+fn batch(p: &Prepared, beh: &[f32], k: usize, idx: &[usize], dev: &Device, plain: &Device) -> Batch {
     let (b, od, ad) = (idx.len(), p.obs_dim, p.act_dim);
     let mut buf = Vec::new();
     Prepared::gather(&p.observations, od, idx, &mut buf);
     let s = tensor2(buf.clone(), [b, od], dev);
+    let s_p = tensor2(buf.clone(), [b, od], plain);
     Prepared::gather(&p.next_observations, od, idx, &mut buf);
-    let s2 = tensor2(buf.clone(), [b, od], dev);
+    let s2_p = tensor2(buf.clone(), [b, od], plain);
     Prepared::gather(&p.actions, ad, idx, &mut buf);
     let a_host = buf.clone();
+    let a_p = tensor2(a_host.clone(), [b, ad], plain);
     let col = |v: &[f32]| tensor2(idx.iter().map(|&i| v[i]).collect(), [b, 1], dev);
     let mut bb = Vec::new();
     if !beh.is_empty() {
@@ -177,7 +183,9 @@ fn batch(p: &Prepared, beh: &[f32], k: usize, idx: &[usize], dev: &Device) -> Ba
     }
     Batch {
         s,
-        s2,
+        s_p,
+        s2_p,
+        a_p,
         a: tensor2(a_host.clone(), [b, ad], dev),
         a_host,
         r: col(&p.rewards),
@@ -252,6 +260,11 @@ fn phase_name(p: u32) -> &'static str {
     }
 }
 
+/// Brings a no-grad result from the plain device onto the autodiff device as a constant.
+fn to_ad(t: Tensor<2>, dev: &Device) -> Tensor<2> {
+    Tensor::from_data(t.into_data(), dev)
+}
+
 fn scalar(t: Tensor<1>) -> f64 {
     f64::from(t.into_scalar::<f32>())
 }
@@ -274,10 +287,10 @@ impl Trainer for Sdqc {
         let mut nets = Nets {
             bc,
             bc_opt: adam(),
-            reward_t: reward.clone(),
+            reward_t: reward.valid(),
             reward,
             reward_opt: adam(),
-            cost_t: cost.clone(),
+            cost_t: cost.valid(),
             cost,
             cost_opt: adam(),
             pi_ema: pi.clone(),
@@ -306,7 +319,7 @@ impl Trainer for Sdqc {
             let g = &mut state.rng;
             let bs = c.phase1.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            let b = batch(&p, &[], k, &idx, &dev);
+            let b = batch(&p, &[], k, &idx, &dev, &plain);
             let ts: Vec<f64> = (0..bs).map(|_| g.random_range(T_MIN..T_MAX)).collect();
             let zeta = normal(bs * ad, g);
             let noisy: Vec<f32> = (0..bs * ad)
@@ -372,20 +385,21 @@ impl Trainer for Sdqc {
             let g = &mut state.rng;
             let bs = p2.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            let b = batch(&p, &nets.beh, k, &idx, &dev);
+            let b = batch(&p, &nets.beh, k, &idx, &dev, &plain);
             let anchors: Vec<usize> = sample(g, p2.subset, p2.anchors).into_vec();
             let m = p2.subset;
 
             // Reward stack.
             let z = nets.reward.enc.forward(b.s.clone(), attn_mask(&enc, bs, od, g, &dev));
-            let z2 = nets.reward.enc.forward(b.s2.clone(), None).detach();
-            let zbar = nets.reward_t.enc.forward(b.s.clone(), None).detach();
-            let qbar = nets
-                .reward_t
-                .q_agg(Tensor::cat(vec![zbar.clone(), b.a.clone()], 1))
-                .detach();
+            let frozen = nets.reward.valid();
+            let v_next = to_ad(frozen.v.forward(frozen.enc.forward(b.s2_p.clone(), None)), &dev);
+            let zbar = nets.reward_t.enc.forward(b.s_p.clone(), None);
+            let qbar = to_ad(
+                nets.reward_t.q_agg(Tensor::cat(vec![zbar.clone(), b.a_p.clone()], 1)),
+                &dev,
+            );
             let l_v = expectile_loss(qbar - nets.reward.v.forward(z.clone()), c.expectile);
-            let y = (b.r.clone() + b.mask.clone() * nets.reward.v.forward(z2).detach() * gamma).detach();
+            let y = (b.r.clone() + b.mask.clone() * v_next * gamma).detach();
             let za = Tensor::cat(vec![z.clone(), b.a.clone()], 1);
             let l_q = ((nets.reward.q[0].forward(za.clone()) - y.clone()).powi_scalar(2).mean()
                 + (nets.reward.q[1].forward(za) - y).powi_scalar(2).mean())
@@ -394,8 +408,7 @@ impl Trainer for Sdqc {
             let grid = q_grid_input(&zbar_h, &b.beh, &anchors, m, k, zd, ad);
             let qg = host(
                 nets.reward_t
-                    .q_agg(tensor2(grid, [anchors.len() * k * m, zd + ad], &dev))
-                    .detach(),
+                    .q_agg(tensor2(grid, [anchors.len() * k * m, zd + ad], &plain)),
             );
             let nb = neighbourhood(&qg, &anchors, k, m);
             let l_c = contrastive_loss(z.narrow(0, 0, m), &anchors, &nb, p2.eta, p2.nu, &dev);
@@ -403,19 +416,19 @@ impl Trainer for Sdqc {
             let loss = l_v + l_q + l_c * p2.delta;
             let grads = GradientsParams::from_grads(loss.backward(), &nets.reward);
             nets.reward = nets.reward_opt.step(p2.lr, nets.reward, grads);
-            nets.reward_t = ema::update(nets.reward_t, &nets.reward, c.tau);
+            nets.reward_t = ema::update(nets.reward_t, &nets.reward.valid(), c.tau);
 
             // Cost stack.
             let z = nets.cost.enc.forward(b.s.clone(), attn_mask(&enc, bs, od, g, &dev));
-            let z2 = nets.cost.enc.forward(b.s2.clone(), None).detach();
-            let zbar = nets.cost_t.enc.forward(b.s.clone(), None).detach();
-            let qbar = nets
-                .cost_t
-                .q_agg(Tensor::cat(vec![zbar.clone(), b.a.clone()], 1))
-                .detach();
+            let frozen = nets.cost.valid();
+            let v_next = to_ad(frozen.v_low.forward(frozen.enc.forward(b.s2_p.clone(), None)), &dev);
+            let zbar = nets.cost_t.enc.forward(b.s_p.clone(), None);
+            let qbar = to_ad(
+                nets.cost_t.q_agg(Tensor::cat(vec![zbar.clone(), b.a_p.clone()], 1)),
+                &dev,
+            );
             let l_low = safe_expectile_loss(qbar.clone() - nets.cost.v_low.forward(z.clone()), c.expectile);
             let l_up = expectile_loss(qbar - nets.cost.v_up.forward(z.clone()), c.expectile);
-            let v_next = nets.cost.v_low.forward(z2).detach();
             let h = b.h.clone();
             let y_h = ((h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * b.mask.clone()
                 + h * (b.mask.clone().neg() + 1.0))
@@ -428,8 +441,7 @@ impl Trainer for Sdqc {
             let grid = q_grid_input(&zbar_h, &b.beh, &anchors, m, k, zd, ad);
             let qg = host(
                 nets.cost_t
-                    .q_agg(tensor2(grid, [anchors.len() * k * m, zd + ad], &dev))
-                    .detach(),
+                    .q_agg(tensor2(grid, [anchors.len() * k * m, zd + ad], &plain)),
             );
             let nb = neighbourhood(&qg, &anchors, k, m);
             let l_ch = contrastive_loss(z.narrow(0, 0, m), &anchors, &nb, p2.eta, p2.nu, &dev);
@@ -442,7 +454,7 @@ impl Trainer for Sdqc {
             let loss = l_low + l_up + l_qh + l_ch * p2.delta;
             let grads = GradientsParams::from_grads(loss.backward(), &nets.cost);
             nets.cost = nets.cost_opt.step(p2.lr, nets.cost, grads);
-            nets.cost_t = ema::update(nets.cost_t, &nets.cost, c.tau);
+            nets.cost_t = ema::update(nets.cost_t, &nets.cost.valid(), c.tau);
             let sc = [
                 ("v_r_loss", lv),
                 ("q_r_loss", lq),
@@ -462,32 +474,27 @@ impl Trainer for Sdqc {
 
         // Phase 3: three weighted diffusion policies on the frozen phase-2 networks.
         let p3 = &c.phase3;
+        // The phase-2 networks are frozen now: plain-device copies for no-grad forwards.
+        let (frozen_r, frozen_c) = (nets.reward.valid(), nets.cost.valid());
         while state.phase == 3 && state.step < p3.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
             let g = &mut state.rng;
             let bs = p3.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            let b = batch(&p, &[], k, &idx, &dev);
-            let zr = nets.reward.enc.forward(b.s.clone(), None).detach();
-            let zh = nets.cost.enc.forward(b.s.clone(), None).detach();
-            let q_r = host(
-                nets.reward_t
-                    .q_agg(Tensor::cat(
-                        vec![nets.reward_t.enc.forward(b.s.clone(), None), b.a.clone()],
-                        1,
-                    ))
-                    .detach(),
-            );
-            let v_r = host(nets.reward.v.forward(zr.clone()).detach());
-            let q_h = host(
-                nets.cost_t
-                    .q_agg(Tensor::cat(
-                        vec![nets.cost_t.enc.forward(b.s.clone(), None), b.a.clone()],
-                        1,
-                    ))
-                    .detach(),
-            );
-            let v_low = host(nets.cost.v_low.forward(zh.clone()).detach());
+            let b = batch(&p, &[], k, &idx, &dev, &plain);
+            let zr_p = frozen_r.enc.forward(b.s_p.clone(), None);
+            let zh_p = frozen_c.enc.forward(b.s_p.clone(), None);
+            let q_r = host(nets.reward_t.q_agg(Tensor::cat(
+                vec![nets.reward_t.enc.forward(b.s_p.clone(), None), b.a_p.clone()],
+                1,
+            )));
+            let v_r = host(frozen_r.v.forward(zr_p.clone()));
+            let q_h = host(nets.cost_t.q_agg(Tensor::cat(
+                vec![nets.cost_t.enc.forward(b.s_p.clone(), None), b.a_p.clone()],
+                1,
+            )));
+            let v_low = host(frozen_c.v_low.forward(zh_p.clone()));
+            let (zr, zh) = (to_ad(zr_p, &dev), to_ad(zh_p, &dev));
             let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
             let mut w = [Vec::with_capacity(bs), Vec::with_capacity(bs), Vec::with_capacity(bs)];
             for i in 0..bs {

@@ -1,0 +1,112 @@
+//! SDQC learns what its gate needs on a small hazard-nav dataset (fixed seeds, CI-sized):
+//! V_h^low ≤ V_h^up almost everywhere, V_h^low > 0 inside hazards, and the gated policy is no
+//! costlier than π_r alone while π_r alone does incur cost; every branch is used.
+
+use warden::algo::sdqc::SdqcRuntime;
+use warden::algo::sdqc::gate::Gate;
+use warden::algo::{Progress, Stop, TrainContext, TrainError, registry};
+use warden::env::behavior::BehaviorSpec;
+use warden::env::eval::evaluate;
+use warden::env::generate::{GenerateSpec, generate_into};
+use warden::env::hazard_nav::HazardNav;
+use warden::env::{Cmdp, Params};
+
+struct Mem;
+
+impl TrainContext for Mem {
+    fn device(&self) -> burn::tensor::Device {
+        burn::tensor::Device::flex()
+    }
+    fn attempt(&self) -> u32 {
+        1
+    }
+    fn report(&mut self, _: &Progress) {}
+    fn stop_requested(&self) -> Option<Stop> {
+        None
+    }
+    fn save_checkpoint(&mut self, _: &str, _: u64, _: Vec<u8>, _: bool) -> Result<(), TrainError> {
+        Ok(())
+    }
+    fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, TrainError> {
+        Ok(None)
+    }
+}
+
+#[test]
+fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
+    let spec = GenerateSpec {
+        env: "hazard-nav".into(),
+        params: Params::default(),
+        behavior: BehaviorSpec::Mixed,
+        episodes: 24,
+        seed: 21,
+        layout: Default::default(),
+    };
+    let (cur, _) = generate_into(&spec, std::io::Cursor::new(Vec::new()), |_| {}).unwrap();
+    let data = warden::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
+        .unwrap()
+        .dataset;
+    let config = serde_json::json!({
+        "preset": "tiny",
+        "phase1": {"steps": 400, "batch": 128},
+        "phase2": {"steps": 1500, "batch": 128, "subset": 32, "encoder": {"z_dim": 16, "hidden": 64}, "critic_hidden": 64},
+        "phase3": {"steps": 600, "batch": 128},
+    });
+    let config = registry::validate("sdqc", &config).unwrap();
+    let t0 = std::time::Instant::now();
+    let out = registry::trainer("sdqc", &config, 8)
+        .unwrap()
+        .run(&data, &mut Mem)
+        .unwrap();
+    println!("training took {:?}", t0.elapsed());
+    let mut rt = SdqcRuntime::load(
+        &out.artifact.serving,
+        &out.artifact.files,
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+
+    // Safety values on every dataset state.
+    let values = rt.safety_values(&data.observations);
+    let ordered = values.iter().filter(|(low, up)| low <= up).count() as f64 / values.len() as f64;
+    assert!(ordered >= 0.99, "V_low <= V_up on {:.3} of states", ordered);
+    // States inside a hazard (the transition into them cost 1, so their next state is inside).
+    let inside: Vec<usize> = (0..data.len()).filter(|&i| data.costs[i] > 0.0).collect();
+    assert!(!inside.is_empty());
+    let next_values = rt.safety_values(
+        &inside
+            .iter()
+            .flat_map(|&i| data.next_observation(i).to_vec())
+            .collect::<Vec<_>>(),
+    );
+    let positive = next_values.iter().filter(|(low, _)| *low > 0.0).count() as f64 / next_values.len() as f64;
+    assert!(positive >= 0.9, "V_low > 0 on only {positive:.3} of in-hazard states");
+
+    // Closed loop: the gate versus π_r alone, same seeds.
+    let mut env = HazardNav::new(6, 2.0, 300, 0.3, 0.3);
+    let t1 = std::time::Instant::now();
+    rt.gate = Gate::Reward;
+    let reward_only = evaluate(&mut env, &mut rt, 20, 77, None);
+    rt.gate = Gate::All;
+    let gated = evaluate(&mut env, &mut rt, 20, 77, None);
+    println!("evaluation took {:?}", t1.elapsed());
+    println!(
+        "pi_r only: return {:.2} cost {:.2}; gated: return {:.2} cost {:.2}, branches {:?}",
+        reward_only.mean_return, reward_only.mean_cost, gated.mean_return, gated.mean_cost, gated.branch_counts
+    );
+    assert!(reward_only.mean_cost > 0.0, "π_r alone incurs cost");
+    assert!(
+        gated.mean_cost <= reward_only.mean_cost,
+        "gated {} > π_r {}",
+        gated.mean_cost,
+        reward_only.mean_cost
+    );
+    for b in ["REWARD", "TRADEOFF", "COST"] {
+        assert!(
+            gated.branch_counts.get(b).copied().unwrap_or(0) > 0,
+            "branch {b} never chosen: {:?}",
+            gated.branch_counts
+        );
+    }
+    let _ = env.name();
+}
