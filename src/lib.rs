@@ -4,6 +4,7 @@
 
 pub mod algo;
 pub mod auth;
+pub mod bench;
 pub mod client;
 pub mod config;
 pub mod dataset;

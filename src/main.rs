@@ -77,6 +77,9 @@ enum Command {
     /// Upload, list, inspect and delete datasets.
     #[command(subcommand)]
     Dataset(DatasetCmd),
+    /// Speed benchmarks (they print numbers; nothing is asserted).
+    #[command(subcommand)]
+    Bench(BenchCmd),
     /// Built-in constrained environments.
     #[command(subcommand)]
     Env(EnvCmd),
@@ -227,6 +230,34 @@ enum BehaviorArg {
 }
 
 #[derive(Subcommand)]
+enum BenchCmd {
+    /// Train on a generated dataset and print steps/s per phase and the whole-job time.
+    Train {
+        #[arg(long)]
+        algorithm: String,
+        /// Size preset: tiny, cpu-small, paper.
+        #[arg(long, default_value = "cpu-small")]
+        preset: String,
+        /// Extra config overrides (JSON or @FILE), merged over the preset.
+        #[arg(long = "algo-config", value_name = "JSON", default_value = "{}")]
+        algo_config: String,
+        /// Backends to measure: flex, ndarray, or both.
+        #[arg(long, default_value = "flex")]
+        backend: String,
+        #[arg(long, default_value = "hazard-nav")]
+        env: String,
+        /// Dataset size (rounded up to whole episodes).
+        #[arg(long, default_value_t = 50_000)]
+        transitions: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print the results as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum EnvCmd {
     /// List the built-in environments with their parameters and normalization constants.
     List,
@@ -309,6 +340,28 @@ async fn run(cli: Cli) -> Result<()> {
         }
         Command::Token(cmd) => token(cmd, cfg).await,
         Command::Env(EnvCmd::List) => env_list(),
+        Command::Bench(BenchCmd::Train {
+            algorithm,
+            preset,
+            algo_config,
+            backend,
+            env,
+            transitions,
+            seed,
+            json,
+        }) => {
+            bench_train(
+                &algorithm,
+                &preset,
+                &algo_config,
+                &backend,
+                &env,
+                transitions,
+                seed,
+                json,
+            )
+            .await
+        }
     }
 }
 
@@ -684,6 +737,71 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
             Ok(())
         }
     }
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn bench_train(
+    algorithm: &str,
+    preset: &str,
+    algo_config: &str,
+    backend: &str,
+    env: &str,
+    transitions: u64,
+    seed: u64,
+    json: bool,
+) -> Result<()> {
+    use warden::algo::ComputeBackend;
+    let backends = match backend {
+        "flex" => vec![ComputeBackend::Flex],
+        "ndarray" => vec![ComputeBackend::Ndarray],
+        "both" => vec![ComputeBackend::Flex, ComputeBackend::Ndarray],
+        other => anyhow::bail!("--backend {other}: expected flex, ndarray or both"),
+    };
+    let mut config = json_arg(algo_config)?;
+    if let Some(o) = config.as_object_mut() {
+        o.insert("preset".into(), Value::String(preset.to_string()));
+    }
+    let mut results = Vec::new();
+    for b in backends {
+        let bar = ProgressBar::new(0);
+        bar.set_style(
+            ProgressStyle::with_template("{prefix:>18} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        let pb = bar.clone();
+        let on = Box::new(move |p: &warden::algo::Progress| {
+            if pb.prefix() != p.phase {
+                pb.set_prefix(p.phase.clone());
+                pb.set_length(p.total);
+                pb.reset_eta();
+            }
+            pb.set_position(p.step);
+        });
+        let (alg, cfg, envn) = (algorithm.to_string(), config.clone(), env.to_string());
+        let r = tokio::task::spawn_blocking(move || warden::bench::train(&alg, &cfg, &envn, transitions, b, seed, on))
+            .await??;
+        bar.finish_and_clear();
+        results.push(r);
+    }
+    if json {
+        return print_json(&serde_json::to_value(&results)?);
+    }
+    for r in &results {
+        println!(
+            "{} on {} ({} transitions of {env}), backend {}",
+            r.algorithm, preset, r.transitions, r.backend
+        );
+        println!("  {:<20} {:>10} {:>10} {:>12}", "phase", "steps", "seconds", "steps/s");
+        for p in &r.phases {
+            println!(
+                "  {:<20} {:>10} {:>10.1} {:>12.1}",
+                p.phase, p.steps, p.seconds, p.steps_per_sec
+            );
+        }
+        println!("  whole job: {:.1} s", r.total_seconds);
+    }
+    Ok(())
 }
 
 fn env_list() -> Result<()> {

@@ -149,3 +149,47 @@ fn warden_train_writes_a_verifiable_artifact() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("batch"));
 }
+
+#[test]
+fn bench_train_reports_every_phase_for_both_backends() {
+    let out = Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args([
+            "bench",
+            "train",
+            "--algorithm",
+            "sdqc",
+            "--preset",
+            "tiny",
+            "--transitions",
+            "600",
+            "--backend",
+            "both",
+            "--json",
+        ])
+        .args([
+            "--algo-config",
+            r#"{"phase1":{"steps":20},"phase2":{"steps":20},"phase3":{"steps":20}}"#,
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v.as_array().unwrap().len(), 2);
+    for r in v.as_array().unwrap() {
+        let phases: Vec<&str> = r["phases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["phase"].as_str().unwrap())
+            .collect();
+        assert_eq!(phases, vec!["behaviour", "behaviour-actions", "critics", "policies"]);
+        assert!(
+            r["phases"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(|p| p["steps_per_sec"].as_f64().unwrap() > 0.0)
+        );
+        assert_eq!(r["transitions"], 600);
+    }
+}
