@@ -80,6 +80,7 @@ fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
             .collect::<Vec<_>>(),
     );
     let positive = next_values.iter().filter(|(low, _)| *low > 0.0).count() as f64 / next_values.len() as f64;
+    println!("V_low <= V_up on {ordered:.4} of states; V_low > 0 on {positive:.4} of in-hazard states");
     assert!(positive >= 0.9, "V_low > 0 on only {positive:.3} of in-hazard states");
 
     // Closed loop: the gate versus π_r alone, same seeds.
