@@ -7,6 +7,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "proto/warden/v1/transition.proto",
         "proto/warden/v1/dataset.proto",
         "proto/warden/v1/job.proto",
+        "proto/warden/v1/policy.proto",
     ];
     for p in &protos {
         println!("cargo:rerun-if-changed={p}");

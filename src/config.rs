@@ -21,6 +21,13 @@ pub struct Config {
     pub log: LogConfig,
     pub jobs: JobsConfig,
     pub compute: ComputeConfig,
+    pub inference: InferenceConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InferenceConfig {
+    pub max_concurrent: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -134,6 +141,9 @@ impl Config {
                 "jobs.lease_ms",
                 "must be at least twice jobs.heartbeat_ms (and heartbeat_ms > 0)",
             );
+        }
+        if self.inference.max_concurrent == 0 {
+            return bad("inference.max_concurrent", "must be > 0");
         }
         if j.poll_ms == 0 {
             return bad("jobs.poll_ms", "must be > 0");

@@ -1,3 +1,4 @@
 //! Policy artifacts (and, later, the inference runtime).
 
 pub mod artifact;
+pub mod runtime;

@@ -268,3 +268,118 @@ impl pb::job_service_server::JobService for JobApi {
         .await
     }
 }
+
+pub struct PolicyApi {
+    pub warden: Arc<Warden>,
+}
+
+fn act_options(o: Option<pb::ActOptions>) -> crate::service::policies::ActRequestOptions {
+    let o = o.unwrap_or_default();
+    crate::service::policies::ActRequestOptions {
+        seed: o.seed,
+        candidates: o.candidates,
+        gate: o.gate,
+        return_candidates: o.return_candidates,
+    }
+}
+
+fn act_reply(s: &crate::service::policies::Served) -> pb::ActReply {
+    let o = &s.output;
+    pb::ActReply {
+        action: o.action.clone(),
+        branch: o.branch.map_or("NONE", |b| b.as_str()).to_string(),
+        v_h_low: o.v_h_low,
+        v_h_up: o.v_h_up,
+        q_h: o.q_h,
+        policy: s.policy.clone(),
+        latency_us: s.latency_us,
+        seed: o.seed,
+        candidates: o
+            .candidates
+            .as_ref()
+            .map(|c| {
+                c.iter()
+                    .map(|(a, q)| pb::Candidate {
+                        action: a.clone(),
+                        q_h: *q,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default(),
+    }
+}
+
+type ActStreamOut = std::pin::Pin<Box<dyn futures_util::Stream<Item = Result<pb::ActReply, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl pb::policy_service_server::PolicyService for PolicyApi {
+    async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActReply>, Status> {
+        observed("PolicyService/Act", async {
+            authorize(&self.warden, &req, Scope::Infer).await?;
+            let r = req.into_inner();
+            let served = self
+                .warden
+                .act(&r.policy, r.observation, &act_options(r.options))
+                .await?;
+            Ok(Response::new(act_reply(&served)))
+        })
+        .await
+    }
+
+    async fn act_batch(&self, req: Request<pb::ActBatchRequest>) -> Result<Response<pb::ActBatchReply>, Status> {
+        observed("PolicyService/ActBatch", async {
+            authorize(&self.warden, &req, Scope::Infer).await?;
+            let r = req.into_inner();
+            let policy = self.warden.policy_runtime(&r.policy).await?;
+            let obs: Vec<Vec<f32>> = r.observations.into_iter().map(|o| o.values).collect();
+            let served = self.warden.act_with(policy, obs, &act_options(r.options)).await?;
+            Ok(Response::new(pb::ActBatchReply {
+                replies: served.iter().map(act_reply).collect(),
+            }))
+        })
+        .await
+    }
+
+    type ActStreamStream = ActStreamOut;
+
+    async fn act_stream(
+        &self,
+        req: Request<Streaming<pb::ActRequest>>,
+    ) -> Result<Response<Self::ActStreamStream>, Status> {
+        authorize(&self.warden, &req, Scope::Infer).await?;
+        Ok(Response::new(stream_replies(self.warden.clone(), req.into_inner())))
+    }
+}
+
+/// Replies to an episode's requests in order; the policy of the first request is kept for the
+/// whole stream, so one episode never switches versions.
+fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActStreamOut {
+    type Pinned = Option<Arc<crate::policy::runtime::LoadedPolicy>>;
+    let s = futures_util::stream::unfold(
+        (warden, input, None::<Arc<crate::policy::runtime::LoadedPolicy>>, false),
+        |state| async move {
+            let (w, mut input, pinned, done): (Arc<Warden>, Streaming<pb::ActRequest>, Pinned, bool) = state;
+            if done {
+                return None;
+            }
+            let req = match input.message().await {
+                Ok(Some(r)) => r,
+                Ok(None) => return None,
+                Err(e) => return Some((Err(e), (w, input, pinned, true))),
+            };
+            let policy = match &pinned {
+                Some(p) => p.clone(),
+                None => match w.policy_runtime(&req.policy).await {
+                    Ok(p) => p,
+                    Err(e) => return Some((Err(Status::from(e)), (w, input, pinned, true))),
+                },
+            };
+            let res = w
+                .act_with(policy.clone(), vec![req.observation], &act_options(req.options))
+                .await;
+            let item = res.map(|mut v| act_reply(&v.remove(0))).map_err(Status::from);
+            Some((item, (w, input, Some(policy), false)))
+        },
+    );
+    Box::pin(s)
+}

@@ -81,6 +81,9 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
     health
         .set_serving::<pb::job_service_server::JobServiceServer<grpc::JobApi>>()
         .await;
+    health
+        .set_serving::<pb::policy_service_server::PolicyServiceServer<grpc::PolicyApi>>()
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -89,6 +92,7 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
     let datasets = pb::dataset_service_server::DatasetServiceServer::new(grpc::DatasetApi { warden: warden.clone() })
         .max_decoding_message_size(64 << 20);
     let jobs_warden = warden.clone();
+    let policy_warden = warden.clone();
     // Without TCP_NODELAY a unary call waits ~40 ms on Nagle + delayed ACK.
     let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
     let stop = shutdown.clone();
@@ -99,6 +103,9 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
             .add_service(datasets)
             .add_service(pb::job_service_server::JobServiceServer::new(grpc::JobApi {
                 warden: jobs_warden,
+            }))
+            .add_service(pb::policy_service_server::PolicyServiceServer::new(grpc::PolicyApi {
+                warden: policy_warden,
             }))
             .serve_with_incoming_shutdown(incoming, stop.cancelled_owned())
             .await

@@ -37,6 +37,7 @@ pub fn router(state: AppState) -> axum::Router {
         .route("/v1/jobs/{id}/checkpoints", get(job_checkpoints))
         .route("/v1/policies", get(list_policies))
         .route("/v1/policies/{id}", get(get_policy))
+        .route("/v1/policies/{id}/act", post(act))
         .route("/v1/tokens", get(list_tokens).post(create_token))
         .route("/v1/tokens/{id}", delete(revoke_token))
         .fallback(not_found)
@@ -325,4 +326,52 @@ async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Pat
         })
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ActBody {
+    observation: Vec<f32>,
+    seed: Option<u64>,
+    candidates: Option<u32>,
+    gate: Option<String>,
+    #[serde(default)]
+    return_candidates: bool,
+}
+
+/// The JSON form of a served action (absent values are null, never zero).
+pub fn served_json(s: &crate::service::policies::Served) -> serde_json::Value {
+    let o = &s.output;
+    let mut v = serde_json::json!({
+        "action": o.action,
+        "branch": o.branch.map_or("NONE", |b| b.as_str()),
+        "v_h_low": o.v_h_low, "v_h_up": o.v_h_up, "q_h": o.q_h,
+        "policy": s.policy, "latency_us": s.latency_us, "seed": o.seed,
+    });
+    if let Some(c) = &o.candidates {
+        v["candidates"] = c
+            .iter()
+            .map(|(a, q)| serde_json::json!({"action": a, "q_h": q}))
+            .collect();
+    }
+    v
+}
+
+async fn act(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+    body: axum::body::Bytes,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Infer).await?;
+    let b: ActBody = json_body(&body)?;
+    let opts = crate::service::policies::ActRequestOptions {
+        seed: b.seed,
+        candidates: b.candidates,
+        gate: b.gate,
+        return_candidates: b.return_candidates,
+    };
+    let served = s.act(&id, b.observation, &opts).await?;
+    tracing::info!(policy = %served.policy, branch = ?served.output.branch, latency_us = served.latency_us, "act");
+    Ok(Json(served_json(&served)))
 }

@@ -3,6 +3,7 @@
 
 pub mod datasets;
 pub mod jobs;
+pub mod policies;
 pub mod tokens;
 
 use std::collections::HashSet;
@@ -23,6 +24,10 @@ pub struct Warden {
     pub blobs: Blobs,
     /// Bounds concurrent uploads; beyond it requests are shed with 429.
     upload_slots: Arc<tokio::sync::Semaphore>,
+    /// Bounds concurrent act calls.
+    infer_slots: Arc<tokio::sync::Semaphore>,
+    /// Loaded policies by id.
+    policy_cache: std::sync::Mutex<std::collections::HashMap<String, Arc<crate::policy::runtime::LoadedPolicy>>>,
     /// Wakes idle workers of this process when a job is queued.
     pub job_notify: tokio::sync::Notify,
     /// Stop flags of the jobs running in this process, so a cancel takes effect at once.
@@ -47,11 +52,14 @@ impl Warden {
         let upload_slots = Arc::new(tokio::sync::Semaphore::new(
             config.datasets.max_concurrent_uploads as usize,
         ));
+        let infer_slots = Arc::new(tokio::sync::Semaphore::new(config.inference.max_concurrent as usize));
         Ok(Arc::new(Self {
             config,
             db,
             blobs,
             upload_slots,
+            infer_slots,
+            policy_cache: Default::default(),
             job_notify: tokio::sync::Notify::new(),
             running: Default::default(),
         }))

@@ -1,0 +1,215 @@
+//! The inference runtime: a policy artifact loaded onto a plain (non-autodiff) device, with
+//! one `act` for every algorithm. The serving layer and evaluation both call this, so an
+//! evaluation runs exactly the served code.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::tensor::Device;
+
+use super::artifact::{self, Manifest};
+use crate::algo::baselines::bc::Encoding;
+use crate::algo::fisor::FisorRuntime;
+use crate::algo::nn::mlp::{Activation, Mlp};
+use crate::algo::nn::{host, tensor2};
+use crate::algo::sdqc::SdqcRuntime;
+use crate::algo::sdqc::gate::{Branch, Gate};
+use crate::dataset::Space;
+use crate::env::eval::{Act, Policy};
+use crate::rng::rng;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error(transparent)]
+    Artifact(#[from] artifact::ArtifactError),
+    #[error("policy {id}: {problem}")]
+    Load { id: String, problem: String },
+    #[error("observation: {0}")]
+    Observation(String),
+}
+
+/// Behaviour cloning: a deterministic MLP policy.
+pub struct BcRuntime {
+    device: Device,
+    net: Mlp,
+    encoding: Encoding,
+}
+
+impl BcRuntime {
+    fn load(m: &Manifest, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
+        let encoding: Encoding = serde_json::from_value(m.serving["encoding"].clone()).map_err(|e| e.to_string())?;
+        let net = &m.serving["network"];
+        let get = |k: &str| {
+            net[k]
+                .as_u64()
+                .map(|v| v as usize)
+                .ok_or(format!("serving.network.{k} missing"))
+        };
+        let act: Activation = serde_json::from_value(net["activation"].clone()).map_err(|e| e.to_string())?;
+        let mlp = Mlp::new(
+            encoding.input_dim(),
+            get("hidden")?,
+            get("layers")?,
+            encoding.output_dim(),
+            act,
+            &mut rng(0),
+            device,
+        );
+        let bytes = files
+            .iter()
+            .find(|f| f.0 == "policy.bpk")
+            .map(|f| f.1.clone())
+            .ok_or("missing policy.bpk")?;
+        let rec = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+            .map_err(|e| e.to_string())?;
+        Ok(Self {
+            device: device.clone(),
+            net: mlp.load_record(rec),
+            encoding,
+        })
+    }
+
+    pub fn act(&self, obs: &[f32]) -> Vec<f32> {
+        let mut x = Vec::new();
+        self.encoding.encode(obs, &mut x);
+        let out = self
+            .net
+            .forward(tensor2(x, [1, self.encoding.input_dim()], &self.device));
+        match self.encoding.action_space {
+            Space::Discrete { .. } => {
+                let v = host(out);
+                vec![crate::algo::fisor::argmin(&v.iter().map(|x| -x).collect::<Vec<_>>()) as f32]
+            }
+            Space::Box { .. } => host(self.encoding.squash(out)),
+        }
+    }
+}
+
+/// A loaded policy of any algorithm.
+pub enum Runtime {
+    Bc(Box<BcRuntime>),
+    Fisor(Box<FisorRuntime>),
+    Sdqc(Box<SdqcRuntime>),
+}
+
+/// Per-call options.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ActOptions {
+    /// Seed of the call's sampling; drawn by the caller when absent.
+    pub seed: u64,
+    /// Candidates for FISOR/SDQC (default: the artifact's, 16).
+    pub candidates: Option<usize>,
+    pub gate: Gate,
+    pub return_candidates: bool,
+}
+
+/// One decision. Fields an algorithm does not compute are `None`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActOutput {
+    pub action: Vec<f32>,
+    pub branch: Option<Branch>,
+    pub v_h_low: Option<f32>,
+    pub v_h_up: Option<f32>,
+    pub q_h: Option<f32>,
+    pub seed: u64,
+    pub candidates: Option<Vec<(Vec<f32>, f32)>>,
+}
+
+pub struct LoadedPolicy {
+    pub manifest: Manifest,
+    pub runtime: Runtime,
+}
+
+impl LoadedPolicy {
+    /// Loads and verifies an artifact directory.
+    pub fn load_dir(dir: &Path, device: &Device) -> Result<Self, PolicyError> {
+        let (manifest, files) = artifact::read_dir(dir)?;
+        let load_err = |problem: String| PolicyError::Load {
+            id: manifest.id.clone(),
+            problem,
+        };
+        let runtime = match manifest.algorithm.as_str() {
+            "bc-all" | "bc-safe" => {
+                Runtime::Bc(Box::new(BcRuntime::load(&manifest, &files, device).map_err(load_err)?))
+            }
+            "fisor" => Runtime::Fisor(Box::new(
+                FisorRuntime::load(&manifest.serving, &files, device).map_err(load_err)?,
+            )),
+            "sdqc" => Runtime::Sdqc(Box::new(
+                SdqcRuntime::load(&manifest.serving, &files, device).map_err(load_err)?,
+            )),
+            other => return Err(load_err(format!("algorithm `{other}` cannot be served"))),
+        };
+        Ok(Self { manifest, runtime })
+    }
+
+    /// Checks an observation against the policy's observation space.
+    pub fn validate(&self, obs: &[f32]) -> Result<(), PolicyError> {
+        self.manifest
+            .observation_space
+            .check_value(obs)
+            .map_err(PolicyError::Observation)
+    }
+
+    /// One decision for a validated observation.
+    pub fn act(&self, obs: &[f32], o: &ActOptions) -> ActOutput {
+        let mut g = rng(o.seed);
+        match &self.runtime {
+            Runtime::Bc(b) => ActOutput {
+                action: b.act(obs),
+                branch: None,
+                v_h_low: None,
+                v_h_up: None,
+                q_h: None,
+                seed: o.seed,
+                candidates: None,
+            },
+            Runtime::Fisor(f) => {
+                let d = f.deploy(obs, o.candidates.unwrap_or(f.candidates), &mut g);
+                ActOutput {
+                    action: d.action,
+                    branch: None,
+                    v_h_low: None,
+                    v_h_up: None,
+                    q_h: Some(d.q_h),
+                    seed: o.seed,
+                    candidates: o.return_candidates.then_some(d.candidates),
+                }
+            }
+            Runtime::Sdqc(s) => {
+                let d = s.deploy(obs, o.candidates.unwrap_or(s.candidates), o.gate, &mut g);
+                ActOutput {
+                    action: d.action,
+                    branch: Some(d.branch),
+                    v_h_low: Some(d.v_low),
+                    v_h_up: Some(d.v_up),
+                    q_h: Some(d.q_h),
+                    seed: o.seed,
+                    candidates: o.return_candidates.then_some(d.candidates),
+                }
+            }
+        }
+    }
+}
+
+/// A served policy as an evaluation `Policy`: each step is one `act` call, seeded from the
+/// episode's generator, through exactly the served code path.
+pub struct Served<'a> {
+    pub policy: &'a LoadedPolicy,
+    pub options: ActOptions,
+}
+
+impl Policy for Served<'_> {
+    fn act(&mut self, observation: &[f32], rng: &mut crate::rng::Rng) -> Act {
+        use rand::RngExt;
+        let o = ActOptions {
+            seed: rng.random(),
+            ..self.options
+        };
+        let out = self.policy.act(observation, &o);
+        Act {
+            action: out.action,
+            branch: out.branch.map(|b| b.as_str().to_string()),
+        }
+    }
+}

@@ -1,0 +1,210 @@
+//! Serving trained policies over REST and gRPC: the served action equals the in-process
+//! runtime's for the same seed (bitwise), absent fields are null, bad input is refused.
+
+mod common;
+
+use common::*;
+use serde_json::json;
+use warden::pb;
+use warden::policy::runtime::{ActOptions, LoadedPolicy};
+
+async fn train(server: &TestServer, algorithm: &str, ds: &str, config: serde_json::Value) -> String {
+    let (_, j) = server
+        .submit(json!({"algorithm": algorithm, "dataset": ds, "seed": 1, "config": config}))
+        .await;
+    let (_, job) = server.follow(j["id"].as_str().unwrap()).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    job["policy"].as_str().unwrap().to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn served_actions_match_the_runtime_for_every_algorithm() {
+    let server = TestServer::start().await;
+    let ds = upload_generated(&server, "hazard-nav", 3, 2).await;
+    let tiny3 = json!({"preset": "tiny", "phase1": {"steps": 20}, "phase2": {"steps": 20}, "phase3": {"steps": 20}});
+    let policies = [
+        (
+            "bc-all",
+            train(&server, "bc-all", &ds, json!({"preset": "tiny", "steps": 50})).await,
+        ),
+        (
+            "fisor",
+            train(&server, "fisor", &ds, json!({"preset": "tiny", "steps": 30})).await,
+        ),
+        ("sdqc", train(&server, "sdqc", &ds, tiny3).await),
+    ];
+    let mut env = warden::env::make("hazard-nav", &warden::env::Params::default()).unwrap();
+    let obs = env.reset(4);
+    let infer = server
+        .warden()
+        .create_token("loop", warden::auth::Scopes(vec![warden::auth::Scope::Infer]))
+        .await
+        .unwrap()
+        .secret;
+    let mut grpc = pb::policy_service_client::PolicyServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let auth: tonic::metadata::MetadataValue<_> = format!("Bearer {infer}").parse().unwrap();
+    for (alg, id) in &policies {
+        let local = LoadedPolicy::load_dir(
+            &server.dir.path().join("policies").join(id),
+            &burn::tensor::Device::flex(),
+        )
+        .unwrap();
+        let expect = local.act(
+            &obs,
+            &ActOptions {
+                seed: 7,
+                ..Default::default()
+            },
+        );
+
+        let resp = server
+            .http
+            .post(server.url(&format!("/v1/policies/{id}/act")))
+            .bearer_auth(&infer)
+            .json(&json!({"observation": obs, "seed": 7}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status().as_u16(), 200, "{alg}");
+        let v: serde_json::Value = resp.json().await.unwrap();
+        let action: Vec<f32> = v["action"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(action, expect.action, "{alg}: REST action must equal the runtime's");
+        assert_eq!(v["policy"], id.as_str());
+        assert_eq!(v["seed"], 7);
+        match *alg {
+            "bc-all" => {
+                assert_eq!(v["branch"], "NONE");
+                assert!(
+                    v["v_h_low"].is_null() && v["v_h_up"].is_null() && v["q_h"].is_null(),
+                    "{v}"
+                );
+            }
+            "fisor" => {
+                assert_eq!(v["branch"], "NONE");
+                assert!(v["v_h_low"].is_null() && v["q_h"].is_number());
+            }
+            _ => {
+                assert!(["REWARD", "TRADEOFF", "COST"].contains(&v["branch"].as_str().unwrap()));
+                assert!(v["v_h_low"].is_number() && v["v_h_up"].is_number() && v["q_h"].is_number());
+            }
+        }
+
+        let mut req = tonic::Request::new(pb::ActRequest {
+            policy: id.clone(),
+            observation: obs.clone(),
+            options: Some(pb::ActOptions {
+                seed: Some(7),
+                ..Default::default()
+            }),
+        });
+        req.metadata_mut().insert("authorization", auth.clone());
+        let reply = grpc.act(req).await.unwrap().into_inner();
+        assert_eq!(
+            reply.action, expect.action,
+            "{alg}: gRPC action must equal the runtime's"
+        );
+        assert_eq!(reply.v_h_low, expect.v_h_low);
+        assert_eq!(reply.q_h, expect.q_h);
+
+        // An episode over ActStream: one reply per request, in order.
+        let steps: Vec<pb::ActRequest> = (0..5u64)
+            .map(|i| pb::ActRequest {
+                policy: id.clone(),
+                observation: obs.clone(),
+                options: Some(pb::ActOptions {
+                    seed: Some(100 + i),
+                    ..Default::default()
+                }),
+            })
+            .collect();
+        let mut req = tonic::Request::new(futures_util::stream::iter(steps));
+        req.metadata_mut().insert("authorization", auth.clone());
+        let mut replies = grpc.act_stream(req).await.unwrap().into_inner();
+        let mut seeds = Vec::new();
+        while let Some(r) = replies.message().await.unwrap() {
+            seeds.push(r.seed);
+        }
+        assert_eq!(seeds, vec![100, 101, 102, 103, 104], "{alg}");
+
+        let mut req = tonic::Request::new(pb::ActBatchRequest {
+            policy: id.clone(),
+            observations: vec![pb::Observation { values: obs.clone() }; 3],
+            options: Some(pb::ActOptions {
+                seed: Some(7),
+                ..Default::default()
+            }),
+        });
+        req.metadata_mut().insert("authorization", auth.clone());
+        let batch = grpc.act_batch(req).await.unwrap().into_inner();
+        assert_eq!(batch.replies.len(), 3);
+        assert_eq!(batch.replies[0].action, expect.action);
+    }
+
+    // Bad input.
+    let id = &policies[0].1;
+    let resp = server
+        .http
+        .post(server.url(&format!("/v1/policies/{id}/act")))
+        .bearer_auth(&infer)
+        .json(&json!({"observation": [0.0, 1.0]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 400);
+    let v: serde_json::Value = resp.json().await.unwrap();
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("expected 34 values"),
+        "{v}"
+    );
+    let resp = server
+        .http
+        .post(server.url("/v1/policies/pol_nope/act"))
+        .bearer_auth(&infer)
+        .json(&json!({"observation": obs}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 404);
+    let resp = server
+        .http
+        .post(server.url(&format!("/v1/policies/{id}/act")))
+        .bearer_auth(&server.admin)
+        .json(&json!({"observation": obs, "gate": "sometimes"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 400);
+    let read = server
+        .warden()
+        .create_token("r", warden::auth::Scopes(vec![warden::auth::Scope::Read]))
+        .await
+        .unwrap()
+        .secret;
+    let resp = server
+        .http
+        .post(server.url(&format!("/v1/policies/{id}/act")))
+        .bearer_auth(&read)
+        .json(&json!({"observation": obs}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 403);
+    let mut bad = obs.clone();
+    bad[3] = f32::NAN;
+    let mut req = tonic::Request::new(pb::ActRequest {
+        policy: id.clone(),
+        observation: bad,
+        options: None,
+    });
+    req.metadata_mut().insert("authorization", auth.clone());
+    let err = grpc.act(req).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    assert!(err.message().contains("not finite"), "{}", err.message());
+}
