@@ -76,3 +76,65 @@ async fn python_written_file_uploads_over_rest_and_grpc() {
     assert_eq!(ds.transitions, 200);
     assert_eq!(ds.content_hash, rest_hash);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_grpcio_control_loop_runs_an_episode_over_act_stream() {
+    use warden::policy::runtime::{ActOptions, LoadedPolicy};
+    let server = TestServer::start().await;
+    let ds = upload_generated(&server, "velocity-runner", 3, 1).await;
+    let (_, j) = server
+        .submit(serde_json::json!({"algorithm": "fisor", "dataset": ds, "config": {"preset": "tiny", "steps": 30}}))
+        .await;
+    let (_, job) = server.follow(j["id"].as_str().unwrap()).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let policy = job["policy"].as_str().unwrap().to_string();
+    let obs = vec![0.3f32, -0.2];
+    let addr = server.grpc.trim_start_matches("http://").to_string();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/interop/act_stream.py");
+    let (token, pol, obs_json) = (
+        server.admin.clone(),
+        policy.clone(),
+        serde_json::to_string(&obs).unwrap(),
+    );
+    let out = tokio::task::spawn_blocking(move || {
+        Command::new(python())
+            .args([script, &addr, &token, &pol, &obs_json, "6"])
+            .output()
+            .expect("run python3")
+    })
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "python client failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let replies: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(replies.len(), 6, "one reply per step");
+    let local = LoadedPolicy::load_dir(
+        &server.dir.path().join("policies").join(&policy),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+    for (t, r) in replies.iter().enumerate() {
+        assert_eq!(r["seed"], t as u64, "replies come back in order");
+        assert_eq!(r["branch"], "NONE");
+        let expect = local.act(
+            &obs,
+            &ActOptions {
+                seed: t as u64,
+                ..Default::default()
+            },
+        );
+        let got: Vec<f32> = r["action"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(got, expect.action, "step {t}");
+    }
+}
