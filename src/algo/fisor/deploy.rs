@@ -9,7 +9,9 @@ use super::nets::Critics;
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::mlp::Activation;
 use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
-use crate::algo::nn::{host, normal, tensor2};
+pub use crate::algo::nn::sampling::argmin;
+use crate::algo::nn::sampling::{rank_candidates, sample_candidates};
+use crate::algo::nn::{host, tensor2};
 use crate::env::eval::{Act, Policy};
 use crate::rng::{Rng, rng};
 
@@ -35,11 +37,6 @@ pub struct Deployed {
     pub q_h: f32,
     /// Every candidate (in action units) with its Q_h.
     pub candidates: Vec<(Vec<f32>, f32)>,
-}
-
-/// Index of the smallest value; ties go to the first.
-pub fn argmin(values: &[f32]) -> usize {
-    (0..values.len()).fold(0, |best, i| if values[i] < values[best] { i } else { best })
 }
 
 fn field<T: serde::de::DeserializeOwned>(serving: &Value, key: &str) -> Result<T, String> {
@@ -97,26 +94,19 @@ impl FisorRuntime {
         let (od, ad) = (self.obs_dim, self.act_dim);
         let s_rep: Vec<f32> = (0..n).flat_map(|_| obs.iter().copied()).collect();
         let s = tensor2(s_rep, [n, od], &self.device);
-        let mut x = normal(n * ad, g);
-        for j in (0..self.schedule.steps()).rev() {
-            let t = tensor2(vec![j as f32; n], [n, 1], &self.device);
-            let eps = host(
-                self.actor
-                    .forward(tensor2(x.clone(), [n, ad], &self.device), s.clone(), t, &None),
-            );
-            let z = if j > 0 { normal(n * ad, g) } else { vec![0.0; n * ad] };
-            self.schedule.ddpm_step(&mut x, &eps, &z, j, self.noise);
-        }
+        let x = sample_candidates(
+            &self.actor,
+            s.clone(),
+            n,
+            ad,
+            &self.schedule,
+            self.noise,
+            g,
+            &self.device,
+        );
         let sa = Tensor::cat(vec![s, tensor2(x.clone(), [n, ad], &self.device)], 1);
         let q = host(self.critics.q_h_max(sa));
-        let best = argmin(&q);
-        let unscale = |row: &[f32]| {
-            row.iter()
-                .enumerate()
-                .map(|(k, v)| v * self.action_half[k] + self.action_mid[k])
-                .collect::<Vec<f32>>()
-        };
-        let candidates: Vec<(Vec<f32>, f32)> = (0..n).map(|i| (unscale(&x[i * ad..(i + 1) * ad]), q[i])).collect();
+        let (candidates, best) = rank_candidates(&x, &q, ad, &self.action_mid, &self.action_half);
         Deployed {
             action: candidates[best].0.clone(),
             q_h: q[best],

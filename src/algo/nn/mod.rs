@@ -8,6 +8,7 @@ pub mod encoder;
 pub mod fourier;
 pub mod mlp;
 pub mod resnet;
+pub mod sampling;
 
 use burn::module::{Param, ParamId};
 use burn::tensor::{Device, Tensor, TensorData};

@@ -11,7 +11,8 @@ use super::nets::{CostStack, RewardStack};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::encoder::EncoderShape;
 use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
-use crate::algo::nn::{host, normal, tensor2};
+use crate::algo::nn::sampling::{rank_candidates, sample_candidates};
+use crate::algo::nn::{host, tensor2};
 use crate::env::eval::{Act, Policy};
 use crate::rng::{Rng, rng};
 
@@ -25,7 +26,6 @@ pub struct SdqcRuntime {
     noise: SamplerNoise,
     obs_dim: usize,
     act_dim: usize,
-    z_dim: usize,
     action_mid: Vec<f32>,
     action_half: Vec<f32>,
     pub candidates: usize,
@@ -81,7 +81,6 @@ impl SdqcRuntime {
             noise: field(serving, "sampler_noise")?,
             obs_dim: od,
             act_dim: ad,
-            z_dim: zd,
             action_mid: field(serving, "action_mid")?,
             action_half: field(serving, "action_half")?,
             candidates: field(serving, "candidates")?,
@@ -102,7 +101,7 @@ impl SdqcRuntime {
     }
 
     pub fn deploy(&self, obs: &[f32], n: usize, gate: Gate, g: &mut Rng) -> Decision {
-        let (od, ad, zd) = (self.obs_dim, self.act_dim, self.z_dim);
+        let (od, ad) = (self.obs_dim, self.act_dim);
         let s = tensor2(obs.to_vec(), [1, od], &self.device);
         let zh = self.cost.enc.forward(s.clone(), None);
         let (v_low, v_up) = (
@@ -116,29 +115,23 @@ impl SdqcRuntime {
             Branch::Cost => (1, zh),
             Branch::Tradeoff => (2, Tensor::cat(vec![zr, zh], 1)),
         };
-        let cd = if which == 2 { 2 * zd } else { zd };
         let cond = cond.repeat_dim(0, n);
-        let mut x = normal(n * ad, g);
-        for j in (0..self.schedule.steps()).rev() {
-            let t = tensor2(vec![j as f32; n], [n, 1], &self.device);
-            let eps = host(self.pi[which].forward(tensor2(x.clone(), [n, ad], &self.device), cond.clone(), t, &None));
-            let z = if j > 0 { normal(n * ad, g) } else { vec![0.0; n * ad] };
-            self.schedule.ddpm_step(&mut x, &eps, &z, j, self.noise);
-        }
-        debug_assert_eq!(cond.dims()[1], cd);
+        let x = sample_candidates(
+            &self.pi[which],
+            cond,
+            n,
+            ad,
+            &self.schedule,
+            self.noise,
+            g,
+            &self.device,
+        );
         let zt = self.cost_t.enc.forward(s, None).repeat_dim(0, n);
         let q = host(
             self.cost_t
                 .q_agg(Tensor::cat(vec![zt, tensor2(x.clone(), [n, ad], &self.device)], 1)),
         );
-        let best = crate::algo::fisor::argmin(&q);
-        let unscale = |row: &[f32]| {
-            row.iter()
-                .enumerate()
-                .map(|(k, v)| v * self.action_half[k] + self.action_mid[k])
-                .collect::<Vec<f32>>()
-        };
-        let candidates: Vec<(Vec<f32>, f32)> = (0..n).map(|i| (unscale(&x[i * ad..(i + 1) * ad]), q[i])).collect();
+        let (candidates, best) = rank_candidates(&x, &q, ad, &self.action_mid, &self.action_half);
         Decision {
             action: candidates[best].0.clone(),
             branch,
