@@ -208,3 +208,129 @@ async fn served_actions_match_the_runtime_for_every_algorithm() {
     assert_eq!(err.code(), tonic::Code::InvalidArgument);
     assert!(err.message().contains("not finite"), "{}", err.message());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn aliases_move_after_warming_roll_back_and_streams_keep_their_version() {
+    let server = TestServer::start().await;
+    let ds = upload_generated(&server, "velocity-runner", 3, 2).await;
+    let a = train(&server, "bc-all", &ds, json!({"preset": "tiny", "steps": 20})).await;
+    let b = train(&server, "fisor", &ds, json!({"preset": "tiny", "steps": 20})).await;
+    let c = train(&server, "bc-safe", &ds, json!({"preset": "tiny", "steps": 20})).await;
+    let put = |name: &str, policy: &str| {
+        server
+            .http
+            .put(server.url(&format!("/v1/aliases/{name}")))
+            .bearer_auth(&server.admin)
+            .json(&json!({"policy": policy}))
+            .send()
+    };
+    let act = |who: &str| {
+        server
+            .http
+            .post(server.url(&format!("/v1/policies/{who}/act")))
+            .bearer_auth(&server.admin)
+            .json(&json!({"observation": [0.1, 0.0], "seed": 1}))
+            .send()
+    };
+    let r = put("production", &a).await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let v: serde_json::Value = act("production").await.unwrap().json().await.unwrap();
+    assert_eq!(v["policy"], a.as_str());
+
+    // A stream opened on the alias keeps its version when the alias moves mid-episode.
+    let mut grpc = pb::policy_service_client::PolicyServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ActRequest>(4);
+    let step = || pb::ActRequest {
+        policy: "production".into(),
+        observation: vec![0.1, 0.0],
+        options: None,
+    };
+    tx.send(step()).await.unwrap();
+    let mut req = tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx));
+    req.metadata_mut()
+        .insert("authorization", format!("Bearer {}", server.admin).parse().unwrap());
+    let mut replies = grpc.act_stream(req).await.unwrap().into_inner();
+    assert_eq!(replies.message().await.unwrap().unwrap().policy, a);
+    let r = put("production", &b).await.unwrap();
+    let moved: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(moved["previous"], a.as_str());
+    tx.send(step()).await.unwrap();
+    assert_eq!(
+        replies.message().await.unwrap().unwrap().policy,
+        a,
+        "the episode stays on its version"
+    );
+    drop(tx);
+    let v: serde_json::Value = act("production").await.unwrap().json().await.unwrap();
+    assert_eq!(v["policy"], b.as_str(), "new calls use the new target");
+    assert!(v["q_h"].is_number());
+
+    // A policy that cannot load leaves the alias where it was.
+    std::fs::write(
+        server.dir.path().join("policies").join(&c).join("policy.bpk"),
+        b"garbage",
+    )
+    .unwrap();
+    let r = put("production", &c).await.unwrap();
+    assert_eq!(r.status().as_u16(), 500);
+    let r = put("production", "pol_missing").await.unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    let (_, info) = server.get_json("/v1/aliases/production").await;
+    assert_eq!(info["policy"], b.as_str());
+    assert_eq!(info["history"].as_array().unwrap().len(), 2);
+
+    // Rollback returns to the previous target; bad names are refused.
+    let r = server
+        .http
+        .post(server.url("/v1/aliases/production/rollback"))
+        .bearer_auth(&server.admin)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let v: serde_json::Value = act("production").await.unwrap().json().await.unwrap();
+    assert_eq!(v["policy"], a.as_str());
+    assert_eq!(put("pol_sneaky", &a).await.unwrap().status().as_u16(), 400);
+    assert_eq!(put("Prod", &a).await.unwrap().status().as_u16(), 400);
+    let read = server
+        .warden()
+        .create_token("r", warden::auth::Scopes(vec![warden::auth::Scope::Read]))
+        .await
+        .unwrap()
+        .secret;
+    let r = server
+        .http
+        .put(server.url("/v1/aliases/x"))
+        .bearer_auth(&read)
+        .json(&json!({"policy": a}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 403);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn policies_are_listed_and_fetched_by_id_or_alias() {
+    let server = TestServer::start().await;
+    let ds = upload_generated(&server, "velocity-runner", 2, 3).await;
+    let a = train(&server, "bc-all", &ds, json!({"preset": "tiny", "steps": 10})).await;
+    let r = server
+        .http
+        .put(server.url("/v1/aliases/staging"))
+        .bearer_auth(&server.admin)
+        .json(&json!({"policy": a}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let (s1, by_id) = server.get_json(&format!("/v1/policies/{a}")).await;
+    let (s2, by_alias) = server.get_json("/v1/policies/staging").await;
+    assert_eq!((s1, s2), (200, 200));
+    assert_eq!(by_id, by_alias);
+    assert_eq!(by_id["algorithm"], "bc-all");
+    let (_, list) = server.get_json("/v1/aliases").await;
+    assert_eq!(list["aliases"][0]["name"], "staging");
+    assert_eq!(server.get_json("/v1/policies/unknown-alias").await.0, 404);
+}

@@ -38,6 +38,9 @@ pub fn router(state: AppState) -> axum::Router {
         .route("/v1/policies", get(list_policies))
         .route("/v1/policies/{id}", get(get_policy))
         .route("/v1/policies/{id}/act", post(act))
+        .route("/v1/aliases", get(list_aliases))
+        .route("/v1/aliases/{name}", get(get_alias).put(put_alias))
+        .route("/v1/aliases/{name}/rollback", post(rollback_alias))
         .route("/v1/tokens", get(list_tokens).post(create_token))
         .route("/v1/tokens/{id}", delete(revoke_token))
         .fallback(not_found)
@@ -374,4 +377,44 @@ async fn act(
     let served = s.act(&id, b.observation, &opts).await?;
     tracing::info!(policy = %served.policy, branch = ?served.output.branch, latency_us = served.latency_us, "act");
     Ok(Json(served_json(&served)))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AliasBody {
+    policy: String,
+}
+
+async fn put_alias(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(name): Path<String>,
+    body: axum::body::Bytes,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Write).await?;
+    let b: AliasBody = json_body(&body)?;
+    Ok(Json(s.move_alias(&name, &b.policy).await?))
+}
+
+async fn rollback_alias(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(name): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Write).await?;
+    Ok(Json(s.rollback_alias(&name).await?))
+}
+
+async fn get_alias(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    Path(name): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    Ok(Json(s.alias_info(&name).await?))
+}
+
+async fn list_aliases(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers, Scope::Read).await?;
+    Ok(Json(s.list_aliases().await?))
 }

@@ -292,7 +292,9 @@ impl Warden {
         Ok((items, next))
     }
 
-    pub async fn get_policy(&self, id: &str) -> Result<Value, ApiError> {
+    /// A policy's manifest, by id or alias.
+    pub async fn get_policy(&self, id_or_alias: &str) -> Result<Value, ApiError> {
+        let id = &self.resolve_policy(id_or_alias).await?;
         let p = self
             .db
             .policy(id)

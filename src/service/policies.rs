@@ -59,8 +59,9 @@ impl ActRequestOptions {
 }
 
 impl Warden {
-    /// The loaded policy with this id (loaded once, then cached).
-    pub async fn policy_runtime(&self, id: &str) -> Result<Arc<LoadedPolicy>, ApiError> {
+    /// The loaded policy with this id or alias (loaded once, then cached).
+    pub async fn policy_runtime(&self, id_or_alias: &str) -> Result<Arc<LoadedPolicy>, ApiError> {
+        let id = &self.resolve_policy(id_or_alias).await?;
         if let Some(p) = self.policy_cache.lock().ok().and_then(|c| c.get(id).cloned()) {
             return Ok(p);
         }
@@ -150,5 +151,123 @@ impl Warden {
         let p = self.policy_runtime(policy).await?;
         let mut v = self.act_with(p, vec![observation], options).await?;
         v.pop().ok_or_else(|| ApiError::internal("no action computed"))
+    }
+}
+
+/// Prefix of policy ids; alias names may not start with it, so `id_or_alias` is unambiguous.
+pub const POLICY_PREFIX: &str = "pol_";
+
+fn check_alias_name(name: &str) -> Result<(), ApiError> {
+    let ok = !name.is_empty()
+        && name.len() <= 64
+        && !name.starts_with(POLICY_PREFIX)
+        && name
+            .chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || "-_.".contains(c));
+    if !ok {
+        return Err(ApiError::invalid(format!(
+            "alias `{name}`: 1-64 characters of a-z, 0-9, '-', '_', '.', not starting with `{POLICY_PREFIX}`"
+        )));
+    }
+    Ok(())
+}
+
+/// A valid observation of the space (box midpoints, discrete 0) for warm-up calls.
+fn neutral_observation(space: &crate::dataset::Space) -> Vec<f32> {
+    match space {
+        crate::dataset::Space::Box { low, high } => low
+            .iter()
+            .zip(high)
+            .map(|(l, h)| {
+                if l.is_finite() && h.is_finite() {
+                    ((l + h) / 2.0) as f32
+                } else {
+                    0.0f64.clamp(*l, *h) as f32
+                }
+            })
+            .collect(),
+        crate::dataset::Space::Discrete { .. } => vec![0.0],
+    }
+}
+
+impl Warden {
+    /// A policy id, or the id an alias points at.
+    pub async fn resolve_policy(&self, id_or_alias: &str) -> Result<String, ApiError> {
+        if id_or_alias.starts_with(POLICY_PREFIX) {
+            return Ok(id_or_alias.to_string());
+        }
+        self.db
+            .alias(id_or_alias)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("no policy or alias named `{id_or_alias}`")))
+    }
+
+    /// Points an alias at a policy: loads and warms it first (a few forward passes), then
+    /// switches in one transaction. If loading fails the alias does not move. Requests already
+    /// running finish on the policy they resolved.
+    pub async fn move_alias(&self, name: &str, policy_id: &str) -> Result<serde_json::Value, ApiError> {
+        check_alias_name(name)?;
+        let id = self.resolve_policy(policy_id).await?;
+        let policy = self.policy_runtime(&id).await?;
+        let warm = policy.clone();
+        tokio::task::spawn_blocking(move || {
+            let obs = neutral_observation(&warm.manifest.observation_space);
+            for seed in 0..3 {
+                warm.act(
+                    &obs,
+                    &crate::policy::runtime::ActOptions {
+                        seed,
+                        ..Default::default()
+                    },
+                );
+            }
+        })
+        .await
+        .map_err(|e| ApiError::internal(format!("warm-up failed: {e}")))?;
+        let previous = self.db.move_alias(name, &id, &crate::store::now_rfc3339()).await?;
+        tracing::info!(alias = %name, policy = %id, previous = ?previous, "alias moved");
+        Ok(serde_json::json!({"name": name, "policy": id, "previous": previous}))
+    }
+
+    /// Moves an alias back to where it pointed before its latest move.
+    pub async fn rollback_alias(&self, name: &str) -> Result<serde_json::Value, ApiError> {
+        let history = self.db.alias_history(name).await?;
+        let latest = history
+            .first()
+            .ok_or_else(|| ApiError::not_found(format!("no alias named `{name}`")))?;
+        let previous = latest.previous.clone().ok_or_else(|| {
+            ApiError::new(
+                Code::Conflict,
+                format!("alias `{name}` has no earlier target to roll back to"),
+            )
+        })?;
+        self.move_alias(name, &previous).await
+    }
+
+    pub async fn alias_info(&self, name: &str) -> Result<serde_json::Value, ApiError> {
+        let current = self
+            .db
+            .alias(name)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("no alias named `{name}`")))?;
+        let history: Vec<serde_json::Value> = self
+            .db
+            .alias_history(name)
+            .await?
+            .into_iter()
+            .map(|m| serde_json::json!({"policy": m.policy_id, "previous": m.previous, "at": m.at}))
+            .collect();
+        Ok(serde_json::json!({"name": name, "policy": current, "history": history}))
+    }
+
+    pub async fn list_aliases(&self) -> Result<serde_json::Value, ApiError> {
+        let items: Vec<serde_json::Value> = self
+            .db
+            .aliases()
+            .await?
+            .into_iter()
+            .map(|(n, p, at)| serde_json::json!({"name": n, "policy": p, "updated_at": at}))
+            .collect();
+        Ok(serde_json::json!({"aliases": items}))
     }
 }

@@ -2,6 +2,7 @@
 //! (`postgres://…`, for several workers and hosts). Queries use `$N` placeholders, which both
 //! accept; the few statements whose SQL differs (the job claim) branch on [`Backend`].
 
+mod aliases;
 mod datasets;
 mod jobs;
 mod tokens;
@@ -11,6 +12,7 @@ use std::time::Duration;
 use sqlx::any::{AnyPoolOptions, install_default_drivers};
 use sqlx::{AnyPool, Executor};
 
+pub use aliases::AliasMove;
 pub use datasets::DatasetRow;
 pub use jobs::{CheckpointRow, EventRow, JobFilter, JobRow, MetricRow, PolicyRow};
 pub use tokens::TokenRow;
