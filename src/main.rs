@@ -80,6 +80,9 @@ enum Command {
     /// Speed benchmarks (they print numbers; nothing is asserted).
     #[command(subcommand)]
     Bench(BenchCmd),
+    /// Import and export policy artifacts (local data directory; the server may be running).
+    #[command(subcommand)]
+    Policy(PolicyCmd),
     /// Built-in constrained environments.
     #[command(subcommand)]
     Env(EnvCmd),
@@ -230,6 +233,14 @@ enum BehaviorArg {
 }
 
 #[derive(Subcommand)]
+enum PolicyCmd {
+    /// Register an artifact directory (from `warden train --out` or an export).
+    Import { dir: PathBuf },
+    /// Write a registered policy (id or alias) to a new directory.
+    Export { id: String, dir: PathBuf },
+}
+
+#[derive(Subcommand)]
 enum BenchCmd {
     /// Train on a generated dataset and print steps/s per phase and the whole-job time.
     Train {
@@ -340,6 +351,16 @@ async fn run(cli: Cli) -> Result<()> {
         }
         Command::Token(cmd) => token(cmd, cfg).await,
         Command::Env(EnvCmd::List) => env_list(),
+        Command::Policy(cmd) => {
+            let warden = Warden::open(cfg)
+                .await
+                .context("opening the data directory and database")?;
+            let m = match cmd {
+                PolicyCmd::Import { dir } => warden.import_policy(&dir).await?,
+                PolicyCmd::Export { id, dir } => warden.export_policy(&id, &dir).await?,
+            };
+            print_json(&serde_json::to_value(&m)?)
+        }
         Command::Bench(BenchCmd::Train {
             algorithm,
             preset,

@@ -193,3 +193,83 @@ fn bench_train_reports_every_phase_for_both_backends() {
         assert_eq!(r["transitions"], 600);
     }
 }
+
+#[test]
+fn trained_artifacts_import_serve_and_export() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d.mcap");
+    let bin = env!("CARGO_BIN_EXE_warden");
+    assert!(
+        Command::new(bin)
+            .args(["dataset", "generate", "velocity-runner", "--episodes", "3", "--out"])
+            .arg(&data)
+            .status()
+            .unwrap()
+            .success()
+    );
+    let out = dir.path().join("pol");
+    let t = Command::new(bin)
+        .args([
+            "train",
+            "--algorithm",
+            "bc-all",
+            "--algo-config",
+            r#"{"preset":"tiny","steps":20}"#,
+            "--dataset",
+        ])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(t.status.success(), "{}", String::from_utf8_lossy(&t.stderr));
+    let wd = dir.path().join("warden");
+    let imp = Command::new(bin)
+        .args(["policy", "import"])
+        .arg(&out)
+        .arg("--data-dir")
+        .arg(&wd)
+        .output()
+        .unwrap();
+    assert!(imp.status.success(), "{}", String::from_utf8_lossy(&imp.stderr));
+    let m: serde_json::Value = serde_json::from_slice(&imp.stdout).unwrap();
+    let id = m["id"].as_str().unwrap();
+    // Importing again is a no-op; a broken artifact is refused.
+    assert!(
+        Command::new(bin)
+            .args(["policy", "import"])
+            .arg(&out)
+            .arg("--data-dir")
+            .arg(&wd)
+            .status()
+            .unwrap()
+            .success()
+    );
+    let exported = dir.path().join("copy");
+    let exp = Command::new(bin)
+        .args(["policy", "export", id])
+        .arg(&exported)
+        .arg("--data-dir")
+        .arg(&wd)
+        .output()
+        .unwrap();
+    assert!(exp.status.success(), "{}", String::from_utf8_lossy(&exp.stderr));
+    let (a, fa) = warden::policy::artifact::read_dir(&out).unwrap();
+    let (b, fb) = warden::policy::artifact::read_dir(&exported).unwrap();
+    assert_eq!(a.files, b.files);
+    assert_eq!(fa, fb);
+    std::fs::write(out.join("policy.bpk"), b"tampered").unwrap();
+    let bad = Command::new(bin)
+        .args(["policy", "import"])
+        .arg(&out)
+        .arg("--data-dir")
+        .arg(dir.path().join("other"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("sha256"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+}

@@ -271,3 +271,74 @@ impl Warden {
         Ok(serde_json::json!({"aliases": items}))
     }
 }
+
+impl Warden {
+    /// Registers an artifact directory made by `warden train --out` (or exported elsewhere):
+    /// verifies every file, checks that it loads, copies it into the data directory. Importing
+    /// the same artifact again is a no-op.
+    pub async fn import_policy(&self, dir: &std::path::Path) -> Result<crate::policy::artifact::Manifest, ApiError> {
+        let src = dir.to_path_buf();
+        let device = self.config.compute.backend.device();
+        let loaded = tokio::task::spawn_blocking(move || LoadedPolicy::load_dir(&src, &device))
+            .await
+            .map_err(|e| ApiError::internal(e.to_string()))?
+            .map_err(|e| ApiError::invalid(e.to_string()))?;
+        let m = loaded.manifest.clone();
+        if !m.id.starts_with(POLICY_PREFIX) {
+            return Err(ApiError::invalid(format!(
+                "manifest id `{}` does not start with `{POLICY_PREFIX}`",
+                m.id
+            )));
+        }
+        if let Some(existing) = self.db.policy(&m.id).await? {
+            let same: Option<crate::policy::artifact::Manifest> = serde_json::from_str(&existing.manifest).ok();
+            if same.as_ref().map(|e| &e.files) == Some(&m.files) {
+                return Ok(m);
+            }
+            return Err(ApiError::new(
+                Code::Conflict,
+                format!("a different policy with id `{}` exists", m.id),
+            ));
+        }
+        let (_, files) = crate::policy::artifact::read_dir(dir).map_err(|e| ApiError::invalid(e.to_string()))?;
+        let target = self.blobs.policy_dir(&m.id);
+        let manifest = m.clone();
+        let written =
+            tokio::task::spawn_blocking(move || crate::policy::artifact::write_dir(&target, manifest, &files))
+                .await
+                .map_err(|e| ApiError::internal(e.to_string()))?
+                .map_err(|e| ApiError::internal(e.to_string()))?;
+        let row = crate::store::PolicyRow {
+            id: written.id.clone(),
+            job_id: written.job_id.clone(),
+            algorithm: written.algorithm.clone(),
+            dataset_id: written.dataset_id.clone(),
+            manifest: serde_json::to_string(&written).map_err(|e| ApiError::internal(e.to_string()))?,
+            created_at: written.created_at.clone(),
+        };
+        self.db.insert_policy(&row).await?;
+        Ok(written)
+    }
+
+    /// Writes a registered policy's artifact (verified) to a new directory.
+    pub async fn export_policy(
+        &self,
+        id_or_alias: &str,
+        out: &std::path::Path,
+    ) -> Result<crate::policy::artifact::Manifest, ApiError> {
+        let id = self.resolve_policy(id_or_alias).await?;
+        self.db
+            .policy(&id)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("no policy with id `{id}`")))?;
+        let src = self.blobs.policy_dir(&id);
+        let out = out.to_path_buf();
+        tokio::task::spawn_blocking(move || {
+            let (m, files) = crate::policy::artifact::read_dir(&src)?;
+            crate::policy::artifact::write_dir(&out, m, &files)
+        })
+        .await
+        .map_err(|e| ApiError::internal(e.to_string()))?
+        .map_err(|e| ApiError::invalid(e.to_string()))
+    }
+}
