@@ -27,7 +27,7 @@ fn spawn_worker(data: &std::path::Path, db_url: &str) -> Worker {
         .args(["worker", "--workers", "1", "--data-dir"])
         .arg(data)
         .env("WARDEN__STORAGE__DATABASE_URL", db_url)
-        .env("WARDEN__JOBS__LEASE_MS", "1500")
+        .env("WARDEN__JOBS__LEASE_MS", "3000")
         .env("WARDEN__JOBS__HEARTBEAT_MS", "300")
         .env("WARDEN__JOBS__POLL_MS", "50")
         .env("WARDEN__JOBS__PROGRESS_INTERVAL_MS", "20")

@@ -31,7 +31,7 @@ pub fn test_config(dir: &Path) -> Config {
     // Fast queue timings so tests react quickly (correctness never depends on them).
     cfg.jobs.poll_ms = 50;
     cfg.jobs.heartbeat_ms = 200;
-    cfg.jobs.lease_ms = 2000;
+    cfg.jobs.lease_ms = 5000;
     cfg.jobs.progress_interval_ms = 20;
     cfg.jobs.retry_backoff_ms = 100;
     cfg
