@@ -56,16 +56,7 @@ async fn sigkilled_worker_resumes_elsewhere_with_identical_weights() {
 
     let first = spawn_worker(server.dir.path(), &db_url);
     // Kill the worker right after it stored its second checkpoint.
-    let client = server.client();
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, serde_json::Value)>();
-    let path = format!("/v1/jobs/{a}/events");
-    let follower = tokio::spawn(async move {
-        client
-            .events(&path, |k, d| {
-                let _ = tx.send((k.to_string(), serde_json::from_str(d).unwrap_or_default()));
-            })
-            .await
-    });
+    let (mut rx, follower) = server.watch(&a);
     let mut killed_after = 0;
     while let Some((kind, data)) = rx.recv().await {
         if kind == "checkpoint" && data["step"].as_u64().unwrap_or(0) >= 600 {

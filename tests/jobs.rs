@@ -188,17 +188,8 @@ async fn running_job_cancels_within_a_step_and_dataset_in_use_is_protected() {
     )
     .await;
     // Wait for the first progress event, then cancel.
-    let client = server.client();
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<String>();
-    let path = format!("/v1/jobs/{id}/events");
-    let follower = tokio::spawn(async move {
-        client
-            .events(&path, |k, _| {
-                let _ = tx.send(k.to_string());
-            })
-            .await
-    });
-    while let Some(kind) = rx.recv().await {
+    let (mut rx, follower) = server.watch(&id);
+    while let Some((kind, _)) = rx.recv().await {
         if kind == "progress" {
             break;
         }
@@ -363,16 +354,7 @@ async fn shutdown_checkpoints_and_releases_and_a_corrupt_checkpoint_falls_back()
     )
     .await;
     // Wait for two periodic checkpoints.
-    let client = server.client();
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, serde_json::Value)>();
-    let path = format!("/v1/jobs/{id}/events");
-    let follower = tokio::spawn(async move {
-        client
-            .events(&path, |k, d| {
-                let _ = tx.send((k.to_string(), serde_json::from_str(d).unwrap_or_default()));
-            })
-            .await
-    });
+    let (mut rx, follower) = server.watch(&id);
     let mut seen = 0;
     while let Some((k, _)) = rx.recv().await {
         if k == "checkpoint" {

@@ -1,7 +1,6 @@
 //! The `TrainContext` a worker hands its trainer. It runs on the trainer's blocking thread and
 //! reaches the (async) database through the runtime handle.
 
-use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::Instant;
@@ -230,11 +229,6 @@ impl TrainContext for JobContext {
         }
         Ok(None)
     }
-}
-
-/// Scalars helper for trainers' reports.
-pub fn scalars(pairs: &[(&str, f64)]) -> BTreeMap<String, f64> {
-    pairs.iter().map(|(k, v)| (k.to_string(), *v)).collect()
 }
 
 pub fn new_stop() -> Arc<AtomicU8> {

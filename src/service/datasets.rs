@@ -233,7 +233,11 @@ impl Warden {
             }
             Ok(false) => {
                 // A concurrent upload of the same content won the race: keep theirs.
-                self.blobs.remove_dataset(&id)?;
+                let blobs = self.blobs.clone();
+                let dup = id.clone();
+                tokio::task::spawn_blocking(move || blobs.remove_dataset(&dup))
+                    .await
+                    .map_err(|e| ApiError::internal(e.to_string()))??;
                 let existing = self
                     .db
                     .dataset_by_content(&content_hash)

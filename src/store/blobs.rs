@@ -49,10 +49,6 @@ impl Blobs {
         Ok(n)
     }
 
-    pub fn root(&self) -> &Path {
-        &self.root
-    }
-
     fn tmp_dir(&self) -> PathBuf {
         self.root.join("tmp")
     }
@@ -161,10 +157,5 @@ impl Blobs {
             }
         }
         Ok(removed)
-    }
-
-    /// Number of entries in `tmp/` (tests use it to check nothing half-written remains).
-    pub fn scratch_entries(&self) -> usize {
-        fs::read_dir(self.tmp_dir()).map(|d| d.count()).unwrap_or(0)
     }
 }

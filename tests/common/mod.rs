@@ -216,6 +216,28 @@ impl TestServer {
         (status, resp.json().await.unwrap_or(serde_json::Value::Null))
     }
 
+    /// Follows the job's event stream in the background: events arrive on the receiver as
+    /// (kind, data); the handle completes when the stream ends.
+    pub fn watch(
+        &self,
+        id: &str,
+    ) -> (
+        tokio::sync::mpsc::UnboundedReceiver<(String, serde_json::Value)>,
+        tokio::task::JoinHandle<anyhow::Result<()>>,
+    ) {
+        let client = self.client();
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+        let path = format!("/v1/jobs/{id}/events");
+        let handle = tokio::spawn(async move {
+            client
+                .events(&path, |k, d| {
+                    let _ = tx.send((k.to_string(), serde_json::from_str(d).unwrap_or_default()));
+                })
+                .await
+        });
+        (rx, handle)
+    }
+
     /// Follows the job's event stream to its end; returns the (kind, data) events and the
     /// final job record.
     pub async fn follow(&self, id: &str) -> (Vec<(String, serde_json::Value)>, serde_json::Value) {

@@ -85,10 +85,6 @@ impl FisorRuntime {
         })
     }
 
-    pub fn obs_dim(&self) -> usize {
-        self.obs_dim
-    }
-
     /// Runs deployment for one observation with `n` candidates.
     pub fn deploy(&self, obs: &[f32], n: usize, g: &mut Rng) -> Deployed {
         let (od, ad) = (self.obs_dim, self.act_dim);

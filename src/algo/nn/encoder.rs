@@ -108,10 +108,6 @@ impl Encoder {
         };
         unit_rows(self.mlp.forward(x))
     }
-
-    pub fn is_attention(&self) -> bool {
-        self.atn.is_some()
-    }
 }
 
 impl Attention {
