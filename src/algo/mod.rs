@@ -7,6 +7,7 @@ pub mod backend;
 pub mod baselines;
 pub mod checkpoint;
 pub mod config;
+pub mod copo;
 pub mod fisor;
 pub mod iql;
 pub mod nn;

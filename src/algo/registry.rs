@@ -5,16 +5,20 @@ use serde_json::Value;
 
 use super::Trainer;
 use super::baselines::bc::{Bc, BcConfig};
+use super::baselines::bplc::{Bplc, BplcConfig};
+use super::copo::{Copo, CopoConfig};
 use super::fisor::{Fisor, FisorConfig};
 use super::sdqc::{Sdqc, SdqcConfig};
 
 /// Job algorithms that train on a dataset.
-pub const TRAINING: [&str; 4] = ["bc-all", "bc-safe", "fisor", "sdqc"];
+pub const TRAINING: [&str; 6] = ["bc-all", "bc-safe", "bplc", "copo", "fisor", "sdqc"];
 
 /// Validates `config` for `algorithm` and returns it with every default filled in.
 pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
     match algorithm {
         "bc-all" | "bc-safe" => BcConfig::parse(config).map(|(_, echo)| echo),
+        "bplc" => BplcConfig::parse(config).map(|(_, echo)| echo),
+        "copo" => CopoConfig::parse(config).map(|(_, echo)| echo),
         "fisor" => FisorConfig::parse(config).map(|(_, echo)| echo),
         "sdqc" => SdqcConfig::parse(config).map(|(_, echo)| echo),
         other => Err(format!(
@@ -39,6 +43,14 @@ pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Tra
                 safe_only: algorithm == "bc-safe",
                 seed,
             }))
+        }
+        "bplc" => {
+            let (config, _) = BplcConfig::parse(config)?;
+            Ok(Box::new(Bplc { config, seed }))
+        }
+        "copo" => {
+            let (config, _) = CopoConfig::parse(config)?;
+            Ok(Box::new(Copo { config, seed }))
         }
         "fisor" => {
             let (config, _) = FisorConfig::parse(config)?;

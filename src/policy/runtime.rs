@@ -85,8 +85,66 @@ impl BcRuntime {
     }
 }
 
+/// A tabular policy π(a|s) (COPO, BPLC on discrete datasets): sampled with the call's seed, or
+/// its argmax in deterministic mode.
+pub struct TabularRuntime {
+    actions: usize,
+    policy: Vec<f64>,
+    deterministic: bool,
+}
+
+impl TabularRuntime {
+    fn load(m: &Manifest, files: &[(String, Vec<u8>)]) -> Result<Self, String> {
+        let t = &m.serving["tabular"];
+        let states = t["states"].as_u64().ok_or("serving.tabular.states missing")? as usize;
+        let actions = t["actions"].as_u64().ok_or("serving.tabular.actions missing")? as usize;
+        let bytes = files
+            .iter()
+            .find(|f| f.0 == "policy.json")
+            .map(|f| &f.1)
+            .ok_or("missing policy.json")?;
+        let policy: Vec<f64> = serde_json::from_slice(bytes).map_err(|e| format!("policy.json: {e}"))?;
+        if policy.len() != states * actions || actions == 0 {
+            return Err(format!(
+                "policy.json has {} entries, expected {states} states × {actions} actions",
+                policy.len()
+            ));
+        }
+        Ok(Self {
+            actions,
+            policy,
+            deterministic: t["mode"] == "deterministic",
+        })
+    }
+
+    pub fn act(&self, obs: &[f32], g: &mut crate::rng::Rng) -> Vec<f32> {
+        use rand::RngExt;
+        let s = obs.first().map_or(0, |v| v.max(0.0) as usize);
+        let row = self.policy.get(s * self.actions..(s + 1) * self.actions).unwrap_or(&[]);
+        let pick = if self.deterministic {
+            row.iter()
+                .enumerate()
+                .fold(0, |b, (a, p)| if *p > row[b] { a } else { b })
+        } else {
+            let u: f64 = g.random();
+            let mut acc = 0.0;
+            let mut pick = row.len().saturating_sub(1);
+            for (a, p) in row.iter().enumerate() {
+                acc += p;
+                if u < acc {
+                    pick = a;
+                    break;
+                }
+            }
+            pick
+        };
+        vec![pick as f32]
+    }
+}
+
 /// A loaded policy of any algorithm.
 pub enum Runtime {
+    Tabular(Box<TabularRuntime>),
     Bc(Box<BcRuntime>),
     Fisor(Box<FisorRuntime>),
     Sdqc(Box<SdqcRuntime>),
@@ -132,6 +190,7 @@ impl LoadedPolicy {
             "bc-all" | "bc-safe" => {
                 Runtime::Bc(Box::new(BcRuntime::load(&manifest, &files, device).map_err(load_err)?))
             }
+            "copo" | "bplc" => Runtime::Tabular(Box::new(TabularRuntime::load(&manifest, &files).map_err(load_err)?)),
             "fisor" => Runtime::Fisor(Box::new(
                 FisorRuntime::load(&manifest.serving, &files, device).map_err(load_err)?,
             )),
@@ -157,6 +216,15 @@ impl LoadedPolicy {
         match &self.runtime {
             Runtime::Bc(b) => ActOutput {
                 action: b.act(obs),
+                branch: None,
+                v_h_low: None,
+                v_h_up: None,
+                q_h: None,
+                seed: o.seed,
+                candidates: None,
+            },
+            Runtime::Tabular(t) => ActOutput {
+                action: t.act(obs, &mut g),
                 branch: None,
                 v_h_low: None,
                 v_h_up: None,

@@ -1,0 +1,12 @@
+//! COPO (Polosky et al., ICML 2022): constrained offline policy optimization by projecting the
+//! reward-optimal visitation onto the cost-feasible set through the Fenchel–Rockafellar dual.
+//! See `copo-dice-notes.md` for the derivation and every correction taken here.
+
+pub mod bound;
+pub mod data;
+pub mod exact;
+pub mod metric;
+pub mod tabular;
+pub mod train;
+
+pub use train::{Copo, CopoConfig};

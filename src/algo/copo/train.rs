@@ -1,0 +1,508 @@
+//! The `copo` job (Algorithm 1) on discrete datasets: empirical model → reward-optimal
+//! visitation d^R (exact average-reward LP on the empirical model, or w_R ≡ 1 when the data
+//! came from a reward-optimal policy) → the constrained projection (learned by descent–ascent,
+//! or solved exactly) → a tabular policy, its cost estimate and upper confidence bound, and —
+//! for gridworld datasets — an exact evaluation on the true model next to the exact optimum.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use super::bound::cost_upper_bound;
+use super::data::{self, Empirical};
+use super::exact::{self, ExactDistance};
+use super::metric::{GroundMetric, pair_metric};
+use super::tabular::{Distance, Hyper, Problem, Sample, State, draw, lr_schedule};
+use crate::algo::checkpoint;
+use crate::algo::config::{Preset, check_range, resolve};
+use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer};
+use crate::dataset::Dataset;
+use crate::env::tabular::TabularModel;
+use crate::rng::{Rng, rng};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DistanceChoice {
+    WassersteinEntropy,
+    /// Plain W1: only with `solver = "exact"` (as a learning objective it is degenerate).
+    Wasserstein,
+    Kl,
+    Chi2,
+    SoftChi2,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Solver {
+    /// Gradient descent–ascent on the dual (the algorithm).
+    Learned,
+    /// The convex program solved by clarabel (the reference).
+    Exact,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EntropyBase {
+    /// Σ over every pair (the paper's counting measure).
+    Counting,
+    /// Relative to the dataset distribution d^D (estimable from samples).
+    Data,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyMode {
+    /// Sample from π(·|s) with the request's seed (what achieves the projected cost).
+    Stochastic,
+    /// argmax_a π(a|s).
+    Deterministic,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CopoConfig {
+    pub preset: Preset,
+    /// Average per-step cost budget β.
+    pub budget: Option<f64>,
+    /// Per-episode cost limit κ, converted to β = κ / mean episode length.
+    pub episode_cost_limit: Option<f64>,
+    pub distance: DistanceChoice,
+    /// Weight α_W of W1.
+    pub alpha_w: f64,
+    /// Weight α_H of the entropy term (WE) or α of the f-divergence.
+    pub alpha_h: f64,
+    pub entropy_base: EntropyBase,
+    pub ground_metric: GroundMetric,
+    /// Grid width for the euclidean / l1-cell metrics (default: from the dataset's gridworld
+    /// metadata).
+    pub grid_width: Option<usize>,
+    /// Algorithm 1 line 1: the data came from a reward-optimal policy, so d^R = d^D (w_R ≡ 1).
+    pub reward_optimal_data: bool,
+    pub solver: Solver,
+    /// Learned solver: transitions per step; 0 = exact expectations under the empirical model.
+    pub batch_size: usize,
+    pub steps: u64,
+    pub lr_tables: f64,
+    pub lr_scalars: f64,
+    pub lr_policy: f64,
+    /// Final learning-rate fraction of the cosine schedule.
+    pub lr_floor: f64,
+    /// κ_L of the all-pairs Lipschitz penalty on the critic g.
+    pub lipschitz_penalty: f64,
+    /// The returned policy's estimated cost may exceed β by this much before the job reports
+    /// the budget infeasible.
+    pub feasibility_tolerance: f64,
+    /// Confidence level of the cost upper bound.
+    pub confidence: f64,
+    pub policy_mode: PolicyMode,
+    pub checkpoint_every: u64,
+    pub report_every: u64,
+}
+
+fn defaults(p: Preset) -> Value {
+    // λ moves at most ~lr_scalars per step: short runs need a larger rate to reach λ*.
+    let (steps, lr_scalars) = match p {
+        Preset::Tiny => (5_000, 5e-3),
+        Preset::CpuSmall => (30_000, 1e-3),
+        Preset::Paper => (50_000, 1e-3),
+    };
+    json!({
+        "budget": null, "episode_cost_limit": null, "distance": "wasserstein-entropy", "alpha_w": 1.0,
+        "alpha_h": 0.1, "entropy_base": "counting", "ground_metric": "euclidean", "grid_width": null,
+        "reward_optimal_data": false, "solver": "learned", "batch_size": 0, "steps": steps,
+        "lr_tables": 1e-2, "lr_scalars": lr_scalars, "lr_policy": 1e-2, "lr_floor": 0.01,
+        "lipschitz_penalty": 100.0, "feasibility_tolerance": 0.02, "confidence": 0.95,
+        "policy_mode": "stochastic", "checkpoint_every": steps / 5, "report_every": 100,
+    })
+}
+
+impl CopoConfig {
+    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+        let (c, echo): (CopoConfig, Value) = resolve(v, defaults)?;
+        check_range("steps", c.steps, 1, 100_000_000)?;
+        check_range("batch_size", c.batch_size, 0, 1 << 20)?;
+        check_range("checkpoint_every", c.checkpoint_every, 1, u64::MAX)?;
+        check_range("report_every", c.report_every, 1, u64::MAX)?;
+        for (k, v) in [("budget", c.budget), ("episode_cost_limit", c.episode_cost_limit)] {
+            if let Some(v) = v
+                && !(v >= 0.0 && v.is_finite())
+            {
+                return Err(format!("`{k}`: {v} must be a finite number >= 0"));
+            }
+        }
+        for (k, v) in [
+            ("alpha_w", c.alpha_w),
+            ("alpha_h", c.alpha_h),
+            ("lr_tables", c.lr_tables),
+            ("lr_scalars", c.lr_scalars),
+            ("lr_policy", c.lr_policy),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("`{k}`: {v} must be > 0"));
+            }
+        }
+        if !(c.confidence > 0.0 && c.confidence < 1.0) {
+            return Err(format!("`confidence`: {} is outside (0, 1)", c.confidence));
+        }
+        if !(0.0..=1.0).contains(&c.lr_floor) {
+            return Err(format!("`lr_floor`: {} is outside [0, 1]", c.lr_floor));
+        }
+        if c.distance == DistanceChoice::Wasserstein && c.solver == Solver::Learned {
+            return Err(
+                "`distance`: \"wasserstein\" (W1 alone) is only available with `solver: \"exact\"`; its dual is degenerate as a learning objective — use \"wasserstein-entropy\"".into(),
+            );
+        }
+        if c.batch_size > 0
+            && c.entropy_base == EntropyBase::Counting
+            && c.distance == DistanceChoice::WassersteinEntropy
+        {
+            return Err(
+                "`entropy_base`: \"counting\" needs exact expectations (`batch_size: 0`); minibatches need \"data\""
+                    .into(),
+            );
+        }
+        Ok((c, echo))
+    }
+
+    fn learned_distance(&self) -> Distance {
+        match self.distance {
+            DistanceChoice::WassersteinEntropy | DistanceChoice::Wasserstein => Distance::WassersteinEntropy,
+            DistanceChoice::Kl => Distance::Kl,
+            DistanceChoice::Chi2 => Distance::Chi2,
+            DistanceChoice::SoftChi2 => Distance::SoftChi2,
+        }
+    }
+}
+
+pub struct Copo {
+    pub config: CopoConfig,
+    pub seed: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Checkpoint {
+    state: State,
+    rng: Rng,
+}
+
+/// The pieces every stage shares.
+pub(crate) struct Setup {
+    pub emp: Empirical,
+    pub d_ref: Vec<f64>,
+    pub metric: Vec<f64>,
+    pub base: Vec<f64>,
+    pub budget: data::Budget,
+    pub width: usize,
+}
+
+fn grid_width(c: &CopoConfig, d: &Dataset, states: usize) -> Result<usize, TrainError> {
+    if c.ground_metric == GroundMetric::Discrete {
+        return Ok(states);
+    }
+    if let Some(w) = c.grid_width.or_else(|| data::gridworld_of(d).map(|g| g.size)) {
+        if w * w != states {
+            return Err(TrainError::Config(format!(
+                "`grid_width`: {w}×{w} cells do not match the dataset's {states} states"
+            )));
+        }
+        return Ok(w);
+    }
+    Err(TrainError::Config(format!(
+        "`ground_metric` {:?} needs grid coordinates: set `grid_width`, or use \"discrete\"",
+        c.ground_metric
+    )))
+}
+
+fn setup(c: &CopoConfig, d: &Dataset) -> Result<Setup, TrainError> {
+    let emp = data::empirical(d)?;
+    let budget = data::budget(d, c.budget, c.episode_cost_limit)?;
+    let (ns, na) = (emp.model.states, emp.model.actions);
+    let width = grid_width(c, d, ns)?;
+    let d_ref = if c.reward_optimal_data {
+        emp.d_data.clone()
+    } else {
+        exact::cmdp_lp(&emp.model, None, 1.0).map_err(|e| TrainError::Compute(format!("reward-optimal LP: {e}")))?
+    };
+    let base = match c.entropy_base {
+        EntropyBase::Counting => vec![1.0; ns * na],
+        EntropyBase::Data => emp.d_data.clone(),
+    };
+    Ok(Setup {
+        metric: pair_metric(c.ground_metric, width, na),
+        emp,
+        d_ref,
+        base,
+        budget,
+        width,
+    })
+}
+
+fn exact_distance(c: &CopoConfig) -> ExactDistance {
+    match c.distance {
+        DistanceChoice::Wasserstein => ExactDistance::W1 { alpha_w: c.alpha_w },
+        DistanceChoice::WassersteinEntropy => ExactDistance::WassersteinEntropy {
+            alpha_w: c.alpha_w,
+            alpha_h: c.alpha_h,
+        },
+        // The exact program covers KL; χ² variants are compared through KL's reference.
+        DistanceChoice::Kl | DistanceChoice::Chi2 | DistanceChoice::SoftChi2 => ExactDistance::Kl { alpha: c.alpha_h },
+    }
+}
+
+fn rates_json(model: &TabularModel, occupancy: &[f64]) -> Value {
+    let r = model.rates(occupancy);
+    json!({"reward": r.reward, "cost": r.cost})
+}
+
+/// The exact evaluation block of a gridworld result.
+pub(crate) fn gridworld_exact(d: &Dataset, pi: &[f64], beta: f64) -> Option<Value> {
+    let g = data::gridworld_of(d)?;
+    let truth = g.model();
+    let policy = truth.evaluate_average(pi);
+    let optimum = exact::cmdp_lp(&truth, Some(beta), 1.0)
+        .map(|o| rates_json(&truth, &o))
+        .unwrap_or_else(|e| json!({"error": e.to_string()}));
+    let unconstrained = exact::cmdp_lp(&truth, None, 1.0).ok()?;
+    Some(json!({
+        "model": "true gridworld model, average reward from the centre (Cesàro limit)",
+        "policy": {"reward": policy.reward, "cost": policy.cost},
+        "optimum": optimum,
+        "unconstrained": rates_json(&truth, &unconstrained),
+        "truth_d_ref": unconstrained,
+    }))
+}
+
+/// A solved projection.
+struct Solved {
+    pi: Vec<f64>,
+    /// λ of the learned dual (the exact program's multiplier is not extracted).
+    lambda: Option<f64>,
+    /// Final dual value (learned) or the exact objective.
+    dual: Option<f64>,
+    critic_lipschitz: Option<f64>,
+}
+
+impl Copo {
+    fn projection_exact(&self, s: &Setup) -> Result<Solved, TrainError> {
+        let p = exact::projection(
+            &s.emp.model,
+            &s.d_ref,
+            s.budget.beta,
+            exact_distance(&self.config),
+            &s.metric,
+            &s.base,
+        )
+        .map_err(|e| TrainError::Data(format!("exact projection at β = {}: {e}", s.budget.beta)))?;
+        Ok(Solved {
+            pi: exact::policy_from_occupancy(&p.d, s.emp.model.actions),
+            lambda: None,
+            dual: Some(p.objective),
+            critic_lipschitz: None,
+        })
+    }
+
+    fn projection_learned(&self, s: &Setup, ctx: &mut dyn TrainContext) -> Result<Solved, TrainError> {
+        let c = &self.config;
+        let (ns, na) = (s.emp.model.states, s.emp.model.actions);
+        let problem = Problem {
+            model: s.emp.model.clone(),
+            d_ref: s.d_ref.clone(),
+            base: s.base.clone(),
+            metric: s.metric.clone(),
+            budget: s.budget.beta,
+            distance: c.learned_distance(),
+            alpha_w: c.alpha_w,
+            alpha: c.alpha_h,
+            lipschitz_penalty: c.lipschitz_penalty,
+        };
+        let samples: Vec<Sample> = s
+            .emp
+            .samples
+            .iter()
+            .map(|smp| Sample {
+                w_ref: if s.emp.d_data[smp.x] > 0.0 {
+                    s.d_ref[smp.x] / s.emp.d_data[smp.x]
+                } else {
+                    0.0
+                },
+                ..*smp
+            })
+            .collect();
+        let hyper = Hyper {
+            lr_tables: c.lr_tables,
+            lr_scalars: c.lr_scalars,
+            lr_policy: c.lr_policy,
+            batch_size: c.batch_size,
+        };
+        let (mut st, mut g) = match ctx.load_checkpoint()? {
+            Some(bytes) => {
+                let (cp, _): (Checkpoint, _) = checkpoint::decode(&bytes)?;
+                (cp.state, cp.rng)
+            }
+            None => (State::new(ns, na), rng(self.seed)),
+        };
+        let save = |st: &State, g: &Rng| {
+            checkpoint::encode(
+                &Checkpoint {
+                    state: st.clone(),
+                    rng: g.clone(),
+                },
+                &[],
+            )
+        };
+        let mut batch = Vec::with_capacity(c.batch_size);
+        let mut last = None;
+        while st.step < c.steps {
+            if let Some(stop) = ctx.stop_requested() {
+                if stop == Stop::Shutdown {
+                    ctx.save_checkpoint("projection", st.step, save(&st, &g)?, false)?;
+                }
+                return Err(TrainError::Stopped(stop));
+            }
+            let scale = lr_schedule(st.step, c.steps, c.lr_floor);
+            let stats = if c.batch_size > 0 {
+                draw(&samples, c.batch_size, &mut g, &mut batch);
+                problem.step(&mut st, &hyper, scale, Some(&batch))
+            } else {
+                problem.step(&mut st, &hyper, scale, None)
+            };
+            if !stats.dual.is_finite() {
+                return Err(TrainError::Compute(format!(
+                    "the dual diverged at step {} (λ = {}); lower the learning rates",
+                    st.step, st.lambda
+                )));
+            }
+            last = Some(stats);
+            if st.step % c.report_every == 0 || st.step == c.steps {
+                ctx.report(&Progress {
+                    phase: "projection".into(),
+                    step: st.step,
+                    total: c.steps,
+                    scalars: BTreeMap::from([
+                        ("dual".to_string(), stats.dual),
+                        ("lambda".to_string(), stats.lambda),
+                        ("cost".to_string(), stats.cost),
+                        ("mass_error".to_string(), stats.mass_error),
+                    ]),
+                });
+            }
+            if st.step % c.checkpoint_every == 0 && st.step < c.steps {
+                ctx.save_checkpoint("projection", st.step, save(&st, &g)?, false)?;
+            }
+        }
+        ctx.save_checkpoint("projection", st.step, save(&st, &g)?, true)?;
+        let lip = if problem.distance.uses_critic() {
+            problem.critic_lipschitz(&st)
+        } else {
+            f64::NAN
+        };
+        Ok(Solved {
+            pi: st.policy(na),
+            lambda: Some(st.lambda),
+            dual: last.map(|s| s.dual),
+            critic_lipschitz: lip.is_finite().then_some(lip),
+        })
+    }
+}
+
+impl Trainer for Copo {
+    fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
+        let c = &self.config;
+        let s = setup(c, d)?;
+        let (ns, na) = (s.emp.model.states, s.emp.model.actions);
+        ctx.report(&Progress {
+            phase: "model".into(),
+            step: 1,
+            total: 1,
+            scalars: BTreeMap::from([
+                ("pairs_seen".to_string(), s.emp.seen as f64),
+                ("budget".to_string(), s.budget.beta),
+            ]),
+        });
+        let Solved {
+            pi,
+            lambda,
+            dual,
+            critic_lipschitz,
+        } = match c.solver {
+            Solver::Learned => self.projection_learned(&s, ctx)?,
+            Solver::Exact => self.projection_exact(&s)?,
+        };
+        let model = &s.emp.model;
+        let occ = model.average_occupancy(&pi);
+        let est = model.rates(&occ);
+        let reference = model.rates(&s.d_ref);
+        if est.cost > s.budget.beta + c.feasibility_tolerance {
+            let hint = if c.distance == DistanceChoice::WassersteinEntropy {
+                "λ may not have reached its optimum: raise `steps` or `lr_scalars`, or the budget"
+            } else {
+                "an f-divergence cannot move the policy off the reference's support; try \"wasserstein-entropy\" or a larger budget"
+            };
+            return Err(TrainError::Data(format!(
+                "budget β = {:.4} is infeasible for this projection: the returned policy's estimated cost is {:.4} (λ = {:.3}); {hint}",
+                s.budget.beta,
+                est.cost,
+                lambda.unwrap_or(f64::NAN)
+            )));
+        }
+        let tau: Vec<f64> = occ
+            .iter()
+            .zip(&s.emp.d_data)
+            .map(|(o, dd)| if *dd > 0.0 { o / dd } else { 0.0 })
+            .collect();
+        let bound = cost_upper_bound(&s.emp.samples, &tau, ns, na, c.confidence);
+        let w1 = exact::wasserstein1(&occ, &s.d_ref, &s.metric).unwrap_or(f64::NAN);
+        let mut result = json!({
+            "budget": s.budget.beta,
+            "budget_source": s.budget.source,
+            "distance": c.distance,
+            "solver": c.solver,
+            "lambda": lambda,
+            "dual": dual,
+            "critic_lipschitz": critic_lipschitz,
+            "cost_estimate": est.cost,
+            "reward_estimate": est.reward,
+            "cost_upper_bound": bound.upper,
+            "confidence": bound.confidence,
+            "w1_to_reference": w1,
+            "reference": {"reward": reference.reward, "cost": reference.cost},
+            "pairs_seen": s.emp.seen,
+            "pairs": ns * na,
+            "grid_width": s.width,
+        });
+        if let Some(mut ex) = gridworld_exact(d, &pi, s.budget.beta) {
+            // The exact projection on the true model, for comparison with the learned one.
+            if let Some(truth) = data::gridworld_of(d) {
+                let tm = truth.model();
+                let d_ref: Vec<f64> = serde_json::from_value(ex["truth_d_ref"].clone()).unwrap_or_default();
+                let d_ref = if c.reward_optimal_data { s.d_ref.clone() } else { d_ref };
+                let base = match c.entropy_base {
+                    EntropyBase::Counting => vec![1.0; ns * na],
+                    EntropyBase::Data => s.emp.d_data.clone(),
+                };
+                ex["projection"] =
+                    match exact::projection(&tm, &d_ref, s.budget.beta, exact_distance(c), &s.metric, &base) {
+                        Ok(p) => json!({"reward": tm.rates(&p.d).reward, "cost": tm.rates(&p.d).cost, "w1": p.w1}),
+                        Err(e) => json!({"error": e.to_string()}),
+                    };
+            }
+            if let Some(o) = ex.as_object_mut() {
+                o.remove("truth_d_ref");
+            }
+            result["exact"] = ex;
+        }
+        let table = serde_json::to_vec(&pi).map_err(|e| TrainError::Compute(e.to_string()))?;
+        Ok(TrainOutcome {
+            artifact: Artifact {
+                files: vec![("policy.json".into(), table)],
+                serving: json!({
+                    "tabular": {"states": ns, "actions": na, "mode": c.policy_mode},
+                    "cost_estimate": est.cost,
+                    "cost_upper_bound": bound.upper,
+                }),
+            },
+            result,
+        })
+    }
+}

@@ -1,0 +1,259 @@
+//! COPO and BPLC on gridworld datasets: the learned projection lands on the exact one, λ
+//! behaves (0 when slack, > 0 when binding), f-divergences report infeasibility instead of
+//! returning a violating policy, the cost bound dominates the estimate and shrinks with data,
+//! BPLC keeps the budgets, and both run as jobs whose policies serve over REST.
+
+mod common;
+
+use std::io::Cursor;
+
+use common::*;
+use serde_json::{Value, json};
+use warden::algo::{Progress, Stop, TrainContext, TrainError, registry};
+use warden::dataset::write::Layout;
+use warden::env::behavior::BehaviorSpec;
+use warden::env::generate::{GenerateSpec, generate_into};
+
+#[derive(Debug)]
+struct Mem {
+    checkpoints: Vec<Vec<u8>>,
+    reports: Vec<Progress>,
+}
+
+impl TrainContext for Mem {
+    fn device(&self) -> burn::tensor::Device {
+        burn::tensor::Device::flex()
+    }
+    fn attempt(&self) -> u32 {
+        1
+    }
+    fn report(&mut self, p: &Progress) {
+        self.reports.push(p.clone());
+    }
+    fn stop_requested(&self) -> Option<Stop> {
+        None
+    }
+    fn save_checkpoint(&mut self, _: &str, _: u64, data: Vec<u8>, _: bool) -> Result<(), TrainError> {
+        self.checkpoints.push(data);
+        Ok(())
+    }
+    fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, TrainError> {
+        Ok(None)
+    }
+}
+
+/// Uniform-random gridworld data (the COPO paper's), `episodes` × `len` steps.
+fn gridworld_bytes(episodes: u32, len: u32, seed: u64) -> Vec<u8> {
+    let spec = GenerateSpec {
+        env: "gridworld".into(),
+        params: warden::env::Params::parse_args(&[format!("episode_len={len}")]).unwrap(),
+        behavior: BehaviorSpec::Random,
+        episodes,
+        seed,
+        layout: Layout::default(),
+    };
+    generate_into(&spec, Cursor::new(Vec::new()), |_| {})
+        .unwrap()
+        .0
+        .into_inner()
+}
+
+fn gridworld(episodes: u32, len: u32, seed: u64) -> warden::dataset::Dataset {
+    warden::dataset::decode(&gridworld_bytes(episodes, len, seed)[..], "/warden/transitions")
+        .unwrap()
+        .dataset
+}
+
+fn run(algorithm: &str, d: &warden::dataset::Dataset, config: Value) -> Result<(Value, Mem), TrainError> {
+    let config = registry::validate(algorithm, &config).map_err(TrainError::Config)?;
+    let t = registry::trainer(algorithm, &config, 7).map_err(TrainError::Config)?;
+    let mut ctx = Mem {
+        checkpoints: vec![],
+        reports: vec![],
+    };
+    let out = t.run(d, &mut ctx)?;
+    Ok((out.result, ctx))
+}
+
+fn f(v: &Value, p: &str) -> f64 {
+    v.pointer(p)
+        .and_then(Value::as_f64)
+        .unwrap_or_else(|| panic!("{p} missing in {v}"))
+}
+
+#[test]
+fn learned_projection_lands_on_the_exact_one_and_lambda_tracks_the_budget() {
+    let d = gridworld(200, 100, 1);
+    // β = 0.4 binds (the reward-optimal loop costs 0.625), β = 0.8 is slack.
+    let (binding, ctx) = run("copo", &d, json!({"preset": "tiny", "budget": 0.4, "steps": 20000})).unwrap();
+    eprintln!("β=0.4: {binding}");
+    let (pol, proj) = (f(&binding, "/exact/policy/cost"), f(&binding, "/exact/projection/cost"));
+    assert!(
+        (pol - proj).abs() < 0.01,
+        "learned cost {pol} vs exact projection {proj}"
+    );
+    assert!(pol <= 0.4 + 0.01, "budget kept: {pol}");
+    assert!((f(&binding, "/exact/policy/reward") - f(&binding, "/exact/projection/reward")).abs() < 0.02);
+    assert!(f(&binding, "/lambda") > 1e-2, "binding budget: λ > 0");
+    assert!((f(&binding, "/cost_estimate") - 0.4).abs() < 0.02);
+    assert!(f(&binding, "/critic_lipschitz") <= 1.0 + 1e-2);
+    // The exact optimum of the CMDP (0.75 + 0.4β) is at least the projection's reward.
+    assert!((f(&binding, "/exact/optimum/reward") - 0.91).abs() < 1e-6);
+    assert!(f(&binding, "/exact/optimum/reward") >= f(&binding, "/exact/policy/reward") - 1e-6);
+    assert!(ctx.reports.iter().any(|p| p.phase == "projection"));
+
+    let (slack, _) = run("copo", &d, json!({"preset": "tiny", "budget": 0.8, "steps": 20000})).unwrap();
+    eprintln!("β=0.8: {slack}");
+    assert!(f(&slack, "/lambda") < 1e-3, "slack budget: λ → 0");
+    assert!(f(&slack, "/exact/policy/reward") > 0.98);
+    assert!((f(&slack, "/exact/policy/cost") - 0.625).abs() < 0.01);
+}
+
+#[test]
+fn minibatch_copo_matches_the_exact_projection_relative_to_the_data() {
+    let d = gridworld(200, 100, 2);
+    let config = json!({"preset": "tiny", "budget": 0.4, "steps": 30000, "batch_size": 512,
+                        "entropy_base": "data", "lr_tables": 3e-3, "lr_policy": 3e-3});
+    let (r, _) = run("copo", &d, config).unwrap();
+    eprintln!("minibatch: {r}");
+    let (pol, proj) = (f(&r, "/exact/policy/cost"), f(&r, "/exact/projection/cost"));
+    assert!((pol - proj).abs() < 0.03, "learned cost {pol} vs exact {proj}");
+    assert!(pol <= 0.4 + 0.03);
+    assert!((f(&r, "/exact/policy/reward") - f(&r, "/exact/projection/reward")).abs() < 0.06);
+}
+
+#[test]
+fn kl_cannot_leave_the_reference_support_and_says_so() {
+    let d = gridworld(100, 100, 3);
+    let e = run("copo", &d, json!({"preset": "tiny", "budget": 0.4, "distance": "kl"})).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("infeasible") && msg.contains("0.4") && msg.contains("support"),
+        "{msg}"
+    );
+    // Slack budgets are fine with KL (the projection is the reference itself).
+    let (ok, _) = run("copo", &d, json!({"preset": "tiny", "budget": 0.8, "distance": "kl"})).unwrap();
+    assert!((f(&ok, "/exact/policy/cost") - 0.625).abs() < 0.02, "{ok}");
+}
+
+#[test]
+fn exact_solver_reproduces_the_w1_reference_through_the_job_config() {
+    let d = gridworld(100, 100, 4);
+    let (r, _) = run(
+        "copo",
+        &d,
+        json!({"budget": 0.5, "solver": "exact", "distance": "wasserstein"}),
+    )
+    .unwrap();
+    // Empirical model = true model on a fully covered deterministic grid.
+    assert_eq!(r["pairs_seen"], 100);
+    assert!((f(&r, "/w1_to_reference") - 0.1683).abs() < 2e-3, "{r}");
+    assert!((f(&r, "/exact/projection/w1") - 0.1683).abs() < 1e-3);
+    assert!((f(&r, "/exact/policy/cost") - 0.5).abs() < 1e-3);
+    // Plain W1 is refused for the learned solver, with the reason.
+    let e = registry::validate("copo", &json!({"distance": "wasserstein"})).unwrap_err();
+    assert!(e.contains("exact"), "{e}");
+}
+
+#[test]
+fn cost_bound_dominates_the_estimate_and_shrinks_with_more_data() {
+    let mut gaps = vec![];
+    for episodes in [25, 100] {
+        let d = gridworld(episodes, 100, 5);
+        let (r, _) = run("copo", &d, json!({"budget": 0.5, "solver": "exact"})).unwrap();
+        let (point, ub) = (f(&r, "/cost_estimate"), f(&r, "/cost_upper_bound"));
+        assert!(ub >= point, "{ub} < {point}");
+        assert_eq!(f(&r, "/confidence"), 0.95);
+        gaps.push(ub - point);
+    }
+    eprintln!("UB − estimate: {gaps:?}");
+    assert!(gaps[1] < gaps[0] && gaps[0] > 0.0, "{gaps:?}");
+}
+
+#[test]
+fn budget_comes_from_the_config_or_the_dataset_threshold() {
+    let d = gridworld(20, 100, 6);
+    // Generated gridworld data declares κ = β·episode_len with β = 0.5 by default.
+    let (r, _) = run("copo", &d, json!({"solver": "exact"})).unwrap();
+    assert!((f(&r, "/budget") - 0.5).abs() < 1e-9, "{r}");
+    assert!(r["budget_source"].as_str().unwrap().contains("cost_threshold"));
+    let (r, _) = run("copo", &d, json!({"solver": "exact", "episode_cost_limit": 40.0})).unwrap();
+    assert!((f(&r, "/budget") - 0.4).abs() < 1e-9);
+    // Continuous datasets are refused with the reason.
+    let bytes = mcap_bytes(
+        &transitions(2, 10, 3, 2),
+        &declared(box_space(3), box_space(2)),
+        Layout::default(),
+    );
+    let cont = warden::dataset::decode(&bytes[..], "/warden/transitions")
+        .unwrap()
+        .dataset;
+    let e = run("copo", &cont, json!({"budget": 0.3})).unwrap_err().to_string();
+    assert!(e.contains("discrete") && e.contains("box"), "{e}");
+}
+
+#[test]
+fn bplc_mixture_keeps_the_budgets() {
+    let d = gridworld(100, 100, 8);
+    for beta in [0.4, 0.8] {
+        let (r, ctx) = run("bplc", &d, json!({"preset": "cpu-small", "budget": beta})).unwrap();
+        eprintln!("BPLC β={beta}: {r}");
+        let cost = f(&r, "/exact/policy/cost");
+        assert!(cost <= beta + 0.01, "β={beta}: cost {cost}");
+        assert!(
+            (cost - f(&r, "/exact/mixture/cost")).abs() < 1e-6,
+            "served policy = mixture"
+        );
+        let reward = f(&r, "/exact/policy/reward");
+        assert!((0.70..=1.0 + 1e-9).contains(&reward), "β={beta}: reward {reward}");
+        let gaps: Vec<f64> = ctx.reports.iter().map(|p| p.scalars["gap"]).collect();
+        assert!(gaps.last().unwrap() <= gaps.first().unwrap(), "{gaps:?}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn copo_and_bplc_jobs_serve_their_policies() {
+    let server = TestServer::start().await;
+    let (status, v) = server
+        .upload("grid", gridworld_bytes(40, 100, 9), Some(&server.admin))
+        .await;
+    assert!(status == 201 || status == 200, "{v}");
+    let ds = v["id"].as_str().unwrap().to_string();
+    for (algorithm, config) in [
+        ("copo", json!({"preset": "tiny", "budget": 0.4})),
+        ("bplc", json!({"preset": "tiny", "budget": 0.4})),
+    ] {
+        let (_, job) = server
+            .submit(json!({"algorithm": algorithm, "dataset": ds, "seed": 1, "config": config}))
+            .await;
+        let (_, done) = server.follow(job["id"].as_str().unwrap()).await;
+        assert_eq!(done["state"], "succeeded", "{done}");
+        assert!(done["result"]["cost_estimate"].as_f64().is_some(), "{done}");
+        assert!(done["result"]["exact"]["optimum"]["reward"].as_f64().is_some());
+        let policy = done["policy"].as_str().unwrap();
+        let url = format!("{}/v1/policies/{policy}/act", server.base);
+        let reply: Value = reqwest::Client::new()
+            .post(&url)
+            .bearer_auth(&server.admin)
+            .json(&json!({"observation": [12.0], "seed": 3}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let a = reply["action"][0].as_f64().unwrap();
+        assert!((0.0..4.0).contains(&a) && a.fract() == 0.0, "{reply}");
+        assert_eq!(reply["branch"], "NONE");
+        assert!(reply["v_h_low"].is_null());
+        // Out-of-range states are refused with the bound named.
+        let bad = reqwest::Client::new()
+            .post(&url)
+            .bearer_auth(&server.admin)
+            .json(&json!({"observation": [25.0]}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(bad.status(), 400);
+    }
+}
