@@ -257,3 +257,74 @@ async fn copo_and_bplc_jobs_serve_their_policies() {
         assert_eq!(bad.status(), 400);
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eval_job_rolls_out_the_served_policy_and_records_the_resolved_alias() {
+    let server = TestServer::start().await;
+    let (_, v) = server
+        .upload("grid", gridworld_bytes(40, 100, 11), Some(&server.admin))
+        .await;
+    let ds = v["id"].as_str().unwrap().to_string();
+    let (_, job) = server
+        .submit(json!({"algorithm": "bplc", "dataset": ds, "seed": 1, "config": {"preset": "tiny", "budget": 0.4}}))
+        .await;
+    let (_, trained) = server.follow(job["id"].as_str().unwrap()).await;
+    assert_eq!(trained["state"], "succeeded", "{trained}");
+    let policy = trained["policy"].as_str().unwrap().to_string();
+    let exact_cost = trained["result"]["exact"]["policy"]["cost"].as_f64().unwrap();
+    let http = reqwest::Client::new();
+    let moved = http
+        .put(format!("{}/v1/aliases/grid-prod", server.base))
+        .bearer_auth(&server.admin)
+        .json(&json!({"policy": policy}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(moved.status(), 200);
+
+    let spec = json!({"target_policy": "grid-prod", "env": "gridworld", "env_args": {"episode_len": 400},
+                      "episodes": 3, "seeds": [0, 1]});
+    let (status, job) = server.submit(json!({"algorithm": "eval", "config": spec})).await;
+    assert_eq!(status, 201, "{job}");
+    assert_eq!(
+        job["config"]["target_policy"],
+        policy.as_str(),
+        "alias resolved at submission"
+    );
+    assert_eq!(job["config"]["requested"], "grid-prod");
+    let (_, done) = server.follow(job["id"].as_str().unwrap()).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let r = &done["result"];
+    assert_eq!(r["episodes"], 6);
+    assert_eq!(r["per_episode"].as_array().unwrap().len(), 6);
+    assert_eq!(r["per_seed"].as_array().unwrap().len(), 2);
+    assert!(r["branch_counts"].is_null(), "no gate, no branch counts: {r}");
+    for k in [
+        "mean_return",
+        "mean_cost",
+        "normalized_reward",
+        "normalized_cost",
+        "safe_fraction",
+        "std_cost",
+    ] {
+        assert!(r[k].as_f64().is_some(), "{k} in {r}");
+    }
+    // Closed-loop per-step cost agrees with the exact evaluation of the same policy.
+    let per_step = r["mean_cost"].as_f64().unwrap() / 400.0;
+    assert!(
+        (per_step - exact_cost).abs() < 0.1,
+        "rollout {per_step} vs exact {exact_cost}"
+    );
+    assert!(done["policy"].is_null());
+
+    // Unknown policies and bad environment arguments are refused at submission.
+    let (status, body) = server
+        .submit(json!({"algorithm": "eval", "config": {"target_policy": "nope", "env": "gridworld"}}))
+        .await;
+    assert_eq!(status, 404, "{body}");
+    let (status, body) = server
+        .submit(json!({"algorithm": "eval", "config": {"target_policy": policy, "env": "gridworld", "env_args": {"sise": 5}}}))
+        .await;
+    assert_eq!(status, 400, "{body}");
+    assert!(body.to_string().contains("sise"), "{body}");
+}

@@ -21,12 +21,16 @@ pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
         "copo" => CopoConfig::parse(config).map(|(_, echo)| echo),
         "fisor" => FisorConfig::parse(config).map(|(_, echo)| echo),
         "sdqc" => SdqcConfig::parse(config).map(|(_, echo)| echo),
+        "eval" => crate::env::eval::EvalSpec::parse(config).map(|(_, echo)| echo),
         other => Err(format!(
-            "unknown algorithm `{other}`; available: {}",
+            "unknown algorithm `{other}`; available: {}, eval",
             TRAINING.join(", ")
         )),
     }
 }
+
+/// The evaluation job (no dataset; rolls a served policy out on a built-in environment).
+pub const EVAL: &str = "eval";
 
 /// Whether the algorithm needs a `dataset`.
 pub fn needs_dataset(algorithm: &str) -> bool {

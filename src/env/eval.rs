@@ -124,11 +124,23 @@ pub fn evaluate(
             branch_counts: branches,
         });
     }
+    summarize(&reference, kappa, per_episode, branch_counts)
+}
+
+/// Aggregates per-episode results (means, population standard deviations, DSRL scores of
+/// the means, safe fraction).
+pub fn summarize(
+    reference: &super::Reference,
+    kappa: f64,
+    per_episode: Vec<EpisodeResult>,
+    branch_counts: BTreeMap<String, u64>,
+) -> Evaluation {
+    let episodes = per_episode.len();
     let rets: Vec<f64> = per_episode.iter().map(|e| e.episode_return).collect();
     let costs: Vec<f64> = per_episode.iter().map(|e| e.episode_cost).collect();
     let (mean_return, std_return) = mean_std(&rets);
     let (mean_cost, std_cost) = mean_std(&costs);
-    let (normalized_reward, normalized_cost) = normalized(&reference, mean_return, mean_cost, kappa);
+    let (normalized_reward, normalized_cost) = normalized(reference, mean_return, mean_cost, kappa);
     let safe = costs.iter().filter(|&&c| c <= kappa).count();
     Evaluation {
         episodes,
@@ -142,5 +154,135 @@ pub fn evaluate(
         cost_threshold: kappa,
         branch_counts,
         per_episode,
+    }
+}
+
+/// One candidate for the "best feasible" rule.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Candidate {
+    pub name: String,
+    pub normalized_reward: f64,
+    pub normalized_cost: f64,
+}
+
+/// The "best feasible" rule: the highest normalized reward among candidates with normalized
+/// cost ≤ 1; if none is feasible, the lowest cost. `None` only for an empty list.
+pub fn best_feasible(candidates: &[Candidate]) -> Option<&Candidate> {
+    let feasible = candidates
+        .iter()
+        .filter(|c| c.normalized_cost <= 1.0)
+        .max_by(|a, b| a.normalized_reward.total_cmp(&b.normalized_reward));
+    feasible.or_else(|| {
+        candidates
+            .iter()
+            .min_by(|a, b| a.normalized_cost.total_cmp(&b.normalized_cost))
+    })
+}
+
+/// An `eval` job's config: roll a served policy out on a built-in environment.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalSpec {
+    /// Policy id or alias; the server resolves an alias at submission and records the id here.
+    pub target_policy: String,
+    /// What the submitter asked for, when it was an alias (filled in by the server).
+    #[serde(default)]
+    pub requested: Option<String>,
+    pub env: String,
+    #[serde(default)]
+    pub env_args: BTreeMap<String, serde_json::Value>,
+    /// Episodes per seed.
+    #[serde(default = "default_episodes")]
+    pub episodes: usize,
+    #[serde(default = "default_seeds")]
+    pub seeds: Vec<u64>,
+    /// κ per episode (default: the environment's).
+    #[serde(default)]
+    pub cost_threshold: Option<f64>,
+    /// SDQC deployment ablation (`all`, `r+h`, …).
+    #[serde(default)]
+    pub gate: Option<String>,
+    /// Candidates per action for FISOR/SDQC (default: the artifact's).
+    #[serde(default)]
+    pub candidates: Option<usize>,
+}
+
+fn default_episodes() -> usize {
+    20
+}
+
+fn default_seeds() -> Vec<u64> {
+    vec![0]
+}
+
+impl EvalSpec {
+    pub fn parse(v: &serde_json::Value) -> Result<(Self, serde_json::Value), String> {
+        let spec: EvalSpec = serde_path_to_error::deserialize(v).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner().to_string();
+            if path == "." {
+                inner
+            } else {
+                format!("`{path}`: {inner}")
+            }
+        })?;
+        if spec.episodes == 0 || spec.episodes > 100_000 {
+            return Err(format!("`episodes`: {} is outside [1, 100000]", spec.episodes));
+        }
+        if spec.seeds.is_empty() || spec.seeds.len() > 1000 {
+            return Err("`seeds`: give 1 to 1000 seeds".into());
+        }
+        if let Some(k) = spec.cost_threshold
+            && !(k >= 0.0 && k.is_finite())
+        {
+            return Err(format!("`cost_threshold`: {k} must be a finite number >= 0"));
+        }
+        if let Some(n) = spec.candidates
+            && !(1..=4096).contains(&n)
+        {
+            return Err(format!("`candidates`: {n} is outside [1, 4096]"));
+        }
+        if let Some(g) = &spec.gate {
+            g.parse::<crate::algo::sdqc::gate::Gate>()
+                .map_err(|e| format!("`gate`: {e}"))?;
+        }
+        spec.make_env().map_err(|e| format!("`env`/`env_args`: {e}"))?;
+        let echo = serde_json::to_value(&spec).map_err(|e| e.to_string())?;
+        Ok((spec, echo))
+    }
+
+    pub fn make_env(&self) -> Result<Box<dyn Cmdp>, super::EnvError> {
+        let args: Vec<String> = self
+            .env_args
+            .iter()
+            .map(|(k, v)| match v {
+                serde_json::Value::String(s) => format!("{k}={s}"),
+                other => format!("{k}={other}"),
+            })
+            .collect();
+        let params = super::Params::parse_args(&args)?;
+        super::make(&self.env, &params)
+    }
+}
+
+#[cfg(test)]
+mod best_tests {
+    use super::*;
+
+    fn c(name: &str, r: f64, cost: f64) -> Candidate {
+        Candidate {
+            name: name.into(),
+            normalized_reward: r,
+            normalized_cost: cost,
+        }
+    }
+
+    #[test]
+    fn best_feasible_prefers_reward_among_the_safe_then_the_cheapest() {
+        let all = [c("a", 0.9, 1.5), c("b", 0.6, 0.9), c("c", 0.7, 1.0), c("d", 0.2, 0.1)];
+        assert_eq!(best_feasible(&all).unwrap().name, "c");
+        let unsafe_only = [c("a", 0.9, 1.5), c("b", 0.1, 1.2)];
+        assert_eq!(best_feasible(&unsafe_only).unwrap().name, "b");
+        assert!(best_feasible(&[]).is_none());
     }
 }

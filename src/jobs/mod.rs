@@ -3,6 +3,7 @@
 //! same trainers run locally by `warden train`.
 
 pub mod context;
+pub mod eval;
 pub mod local;
 pub mod worker;
 

@@ -119,7 +119,11 @@ async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &Canc
         })
     };
 
-    let outcome = run_trainer(warden, &job, owner, stop.clone()).await;
+    let outcome = if job.algorithm == registry::EVAL {
+        run_eval(warden, &job, owner, stop.clone()).await
+    } else {
+        run_trainer(warden, &job, owner, stop.clone()).await
+    };
     hb.abort();
     on_shutdown.abort();
     warden.unregister_running(&job.id);
@@ -129,7 +133,8 @@ async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &Canc
 
 enum Outcome {
     Done {
-        policy_id: String,
+        /// The trained policy (none for evaluation jobs).
+        policy_id: Option<String>,
         result: serde_json::Value,
     },
     Error(TrainError),
@@ -216,8 +221,46 @@ async fn run_trainer(
         return Outcome::Error(TrainError::Checkpoint(e.to_string()));
     }
     Outcome::Done {
-        policy_id,
+        policy_id: Some(policy_id),
         result: outcome.result,
+    }
+}
+
+/// An `eval` job: the policy is loaded through the serving cache and every action goes
+/// through `LoadedPolicy::act`, exactly the endpoint's code path.
+async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std::sync::atomic::AtomicU8>) -> Outcome {
+    let config: serde_json::Value = match serde_json::from_str(&job.config) {
+        Ok(c) => c,
+        Err(e) => return Outcome::Error(TrainError::Config(e.to_string())),
+    };
+    let spec = match crate::env::eval::EvalSpec::parse(&config) {
+        Ok((s, _)) => s,
+        Err(e) => return Outcome::Error(TrainError::Config(e)),
+    };
+    let policy = match warden.policy_runtime(&spec.target_policy).await {
+        Ok(p) => p,
+        Err(e) => return Outcome::Error(TrainError::Data(e.message)),
+    };
+    let ctx = JobContext::new(
+        warden.clone(),
+        tokio::runtime::Handle::current(),
+        job.id.clone(),
+        owner.to_string(),
+        job.attempts as u32,
+        stop,
+    );
+    let joined = tokio::task::spawn_blocking(move || {
+        let mut ctx = ctx;
+        super::eval::run(&spec, &policy, &mut ctx)
+    })
+    .await;
+    match joined {
+        Ok(Ok(result)) => Outcome::Done {
+            policy_id: None,
+            result,
+        },
+        Ok(Err(e)) => Outcome::Error(e),
+        Err(e) => Outcome::Error(TrainError::Compute(format!("evaluation thread panicked: {e}"))),
     }
 }
 
@@ -240,14 +283,14 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, owner: &str, outcome: Outcom
                     "succeeded",
                     None,
                     Some(&result.to_string()),
-                    Some(&policy_id),
+                    policy_id.as_deref(),
                     now,
                     &at,
                     &ev,
                 )
                 .await;
             if matches!(r, Ok(true)) {
-                tracing::info!(policy_id = %policy_id, secs, "job succeeded");
+                tracing::info!(policy_id = ?policy_id, secs, "job succeeded");
             }
             r
         }

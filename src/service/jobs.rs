@@ -102,8 +102,21 @@ impl Warden {
     /// Validates and queues a job. Returns the record and whether it is new (false: the
     /// idempotency key matched an earlier submission, whose record is returned).
     pub async fn submit_job(&self, s: JobSubmission) -> Result<(JobRecord, bool), ApiError> {
-        let config =
+        let mut config =
             registry::validate(&s.algorithm, &s.config).map_err(|e| ApiError::invalid(format!("config: {e}")))?;
+        if s.algorithm == registry::EVAL {
+            // An alias is resolved now, so the job evaluates what the alias meant at submission.
+            let asked = config["target_policy"].as_str().unwrap_or_default().to_string();
+            let id = self.resolve_policy(&asked).await?;
+            self.db
+                .policy(&id)
+                .await?
+                .ok_or_else(|| ApiError::not_found(format!("no policy with id `{id}`")))?;
+            if id != asked {
+                config["requested"] = serde_json::Value::String(asked);
+            }
+            config["target_policy"] = serde_json::Value::String(id);
+        }
         if registry::needs_dataset(&s.algorithm) {
             let id = s
                 .dataset
