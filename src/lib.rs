@@ -13,6 +13,7 @@ pub mod error;
 pub mod jobs;
 pub mod pb;
 pub mod policy;
+pub mod report;
 pub mod rng;
 pub mod server;
 pub mod service;

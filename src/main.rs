@@ -1,4 +1,6 @@
-//! The `warden` command line: server, datasets, tokens.
+//! The `warden` command line: server, workers, datasets, jobs, training, policies, demo.
+
+mod demo;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -45,6 +47,31 @@ enum Command {
         #[arg(long, value_name = "HOST:PORT")]
         grpc_addr: Option<SocketAddr>,
     },
+    /// The whole mission in one command: an in-process server (or --server), generated
+    /// datasets uploaded over HTTP, COPO/BPLC on gridworld and SDQC/FISOR/BC-Safe on hazard-nav
+    /// trained as jobs, closed-loop episodes over gRPC ActStream, and a report with plots.
+    Demo {
+        /// Tiny settings (about 5 minutes on 2 cores instead of about 30).
+        #[arg(long)]
+        quick: bool,
+        /// Use this server (REST URL) instead of starting one in-process.
+        #[arg(long, env = "WARDEN_SERVER")]
+        server: Option<String>,
+        /// gRPC URL of --server [default: its host, port 50051].
+        #[arg(long)]
+        grpc: Option<String>,
+        /// API token for --server (write and infer scopes).
+        #[arg(long, env = "WARDEN_TOKEN", hide_env_values = true)]
+        token: Option<String>,
+        /// Folder under which the report folder (demo-<time>) is created.
+        #[arg(long, default_value = "warden-demo")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Closed-loop evaluation episodes per policy [default: 3 with --quick, else 10].
+        #[arg(long)]
+        episodes: Option<usize>,
+    },
     /// Run job workers only (no API), against the configured database and data directory.
     Worker {
         /// Worker tasks in this process [default: jobs.workers, at least 1].
@@ -56,7 +83,7 @@ enum Command {
     Job(JobCmd),
     /// Train a policy from a local MCAP file without a server; writes a policy artifact.
     Train {
-        /// Algorithm: bc-all, bc-safe.
+        /// Algorithm: bc-all, bc-safe, bplc, copo, fisor, sdqc.
         #[arg(long)]
         algorithm: String,
         /// The dataset (MCAP file following the dataset contract).
@@ -322,8 +349,35 @@ fn load_config(cli: &Cli) -> Result<Config> {
 
 async fn run(cli: Cli) -> Result<()> {
     let mut cfg = load_config(&cli)?;
+    if matches!(cli.command, Command::Demo { .. }) && std::env::var("WARDEN__LOG__FILTER").is_err() {
+        // The in-process server's request logs would drown the progress bars.
+        cfg.log.filter = "warn".into();
+    }
     warden::telemetry::init_logging(cfg.log.format, &cfg.log.filter);
     match cli.command {
+        Command::Demo {
+            quick,
+            server,
+            grpc,
+            token,
+            out,
+            seed,
+            episodes,
+        } => {
+            demo::run(
+                &cfg,
+                demo::DemoArgs {
+                    quick,
+                    server,
+                    grpc,
+                    token,
+                    out,
+                    seed,
+                    episodes,
+                },
+            )
+            .await
+        }
         Command::Serve { rest_addr, grpc_addr } => {
             if let Some(a) = rest_addr {
                 cfg.server.rest_addr = a;

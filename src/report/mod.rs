@@ -1,0 +1,4 @@
+//! Reports: plots and tables shared by `warden demo` and `warden report …`.
+
+pub mod plot;
+pub mod table;
