@@ -8,6 +8,7 @@ COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto proto
 COPY migrations migrations
 COPY config config
+COPY assets assets
 COPY src src
 RUN cargo build --release --locked && cp target/release/warden /usr/local/bin/warden
 

@@ -1,0 +1,58 @@
+//! `warden demo --quick` end to end: a real in-process server, real HTTP uploads, REST jobs,
+//! gRPC ActStream episodes, and a report with a row per algorithm and real PNGs.
+
+use std::process::Command;
+
+#[test]
+fn quick_demo_runs_end_to_end_and_writes_its_report() {
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args(["demo", "--quick", "--out"])
+        .arg(out.path())
+        .env_remove("WARDEN_SERVER")
+        .env_remove("WARDEN_TOKEN")
+        .output()
+        .expect("run warden demo");
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}");
+    let dir = std::fs::read_dir(out.path())
+        .unwrap()
+        .filter_map(Result::ok)
+        .find(|e| e.file_name().to_string_lossy().starts_with("demo-"))
+        .expect("a demo-<time> folder")
+        .path();
+    assert!(stdout.contains(&dir.display().to_string()), "the folder is named at the end: {stdout}");
+    let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    for algo in ["copo", "bplc", "sdqc", "fisor", "bc-safe"] {
+        assert!(md.contains(&format!("| {algo} |")), "row for {algo} in\n{md}");
+    }
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 5);
+    for r in rows {
+        assert_eq!(r["episodes"], 3, "{r}");
+        for k in ["normalized_reward", "normalized_cost", "mean_return", "mean_cost"] {
+            assert!(r[k].as_f64().is_some_and(f64::is_finite), "{k} in {r}");
+        }
+        assert!(r["latency_ms"]["p50"].as_f64().unwrap() > 0.0);
+    }
+    // SDQC reports which branch it took on every step; the others report none.
+    let sdqc = rows.iter().find(|r| r["algorithm"] == "sdqc").unwrap();
+    let steps: u64 = sdqc["branch_counts"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(steps, 3 * 300, "one branch per step of 3 hazard-nav episodes");
+    assert!(rows.iter().filter(|r| r["algorithm"] != "sdqc").all(|r| r["branch_counts"].as_object().unwrap().is_empty()));
+    // The datasets went through the server: the uploaded files are in the report folder.
+    assert!(dir.join("gridworld.mcap").exists() && dir.join("hazard-nav.mcap").exists());
+    let pngs: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
+    assert!(pngs.len() >= 5, "{pngs:?}");
+    for p in pngs {
+        let bytes = std::fs::read(&p).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 5_000, "{}", p.display());
+    }
+}
