@@ -15,14 +15,20 @@ fn quick_demo_runs_end_to_end_and_writes_its_report() {
         .expect("run warden demo");
     let stdout = String::from_utf8_lossy(&run.stdout);
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(run.status.success(), "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}");
+    assert!(
+        run.status.success(),
+        "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
     let dir = std::fs::read_dir(out.path())
         .unwrap()
         .filter_map(Result::ok)
         .find(|e| e.file_name().to_string_lossy().starts_with("demo-"))
         .expect("a demo-<time> folder")
         .path();
-    assert!(stdout.contains(&dir.display().to_string()), "the folder is named at the end: {stdout}");
+    assert!(
+        stdout.contains(&dir.display().to_string()),
+        "the folder is named at the end: {stdout}"
+    );
     let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
     for algo in ["copo", "bplc", "sdqc", "fisor", "bc-safe"] {
         assert!(md.contains(&format!("| {algo} |")), "row for {algo} in\n{md}");
@@ -39,9 +45,18 @@ fn quick_demo_runs_end_to_end_and_writes_its_report() {
     }
     // SDQC reports which branch it took on every step; the others report none.
     let sdqc = rows.iter().find(|r| r["algorithm"] == "sdqc").unwrap();
-    let steps: u64 = sdqc["branch_counts"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    let steps: u64 = sdqc["branch_counts"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
     assert_eq!(steps, 3 * 300, "one branch per step of 3 hazard-nav episodes");
-    assert!(rows.iter().filter(|r| r["algorithm"] != "sdqc").all(|r| r["branch_counts"].as_object().unwrap().is_empty()));
+    assert!(
+        rows.iter()
+            .filter(|r| r["algorithm"] != "sdqc")
+            .all(|r| r["branch_counts"].as_object().unwrap().is_empty())
+    );
     // The datasets went through the server: the uploaded files are in the report folder.
     assert!(dir.join("gridworld.mcap").exists() && dir.join("hazard-nav.mcap").exists());
     let pngs: Vec<_> = std::fs::read_dir(&dir)
@@ -55,4 +70,43 @@ fn quick_demo_runs_end_to_end_and_writes_its_report() {
         let bytes = std::fs::read(&p).unwrap();
         assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 5_000, "{}", p.display());
     }
+}
+
+#[test]
+fn copo_table_report_prints_json_and_writes_table_and_plot() {
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args(["report", "copo-table", "--quick", "--trials", "2", "--json", "--out"])
+        .arg(out.path())
+        .output()
+        .expect("run warden report");
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    let table: serde_json::Value = serde_json::from_slice(&run.stdout).expect("stdout is the JSON table");
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "budgets 0.4 and 0.8");
+    for r in rows {
+        let beta = r["budget"].as_f64().unwrap();
+        for algo in ["copo", "bplc"] {
+            let c = &r[algo];
+            assert_eq!(c["costs"].as_array().unwrap().len(), 2, "{algo}: one cost per trial");
+            let frac = c["fraction_within_budget"].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&frac));
+            assert!(c["cost_spread"].as_f64().unwrap() >= 0.0);
+            assert!(
+                c["mean_cost"].as_f64().unwrap() <= beta + 0.05,
+                "{algo} at β={beta}: {c}"
+            );
+        }
+        // The exact CMDP optimum: 0.75 + 0.4β up to the unconstrained 1.0.
+        let want = f64::min(0.75 + 0.4 * beta, 1.0);
+        assert!((r["optimum"][0].as_f64().unwrap() - want).abs() < 1e-6, "{r}");
+    }
+    let md = std::fs::read_to_string(out.path().join("table.md")).unwrap();
+    assert!(
+        md.contains("| 0.4 |") && md.contains("| 0.8 |") && md.contains("command:"),
+        "{md}"
+    );
+    let png = std::fs::read(out.path().join("cost-vs-budget.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 5_000);
 }

@@ -1,4 +1,5 @@
 //! Reports: plots and tables shared by `warden demo` and `warden report …`.
 
+pub mod copo_table;
 pub mod plot;
 pub mod table;

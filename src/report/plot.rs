@@ -99,6 +99,7 @@ pub fn reward_cost_scatter(path: &Path, title: &str, points: &[(String, f64, f64
     }
     chart
         .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()
@@ -149,6 +150,80 @@ pub fn curves(
     }
     chart
         .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(path, e))?;
+    root.present().map_err(|e| err(path, e))?;
+    Ok(())
+}
+
+/// Labelled points plus labelled reference lines on one chart.
+pub fn points_and_lines(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    points: &[(String, f64, f64)],
+    lines: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), PlotError> {
+    font();
+    let root = BitMapBackend::new(path, (800, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(path, e))?;
+    let xs = points
+        .iter()
+        .map(|p| p.1)
+        .chain(lines.iter().flat_map(|l| l.1.iter().map(|p| p.0)));
+    let ys = points
+        .iter()
+        .map(|p| p.2)
+        .chain(lines.iter().flat_map(|l| l.1.iter().map(|p| p.1)));
+    let (x0, x1) = span(xs, (f64::INFINITY, f64::NEG_INFINITY));
+    let (y0, y1) = span(ys, (0.0, f64::NEG_INFINITY));
+    let (x0, x1) = if x0.is_finite() { (x0, x1) } else { (0.0, 1.0) };
+    let (y0, y1) = if y1.is_finite() { (y0, y1) } else { (0.0, 1.0) };
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(16)
+        .x_label_area_size(44)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| err(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .draw()
+        .map_err(|e| err(path, e))?;
+    let mut labels: Vec<&str> = Vec::new();
+    for p in points {
+        if !labels.contains(&p.0.as_str()) {
+            labels.push(&p.0);
+        }
+    }
+    for (i, l) in labels.iter().enumerate() {
+        let c = COLORS[i % COLORS.len()];
+        chart
+            .draw_series(
+                points
+                    .iter()
+                    .filter(|p| p.0 == *l)
+                    .map(|p| Circle::new((p.1, p.2), 4, c.mix(0.7).filled())),
+            )
+            .map_err(|e| err(path, e))?
+            .label(*l)
+            .legend(move |(x, y)| Circle::new((x, y), 5, c.filled()));
+    }
+    for (name, pts) in lines {
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), BLACK.stroke_width(1)))
+            .map_err(|e| err(path, e))?
+            .label(name.as_str())
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()
