@@ -28,6 +28,9 @@ pub struct Config {
 #[serde(deny_unknown_fields)]
 pub struct InferenceConfig {
     pub max_concurrent: u32,
+    /// Aliases loaded and warmed at start; `/readyz` is not ready until they all are.
+    #[serde(default)]
+    pub startup_aliases: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

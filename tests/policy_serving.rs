@@ -334,3 +334,76 @@ async fn policies_are_listed_and_fetched_by_id_or_alias() {
     assert_eq!(list["aliases"][0]["name"], "staging");
     assert_eq!(server.get_json("/v1/policies/unknown-alias").await.0, 404);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn startup_aliases_gate_readiness_and_overload_is_refused_at_once() {
+    let server = TestServer::start_with(|c| {
+        c.inference.max_concurrent = 2;
+        c.inference.startup_aliases = vec!["production".into()];
+    })
+    .await;
+    let r = server.http.get(server.url("/readyz")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 503);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(body["status"], "not_ready");
+    assert!(
+        body["pending_aliases"]["production"]
+            .as_str()
+            .unwrap()
+            .contains("production"),
+        "{body}"
+    );
+
+    let ds = upload_generated(&server, "hazard-nav", 2, 1).await;
+    let policy = train(&server, "bc-all", &ds, json!({"preset": "tiny", "steps": 20})).await;
+    let r = server
+        .http
+        .put(server.url("/v1/aliases/production"))
+        .bearer_auth(&server.admin)
+        .json(&json!({"policy": policy}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    // The startup task retries every 2 s; wait for the condition (bounded), not for a time.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        let r = server.http.get(server.url("/readyz")).send().await.unwrap();
+        if r.status().as_u16() == 200 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "never became ready");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+
+    // With every inference slot taken, calls are refused at once — REST 429, gRPC
+    // RESOURCE_EXHAUSTED — and served again when a slot frees up.
+    let held = server.warden().infer_slots.clone().try_acquire_many_owned(2).unwrap();
+    let act = || {
+        server
+            .http
+            .post(server.url("/v1/policies/production/act"))
+            .bearer_auth(&server.admin)
+            .json(&json!({"observation": vec![0.0f32; 34]}))
+            .send()
+    };
+    let r = act().await.unwrap();
+    assert_eq!(r.status().as_u16(), 429);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "resource_exhausted");
+    assert!(v["error"]["message"].as_str().unwrap().contains("max_concurrent"));
+    let mut grpc = pb::policy_service_client::PolicyServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let mut req = tonic::Request::new(pb::ActRequest {
+        policy: "production".into(),
+        observation: vec![0.0; 34],
+        options: None,
+    });
+    req.metadata_mut()
+        .insert("authorization", format!("Bearer {}", server.admin).parse().unwrap());
+    let e = grpc.act(req).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+    drop(held);
+    assert_eq!(act().await.unwrap().status().as_u16(), 200);
+}

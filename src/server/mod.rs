@@ -43,6 +43,9 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
     // Install the metrics recorder before the first request is counted.
     crate::telemetry::prometheus();
     warden.recover().await?;
+    if !warden.config.inference.startup_aliases.is_empty() {
+        tokio::spawn(warden.clone().warm_startup_aliases());
+    }
     let rest = TcpListener::bind(rest_addr).await.map_err(|source| ServeError::Bind {
         addr: rest_addr,
         what: "REST",

@@ -100,10 +100,18 @@ async fn livez() -> Json<serde_json::Value> {
 }
 
 async fn readyz(State(s): State<AppState>) -> Response {
-    match s.db.ping().await {
-        Ok(()) => Json(serde_json::json!({"status": "ready"})).into_response(),
-        Err(e) => ApiError::new(Code::Unavailable, format!("database not reachable: {e}")).into_response(),
+    if let Err(e) = s.db.ping().await {
+        return ApiError::new(Code::Unavailable, format!("database not reachable: {e}")).into_response();
     }
+    let pending = s.startup_not_ready();
+    if !pending.is_empty() {
+        return (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(serde_json::json!({"status": "not_ready", "pending_aliases": pending})),
+        )
+            .into_response();
+    }
+    Json(serde_json::json!({"status": "ready"})).into_response()
 }
 
 async fn metrics(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Response> {

@@ -25,11 +25,14 @@ pub struct Warden {
     /// Bounds concurrent uploads; beyond it requests are shed with 429.
     upload_slots: Arc<tokio::sync::Semaphore>,
     /// Bounds concurrent act calls.
-    infer_slots: Arc<tokio::sync::Semaphore>,
+    /// Inference admission: `inference.max_concurrent` permits; a call without one is refused.
+    pub infer_slots: Arc<tokio::sync::Semaphore>,
     /// Loaded policies by id.
     policy_cache: std::sync::Mutex<std::collections::HashMap<String, Arc<crate::policy::runtime::LoadedPolicy>>>,
     /// Wakes idle workers of this process when a job is queued.
     pub job_notify: tokio::sync::Notify,
+    /// Startup aliases not yet loaded and warm, with the latest problem (see `/readyz`).
+    pub startup_pending: std::sync::Mutex<std::collections::BTreeMap<String, String>>,
     /// Stop flags of the jobs running in this process, so a cancel takes effect at once.
     running: std::sync::Mutex<std::collections::HashMap<String, Arc<std::sync::atomic::AtomicU8>>>,
 }
@@ -54,14 +57,22 @@ impl Warden {
         ));
         let infer_slots = Arc::new(tokio::sync::Semaphore::new(config.inference.max_concurrent as usize));
         Ok(Arc::new(Self {
-            config,
             db,
             blobs,
             upload_slots,
             infer_slots,
             policy_cache: Default::default(),
             job_notify: tokio::sync::Notify::new(),
+            startup_pending: std::sync::Mutex::new(
+                config
+                    .inference
+                    .startup_aliases
+                    .iter()
+                    .map(|a| (a.clone(), "not loaded yet".to_string()))
+                    .collect(),
+            ),
             running: Default::default(),
+            config,
         }))
     }
 

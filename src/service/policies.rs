@@ -208,12 +208,21 @@ impl Warden {
     pub async fn move_alias(&self, name: &str, policy_id: &str) -> Result<serde_json::Value, ApiError> {
         check_alias_name(name)?;
         let id = self.resolve_policy(policy_id).await?;
-        let policy = self.policy_runtime(&id).await?;
-        let warm = policy.clone();
+        self.load_and_warm(&id).await?;
+        let previous = self.db.move_alias(name, &id, &crate::store::now_rfc3339()).await?;
+        tracing::info!(alias = %name, policy = %id, previous = ?previous, "alias moved");
+        Ok(serde_json::json!({"name": name, "policy": id, "previous": previous}))
+    }
+
+    /// Loads a policy into the cache and runs a few forward passes (first-call costs —
+    /// allocation, kernel selection — are paid here, not by a control loop).
+    pub async fn load_and_warm(&self, id_or_alias: &str) -> Result<String, ApiError> {
+        let policy = self.policy_runtime(id_or_alias).await?;
+        let id = policy.manifest.id.clone();
         tokio::task::spawn_blocking(move || {
-            let obs = neutral_observation(&warm.manifest.observation_space);
+            let obs = neutral_observation(&policy.manifest.observation_space);
             for seed in 0..3 {
-                warm.act(
+                policy.act(
                     &obs,
                     &crate::policy::runtime::ActOptions {
                         seed,
@@ -224,9 +233,42 @@ impl Warden {
         })
         .await
         .map_err(|e| ApiError::internal(format!("warm-up failed: {e}")))?;
-        let previous = self.db.move_alias(name, &id, &crate::store::now_rfc3339()).await?;
-        tracing::info!(alias = %name, policy = %id, previous = ?previous, "alias moved");
-        Ok(serde_json::json!({"name": name, "policy": id, "previous": previous}))
+        Ok(id)
+    }
+
+    /// Loads and warms `inference.startup_aliases`, retrying every 2 s until all are ready
+    /// (an alias may be created after the start). `/readyz` reports the pending ones.
+    pub async fn warm_startup_aliases(self: std::sync::Arc<Self>) {
+        loop {
+            let pending: Vec<String> = match self.startup_pending.lock() {
+                Ok(p) => p.keys().cloned().collect(),
+                Err(_) => return,
+            };
+            if pending.is_empty() {
+                tracing::info!("startup aliases loaded and warm");
+                return;
+            }
+            for alias in pending {
+                let outcome = self.load_and_warm(&alias).await;
+                if let Ok(mut p) = self.startup_pending.lock() {
+                    match outcome {
+                        Ok(id) => {
+                            tracing::info!(alias = %alias, policy = %id, "startup alias warm");
+                            p.remove(&alias);
+                        }
+                        Err(e) => {
+                            p.insert(alias.clone(), e.message.clone());
+                        }
+                    }
+                }
+            }
+            tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+        }
+    }
+
+    /// Startup aliases still pending, with why.
+    pub fn startup_not_ready(&self) -> std::collections::BTreeMap<String, String> {
+        self.startup_pending.lock().map(|p| p.clone()).unwrap_or_default()
     }
 
     /// Moves an alias back to where it pointed before its latest move.
