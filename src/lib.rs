@@ -5,6 +5,7 @@
 pub mod algo;
 pub mod auth;
 pub mod bench;
+pub mod bench_act;
 pub mod client;
 pub mod config;
 pub mod dataset;

@@ -303,6 +303,26 @@ enum ReportCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Latency of one served action (in-process and gRPC loopback) and throughput with 1, 4,
+    /// 16, 64 concurrent ActStreams, for SDQC and FISOR at the cpu-small and paper presets.
+    Act {
+        /// Algorithms (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "sdqc,fisor")]
+        algorithms: Vec<String>,
+        /// Presets (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "cpu-small,paper")]
+        presets: Vec<String>,
+        #[arg(long, default_value = "flex")]
+        backend: String,
+        /// Calls per latency measurement.
+        #[arg(long, default_value_t = 500)]
+        calls: usize,
+        /// Steps per stream in the throughput runs.
+        #[arg(long, default_value_t = 50)]
+        stream_steps: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Train on a generated dataset and print steps/s per phase and the whole-job time.
     Train {
         #[arg(long)]
@@ -383,8 +403,12 @@ fn load_config(cli: &Cli) -> Result<Config> {
 
 async fn run(cli: Cli) -> Result<()> {
     let mut cfg = load_config(&cli)?;
-    if matches!(cli.command, Command::Demo { .. }) && std::env::var("WARDEN__LOG__FILTER").is_err() {
-        // The in-process server's request logs would drown the progress bars.
+    if matches!(
+        cli.command,
+        Command::Demo { .. } | Command::Bench(_) | Command::Report(_)
+    ) && std::env::var("WARDEN__LOG__FILTER").is_err()
+    {
+        // An in-process server's request logs would drown the progress bars and numbers.
         cfg.log.filter = "warn".into();
     }
     warden::telemetry::init_logging(cfg.log.format, &cfg.log.filter);
@@ -473,6 +497,14 @@ async fn run(cli: Cli) -> Result<()> {
             s.seed = seed;
             report_copo_table(s, out, json).await
         }
+        Command::Bench(BenchCmd::Act {
+            algorithms,
+            presets,
+            backend,
+            calls,
+            stream_steps,
+            json,
+        }) => bench_act(&algorithms, &presets, &backend, calls, stream_steps, json).await,
         Command::Bench(BenchCmd::Train {
             algorithm,
             preset,
@@ -496,6 +528,51 @@ async fn run(cli: Cli) -> Result<()> {
             .await
         }
     }
+}
+
+async fn bench_act(
+    algorithms: &[String],
+    presets: &[String],
+    backend: &str,
+    calls: usize,
+    stream_steps: usize,
+    json: bool,
+) -> Result<()> {
+    let backend: warden::algo::ComputeBackend = serde_json::from_value(Value::String(backend.into()))
+        .map_err(|_| anyhow::anyhow!("--backend: flex or ndarray"))?;
+    let mut all = Vec::new();
+    for a in algorithms {
+        if !["sdqc", "fisor"].contains(&a.as_str()) {
+            anyhow::bail!("--algorithms: `{a}` is not one of sdqc, fisor");
+        }
+        for p in presets {
+            eprintln!("bench act: {a} {p} ({backend:?}) …");
+            let r = warden::bench_act::run(a, p, backend, calls, stream_steps).await?;
+            if !json {
+                println!(
+                    "{a:>6} {p:>9} | in-process p50 {:.3} ms p99 {:.3} ms | gRPC unary p50 {:.3} ms p99 {:.3} ms | stream p50 {:.3} ms p99 {:.3} ms | {} candidates",
+                    r.in_process.p50_ms,
+                    r.in_process.p99_ms,
+                    r.grpc_unary.p50_ms,
+                    r.grpc_unary.p99_ms,
+                    r.grpc_stream.p50_ms,
+                    r.grpc_stream.p99_ms,
+                    r.candidates
+                );
+                let t: Vec<String> = r
+                    .throughput
+                    .iter()
+                    .map(|(n, x)| format!("{n} streams {x:.0}/s"))
+                    .collect();
+                println!("{:>16} | throughput: {}", "", t.join(", "));
+            }
+            all.push(r);
+        }
+    }
+    if json {
+        print_json(&serde_json::to_value(&all)?)?;
+    }
+    Ok(())
 }
 
 fn report_dir(out: Option<PathBuf>, name: &str) -> Result<PathBuf> {
