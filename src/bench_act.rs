@@ -89,7 +89,7 @@ pub fn artifact(algorithm: &str, preset: &str, backend: ComputeBackend, dir: &st
 }
 
 fn observations(n: usize) -> Vec<Vec<f32>> {
-    let mut env = crate::env::make("hazard-nav", &crate::env::Params::default()).map_or_else(|_| None, Some);
+    let mut env = crate::env::make("hazard-nav", &crate::env::Params::default()).ok();
     let mut out = Vec::with_capacity(n);
     if let Some(env) = env.as_mut() {
         let mut obs = env.reset(3);
