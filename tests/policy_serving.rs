@@ -406,4 +406,25 @@ async fn startup_aliases_gate_readiness_and_overload_is_refused_at_once() {
     assert_eq!(e.code(), tonic::Code::ResourceExhausted);
     drop(held);
     assert_eq!(act().await.unwrap().status().as_u16(), 200);
+    // Queue and compute time per policy, and the rejections, are exported.
+    let m = server
+        .http
+        .get(server.url("/metrics"))
+        .bearer_auth(&server.admin)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for name in [
+        "warden_act_rejected_total",
+        "warden_act_queue_seconds",
+        "warden_act_compute_seconds",
+    ] {
+        assert!(
+            m.lines().any(|l| l.starts_with(name) && l.contains(&policy)),
+            "{name} for {policy} missing"
+        );
+    }
 }

@@ -100,6 +100,8 @@ impl Warden {
             })?;
         }
         let _slot = self.infer_slots.clone().try_acquire_owned().map_err(|_| {
+            metrics::counter!("warden_act_rejected_total", "policy" => policy.manifest.id.clone(), "reason" => "overload")
+                .increment(1);
             ApiError::new(
                 Code::ResourceExhausted,
                 format!(
@@ -109,7 +111,12 @@ impl Warden {
             )
         })?;
         let id = policy.manifest.id.clone();
+        // Queue time: admission to the start of compute on a blocking thread.
+        let queued = Instant::now();
+        let queue_id = id.clone();
         let out = tokio::task::spawn_blocking(move || {
+            metrics::histogram!("warden_act_queue_seconds", "policy" => queue_id)
+                .record(queued.elapsed().as_secs_f64());
             observations
                 .iter()
                 .enumerate()
@@ -126,7 +133,8 @@ impl Warden {
         })
         .await
         .map_err(|e| ApiError::internal(e.to_string()))?;
-        for (o, _) in &out {
+        for (o, us) in &out {
+            metrics::histogram!("warden_act_compute_seconds", "policy" => id.clone()).record(*us as f64 / 1e6);
             if let Some(b) = o.branch {
                 metrics::counter!("warden_act_branch_total", "policy" => id.clone(), "branch" => b.as_str())
                     .increment(1);
