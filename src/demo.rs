@@ -66,12 +66,13 @@ fn plans(quick: bool) -> Vec<Plan> {
             json!({"preset": "tiny"}),
         )
     } else {
-        // Demo size: cpu-small networks, fewer steps (the full cpu-small SDQC job takes ~12 min).
+        // Demo size: the cpu-small presets on a smaller dataset than cpu-small's benchmark
+        // (30k instead of 50k transitions) — about 15 minutes on 2 cores.
         (
             json!({"preset": "cpu-small", "budget": 0.4}),
-            json!({"preset": "cpu-small", "phase1": {"steps": 1500}, "phase2": {"steps": 2000}, "phase3": {"steps": 2000}}),
-            json!({"preset": "cpu-small", "steps": 3000}),
-            json!({"preset": "cpu-small", "steps": 3000}),
+            json!({"preset": "cpu-small"}),
+            json!({"preset": "cpu-small"}),
+            json!({"preset": "cpu-small"}),
         )
     };
     vec![
@@ -308,7 +309,7 @@ pub async fn run(cfg: &Config, args: DemoArgs) -> Result<()> {
     } else {
         Sizes {
             grid_episodes: 200,
-            hazard_episodes: 60,
+            hazard_episodes: 100,
             eval_episodes: args.episodes.unwrap_or(10),
         }
     };
