@@ -428,3 +428,97 @@ async fn startup_aliases_gate_readiness_and_overload_is_refused_at_once() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn alias_moves_under_concurrent_load_lose_no_request() {
+    let server = TestServer::start().await;
+    let ds = upload_generated(&server, "hazard-nav", 2, 4).await;
+    let a = train(&server, "bc-all", &ds, json!({"preset": "tiny", "steps": 20})).await;
+    let b = train(&server, "bc-all", &ds, json!({"preset": "tiny", "steps": 40})).await;
+    let put = |target: String| {
+        let (http, url, token) = (
+            server.http.clone(),
+            server.url("/v1/aliases/live"),
+            server.admin.clone(),
+        );
+        async move {
+            http.put(url)
+                .bearer_auth(token)
+                .json(&json!({"policy": target}))
+                .send()
+                .await
+                .unwrap()
+                .status()
+                .as_u16()
+        }
+    };
+    assert_eq!(put(a.clone()).await, 200);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut clients = Vec::new();
+    for _ in 0..4 {
+        let (http, url, token, stop) = (
+            server.http.clone(),
+            server.url("/v1/policies/live/act"),
+            server.admin.clone(),
+            stop.clone(),
+        );
+        clients.push(tokio::spawn(async move {
+            let mut seen = Vec::new();
+            // At least a few calls per client, then until the moves are done.
+            while seen.len() < 5 || !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let r = http
+                    .post(&url)
+                    .bearer_auth(&token)
+                    .json(&json!({"observation": vec![0.0f32; 34]}))
+                    .send()
+                    .await
+                    .unwrap();
+                assert_eq!(r.status().as_u16(), 200, "no request is lost during a move");
+                let v: serde_json::Value = r.json().await.unwrap();
+                let action: Vec<f32> = serde_json::from_value(v["action"].clone()).unwrap();
+                seen.push((v["policy"].as_str().unwrap().to_string(), action));
+            }
+            seen
+        }));
+    }
+    for target in [&b, &a, &b] {
+        assert_eq!(put(target.clone()).await, 200);
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    // BC is deterministic: each reply's action must be exactly what the policy it names
+    // computes, so no reply mixes the two versions.
+    let expected = |id: &str| {
+        let p = LoadedPolicy::load_dir(
+            &server.dir.path().join("policies").join(id),
+            &burn::tensor::Device::flex(),
+        )
+        .unwrap();
+        p.act(&[0.0f32; 34], &ActOptions::default()).action
+    };
+    let (ea, eb) = (expected(&a), expected(&b));
+    assert_ne!(ea, eb, "the two versions act differently");
+    for c in clients {
+        let seen = c.await.unwrap();
+        for (p, action) in seen {
+            let want = if p == a {
+                &ea
+            } else if p == b {
+                &eb
+            } else {
+                panic!("unknown version {p}")
+            };
+            assert_eq!(&action, want, "reply from {p} carries {p}'s action");
+        }
+    }
+    // After the last move every new call is served by its target.
+    let r = server
+        .http
+        .post(server.url("/v1/policies/live/act"))
+        .bearer_auth(&server.admin)
+        .json(&json!({"observation": vec![0.0f32; 34]}))
+        .send()
+        .await
+        .unwrap();
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["policy"], b.as_str());
+}
