@@ -283,7 +283,7 @@ async fn eval_job_rolls_out_the_served_policy_and_records_the_resolved_alias() {
     assert_eq!(moved.status(), 200);
 
     let spec = json!({"target_policy": "grid-prod", "env": "gridworld", "env_args": {"episode_len": 400},
-                      "episodes": 3, "seeds": [0, 1]});
+                      "episodes": 3, "seeds": [0, 1], "write_mcap": true});
     let (status, job) = server.submit(json!({"algorithm": "eval", "config": spec})).await;
     assert_eq!(status, 201, "{job}");
     assert_eq!(
@@ -316,6 +316,34 @@ async fn eval_job_rolls_out_the_served_policy_and_records_the_resolved_alias() {
         "rollout {per_step} vs exact {exact_cost}"
     );
     assert!(done["policy"].is_null());
+
+    // The rollouts, as MCAP with one JSON channel per kind, one message per step each.
+    let url = format!("{}{}", server.base, r["rollouts"]["url"].as_str().unwrap());
+    let bytes = http
+        .get(&url)
+        .bearer_auth(&server.admin)
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let mut per_topic: std::collections::BTreeMap<String, usize> = Default::default();
+    let mut cost_sum = 0.0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        *per_topic.entry(m.channel.topic.clone()).or_insert(0) += 1;
+        if m.channel.topic == "/eval/reward_cost" {
+            let v: Value = serde_json::from_slice(&m.data).unwrap();
+            cost_sum += v["cost"].as_f64().unwrap();
+        }
+    }
+    assert_eq!(per_topic.len(), 3, "{per_topic:?}");
+    assert!(per_topic.values().all(|n| *n == 6 * 400), "{per_topic:?}");
+    assert!(
+        (cost_sum / 6.0 - r["mean_cost"].as_f64().unwrap()).abs() < 1e-6,
+        "MCAP costs add up to the result"
+    );
 
     // Unknown policies and bad environment arguments are refused at submission.
     let (status, body) = server

@@ -205,6 +205,10 @@ pub struct EvalSpec {
     /// Candidates per action for FISOR/SDQC (default: the artifact's).
     #[serde(default)]
     pub candidates: Option<usize>,
+    /// Also write every step (observation, action, gate decision, reward, cost) as an MCAP
+    /// file with JSON channels (opens in Foxglove), served at `GET /v1/jobs/{id}/rollouts`.
+    #[serde(default)]
+    pub write_mcap: bool,
 }
 
 fn default_episodes() -> usize {

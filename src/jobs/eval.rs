@@ -6,13 +6,126 @@ use std::collections::BTreeMap;
 use serde_json::{Value, json};
 
 use crate::algo::{Progress, TrainContext, TrainError};
+use crate::env::eval::{Act, Policy};
 use crate::env::eval::{EpisodeResult, EvalSpec, rollout, summarize};
 use crate::env::normalized;
-use crate::policy::runtime::{ActOptions, LoadedPolicy, Served};
+use crate::policy::runtime::{ActOptions, ActOutput, LoadedPolicy};
 use crate::rng::derive;
 
+/// The served policy as an evaluation `Policy` that keeps every decision of the episode (for
+/// the MCAP). Seeds are drawn exactly as `policy::runtime::Served` draws them.
+struct Recording<'a> {
+    policy: &'a LoadedPolicy,
+    options: ActOptions,
+    decisions: Vec<(Vec<f32>, ActOutput)>,
+    keep: bool,
+}
+
+impl Policy for Recording<'_> {
+    fn act(&mut self, observation: &[f32], rng: &mut crate::rng::Rng) -> Act {
+        use rand::RngExt;
+        let o = ActOptions {
+            seed: rng.random(),
+            ..self.options
+        };
+        let out = self.policy.act(observation, &o);
+        let act = Act {
+            action: out.action.clone(),
+            branch: out.branch.map(|b| b.as_str().to_string()),
+        };
+        if self.keep {
+            self.decisions.push((observation.to_vec(), out));
+        }
+        act
+    }
+
+    fn begin_episode(&mut self) {
+        self.decisions.clear();
+    }
+}
+
+/// Rollouts as MCAP: one JSON channel per kind, 10 Hz synthetic time, episodes 1000 s apart.
+struct Recorder {
+    w: mcap::Writer<std::io::BufWriter<std::fs::File>>,
+    channels: [u16; 3],
+    sequence: u32,
+}
+
+impl Recorder {
+    fn create(path: &std::path::Path) -> Result<Self, TrainError> {
+        let io = |e: &dyn std::fmt::Display| TrainError::Checkpoint(format!("rollouts {}: {e}", path.display()));
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
+        }
+        let f = std::fs::File::create(path).map_err(|e| io(&e))?;
+        let mut w = mcap::Writer::new(std::io::BufWriter::new(f)).map_err(|e| io(&e))?;
+        let schema = w
+            .add_schema("warden.eval.Step", "jsonschema", br#"{"type":"object"}"#)
+            .map_err(|e| io(&e))?;
+        let mut channels = [0u16; 3];
+        for (c, topic) in channels
+            .iter_mut()
+            .zip(["/eval/observation", "/eval/action", "/eval/reward_cost"])
+        {
+            *c = w
+                .add_channel(schema, topic, "json", &Default::default())
+                .map_err(|e| io(&e))?;
+        }
+        Ok(Self {
+            w,
+            channels,
+            sequence: 0,
+        })
+    }
+
+    fn episode(
+        &mut self,
+        seed: u64,
+        index: u64,
+        decisions: &[(Vec<f32>, ActOutput)],
+        steps: &[(f32, f32)],
+    ) -> Result<(), TrainError> {
+        for (t, ((obs, out), (r, c))) in decisions.iter().zip(steps).enumerate() {
+            let time = index * 1_000_000_000_000 + t as u64 * 100_000_000;
+            let messages = [
+                json!({"seed": seed, "episode": index, "step": t, "observation": obs}),
+                json!({"seed": seed, "episode": index, "step": t, "action": out.action,
+                       "branch": out.branch.map(|b| b.as_str()), "v_h_low": out.v_h_low, "v_h_up": out.v_h_up,
+                       "q_h": out.q_h, "sample_seed": out.seed}),
+                json!({"seed": seed, "episode": index, "step": t, "reward": r, "cost": c}),
+            ];
+            for (ch, m) in self.channels.iter().zip(messages) {
+                self.sequence += 1;
+                let header = mcap::records::MessageHeader {
+                    channel_id: *ch,
+                    sequence: self.sequence,
+                    log_time: time,
+                    publish_time: time,
+                };
+                self.w
+                    .write_to_known_channel(&header, m.to_string().as_bytes())
+                    .map_err(|e| TrainError::Checkpoint(format!("rollouts: {e}")))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn finish(mut self) -> Result<(), TrainError> {
+        self.w
+            .finish()
+            .map_err(|e| TrainError::Checkpoint(format!("rollouts: {e}")))?;
+        Ok(())
+    }
+}
+
 /// Runs the evaluation; episode i of seed s uses `derive(s, i)` (as `env::eval::evaluate`).
-pub fn run(spec: &EvalSpec, policy: &LoadedPolicy, ctx: &mut dyn TrainContext) -> Result<Value, TrainError> {
+/// `mcap_path`: where to write the rollouts when the spec asks for them.
+pub fn run(
+    spec: &EvalSpec,
+    policy: &LoadedPolicy,
+    ctx: &mut dyn TrainContext,
+    mcap_path: Option<&std::path::Path>,
+) -> Result<Value, TrainError> {
     let mut env = spec.make_env().map_err(|e| TrainError::Config(e.to_string()))?;
     if env.observation_space() != policy.manifest.observation_space {
         return Err(TrainError::Data(format!(
@@ -27,7 +140,11 @@ pub fn run(spec: &EvalSpec, policy: &LoadedPolicy, ctx: &mut dyn TrainContext) -
         Some(g) => g.parse().map_err(TrainError::Config)?,
         None => Default::default(),
     };
-    let mut served = Served {
+    let mut recorder = match (spec.write_mcap, mcap_path) {
+        (true, Some(p)) => Some(Recorder::create(p)?),
+        _ => None,
+    };
+    let mut served = Recording {
         policy,
         options: ActOptions {
             seed: 0,
@@ -35,6 +152,8 @@ pub fn run(spec: &EvalSpec, policy: &LoadedPolicy, ctx: &mut dyn TrainContext) -
             gate,
             return_candidates: false,
         },
+        decisions: Vec::new(),
+        keep: recorder.is_some(),
     };
     let reference = env.reference();
     let kappa = spec.cost_threshold.unwrap_or(reference.cost_threshold);
@@ -48,7 +167,13 @@ pub fn run(spec: &EvalSpec, policy: &LoadedPolicy, ctx: &mut dyn TrainContext) -
                 return Err(TrainError::Stopped(stop));
             }
             let ep_seed = derive(seed, i as u64);
-            let (ret, cost, length, b) = rollout(env.as_mut(), &mut served, ep_seed, |_, _, _| {});
+            let mut steps = Vec::new();
+            let (ret, cost, length, b) = rollout(env.as_mut(), &mut served, ep_seed, |_, _, s| {
+                steps.push((s.reward, s.cost));
+            });
+            if let Some(r) = recorder.as_mut() {
+                r.episode(ep_seed, (all.len() + eps.len()) as u64, &served.decisions, &steps)?;
+            }
             for (k, n) in &b {
                 *branches.entry(k.clone()).or_insert(0u64) += n;
             }
@@ -79,6 +204,9 @@ pub fn run(spec: &EvalSpec, policy: &LoadedPolicy, ctx: &mut dyn TrainContext) -
             "safe_fraction": s.safe_fraction,
         }));
         all.extend(eps);
+    }
+    if let Some(r) = recorder {
+        r.finish()?;
     }
     let summary = summarize(&reference, kappa, all, all_branches);
     let mut result = serde_json::to_value(&summary).map_err(|e| TrainError::Compute(e.to_string()))?;

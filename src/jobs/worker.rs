@@ -249,16 +249,22 @@ async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std
         job.attempts as u32,
         stop,
     );
+    let mcap = warden.blobs.rollouts_path(&job.id);
     let joined = tokio::task::spawn_blocking(move || {
         let mut ctx = ctx;
-        super::eval::run(&spec, &policy, &mut ctx)
+        super::eval::run(&spec, &policy, &mut ctx, Some(&mcap))
     })
     .await;
     match joined {
-        Ok(Ok(result)) => Outcome::Done {
-            policy_id: None,
-            result,
-        },
+        Ok(Ok(mut result)) => {
+            if config["write_mcap"] == true {
+                result["rollouts"] = serde_json::json!({"url": format!("/v1/jobs/{}/rollouts", job.id)});
+            }
+            Outcome::Done {
+                policy_id: None,
+                result,
+            }
+        }
         Ok(Err(e)) => Outcome::Error(e),
         Err(e) => Outcome::Error(TrainError::Compute(format!("evaluation thread panicked: {e}"))),
     }

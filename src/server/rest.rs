@@ -35,6 +35,7 @@ pub fn router(state: AppState) -> axum::Router {
         .route("/v1/jobs/{id}/events", get(job_events))
         .route("/v1/jobs/{id}/metrics", get(job_metrics))
         .route("/v1/jobs/{id}/checkpoints", get(job_checkpoints))
+        .route("/v1/jobs/{id}/rollouts", get(job_rollouts))
         .route("/v1/policies", get(list_policies))
         .route("/v1/policies/{id}", get(get_policy))
         .route("/v1/policies/{id}/act", post(act))
@@ -292,6 +293,32 @@ async fn job_checkpoints(
     Ok(Json(
         serde_json::json!({"job": id, "checkpoints": s.job_checkpoints(&id).await?}),
     ))
+}
+
+/// An evaluation job's rollouts as MCAP (`write_mcap: true`).
+async fn job_rollouts(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+    authorize(&s, &headers, Scope::Read).await?;
+    s.get_job(&id).await?;
+    let path = s.blobs.rollouts_path(&id);
+    let bytes = tokio::fs::read(&path).await.map_err(|_| {
+        ApiError::not_found(format!(
+            "job `{id}` has no rollouts (eval jobs with `write_mcap: true` write them)"
+        ))
+    })?;
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            ),
+            (
+                header::CONTENT_DISPOSITION,
+                HeaderValue::from_static("attachment; filename=\"rollouts.mcap\""),
+            ),
+        ],
+        bytes,
+    )
+        .into_response())
 }
 
 async fn list_policies(

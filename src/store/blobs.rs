@@ -70,6 +70,11 @@ impl Blobs {
         self.root.join("jobs").join(job_id).join("checkpoints")
     }
 
+    /// An evaluation job's rollouts (MCAP).
+    pub fn rollouts_path(&self, job_id: &str) -> PathBuf {
+        self.root.join("jobs").join(job_id).join("rollouts.mcap")
+    }
+
     /// Where a policy artifact lives.
     pub fn policy_dir(&self, policy_id: &str) -> PathBuf {
         self.root.join("policies").join(policy_id)
