@@ -467,7 +467,7 @@ pub async fn run(cfg: &Config, args: DemoArgs) -> Result<()> {
         if args.quick {
             "--quick (tiny presets)"
         } else {
-            "default (demo-sized cpu-small)"
+            "default (cpu-small presets, demo-sized datasets)"
         },
         args.seed,
         humantime::format_duration(Duration::from_secs(elapsed.as_secs())),
