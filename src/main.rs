@@ -272,6 +272,32 @@ enum PolicyCmd {
 
 #[derive(Subcommand)]
 enum ReportCmd {
+    /// SDQC vs FISOR vs BC-Safe on hazard-nav, circle and velocity-runner (normalized reward /
+    /// cost), the generalization test (train with few hazards, evaluate with fewer and more) and
+    /// the SDQC policy ablation; evaluated through the served code path.
+    SdqcTable {
+        /// CI size: hazard-nav only, tiny presets, 4-episode datasets, 2 evaluation episodes.
+        #[arg(long)]
+        quick: bool,
+        /// Training seeds per algorithm [default: 1; the paper uses 3].
+        #[arg(long)]
+        seeds: Option<u64>,
+        /// Evaluation episodes per policy [default: 20].
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Dataset episodes per environment [default: 100].
+        #[arg(long)]
+        dataset_episodes: Option<u32>,
+        /// Preset of every trainer [default: cpu-small].
+        #[arg(long)]
+        preset: Option<String>,
+        /// Folder for table.md, table.json and the plot [default: warden-reports/sdqc-table-<time>].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the tables as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// The COPO paper's Table 1 on gridworld: COPO vs BPLC vs the exact optimum / projection,
     /// K trials per budget (fresh dataset and seed), evaluated exactly on the true model.
     CopoTable {
@@ -473,6 +499,26 @@ async fn run(cli: Cli) -> Result<()> {
             };
             print_json(&serde_json::to_value(&m)?)
         }
+        Command::Report(ReportCmd::SdqcTable {
+            quick,
+            seeds,
+            episodes,
+            dataset_episodes,
+            preset,
+            out,
+            json,
+        }) => {
+            let mut s = if quick {
+                warden::report::sdqc_table::Settings::quick()
+            } else {
+                warden::report::sdqc_table::Settings::default_run()
+            };
+            s.seeds = seeds.unwrap_or(s.seeds);
+            s.eval_episodes = episodes.unwrap_or(s.eval_episodes);
+            s.dataset_episodes = dataset_episodes.unwrap_or(s.dataset_episodes);
+            s.preset = preset.unwrap_or(s.preset);
+            report_sdqc_table(s, out, json).await
+        }
         Command::Report(ReportCmd::CopoTable {
             quick,
             budgets,
@@ -631,6 +677,35 @@ async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<
         println!("{body}");
     } else {
         println!("{md_table}");
+        eprintln!("report written to {} ({secs:.0} s)", dir.display());
+    }
+    Ok(())
+}
+
+async fn report_sdqc_table(s: warden::report::sdqc_table::Settings, out: Option<PathBuf>, json: bool) -> Result<()> {
+    let dir = report_dir(out, "sdqc-table")?;
+    let started = std::time::Instant::now();
+    let bar = ProgressBar::new_spinner();
+    let b = bar.clone();
+    let table =
+        tokio::task::spawn_blocking(move || warden::report::sdqc_table::run(&s, &|m| b.set_message(m.to_string())))
+            .await?
+            .map_err(|e| anyhow::anyhow!(e))?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    let tables = table.markdown();
+    let md = format!(
+        "# SDQC table (built-in environments)\n\n{}{tables}\nNormalized reward (R − R_min)/(R_max − R_min) and cost C/κ per environment reference (DSRL); mean ± std over training seeds of the per-seed means over evaluation episodes. Safe: normalized cost ≤ 1.\n\n![reward vs cost](reward-vs-cost.png)\n",
+        provenance(&table.settings, secs)?
+    );
+    std::fs::write(dir.join("table.md"), md)?;
+    let body = serde_json::to_string_pretty(&table.json())?;
+    std::fs::write(dir.join("table.json"), &body)?;
+    table.plot(&dir.join("reward-vs-cost.png"))?;
+    if json {
+        println!("{body}");
+    } else {
+        println!("{tables}");
         eprintln!("report written to {} ({secs:.0} s)", dir.display());
     }
     Ok(())

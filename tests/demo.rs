@@ -110,3 +110,49 @@ fn copo_table_report_prints_json_and_writes_table_and_plot() {
     let png = std::fs::read(out.path().join("cost-vs-budget.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG") && png.len() > 5_000);
 }
+
+#[test]
+fn sdqc_table_report_has_main_generalization_and_ablation_tables() {
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args(["report", "sdqc-table", "--quick", "--json", "--out"])
+        .arg(out.path())
+        .output()
+        .expect("run warden report");
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let t: serde_json::Value = serde_json::from_slice(&run.stdout).expect("stdout is the JSON tables");
+    let main = t["main"].as_array().unwrap();
+    let algos: Vec<&str> = main.iter().map(|e| e["algorithm"].as_str().unwrap()).collect();
+    assert_eq!(algos, ["sdqc", "fisor", "bc-safe"]);
+    for e in main
+        .iter()
+        .chain(t["generalization"].as_array().unwrap())
+        .chain(t["ablation"].as_array().unwrap())
+    {
+        let s = &e["score"];
+        assert!(s["normalized_reward"].as_f64().unwrap().is_finite(), "{e}");
+        assert!(s["normalized_cost"].as_f64().unwrap() >= 0.0, "{e}");
+        assert!((0.0..=1.0).contains(&s["safe_fraction"].as_f64().unwrap()));
+    }
+    // Two evaluation hazard counts for each of SDQC and FISOR; every gate of the ablation.
+    assert_eq!(t["generalization"].as_array().unwrap().len(), 4);
+    let gates: Vec<&str> = t["ablation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["variant"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        gates,
+        ["all", "reward+cost", "tradeoff+cost", "reward", "tradeoff", "cost"]
+    );
+    // The full gate is the main table's SDQC entry (same policy, same evaluation seeds).
+    assert_eq!(t["ablation"][0]["score"], main[0]["score"]);
+    let md = std::fs::read_to_string(out.path().join("table.md")).unwrap();
+    assert!(
+        md.contains("### Generalization") && md.contains("| hazard-nav | sdqc |"),
+        "{md}"
+    );
+    let png = std::fs::read(out.path().join("reward-vs-cost.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 5_000);
+}

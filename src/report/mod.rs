@@ -2,4 +2,5 @@
 
 pub mod copo_table;
 pub mod plot;
+pub mod sdqc_table;
 pub mod table;
