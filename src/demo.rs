@@ -26,6 +26,8 @@ use warden::report::{plot, table};
 use warden::rng::derive;
 
 pub struct DemoArgs {
+    /// The in-process server's data directory (default: inside the report folder).
+    pub data_dir: Option<PathBuf>,
     pub quick: bool,
     pub server: Option<String>,
     pub grpc: Option<String>,
@@ -327,7 +329,10 @@ pub async fn run(cfg: &Config, args: DemoArgs) -> Result<()> {
                 local: None,
             }
         }
-        None => start_local(cfg, dir.join("server-data")).await?,
+        None => {
+            let data = args.data_dir.clone().unwrap_or_else(|| dir.join("server-data"));
+            start_local(cfg, data).await?
+        }
     };
     let c = &target.client;
 

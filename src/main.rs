@@ -51,7 +51,8 @@ enum Command {
     /// datasets uploaded over HTTP, COPO/BPLC on gridworld and SDQC/FISOR/BC-Safe on hazard-nav
     /// trained as jobs, closed-loop episodes over gRPC ActStream, and a report with plots.
     Demo {
-        /// Tiny settings (about 5 minutes on 2 cores instead of about 30).
+        /// Tiny presets and datasets: a smoke test of under a minute (the default, cpu-small
+        /// presets, took about 12 minutes on 2 cores).
         #[arg(long)]
         quick: bool,
         /// Use this server (REST URL) instead of starting one in-process.
@@ -63,9 +64,11 @@ enum Command {
         /// API token for --server (write and infer scopes).
         #[arg(long, env = "WARDEN_TOKEN", hide_env_values = true)]
         token: Option<String>,
-        /// Folder under which the report folder (demo-<time>) is created.
+        /// Folder under which the report folder (demo-<time>) is created. The in-process
+        /// server keeps its data in <report folder>/server-data unless --data-dir is given.
         #[arg(long, default_value = "warden-demo")]
         out: PathBuf,
+        /// Seed of the datasets, the training jobs and the evaluation episodes.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Closed-loop evaluation episodes per policy [default: 3 with --quick, else 10].
@@ -451,6 +454,7 @@ async fn run(cli: Cli) -> Result<()> {
             demo::run(
                 &cfg,
                 demo::DemoArgs {
+                    data_dir: cli.data_dir.clone(),
                     quick,
                     server,
                     grpc,
