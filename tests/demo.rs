@@ -156,3 +156,49 @@ fn sdqc_table_report_has_main_generalization_and_ablation_tables() {
     let png = std::fs::read(out.path().join("reward-vs-cost.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG") && png.len() > 5_000);
 }
+
+#[test]
+fn bench_act_prints_latency_and_throughput_as_json() {
+    let run = Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args([
+            "bench",
+            "act",
+            "--algorithms",
+            "fisor,sdqc",
+            "--presets",
+            "tiny",
+            "--calls",
+            "20",
+            "--stream-steps",
+            "5",
+            "--json",
+        ])
+        .output()
+        .expect("run warden bench act");
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&run.stdout).expect("stdout is JSON");
+    let rows = v.as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        assert_eq!(r["candidates"], 16, "{r}");
+        for k in ["in_process", "grpc_unary", "grpc_stream"] {
+            assert_eq!(r[k]["calls"], 20, "{k}: {r}");
+            let (p50, p99) = (r[k]["p50_ms"].as_f64().unwrap(), r[k]["p99_ms"].as_f64().unwrap());
+            assert!(p50 > 0.0 && p99 >= p50, "{k}: {r}");
+        }
+        let streams: Vec<u64> = r["throughput"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| t[0].as_u64().unwrap())
+            .collect();
+        assert_eq!(streams, [1, 4, 16, 64]);
+        assert!(
+            r["throughput"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(|t| t[1].as_f64().unwrap() > 0.0)
+        );
+    }
+}
