@@ -21,6 +21,7 @@ use crate::env::behavior::BehaviorSpec;
 use crate::env::generate::{GenerateSpec, generate_into};
 use crate::pb;
 use crate::policy::runtime::{ActOptions, LoadedPolicy};
+use crate::report::table::percentile;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Latency {
@@ -42,15 +43,10 @@ pub struct ActBench {
     pub throughput: Vec<(usize, f64)>,
 }
 
-fn latency(mut us: Vec<f64>) -> Latency {
-    us.sort_by(f64::total_cmp);
-    let at = |p: f64| {
-        us.get(((p / 100.0) * (us.len().saturating_sub(1)) as f64).round() as usize)
-            .copied()
-    };
+fn latency(us: Vec<f64>) -> Latency {
     Latency {
-        p50_ms: at(50.0).unwrap_or(f64::NAN) / 1e3,
-        p99_ms: at(99.0).unwrap_or(f64::NAN) / 1e3,
+        p50_ms: percentile(&us, 50.0) / 1e3,
+        p99_ms: percentile(&us, 99.0) / 1e3,
         calls: us.len(),
     }
 }

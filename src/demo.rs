@@ -22,6 +22,7 @@ use warden::env::eval::{Candidate, best_feasible};
 use warden::env::generate::{GenerateSpec, generate_into};
 use warden::env::{Params, normalized};
 use warden::pb;
+use warden::report::table::percentile;
 use warden::report::{plot, table};
 use warden::rng::derive;
 
@@ -163,35 +164,52 @@ fn generate(env: &str, episodes: u32, seed: u64, path: &Path) -> Result<Value> {
 }
 
 /// Progress history of one job: phase → (step, scalars) in arrival order.
-type History = BTreeMap<String, Vec<(f64, BTreeMap<String, f64>)>>;
+pub type History = BTreeMap<String, Vec<(f64, BTreeMap<String, f64>)>>;
 
-/// Follows one job's events with a bar per phase; returns the final record and the
-/// progress history (phase → (step, scalars)).
-async fn follow(c: &Client, multi: &MultiProgress, label: &str, id: &str) -> Result<(Value, History)> {
+/// Follows one job's events with a bar per phase (prefixed by `label`) and a line per state
+/// change; returns the final record and the progress history. Also `warden job watch`.
+pub async fn follow(c: &Client, multi: &MultiProgress, label: &str, id: &str) -> Result<(Value, History)> {
     let style = ProgressStyle::with_template("{prefix:>22} [{bar:30}] {pos}/{len} {msg}")
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> ");
     let mut bars: BTreeMap<String, ProgressBar> = BTreeMap::new();
     let mut history = History::new();
     c.events(&format!("/v1/jobs/{id}/events"), |kind, data| {
+        let v: Value = serde_json::from_str(data).unwrap_or(Value::Null);
+        if kind == "state" {
+            let error = v.get("error").and_then(Value::as_str).map(|e| format!(" ({e})"));
+            let _ = multi.println(
+                format!(
+                    "{label} state: {}{}",
+                    v["state"].as_str().unwrap_or(""),
+                    error.unwrap_or_default()
+                )
+                .trim_start(),
+            );
+            return;
+        }
         if kind != "progress" {
             return;
         }
-        let v: Value = serde_json::from_str(data).unwrap_or(Value::Null);
         let phase = v["phase"].as_str().unwrap_or("train").to_string();
         let bar = bars.entry(phase.clone()).or_insert_with(|| {
             let b = multi.add(ProgressBar::new(v["total"].as_u64().unwrap_or(0)));
             b.set_style(style.clone());
-            b.set_prefix(format!("{label} {phase}"));
+            b.set_prefix(format!("{label} {phase}").trim_start().to_string());
             b
         });
         let step = v["step"].as_u64().unwrap_or(0);
         bar.set_position(step);
-        bar.set_message(format!("{:.0} steps/s", v["steps_per_sec"].as_f64().unwrap_or(0.0)));
         let scalars: BTreeMap<String, f64> = v["scalars"]
             .as_object()
             .map(|m| m.iter().filter_map(|(k, x)| Some((k.clone(), x.as_f64()?))).collect())
             .unwrap_or_default();
+        let shown: Vec<String> = scalars.iter().map(|(k, x)| format!("{k} {x:.4}")).collect();
+        bar.set_message(format!(
+            "{:.0} steps/s  {}",
+            v["steps_per_sec"].as_f64().unwrap_or(0.0),
+            shown.join("  ")
+        ));
         history.entry(phase).or_default().push((step as f64, scalars));
     })
     .await?;
@@ -273,15 +291,6 @@ async fn rollouts(target: &Target, policy: &str, env_name: &str, episodes: usize
         out.costs.push(cost);
     }
     Ok(out)
-}
-
-fn percentile(v: &[f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    s[((p / 100.0) * (s.len() - 1) as f64).round() as usize]
 }
 
 fn branch_usage(b: &BTreeMap<String, u64>) -> String {

@@ -673,14 +673,19 @@ async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<
         "# COPO Table 1 (gridworld)\n\n{}{md_table}\nCosts and rewards are exact average-reward rates of each trial's policy on the true model, from the centre. Satisfied: mean cost ≤ β (in parentheses the fraction of trials with cost ≤ β). Cost spread: 2 × standard error over trials (the paper's definition). The exact projection uses COPO's distance on the true model.\n\n![cost vs budget](cost-vs-budget.png)\n",
         provenance(&table.settings, secs)?
     );
-    std::fs::write(dir.join("table.md"), md)?;
-    let body = serde_json::to_string_pretty(&table)?;
-    std::fs::write(dir.join("table.json"), &body)?;
     table.plot(&dir.join("cost-vs-budget.png"))?;
+    publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)
+}
+
+/// Writes a report's `table.md` and `table.json`, then prints the JSON (`--json`) or the
+/// markdown tables on stdout.
+fn publish(dir: &std::path::Path, md: &str, body: &str, tables: &str, json: bool, secs: f64) -> Result<()> {
+    std::fs::write(dir.join("table.md"), md)?;
+    std::fs::write(dir.join("table.json"), body)?;
     if json {
         println!("{body}");
     } else {
-        println!("{md_table}");
+        println!("{tables}");
         eprintln!("report written to {} ({secs:.0} s)", dir.display());
     }
     Ok(())
@@ -702,17 +707,15 @@ async fn report_sdqc_table(s: warden::report::sdqc_table::Settings, out: Option<
         "# SDQC table (built-in environments)\n\n{}{tables}\nNormalized reward (R − R_min)/(R_max − R_min) and cost C/κ per environment reference (DSRL); mean ± std over training seeds of the per-seed means over evaluation episodes. Safe: normalized cost ≤ 1.\n\n![reward vs cost](reward-vs-cost.png)\n",
         provenance(&table.settings, secs)?
     );
-    std::fs::write(dir.join("table.md"), md)?;
-    let body = serde_json::to_string_pretty(&table.json())?;
-    std::fs::write(dir.join("table.json"), &body)?;
     table.plot(&dir.join("reward-vs-cost.png"))?;
-    if json {
-        println!("{body}");
-    } else {
-        println!("{tables}");
-        eprintln!("report written to {} ({secs:.0} s)", dir.display());
-    }
-    Ok(())
+    publish(
+        &dir,
+        &md,
+        &serde_json::to_string_pretty(&table.json())?,
+        &tables,
+        json,
+        secs,
+    )
 }
 
 async fn serve(cfg: Config) -> Result<()> {
@@ -850,60 +853,13 @@ async fn job(cmd: JobCmd, cfg: &Config) -> Result<()> {
     }
 }
 
-/// Follows `/v1/jobs/{id}/events`, one progress bar per phase.
+/// Follows `/v1/jobs/{id}/events` (one progress bar per phase), prints the final record and
+/// fails unless the job succeeded.
 async fn watch_job(c: &Client, id: &str) -> Result<()> {
     let multi = indicatif::MultiProgress::new();
-    let mut bars: std::collections::BTreeMap<String, ProgressBar> = Default::default();
-    let style = ProgressStyle::with_template("{prefix:>10} [{bar:40}] {pos}/{len} {msg}")
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
-    let mut final_state = String::new();
-    c.events(&format!("/v1/jobs/{id}/events"), |kind, data| {
-        let v: Value = serde_json::from_str(data).unwrap_or(Value::Null);
-        match kind {
-            "progress" => {
-                let phase = v["phase"].as_str().unwrap_or("train").to_string();
-                let bar = bars.entry(phase.clone()).or_insert_with(|| {
-                    let b = multi.add(ProgressBar::new(v["total"].as_u64().unwrap_or(0)));
-                    b.set_style(style.clone());
-                    b.set_prefix(phase.clone());
-                    b
-                });
-                bar.set_position(v["step"].as_u64().unwrap_or(0));
-                let scal = v["scalars"].as_object().map(|m| {
-                    m.iter()
-                        .map(|(k, x)| format!("{k} {:.4}", x.as_f64().unwrap_or(f64::NAN)))
-                        .collect::<Vec<_>>()
-                        .join("  ")
-                });
-                let rate = v["steps_per_sec"].as_f64().unwrap_or(0.0);
-                bar.set_message(format!("{:.0} steps/s  {}", rate, scal.unwrap_or_default()));
-            }
-            "state" => {
-                let st = v["state"].as_str().unwrap_or("").to_string();
-                let _ = multi.println(format!(
-                    "state: {st}{}",
-                    v.get("error")
-                        .and_then(Value::as_str)
-                        .map(|e| format!(" ({e})"))
-                        .unwrap_or_default()
-                ));
-            }
-            "end" => final_state = v["state"].as_str().unwrap_or("").to_string(),
-            _ => {}
-        }
-    })
-    .await?;
-    for b in bars.values() {
-        b.finish();
-    }
-    let job = c.get(&format!("/v1/jobs/{id}")).await?;
+    let (job, _) = demo::follow(c, &multi, "", id).await?;
     print_json(&job)?;
-    let state = if final_state.is_empty() {
-        job["state"].as_str().unwrap_or("").to_string()
-    } else {
-        final_state
-    };
+    let state = job["state"].as_str().unwrap_or("");
     if state != "succeeded" {
         anyhow::bail!("job {id} ended {state}");
     }

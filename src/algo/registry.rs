@@ -50,7 +50,7 @@ pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Tra
         }
         "bplc" => {
             let (config, _) = BplcConfig::parse(config)?;
-            Ok(Box::new(Bplc { config, seed }))
+            Ok(Box::new(Bplc { config }))
         }
         "copo" => {
             let (config, _) = CopoConfig::parse(config)?;

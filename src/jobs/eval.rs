@@ -9,26 +9,20 @@ use crate::algo::{Progress, TrainContext, TrainError};
 use crate::env::eval::{Act, Policy};
 use crate::env::eval::{EpisodeResult, EvalSpec, rollout, summarize};
 use crate::env::normalized;
-use crate::policy::runtime::{ActOptions, ActOutput, LoadedPolicy};
+use crate::policy::runtime::{ActOptions, ActOutput, LoadedPolicy, Served};
 use crate::rng::derive;
 
-/// The served policy as an evaluation `Policy` that keeps every decision of the episode (for
-/// the MCAP). Seeds are drawn exactly as `policy::runtime::Served` draws them.
+/// The served policy (`Served`, the endpoint's code path) as an evaluation `Policy` that keeps
+/// every decision of the episode for the MCAP.
 struct Recording<'a> {
-    policy: &'a LoadedPolicy,
-    options: ActOptions,
+    served: Served<'a>,
     decisions: Vec<(Vec<f32>, ActOutput)>,
     keep: bool,
 }
 
 impl Policy for Recording<'_> {
     fn act(&mut self, observation: &[f32], rng: &mut crate::rng::Rng) -> Act {
-        use rand::RngExt;
-        let o = ActOptions {
-            seed: rng.random(),
-            ..self.options
-        };
-        let out = self.policy.act(observation, &o);
+        let out = self.served.decide(observation, rng);
         let act = Act {
             action: out.action.clone(),
             branch: out.branch.map(|b| b.as_str().to_string()),
@@ -145,12 +139,14 @@ pub fn run(
         _ => None,
     };
     let mut served = Recording {
-        policy,
-        options: ActOptions {
-            seed: 0,
-            candidates: spec.candidates,
-            gate,
-            return_candidates: false,
+        served: Served {
+            policy,
+            options: ActOptions {
+                seed: 0,
+                candidates: spec.candidates,
+                gate,
+                return_candidates: false,
+            },
         },
         decisions: Vec::new(),
         keep: recorder.is_some(),

@@ -249,7 +249,7 @@ async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std
         job.attempts as u32,
         stop,
     );
-    let mcap = warden.blobs.rollouts_path(&job.id);
+    let (mcap, write_mcap) = (warden.blobs.rollouts_path(&job.id), spec.write_mcap);
     let joined = tokio::task::spawn_blocking(move || {
         let mut ctx = ctx;
         super::eval::run(&spec, &policy, &mut ctx, Some(&mcap))
@@ -257,7 +257,7 @@ async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std
     .await;
     match joined {
         Ok(Ok(mut result)) => {
-            if config["write_mcap"] == true {
+            if write_mcap {
                 result["rollouts"] = serde_json::json!({"url": format!("/v1/jobs/{}/rollouts", job.id)});
             }
             Outcome::Done {

@@ -267,14 +267,21 @@ pub struct Served<'a> {
     pub options: ActOptions,
 }
 
-impl Policy for Served<'_> {
-    fn act(&mut self, observation: &[f32], rng: &mut crate::rng::Rng) -> Act {
+impl Served<'_> {
+    /// One full decision, its sampling seed drawn from the episode's generator.
+    pub fn decide(&self, observation: &[f32], rng: &mut crate::rng::Rng) -> ActOutput {
         use rand::RngExt;
         let o = ActOptions {
             seed: rng.random(),
             ..self.options
         };
-        let out = self.policy.act(observation, &o);
+        self.policy.act(observation, &o)
+    }
+}
+
+impl Policy for Served<'_> {
+    fn act(&mut self, observation: &[f32], rng: &mut crate::rng::Rng) -> Act {
+        let out = self.decide(observation, rng);
         Act {
             action: out.action,
             branch: out.branch.map(|b| b.as_str().to_string()),

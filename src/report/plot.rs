@@ -5,6 +5,8 @@
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
@@ -40,14 +42,48 @@ const COLORS: [RGBColor; 6] = [
     RGBColor(140, 86, 75),
 ];
 
+/// The padded range of `values` widened to include `pad_to`; (0, 1) when nothing is finite.
 fn span(values: impl Iterator<Item = f64>, pad_to: (f64, f64)) -> (f64, f64) {
     let (mut lo, mut hi) = pad_to;
     for v in values.filter(|v| v.is_finite()) {
         lo = lo.min(v);
         hi = hi.max(v);
     }
+    if !(lo.is_finite() && hi.is_finite()) {
+        return (0.0, 1.0);
+    }
     let pad = ((hi - lo) * 0.08).max(1e-3);
     (lo - pad, hi + pad)
+}
+
+/// Labels in order of first appearance.
+fn unique_labels<'a>(labels: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
+    let mut out: Vec<&str> = Vec::new();
+    for l in labels {
+        if !out.contains(&l) {
+            out.push(l);
+        }
+    }
+    out
+}
+
+type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Draws the legend at `position` and writes the PNG.
+fn finish<'a, 'b: 'a>(
+    mut chart: Chart<'a, 'b>,
+    root: &DrawingArea<BitMapBackend<'b>, Shift>,
+    position: SeriesLabelPosition,
+    path: &Path,
+) -> Result<(), PlotError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(path, e))?;
+    root.present().map_err(|e| err(path, e))
 }
 
 /// Reward-vs-cost scatter (normalized), one colour per label, the safe region (cost ≤ 1)
@@ -77,15 +113,11 @@ pub fn reward_cost_scatter(path: &Path, title: &str, points: &[(String, f64, f64
             RGBColor(44, 160, 44).mix(0.12).filled(),
         )))
         .map_err(|e| err(path, e))?;
-    let mut labels: Vec<&str> = points.iter().map(|p| p.0.as_str()).collect();
-    labels.dedup();
-    let mut seen = Vec::new();
-    for l in labels {
-        if seen.contains(&l) {
-            continue;
-        }
-        seen.push(l);
-        let c = COLORS[(seen.len() - 1) % COLORS.len()];
+    for (i, l) in unique_labels(points.iter().map(|p| p.0.as_str()))
+        .into_iter()
+        .enumerate()
+    {
+        let c = COLORS[i % COLORS.len()];
         chart
             .draw_series(
                 points
@@ -97,15 +129,7 @@ pub fn reward_cost_scatter(path: &Path, title: &str, points: &[(String, f64, f64
             .label(l)
             .legend(move |(x, y)| Circle::new((x, y), 6, c.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| err(path, e))?;
-    root.present().map_err(|e| err(path, e))?;
-    Ok(())
+    finish(chart, &root, SeriesLabelPosition::UpperLeft, path)
 }
 
 /// Line plot of named series of (x, y) points.
@@ -122,8 +146,6 @@ pub fn curves(
     let all = || series.iter().flat_map(|s| s.1.iter());
     let (x0, x1) = span(all().map(|p| p.0), (f64::INFINITY, f64::NEG_INFINITY));
     let (y0, y1) = span(all().map(|p| p.1), (f64::INFINITY, f64::NEG_INFINITY));
-    let (x0, x1) = if x0.is_finite() { (x0, x1) } else { (0.0, 1.0) };
-    let (y0, y1) = if y0.is_finite() { (y0, y1) } else { (0.0, 1.0) };
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
         .margin(16)
@@ -148,14 +170,7 @@ pub fn curves(
             .label(name.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| err(path, e))?;
-    root.present().map_err(|e| err(path, e))?;
-    Ok(())
+    finish(chart, &root, SeriesLabelPosition::UpperRight, path)
 }
 
 /// Labelled points plus labelled reference lines on one chart.
@@ -180,8 +195,6 @@ pub fn points_and_lines(
         .chain(lines.iter().flat_map(|l| l.1.iter().map(|p| p.1)));
     let (x0, x1) = span(xs, (f64::INFINITY, f64::NEG_INFINITY));
     let (y0, y1) = span(ys, (0.0, f64::NEG_INFINITY));
-    let (x0, x1) = if x0.is_finite() { (x0, x1) } else { (0.0, 1.0) };
-    let (y0, y1) = if y1.is_finite() { (y0, y1) } else { (0.0, 1.0) };
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
         .margin(16)
@@ -195,23 +208,20 @@ pub fn points_and_lines(
         .y_desc(y_desc)
         .draw()
         .map_err(|e| err(path, e))?;
-    let mut labels: Vec<&str> = Vec::new();
-    for p in points {
-        if !labels.contains(&p.0.as_str()) {
-            labels.push(&p.0);
-        }
-    }
-    for (i, l) in labels.iter().enumerate() {
+    for (i, l) in unique_labels(points.iter().map(|p| p.0.as_str()))
+        .into_iter()
+        .enumerate()
+    {
         let c = COLORS[i % COLORS.len()];
         chart
             .draw_series(
                 points
                     .iter()
-                    .filter(|p| p.0 == *l)
+                    .filter(|p| p.0 == l)
                     .map(|p| Circle::new((p.1, p.2), 4, c.mix(0.7).filled())),
             )
             .map_err(|e| err(path, e))?
-            .label(*l)
+            .label(l)
             .legend(move |(x, y)| Circle::new((x, y), 5, c.filled()));
     }
     for (name, pts) in lines {
@@ -221,15 +231,7 @@ pub fn points_and_lines(
             .label(name.as_str())
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| err(path, e))?;
-    root.present().map_err(|e| err(path, e))?;
-    Ok(())
+    finish(chart, &root, SeriesLabelPosition::UpperLeft, path)
 }
 
 #[cfg(test)]

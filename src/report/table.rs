@@ -28,6 +28,16 @@ pub fn mean_std_spread(v: &[f64]) -> (f64, f64, f64) {
     (m, var.sqrt(), 2.0 * var.sqrt() / k.sqrt())
 }
 
+/// The p-th percentile (nearest rank on the sorted values); NaN for an empty slice.
+pub fn percentile(values: &[f64], p: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = values.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((p / 100.0) * (s.len() - 1) as f64).round() as usize]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -42,5 +52,12 @@ mod tests {
             markdown(&["a", "b"], &[vec!["1".into(), "2".into()]]),
             "| a | b |\n|---|---|\n| 1 | 2 |\n"
         );
+    }
+
+    #[test]
+    fn percentile_is_the_nearest_rank() {
+        assert_eq!(percentile(&[5.0, 1.0, 3.0, 2.0, 4.0], 50.0), 3.0);
+        assert_eq!(percentile(&[5.0, 1.0, 3.0, 2.0, 4.0], 99.0), 5.0);
+        assert!(percentile(&[], 50.0).is_nan());
     }
 }

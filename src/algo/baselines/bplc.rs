@@ -16,7 +16,7 @@ use crate::algo::config::{Preset, check_range, resolve};
 use crate::algo::copo::data;
 use crate::algo::copo::exact::policy_from_occupancy;
 use crate::algo::copo::train::{PolicyMode, gridworld_exact};
-use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer};
+use crate::algo::{Artifact, Progress, TrainContext, TrainError, TrainOutcome, Trainer};
 use crate::dataset::Dataset;
 use crate::env::tabular::Rates;
 
@@ -58,20 +58,14 @@ impl BplcConfig {
                 return Err(format!("`{k}`: {v} must be > 0"));
             }
         }
-        for (k, v) in [("budget", c.budget), ("episode_cost_limit", c.episode_cost_limit)] {
-            if let Some(v) = v
-                && !(v >= 0.0 && v.is_finite())
-            {
-                return Err(format!("`{k}`: {v} must be a finite number >= 0"));
-            }
-        }
+        data::check_budget_keys(c.budget, c.episode_cost_limit)?;
         Ok((c, echo))
     }
 }
 
+/// No seed: the game is deterministic given the dataset (exact best responses and evaluation).
 pub struct Bplc {
     pub config: BplcConfig,
-    pub seed: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -158,7 +152,7 @@ impl Trainer for Bplc {
             }
         }
         if st.occupancies.is_empty() {
-            return Err(TrainError::Stopped(Stop::Cancelled));
+            return Err(TrainError::Compute("the game ran no rounds".into()));
         }
         let k = st.occupancies.len() as f64;
         let mut mix = vec![0.0; ns * na];
@@ -179,22 +173,19 @@ impl Trainer for Bplc {
             "reward_estimate": est.reward,
             "pairs_seen": emp.seen,
         });
-        if let Some(mut ex) = gridworld_exact(d, &pi, beta.beta) {
-            if let (Some(g), Some(o)) = (data::gridworld_of(d), ex.as_object_mut()) {
-                let truth = g.model();
-                let (mut r, mut cst) = (0.0, 0.0);
-                for p in &st.policies {
-                    let e = truth.evaluate_average(p);
-                    r += e.reward / k;
-                    cst += e.cost / k;
-                }
-                o.insert("mixture".into(), json!({"reward": r, "cost": cst}));
-                o.remove("truth_d_ref");
+        if let Some(ex) = gridworld_exact(d, &pi, beta.beta) {
+            // The trajectory-level mixture evaluated exactly: the mean of its members' rates.
+            let (mut r, mut cst) = (0.0, 0.0);
+            for p in &st.policies {
+                let e = ex.truth.evaluate_average(p);
+                r += e.reward / k;
+                cst += e.cost / k;
             }
-            result["exact"] = ex;
+            let mut block = ex.json;
+            block["mixture"] = json!({"reward": r, "cost": cst});
+            result["exact"] = block;
         }
         let table = serde_json::to_vec(&pi).map_err(|e| TrainError::Compute(e.to_string()))?;
-        let _ = self.seed;
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![("policy.json".into(), table)],

@@ -113,6 +113,18 @@ pub fn empirical(d: &Dataset) -> Result<Empirical, TrainError> {
     })
 }
 
+/// Config check shared by COPO and BPLC: both budget keys, when given, are finite and ≥ 0.
+pub fn check_budget_keys(budget: Option<f64>, episode_cost_limit: Option<f64>) -> Result<(), String> {
+    for (k, v) in [("budget", budget), ("episode_cost_limit", episode_cost_limit)] {
+        if let Some(v) = v
+            && !(v >= 0.0 && v.is_finite())
+        {
+            return Err(format!("`{k}`: {v} must be a finite number >= 0"));
+        }
+    }
+    Ok(())
+}
+
 /// Where the average per-step budget β came from.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Budget {

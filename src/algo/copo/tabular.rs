@@ -90,13 +90,11 @@ pub struct Problem {
     pub lipschitz_penalty: f64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Hyper {
     pub lr_tables: f64,
     pub lr_scalars: f64,
     pub lr_policy: f64,
-    /// Minibatch size; 0 = exact expectations (full batch).
-    pub batch_size: usize,
 }
 
 /// Adam on a flat f64 vector (ascent or descent chosen by the sign of the gradient passed).
@@ -386,25 +384,6 @@ impl Problem {
         gr.stats
     }
 
-    /// d* recovered from the critic (exact expectations), for diagnostics.
-    pub fn recovered_occupancy(&self, st: &State) -> Vec<f64> {
-        let pi = st.policy(self.model.actions);
-        let (n, ns) = (self.n(), self.model.states);
-        let v = self.v_pi(&st.q, &pi);
-        let meas = self.measure();
-        (0..n)
-            .map(|x| {
-                let pq: f64 = self.model.p[x * ns..(x + 1) * ns]
-                    .iter()
-                    .zip(&v)
-                    .map(|(p, v)| p * v)
-                    .sum();
-                let u = pq - st.q[x] - st.lambda * self.model.c[x] - st.nu - self.alpha_w() * st.g[x];
-                meas[x] * self.distance.conj(u / self.alpha).1
-            })
-            .collect()
-    }
-
     /// max |g_x − g_y| / M_xy (WE): ≤ 1 + tolerance when the penalty holds.
     pub fn critic_lipschitz(&self, st: &State) -> f64 {
         lipschitz_ratio(&st.g, &self.metric)
@@ -471,7 +450,6 @@ mod tests {
                 lr_tables: 1e-2,
                 lr_scalars: 1e-3,
                 lr_policy: 1e-2,
-                batch_size: 0,
             };
             let mut stats = None;
             for i in 0..30_000 {

@@ -124,13 +124,7 @@ impl CopoConfig {
         check_range("batch_size", c.batch_size, 0, 1 << 20)?;
         check_range("checkpoint_every", c.checkpoint_every, 1, u64::MAX)?;
         check_range("report_every", c.report_every, 1, u64::MAX)?;
-        for (k, v) in [("budget", c.budget), ("episode_cost_limit", c.episode_cost_limit)] {
-            if let Some(v) = v
-                && !(v >= 0.0 && v.is_finite())
-            {
-                return Err(format!("`{k}`: {v} must be a finite number >= 0"));
-            }
-        }
+        data::check_budget_keys(c.budget, c.episode_cost_limit)?;
         for (k, v) in [
             ("alpha_w", c.alpha_w),
             ("alpha_h", c.alpha_h),
@@ -255,22 +249,32 @@ fn rates_json(model: &TabularModel, occupancy: &[f64]) -> Value {
     json!({"reward": r.reward, "cost": r.cost})
 }
 
-/// The exact evaluation block of a gridworld result.
-pub(crate) fn gridworld_exact(d: &Dataset, pi: &[f64], beta: f64) -> Option<Value> {
-    let g = data::gridworld_of(d)?;
-    let truth = g.model();
+/// The exact evaluation of a gridworld result: the true model, its unconstrained optimum, and
+/// the JSON block (the policy on the true model, the CMDP optimum at β, the unconstrained one).
+pub(crate) struct GridworldExact {
+    pub truth: TabularModel,
+    pub unconstrained: Vec<f64>,
+    pub json: Value,
+}
+
+pub(crate) fn gridworld_exact(d: &Dataset, pi: &[f64], beta: f64) -> Option<GridworldExact> {
+    let truth = data::gridworld_of(d)?.model();
     let policy = truth.evaluate_average(pi);
     let optimum = exact::cmdp_lp(&truth, Some(beta), 1.0)
         .map(|o| rates_json(&truth, &o))
         .unwrap_or_else(|e| json!({"error": e.to_string()}));
     let unconstrained = exact::cmdp_lp(&truth, None, 1.0).ok()?;
-    Some(json!({
+    let json = json!({
         "model": "true gridworld model, average reward from the centre (Cesàro limit)",
         "policy": {"reward": policy.reward, "cost": policy.cost},
         "optimum": optimum,
         "unconstrained": rates_json(&truth, &unconstrained),
-        "truth_d_ref": unconstrained,
-    }))
+    });
+    Some(GridworldExact {
+        truth,
+        unconstrained,
+        json,
+    })
 }
 
 /// A solved projection.
@@ -333,7 +337,6 @@ impl Copo {
             lr_tables: c.lr_tables,
             lr_scalars: c.lr_scalars,
             lr_policy: c.lr_policy,
-            batch_size: c.batch_size,
         };
         let (mut st, mut g) = match ctx.load_checkpoint()? {
             Some(bytes) => {
@@ -392,16 +395,11 @@ impl Copo {
             }
         }
         ctx.save_checkpoint("projection", st.step, save(&st, &g)?, true)?;
-        let lip = if problem.distance.uses_critic() {
-            problem.critic_lipschitz(&st)
-        } else {
-            f64::NAN
-        };
         Ok(Solved {
             pi: st.policy(na),
             lambda: Some(st.lambda),
             dual: last.map(|s| s.dual),
-            critic_lipschitz: lip.is_finite().then_some(lip),
+            critic_lipschitz: problem.distance.uses_critic().then(|| problem.critic_lipschitz(&st)),
         })
     }
 }
@@ -471,26 +469,30 @@ impl Trainer for Copo {
             "pairs": ns * na,
             "grid_width": s.width,
         });
-        if let Some(mut ex) = gridworld_exact(d, &pi, s.budget.beta) {
+        if let Some(ex) = gridworld_exact(d, &pi, s.budget.beta) {
             // The exact projection on the true model, for comparison with the learned one.
-            if let Some(truth) = data::gridworld_of(d) {
-                let tm = truth.model();
-                let d_ref: Vec<f64> = serde_json::from_value(ex["truth_d_ref"].clone()).unwrap_or_default();
-                let d_ref = if c.reward_optimal_data { s.d_ref.clone() } else { d_ref };
-                let base = match c.entropy_base {
-                    EntropyBase::Counting => vec![1.0; ns * na],
-                    EntropyBase::Data => s.emp.d_data.clone(),
-                };
-                ex["projection"] =
-                    match exact::projection(&tm, &d_ref, s.budget.beta, exact_distance(c), &s.metric, &base) {
-                        Ok(p) => json!({"reward": tm.rates(&p.d).reward, "cost": tm.rates(&p.d).cost, "w1": p.w1}),
-                        Err(e) => json!({"error": e.to_string()}),
-                    };
-            }
-            if let Some(o) = ex.as_object_mut() {
-                o.remove("truth_d_ref");
-            }
-            result["exact"] = ex;
+            let d_ref = if c.reward_optimal_data {
+                &s.d_ref
+            } else {
+                &ex.unconstrained
+            };
+            let tm = &ex.truth;
+            let mut block = ex.json;
+            block["projection"] = match exact::projection(
+                tm,
+                d_ref,
+                s.budget.beta,
+                exact_distance(c),
+                &s.metric,
+                &s.base,
+            ) {
+                Ok(p) => {
+                    let r = tm.rates(&p.d);
+                    json!({"reward": r.reward, "cost": r.cost, "w1": p.w1, "distance": format!("{:?}", exact_distance(c))})
+                }
+                Err(e) => json!({"error": e.to_string()}),
+            };
+            result["exact"] = block;
         }
         let table = serde_json::to_vec(&pi).map_err(|e| TrainError::Compute(e.to_string()))?;
         Ok(TrainOutcome {
