@@ -5,6 +5,8 @@
 //! - gRPC on loopback: unary `Act` and one `ActStream`, client round trip p50 / p99;
 //! - throughput: actions/s with 1, 4, 16 and 64 concurrent `ActStream`s.
 //!
+//! `--engine` picks the implementation (`inference.engine`): the fast path or the burn reference.
+//!
 //! Numbers only; nothing is asserted.
 
 use std::io::Cursor;
@@ -16,6 +18,7 @@ use serde::Serialize;
 use serde_json::{Value, json};
 
 use crate::algo::ComputeBackend;
+use crate::algo::nn::frozen::Engine;
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
 use crate::env::generate::{GenerateSpec, generate_into};
@@ -35,6 +38,8 @@ pub struct ActBench {
     pub algorithm: String,
     pub preset: String,
     pub backend: String,
+    /// `fast` or `burn` (inference.engine).
+    pub engine: String,
     pub candidates: usize,
     pub in_process: Latency,
     pub grpc_unary: Latency,
@@ -108,6 +113,7 @@ pub async fn run(
     algorithm: &str,
     preset: &str,
     backend: ComputeBackend,
+    engine: Engine,
     calls: usize,
     stream_steps: usize,
 ) -> anyhow::Result<ActBench> {
@@ -124,7 +130,7 @@ pub async fn run(
         let dir = art.clone();
         let obs = obs.clone();
         tokio::task::spawn_blocking(move || -> anyhow::Result<(Arc<LoadedPolicy>, Vec<f64>)> {
-            let p = Arc::new(LoadedPolicy::load_dir(&dir, &device)?);
+            let p = Arc::new(LoadedPolicy::load_dir(&dir, &device)?.with_engine(engine));
             let mut us = Vec::with_capacity(calls);
             for (i, o) in obs.iter().cycle().take(calls + 20).enumerate() {
                 let t = Instant::now();
@@ -155,6 +161,7 @@ pub async fn run(
     let mut cfg = crate::config::Config::load(None)?;
     cfg.storage.data_dir = tmp.path().join("data");
     cfg.compute.backend = backend;
+    cfg.inference.engine = engine;
     cfg.auth.enabled = false;
     cfg.inference.max_concurrent = cfg.inference.max_concurrent.max(64);
     let warden = crate::service::Warden::open(cfg).await?;
@@ -258,6 +265,11 @@ pub async fn run(
         algorithm: algorithm.into(),
         preset: preset.into(),
         backend: backend.as_str().into(),
+        engine: match engine {
+            Engine::Fast => "fast",
+            Engine::Burn => "burn",
+        }
+        .into(),
         candidates,
         in_process: latency(in_us),
         grpc_unary: latency(unary),

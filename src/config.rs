@@ -31,6 +31,9 @@ pub struct InferenceConfig {
     /// Aliases loaded and warmed at start; `/readyz` is not ready until they all are.
     #[serde(default)]
     pub startup_aliases: Vec<String>,
+    /// `fast` (frozen f32 networks and GEMM kernels) or `burn` (the reference modules).
+    #[serde(default)]
+    pub engine: crate::algo::nn::frozen::Engine,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

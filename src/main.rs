@@ -341,8 +341,12 @@ enum BenchCmd {
         /// Presets (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "cpu-small,paper")]
         presets: Vec<String>,
+        /// Compute backend of the burn modules (flex or ndarray).
         #[arg(long, default_value = "flex")]
         backend: String,
+        /// Inference engines to measure (comma-separated): fast (the served default), burn.
+        #[arg(long, value_delimiter = ',', default_value = "fast")]
+        engine: Vec<String>,
         /// Calls per latency measurement.
         #[arg(long, default_value_t = 500)]
         calls: usize,
@@ -551,10 +555,11 @@ async fn run(cli: Cli) -> Result<()> {
             algorithms,
             presets,
             backend,
+            engine,
             calls,
             stream_steps,
             json,
-        }) => bench_act(&algorithms, &presets, &backend, calls, stream_steps, json).await,
+        }) => bench_act(&algorithms, &presets, &backend, &engine, calls, stream_steps, json).await,
         Command::Bench(BenchCmd::Train {
             algorithm,
             preset,
@@ -584,39 +589,50 @@ async fn bench_act(
     algorithms: &[String],
     presets: &[String],
     backend: &str,
+    engines: &[String],
     calls: usize,
     stream_steps: usize,
     json: bool,
 ) -> Result<()> {
     let backend: warden::algo::ComputeBackend = serde_json::from_value(Value::String(backend.into()))
         .map_err(|_| anyhow::anyhow!("--backend: flex or ndarray"))?;
+    let engines = engines
+        .iter()
+        .map(|e| {
+            serde_json::from_value::<warden::algo::nn::frozen::Engine>(Value::String(e.clone()))
+                .map_err(|_| anyhow::anyhow!("--engine: `{e}` is not one of fast, burn"))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let mut all = Vec::new();
     for a in algorithms {
         if !["sdqc", "fisor"].contains(&a.as_str()) {
             anyhow::bail!("--algorithms: `{a}` is not one of sdqc, fisor");
         }
         for p in presets {
-            eprintln!("bench act: {a} {p} ({backend:?}) …");
-            let r = warden::bench_act::run(a, p, backend, calls, stream_steps).await?;
-            if !json {
-                println!(
-                    "{a:>6} {p:>9} | in-process p50 {:.3} ms p99 {:.3} ms | gRPC unary p50 {:.3} ms p99 {:.3} ms | stream p50 {:.3} ms p99 {:.3} ms | {} candidates",
-                    r.in_process.p50_ms,
-                    r.in_process.p99_ms,
-                    r.grpc_unary.p50_ms,
-                    r.grpc_unary.p99_ms,
-                    r.grpc_stream.p50_ms,
-                    r.grpc_stream.p99_ms,
-                    r.candidates
-                );
-                let t: Vec<String> = r
-                    .throughput
-                    .iter()
-                    .map(|(n, x)| format!("{n} streams {x:.0}/s"))
-                    .collect();
-                println!("{:>16} | throughput: {}", "", t.join(", "));
+            for &engine in &engines {
+                eprintln!("bench act: {a} {p} ({backend:?}, {engine:?} engine) …");
+                let r = warden::bench_act::run(a, p, backend, engine, calls, stream_steps).await?;
+                if !json {
+                    println!(
+                        "{a:>6} {p:>9} {:>4} | in-process p50 {:.3} ms p99 {:.3} ms | gRPC unary p50 {:.3} ms p99 {:.3} ms | stream p50 {:.3} ms p99 {:.3} ms | {} candidates",
+                        r.engine,
+                        r.in_process.p50_ms,
+                        r.in_process.p99_ms,
+                        r.grpc_unary.p50_ms,
+                        r.grpc_unary.p99_ms,
+                        r.grpc_stream.p50_ms,
+                        r.grpc_stream.p99_ms,
+                        r.candidates
+                    );
+                    let t: Vec<String> = r
+                        .throughput
+                        .iter()
+                        .map(|(n, x)| format!("{n} streams {x:.0}/s"))
+                        .collect();
+                    println!("{:>21} | throughput: {}", "", t.join(", "));
+                }
+                all.push(r);
             }
-            all.push(r);
         }
     }
     if json {

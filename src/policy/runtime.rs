@@ -10,6 +10,7 @@ use burn::tensor::Device;
 use super::artifact::{self, Manifest};
 use crate::algo::baselines::bc::Encoding;
 use crate::algo::fisor::FisorRuntime;
+use crate::algo::nn::frozen::Engine;
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::{host, tensor2};
 use crate::algo::sdqc::SdqcRuntime;
@@ -200,6 +201,16 @@ impl LoadedPolicy {
             other => return Err(load_err(format!("algorithm `{other}` cannot be served"))),
         };
         Ok(Self { manifest, runtime })
+    }
+
+    /// Selects the engine of the diffusion policies (FISOR, SDQC); others have one.
+    pub fn with_engine(mut self, engine: Engine) -> Self {
+        match &mut self.runtime {
+            Runtime::Fisor(f) => f.engine = engine,
+            Runtime::Sdqc(s) => s.engine = engine,
+            Runtime::Bc(_) | Runtime::Tabular(_) => {}
+        }
+        self
     }
 
     /// Checks an observation against the policy's observation space.

@@ -7,6 +7,9 @@ use serde_json::Value;
 
 use super::nets::Critics;
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
+use crate::algo::nn::frozen::eps::FrozenEps;
+use crate::algo::nn::frozen::sample::sample_candidates as sample_fast;
+use crate::algo::nn::frozen::{Engine, FrozenMlp, with_scratch};
 use crate::algo::nn::mlp::Activation;
 use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
 pub use crate::algo::nn::sampling::argmin;
@@ -27,6 +30,14 @@ pub struct FisorRuntime {
     action_mid: Vec<f32>,
     action_half: Vec<f32>,
     pub candidates: usize,
+    fast: FrozenActor,
+    pub engine: Engine,
+}
+
+/// The fast-path copies of the actor and the target safety critics.
+struct FrozenActor {
+    actor: FrozenEps,
+    q_h: [FrozenMlp; 2],
 }
 
 /// What deployment decided for one observation.
@@ -71,11 +82,19 @@ impl FisorRuntime {
             burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(b)).map_err(|e| e.to_string())
         };
         use burn::module::Module;
+        let actor = actor.load_record(rec(file("actor.bpk")?)?);
+        let critics = critics.load_record(rec(file("target_critics.bpk")?)?);
+        let schedule = VpSchedule::new(field(serving, "diffusion_steps")?);
         Ok(Self {
             device: device.clone(),
-            actor: actor.load_record(rec(file("actor.bpk")?)?),
-            critics: critics.load_record(rec(file("target_critics.bpk")?)?),
-            schedule: VpSchedule::new(field(serving, "diffusion_steps")?),
+            fast: FrozenActor {
+                actor: actor.to_frozen(schedule.steps()),
+                q_h: [critics.q_h[0].to_frozen(), critics.q_h[1].to_frozen()],
+            },
+            engine: Engine::default(),
+            actor,
+            critics,
+            schedule,
             noise: field(serving, "sampler_noise")?,
             obs_dim: od,
             act_dim: ad,
@@ -85,8 +104,36 @@ impl FisorRuntime {
         })
     }
 
-    /// Runs deployment for one observation with `n` candidates.
+    /// Runs deployment for one observation with `n` candidates on the configured engine.
     pub fn deploy(&self, obs: &[f32], n: usize, g: &mut Rng) -> Deployed {
+        match self.engine {
+            Engine::Fast => self.deploy_fast(obs, n, g),
+            Engine::Burn => self.deploy_burn(obs, n, g),
+        }
+    }
+
+    fn deploy_fast(&self, obs: &[f32], n: usize, g: &mut Rng) -> Deployed {
+        let ad = self.act_dim;
+        let f = &self.fast;
+        let (x, q) = with_scratch(|s| {
+            let mut x = Vec::with_capacity(n * ad);
+            sample_fast(&f.actor, obs, n, &self.schedule, self.noise, g, &mut x, s);
+            let [q0, q1, tmp, ..] = &mut s.bufs;
+            f.q_h[0].forward_shared(obs, &x, n, q0, tmp);
+            f.q_h[1].forward_shared(obs, &x, n, q1, tmp);
+            let q: Vec<f32> = q0.iter().zip(q1.iter()).map(|(a, b)| a.max(*b)).collect();
+            (x, q)
+        });
+        let (candidates, best) = rank_candidates(&x, &q, ad, &self.action_mid, &self.action_half);
+        Deployed {
+            action: candidates[best].0.clone(),
+            q_h: q[best],
+            candidates,
+        }
+    }
+
+    /// The reference deployment on burn modules (the fast path's golden reference).
+    pub fn deploy_burn(&self, obs: &[f32], n: usize, g: &mut Rng) -> Deployed {
         let (od, ad) = (self.obs_dim, self.act_dim);
         let s_rep: Vec<f32> = (0..n).flat_map(|_| obs.iter().copied()).collect();
         let s = tensor2(s_rep, [n, od], &self.device);

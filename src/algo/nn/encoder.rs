@@ -13,6 +13,9 @@ use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use super::frozen::Dense;
+use super::frozen::encoder::{FrozenAttention, FrozenEncoder};
+use super::host;
 use super::mlp::{Activation, Mlp, linear};
 use super::{normal, param1, param2};
 use crate::rng::Rng;
@@ -78,7 +81,7 @@ impl Encoder {
                     .into_iter()
                     .map(|x| x * shape.fourier_std as f32)
                     .collect();
-                let mut norm = LayerNormConfig::new(e).with_epsilon(1e-6).init(device);
+                let mut norm = LayerNormConfig::new(e).with_epsilon(super::LN_EPS).init(device);
                 norm.gamma = param1(vec![1.0; e], rng, device);
                 norm.beta = Some(param1(vec![0.0; e], rng, device));
                 let atn = Attention {
@@ -107,6 +110,36 @@ impl Encoder {
             Some(a) => a.forward(s, attn_mask),
         };
         unit_rows(self.mlp.forward(x))
+    }
+}
+
+impl Encoder {
+    /// A host f32 copy for the inference fast path.
+    pub fn to_frozen(&self) -> FrozenEncoder {
+        FrozenEncoder {
+            atn: self.atn.as_ref().map(|a| {
+                let [tokens, half] = a.fourier.val().dims();
+                FrozenAttention {
+                    tokens,
+                    width: 2 * half,
+                    heads: a.heads,
+                    fourier: host(a.fourier.val()),
+                    position: host(a.position.val()),
+                    gamma: host(a.norm.gamma.val()),
+                    beta: a
+                        .norm
+                        .beta
+                        .as_ref()
+                        .map_or_else(|| vec![0.0; 2 * half], |b| host(b.val())),
+                    q: Dense::from_linear(&a.q),
+                    k: Dense::from_linear(&a.k),
+                    v: Dense::from_linear(&a.v),
+                    o: Dense::from_linear(&a.o),
+                    ln_eps: super::LN_EPS as f32,
+                }
+            }),
+            mlp: self.mlp.to_frozen(),
+        }
     }
 }
 
@@ -141,7 +174,7 @@ impl Attention {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::algo::nn::{host, tensor2};
+    use crate::algo::nn::tensor2;
     use crate::rng::rng;
 
     #[test]

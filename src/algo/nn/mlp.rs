@@ -60,6 +60,14 @@ impl Mlp {
         }
     }
 
+    /// A host f32 copy for the inference fast path.
+    pub fn to_frozen(&self) -> super::frozen::FrozenMlp {
+        super::frozen::FrozenMlp {
+            layers: self.layers.iter().map(super::frozen::Dense::from_linear).collect(),
+            mish: self.mish,
+        }
+    }
+
     pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
         let last = self.layers.len().saturating_sub(1);
         for (i, l) in self.layers.iter().enumerate() {

@@ -6,6 +6,7 @@ pub mod diffusion;
 pub mod ema;
 pub mod encoder;
 pub mod fourier;
+pub mod frozen;
 pub mod mlp;
 pub mod resnet;
 pub mod sampling;
@@ -15,6 +16,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::RngExt;
 
 use crate::rng::Rng;
+
+/// LayerNorm ε of every network here (the burn modules and their frozen copies).
+pub const LN_EPS: f64 = 1e-6;
 
 /// A trainable 1-D parameter with a seeded id.
 pub fn param1(values: Vec<f32>, rng: &mut Rng, device: &Device) -> Param<Tensor<1>> {

@@ -9,8 +9,11 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::fourier::FourierFeatures;
+use super::frozen::Dense;
+use super::frozen::eps::{FrozenBlock, FrozenEps};
+use super::frozen::kernels::matmul;
 use super::mlp::linear;
-use super::{param1, tensor2};
+use super::{host, param1, tensor2};
 use crate::rng::Rng;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -50,7 +53,7 @@ impl EpsNet {
         let h = shape.hidden;
         let blocks = (0..shape.blocks)
             .map(|_| {
-                let mut norm = LayerNormConfig::new(h).with_epsilon(1e-6).init(device);
+                let mut norm = LayerNormConfig::new(h).with_epsilon(super::LN_EPS).init(device);
                 norm.gamma = param1(vec![1.0; h], rng, device);
                 norm.beta = Some(param1(vec![0.0; h], rng, device));
                 Block {
@@ -87,6 +90,54 @@ impl EpsNet {
             x = r + x;
         }
         self.out.forward(mish(x))
+    }
+}
+
+impl EpsNet {
+    /// A host f32 copy for the inference fast path, for a sampler with `steps` steps: the
+    /// time conditioning of every step t = 0 … steps−1 is evaluated here once (by this burn
+    /// module) and folded into a per-step input bias.
+    pub fn to_frozen(&self, steps: usize) -> FrozenEps {
+        let device = self.input.weight.val().device();
+        let [inp, hidden] = self.input.weight.val().dims();
+        let cd = self.cond2.weight.val().dims()[1];
+        let act_dim = self.out.weight.val().dims()[1];
+        let state_dim = inp - act_dim - cd;
+        let t = tensor2((0..steps).map(|j| j as f32).collect(), [steps, 1], &device);
+        let cond = host(self.cond2.forward(mish(self.cond1.forward(self.time.forward(t)))));
+        let input = Dense::from_linear(&self.input);
+        let split = (act_dim + state_dim) * hidden;
+        let step_bias = cond
+            .chunks(cd)
+            .map(|c| {
+                let mut b = input.b.clone();
+                matmul(&mut b, c, &input.w[split..], 1, cd, hidden, true);
+                b
+            })
+            .collect();
+        FrozenEps {
+            act_dim,
+            state_dim,
+            hidden,
+            w_in: input.w[..split].to_vec(),
+            step_bias,
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| FrozenBlock {
+                    gamma: host(b.norm.gamma.val()),
+                    beta: b
+                        .norm
+                        .beta
+                        .as_ref()
+                        .map_or_else(|| vec![0.0; hidden], |v| host(v.val())),
+                    up: Dense::from_linear(&b.up),
+                    down: Dense::from_linear(&b.down),
+                })
+                .collect(),
+            out: Dense::from_linear(&self.out),
+            ln_eps: super::LN_EPS as f32,
+        }
     }
 }
 

@@ -6,10 +6,12 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use serde_json::Value;
 
+use super::fast::FastSdqc;
 use super::gate::{Branch, Gate, choose};
 use super::nets::{CostStack, RewardStack};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::encoder::EncoderShape;
+use crate::algo::nn::frozen::Engine;
 use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
 use crate::algo::nn::sampling::{rank_candidates, sample_candidates};
 use crate::algo::nn::{host, tensor2};
@@ -30,6 +32,8 @@ pub struct SdqcRuntime {
     action_half: Vec<f32>,
     pub candidates: usize,
     pub gate: Gate,
+    fast: FastSdqc,
+    pub engine: Engine,
 }
 
 /// What the gate decided for one observation.
@@ -67,17 +71,25 @@ impl SdqcRuntime {
         let zd = enc.z_dim;
         let pi = [zd, zd, 2 * zd].map(|cd| EpsNet::new(ad, cd, &net, &mut g, device));
         let [p0, p1, p2] = pi;
+        let reward = RewardStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "reward.bpk")?);
+        let cost = CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost.bpk")?);
+        let cost_t =
+            CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost_target.bpk")?);
+        let pi = [
+            p0.load_record(record(files, "pi_r.bpk")?),
+            p1.load_record(record(files, "pi_h.bpk")?),
+            p2.load_record(record(files, "pi_to.bpk")?),
+        ];
+        let schedule = VpSchedule::new(field(serving, "diffusion_steps")?);
         Ok(Self {
             device: device.clone(),
-            reward: RewardStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "reward.bpk")?),
-            cost: CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost.bpk")?),
-            cost_t: CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost_target.bpk")?),
-            pi: [
-                p0.load_record(record(files, "pi_r.bpk")?),
-                p1.load_record(record(files, "pi_h.bpk")?),
-                p2.load_record(record(files, "pi_to.bpk")?),
-            ],
-            schedule: VpSchedule::new(field(serving, "diffusion_steps")?),
+            fast: FastSdqc::new(&reward, &cost, &cost_t, &pi, schedule.steps()),
+            engine: Engine::default(),
+            reward,
+            cost,
+            cost_t,
+            pi,
+            schedule,
             noise: field(serving, "sampler_noise")?,
             obs_dim: od,
             act_dim: ad,
@@ -100,7 +112,25 @@ impl SdqcRuntime {
         low.into_iter().zip(up).collect()
     }
 
+    /// The gated decision on the configured engine.
     pub fn deploy(&self, obs: &[f32], n: usize, gate: Gate, g: &mut Rng) -> Decision {
+        match self.engine {
+            Engine::Fast => self.fast.deploy(
+                obs,
+                n,
+                gate,
+                &self.schedule,
+                self.noise,
+                &self.action_mid,
+                &self.action_half,
+                g,
+            ),
+            Engine::Burn => self.deploy_burn(obs, n, gate, g),
+        }
+    }
+
+    /// The reference deployment on burn modules (the fast path's golden reference).
+    pub fn deploy_burn(&self, obs: &[f32], n: usize, gate: Gate, g: &mut Rng) -> Decision {
         let (od, ad) = (self.obs_dim, self.act_dim);
         let s = tensor2(obs.to_vec(), [1, od], &self.device);
         let zh = self.cost.enc.forward(s.clone(), None);

@@ -5,6 +5,7 @@
 mod config;
 pub mod contrastive;
 mod deploy;
+mod fast;
 pub mod gate;
 mod nets;
 mod train;

@@ -1,0 +1,198 @@
+//! Host f32 kernels of the inference fast path: GEMM (the `gemm` crate, which dispatches to
+//! AVX2/AVX-512 micro-kernels at run time), and Mish / LayerNorm / exp written as plain loops
+//! that the compiler vectorizes inside `#[target_feature]` wrappers chosen at run time (the
+//! default x86-64 target has neither AVX nor FMA).
+
+/// `out[rows×n] (+)= x[rows×k] · w[k×n]`, all row-major; `accumulate` adds to `out`.
+pub fn matmul(out: &mut [f32], x: &[f32], w: &[f32], rows: usize, k: usize, n: usize, accumulate: bool) {
+    assert!(
+        out.len() >= rows * n && x.len() >= rows * k && w.len() >= k * n,
+        "matmul shapes: out {} x {} w {} for {rows}×{k}·{k}×{n}",
+        out.len(),
+        x.len(),
+        w.len()
+    );
+    if rows == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            out[..rows * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: the assertion above guarantees every index the strides reach is in bounds.
+    unsafe {
+        gemm::gemm(
+            rows,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            x.as_ptr(),
+            1,
+            k as isize,
+            w.as_ptr(),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Runs `$body` compiled for AVX2+FMA when the CPU has them, else for the baseline target.
+macro_rules! dispatch {
+    ($name:ident, $generic:ident, ($($arg:ident: $ty:ty),*)) => {
+        pub fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn fast($($arg: $ty),*) {
+                    $generic($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: the features `fast` is compiled for were just detected.
+                    return unsafe { fast($($arg),*) };
+                }
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+
+dispatch!(mish, mish_generic, (xs: &mut [f32]));
+dispatch!(layer_norm, layer_norm_generic, (out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], eps: f32));
+dispatch!(add_rows, add_rows_generic, (out: &mut [f32], row: &[f32]));
+
+/// e^x for f32 without libm calls (Cephes `expf`: round-to-nearest range reduction by ln 2,
+/// degree-5 polynomial; ≈1 ulp), branch-free so loops over it vectorize.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2^23: adding it rounds to an integer
+    let x = x.clamp(-87.0, 88.0);
+    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
+    let ni = shifted.to_bits() as i32 - MAGIC.to_bits() as i32;
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((ni + 127) << 23) as u32)
+}
+
+/// Mish(x) = x·tanh(softplus(x)) = x·n/(n + 2) with n = eˣ(eˣ + 2): one exponential.
+#[inline(always)]
+pub fn mish1(x: f32) -> f32 {
+    let e = exp(x.min(20.0));
+    let n = e * (e + 2.0);
+    x * n / (n + 2.0)
+}
+
+#[inline(always)]
+fn mish_generic(xs: &mut [f32]) {
+    for v in xs {
+        *v = mish1(*v);
+    }
+}
+
+/// Row-wise LayerNorm over the width of `gamma` (biased variance, as burn computes it).
+#[inline(always)]
+fn layer_norm_generic(out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], eps: f32) {
+    let w = gamma.len();
+    for (o, xr) in out.chunks_exact_mut(w).zip(x.chunks_exact(w)) {
+        let mean = xr.iter().sum::<f32>() / w as f32;
+        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / w as f32;
+        let inv = 1.0 / (var + eps).sqrt();
+        for k in 0..w {
+            o[k] = (xr[k] - mean) * inv * gamma[k] + beta[k];
+        }
+    }
+}
+
+/// Adds `row` to every row of `out`.
+#[inline(always)]
+fn add_rows_generic(out: &mut [f32], row: &[f32]) {
+    for o in out.chunks_exact_mut(row.len()) {
+        for (a, b) in o.iter_mut().zip(row) {
+            *a += b;
+        }
+    }
+}
+
+/// Fills every row of `out` with `row`.
+pub fn broadcast_rows(out: &mut [f32], row: &[f32]) {
+    for o in out.chunks_exact_mut(row.len()) {
+        o.copy_from_slice(row);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate_to_a_few_ulp() {
+        let mut worst = 0.0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let rel = ((f64::from(exp(x)) - f64::from(x).exp()) / f64::from(x).exp()).abs();
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp(-200.0), exp(-87.0));
+    }
+
+    #[test]
+    fn mish_matches_its_definition() {
+        let mut xs: Vec<f32> = (-400..400).map(|i| i as f32 * 0.07).collect();
+        let reference: Vec<f64> = xs
+            .iter()
+            .map(|&x| {
+                let x = f64::from(x);
+                x * (1.0 + x.exp()).ln().tanh()
+            })
+            .collect();
+        mish(&mut xs);
+        for (got, want) in xs.iter().zip(&reference) {
+            assert!(
+                (f64::from(*got) - want).abs() <= 1e-6 * want.abs().max(1e-3),
+                "{got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn matmul_and_layer_norm_against_naive_loops() {
+        let (rows, k, n) = (3, 5, 7);
+        let x: Vec<f32> = (0..rows * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let w: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let mut out = vec![1.0f32; rows * n];
+        matmul(&mut out, &x, &w, rows, k, n, true);
+        for r in 0..rows {
+            for c in 0..n {
+                let want: f32 = 1.0 + (0..k).map(|j| x[r * k + j] * w[j * n + c]).sum::<f32>();
+                assert!((out[r * n + c] - want).abs() < 1e-5);
+            }
+        }
+        let (g, b) = (vec![2.0f32; n], vec![0.5f32; n]);
+        let mut ln = vec![0.0f32; rows * n];
+        layer_norm(&mut ln, &out, &g, &b, 1e-6);
+        for row in ln.chunks(n) {
+            let mean: f32 = row.iter().map(|v| (v - 0.5) / 2.0).sum::<f32>() / n as f32;
+            let var: f32 = row.iter().map(|v| ((v - 0.5) / 2.0).powi(2)).sum::<f32>() / n as f32;
+            assert!(mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-3, "{mean} {var}");
+        }
+    }
+}

@@ -1,0 +1,119 @@
+//! SDQC deployment (Algorithm 2) on the inference fast path: the same computation as
+//! `deploy.rs` on frozen f32 copies of the networks (`nn::frozen`), with the same noise draws
+//! from the same generator, so for the same seed it returns the same decision within float
+//! rounding (golden test: 1e-5 relative).
+
+use super::deploy::Decision;
+use super::gate::{Branch, Gate, choose};
+use super::nets::{CostStack, RewardStack};
+use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
+use crate::algo::nn::frozen::encoder::FrozenEncoder;
+use crate::algo::nn::frozen::eps::FrozenEps;
+use crate::algo::nn::frozen::sample::sample_candidates;
+use crate::algo::nn::frozen::{FrozenMlp, Scratch, with_scratch};
+use crate::algo::nn::resnet::EpsNet;
+use crate::algo::nn::sampling::rank_candidates;
+use crate::rng::Rng;
+
+pub struct FastSdqc {
+    enc_r: FrozenEncoder,
+    enc_h: FrozenEncoder,
+    v_low: FrozenMlp,
+    v_up: FrozenMlp,
+    enc_t: FrozenEncoder,
+    q_t: [FrozenMlp; 2],
+    pi: [FrozenEps; 3],
+    act_dim: usize,
+}
+
+/// A one-row MLP value (V heads), on `s`'s buffers 0–1.
+fn scalar(m: &FrozenMlp, z: &[f32], s: &mut Scratch) -> f32 {
+    let [out, tmp, ..] = &mut s.bufs;
+    m.forward(z, 1, out, tmp);
+    out.first().copied().unwrap_or(f32::NAN)
+}
+
+impl FastSdqc {
+    pub fn new(reward: &RewardStack, cost: &CostStack, cost_t: &CostStack, pi: &[EpsNet; 3], steps: usize) -> Self {
+        let pi = [pi[0].to_frozen(steps), pi[1].to_frozen(steps), pi[2].to_frozen(steps)];
+        Self {
+            act_dim: pi[0].act_dim,
+            enc_r: reward.enc.to_frozen(),
+            enc_h: cost.enc.to_frozen(),
+            v_low: cost.v_low.to_frozen(),
+            v_up: cost.v_up.to_frozen(),
+            enc_t: cost_t.enc.to_frozen(),
+            q_t: [cost_t.q[0].to_frozen(), cost_t.q[1].to_frozen()],
+            pi,
+        }
+    }
+
+    /// The gated decision for one observation with `n` candidates.
+    #[allow(clippy::too_many_arguments)]
+    pub fn deploy(
+        &self,
+        obs: &[f32],
+        n: usize,
+        gate: Gate,
+        schedule: &VpSchedule,
+        noise: SamplerNoise,
+        mid: &[f32],
+        half: &[f32],
+        g: &mut Rng,
+    ) -> Decision {
+        with_scratch(|s| self.deploy_in(obs, n, gate, schedule, noise, mid, half, g, s))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn deploy_in(
+        &self,
+        obs: &[f32],
+        n: usize,
+        gate: Gate,
+        schedule: &VpSchedule,
+        noise: SamplerNoise,
+        mid: &[f32],
+        half: &[f32],
+        g: &mut Rng,
+        s: &mut Scratch,
+    ) -> Decision {
+        let ad = self.act_dim;
+        let mut zh = Vec::new();
+        self.enc_h.encode(obs, &mut zh, s);
+        let (v_low, v_up) = (scalar(&self.v_low, &zh, s), scalar(&self.v_up, &zh, s));
+        let branch = choose(v_up, v_low, gate);
+        let mut cond = Vec::new();
+        let which = match branch {
+            Branch::Reward => {
+                self.enc_r.encode(obs, &mut cond, s);
+                0
+            }
+            Branch::Cost => {
+                cond.extend_from_slice(&zh);
+                1
+            }
+            Branch::Tradeoff => {
+                self.enc_r.encode(obs, &mut cond, s);
+                cond.extend_from_slice(&zh);
+                2
+            }
+        };
+        let mut x = Vec::with_capacity(n * ad);
+        sample_candidates(&self.pi[which], &cond, n, schedule, noise, g, &mut x, s);
+        let mut zt = Vec::new();
+        self.enc_t.encode(obs, &mut zt, s);
+        let [q0, q1, tmp, ..] = &mut s.bufs;
+        self.q_t[0].forward_shared(&zt, &x, n, q0, tmp);
+        self.q_t[1].forward_shared(&zt, &x, n, q1, tmp);
+        let q: Vec<f32> = q0.iter().zip(q1.iter()).map(|(a, b)| a.max(*b)).collect();
+        let (candidates, best) = rank_candidates(&x, &q, ad, mid, half);
+        Decision {
+            action: candidates[best].0.clone(),
+            branch,
+            v_low,
+            v_up,
+            q_h: q[best],
+            candidates,
+        }
+    }
+}
