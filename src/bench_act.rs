@@ -40,6 +40,8 @@ pub struct ActBench {
     pub backend: String,
     /// `fast` or `burn` (inference.engine).
     pub engine: String,
+    /// inference.candidate_threads.
+    pub candidate_threads: usize,
     pub candidates: usize,
     pub in_process: Latency,
     pub grpc_unary: Latency,
@@ -114,6 +116,7 @@ pub async fn run(
     preset: &str,
     backend: ComputeBackend,
     engine: Engine,
+    threads: usize,
     calls: usize,
     stream_steps: usize,
 ) -> anyhow::Result<ActBench> {
@@ -130,7 +133,11 @@ pub async fn run(
         let dir = art.clone();
         let obs = obs.clone();
         tokio::task::spawn_blocking(move || -> anyhow::Result<(Arc<LoadedPolicy>, Vec<f64>)> {
-            let p = Arc::new(LoadedPolicy::load_dir(&dir, &device)?.with_engine(engine));
+            let p = Arc::new(
+                LoadedPolicy::load_dir(&dir, &device)?
+                    .with_engine(engine)
+                    .with_candidate_threads(threads),
+            );
             let mut us = Vec::with_capacity(calls);
             for (i, o) in obs.iter().cycle().take(calls + 20).enumerate() {
                 let t = Instant::now();
@@ -162,6 +169,7 @@ pub async fn run(
     cfg.storage.data_dir = tmp.path().join("data");
     cfg.compute.backend = backend;
     cfg.inference.engine = engine;
+    cfg.inference.candidate_threads = threads;
     cfg.auth.enabled = false;
     cfg.inference.max_concurrent = cfg.inference.max_concurrent.max(64);
     let warden = crate::service::Warden::open(cfg).await?;
@@ -270,6 +278,7 @@ pub async fn run(
             Engine::Burn => "burn",
         }
         .into(),
+        candidate_threads: threads,
         candidates,
         in_process: latency(in_us),
         grpc_unary: latency(unary),

@@ -34,6 +34,13 @@ pub struct InferenceConfig {
     /// `fast` (frozen f32 networks and GEMM kernels) or `burn` (the reference modules).
     #[serde(default)]
     pub engine: crate::algo::nn::frozen::Engine,
+    /// Fast engine: threads one action's candidates are split across for large policies.
+    #[serde(default = "two")]
+    pub candidate_threads: usize,
+}
+
+fn two() -> usize {
+    2
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -147,6 +154,9 @@ impl Config {
                 "jobs.lease_ms",
                 "must be at least twice jobs.heartbeat_ms (and heartbeat_ms > 0)",
             );
+        }
+        if self.inference.candidate_threads == 0 {
+            return bad("inference.candidate_threads", "must be > 0");
         }
         if self.inference.max_concurrent == 0 {
             return bad("inference.max_concurrent", "must be > 0");

@@ -347,6 +347,10 @@ enum BenchCmd {
         /// Inference engines to measure (comma-separated): fast (the served default), burn.
         #[arg(long, value_delimiter = ',', default_value = "fast")]
         engine: Vec<String>,
+        /// inference.candidate_threads for the run (large policies split one action's
+        /// candidates across this many threads).
+        #[arg(long, default_value_t = 2)]
+        candidate_threads: usize,
         /// Calls per latency measurement.
         #[arg(long, default_value_t = 500)]
         calls: usize,
@@ -556,10 +560,22 @@ async fn run(cli: Cli) -> Result<()> {
             presets,
             backend,
             engine,
+            candidate_threads,
             calls,
             stream_steps,
             json,
-        }) => bench_act(&algorithms, &presets, &backend, &engine, calls, stream_steps, json).await,
+        }) => {
+            bench_act(
+                &algorithms,
+                &presets,
+                &backend,
+                (&engine, candidate_threads),
+                calls,
+                stream_steps,
+                json,
+            )
+            .await
+        }
         Command::Bench(BenchCmd::Train {
             algorithm,
             preset,
@@ -589,7 +605,7 @@ async fn bench_act(
     algorithms: &[String],
     presets: &[String],
     backend: &str,
-    engines: &[String],
+    (engines, threads): (&[String], usize),
     calls: usize,
     stream_steps: usize,
     json: bool,
@@ -611,7 +627,7 @@ async fn bench_act(
         for p in presets {
             for &engine in &engines {
                 eprintln!("bench act: {a} {p} ({backend:?}, {engine:?} engine) …");
-                let r = warden::bench_act::run(a, p, backend, engine, calls, stream_steps).await?;
+                let r = warden::bench_act::run(a, p, backend, engine, threads, calls, stream_steps).await?;
                 if !json {
                     println!(
                         "{a:>6} {p:>9} {:>4} | in-process p50 {:.3} ms p99 {:.3} ms | gRPC unary p50 {:.3} ms p99 {:.3} ms | stream p50 {:.3} ms p99 {:.3} ms | {} candidates",

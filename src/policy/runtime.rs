@@ -6,6 +6,7 @@ use std::path::Path;
 
 use burn::module::Module;
 use burn::tensor::Device;
+use serde_json::Value;
 
 use super::artifact::{self, Manifest};
 use crate::algo::baselines::bc::Encoding;
@@ -29,11 +30,21 @@ pub enum PolicyError {
     Observation(String),
 }
 
-/// Behaviour cloning: a deterministic MLP policy.
+/// An MLP policy: behaviour cloning (deterministic), or a tanh-Gaussian actor (neural COPO)
+/// whose network emits [μ, raw log σ] and which is served as tanh(μ) (deterministic mode) or
+/// sampled with the call's seed (stochastic mode).
 pub struct BcRuntime {
     device: Device,
     net: Mlp,
     encoding: Encoding,
+    gaussian: Option<Gaussian>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Gaussian {
+    stochastic: bool,
+    log_std_min: f32,
+    log_std_max: f32,
 }
 
 impl BcRuntime {
@@ -47,11 +58,35 @@ impl BcRuntime {
                 .ok_or(format!("serving.network.{k} missing"))
         };
         let act: Activation = serde_json::from_value(net["activation"].clone()).map_err(|e| e.to_string())?;
+        let gaussian = match &net["gaussian"] {
+            Value::Null => None,
+            g => Some(Gaussian {
+                stochastic: match g["mode"].as_str() {
+                    Some("stochastic") => true,
+                    Some("deterministic") => false,
+                    other => {
+                        return Err(format!(
+                            "serving.network.gaussian.mode: {other:?} is not stochastic|deterministic"
+                        ));
+                    }
+                },
+                log_std_min: g["log_std_min"]
+                    .as_f64()
+                    .ok_or("serving.network.gaussian.log_std_min missing")? as f32,
+                log_std_max: g["log_std_max"]
+                    .as_f64()
+                    .ok_or("serving.network.gaussian.log_std_max missing")? as f32,
+            }),
+        };
+        if gaussian.is_some() && !matches!(encoding.action_space, Space::Box { .. }) {
+            return Err("a Gaussian actor needs a box action space".into());
+        }
+        let outputs = encoding.output_dim() * if gaussian.is_some() { 2 } else { 1 };
         let mlp = Mlp::new(
             encoding.input_dim(),
             get("hidden")?,
             get("layers")?,
-            encoding.output_dim(),
+            outputs,
             act,
             &mut rng(0),
             device,
@@ -67,15 +102,33 @@ impl BcRuntime {
             device: device.clone(),
             net: mlp.load_record(rec),
             encoding,
+            gaussian,
         })
     }
 
-    pub fn act(&self, obs: &[f32]) -> Vec<f32> {
+    pub fn act(&self, obs: &[f32], g: &mut crate::rng::Rng) -> Vec<f32> {
         let mut x = Vec::new();
         self.encoding.encode(obs, &mut x);
-        let out = self
+        let mut out = self
             .net
             .forward(tensor2(x, [1, self.encoding.input_dim()], &self.device));
+        if let Some(gs) = self.gaussian {
+            // u = μ (+ σ·ε when stochastic); squash maps tanh(u) into the action box.
+            let ad = self.encoding.output_dim();
+            let v = host(out);
+            let eps = if gs.stochastic {
+                crate::algo::nn::normal(ad, g)
+            } else {
+                vec![0.0; ad]
+            };
+            let u: Vec<f32> = (0..ad)
+                .map(|k| {
+                    let log_std = gs.log_std_min + 0.5 * (gs.log_std_max - gs.log_std_min) * (v[ad + k].tanh() + 1.0);
+                    v[k] + log_std.exp() * eps[k]
+                })
+                .collect();
+            out = tensor2(u, [1, ad], &self.device);
+        }
         match self.encoding.action_space {
             Space::Discrete { .. } => {
                 let v = host(out);
@@ -191,7 +244,11 @@ impl LoadedPolicy {
             "bc-all" | "bc-safe" => {
                 Runtime::Bc(Box::new(BcRuntime::load(&manifest, &files, device).map_err(load_err)?))
             }
-            "copo" | "bplc" => Runtime::Tabular(Box::new(TabularRuntime::load(&manifest, &files).map_err(load_err)?)),
+            "copo" | "bplc" if manifest.serving.get("tabular").is_some() => {
+                Runtime::Tabular(Box::new(TabularRuntime::load(&manifest, &files).map_err(load_err)?))
+            }
+            // Neural COPO: a tanh-Gaussian actor served like a BC network.
+            "copo" => Runtime::Bc(Box::new(BcRuntime::load(&manifest, &files, device).map_err(load_err)?)),
             "fisor" => Runtime::Fisor(Box::new(
                 FisorRuntime::load(&manifest.serving, &files, device).map_err(load_err)?,
             )),
@@ -213,6 +270,17 @@ impl LoadedPolicy {
         self
     }
 
+    /// Threads the fast engine may split one FISOR/SDQC action's candidates across (policies
+    /// with ≥ 2^20 ε-network weights only; 1 = never).
+    pub fn with_candidate_threads(mut self, threads: usize) -> Self {
+        match &mut self.runtime {
+            Runtime::Fisor(f) => f.candidate_threads = threads.max(1),
+            Runtime::Sdqc(s) => s.candidate_threads = threads.max(1),
+            Runtime::Bc(_) | Runtime::Tabular(_) => {}
+        }
+        self
+    }
+
     /// Checks an observation against the policy's observation space.
     pub fn validate(&self, obs: &[f32]) -> Result<(), PolicyError> {
         self.manifest
@@ -226,7 +294,7 @@ impl LoadedPolicy {
         let mut g = rng(o.seed);
         match &self.runtime {
             Runtime::Bc(b) => ActOutput {
-                action: b.act(obs),
+                action: b.act(obs, &mut g),
                 branch: None,
                 v_h_low: None,
                 v_h_up: None,

@@ -71,11 +71,12 @@ impl Warden {
             .ok_or_else(|| ApiError::not_found(format!("no policy with id `{id}`")))?;
         let dir = self.blobs.policy_dir(id);
         let device = self.config.compute.backend.device();
-        let engine = self.config.inference.engine;
-        let loaded =
-            tokio::task::spawn_blocking(move || LoadedPolicy::load_dir(&dir, &device).map(|p| p.with_engine(engine)))
-                .await
-                .map_err(|e| ApiError::internal(e.to_string()))??;
+        let (engine, threads) = (self.config.inference.engine, self.config.inference.candidate_threads);
+        let loaded = tokio::task::spawn_blocking(move || {
+            LoadedPolicy::load_dir(&dir, &device).map(|p| p.with_engine(engine).with_candidate_threads(threads))
+        })
+        .await
+        .map_err(|e| ApiError::internal(e.to_string()))??;
         let loaded = Arc::new(loaded);
         if let Ok(mut c) = self.policy_cache.lock() {
             c.insert(id.to_string(), loaded.clone());

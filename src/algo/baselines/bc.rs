@@ -182,7 +182,7 @@ impl Bc {
     }
 }
 
-fn encoding_for(d: &Dataset, idx: &[usize]) -> Encoding {
+pub(crate) fn encoding_for(d: &Dataset, idx: &[usize]) -> Encoding {
     let od = d.obs_dim();
     let mut mean = vec![0.0f64; od];
     let mut sq = vec![0.0f64; od];

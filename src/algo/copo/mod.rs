@@ -6,6 +6,7 @@ pub mod bound;
 pub mod data;
 pub mod exact;
 pub mod metric;
+pub mod neural;
 pub mod tabular;
 pub mod train;
 

@@ -33,7 +33,7 @@ pub enum Distance {
 
 impl Distance {
     /// φ*(y) and φ*'(y) for the exponent argument y (clipped so exp cannot overflow).
-    fn conj(self, y: f64) -> (f64, f64) {
+    pub(crate) fn conj(self, y: f64) -> (f64, f64) {
         match self {
             Distance::WassersteinEntropy | Distance::Kl => {
                 let v = (y.min(11.0) - 1.0).exp();

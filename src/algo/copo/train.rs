@@ -13,6 +13,7 @@ use super::bound::cost_upper_bound;
 use super::data::{self, Empirical};
 use super::exact::{self, ExactDistance};
 use super::metric::{GroundMetric, pair_metric};
+use super::neural::{self, NeuralConfig};
 use super::tabular::{Distance, Hyper, Problem, Sample, State, draw, lr_schedule};
 use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range, resolve};
@@ -72,7 +73,9 @@ pub struct CopoConfig {
     pub alpha_w: f64,
     /// Weight α_H of the entropy term (WE) or α of the f-divergence.
     pub alpha_h: f64,
-    pub entropy_base: EntropyBase,
+    /// Base measure m of the entropy term; default (null): counting for exact tabular
+    /// expectations, the data distribution for the neural solver (the only estimable one).
+    pub entropy_base: Option<EntropyBase>,
     pub ground_metric: GroundMetric,
     /// Grid width for the euclidean / l1-cell metrics (default: from the dataset's gridworld
     /// metadata).
@@ -98,6 +101,8 @@ pub struct CopoConfig {
     pub policy_mode: PolicyMode,
     pub checkpoint_every: u64,
     pub report_every: u64,
+    /// The continuous-dataset solver (`neural::NeuralConfig`); unused on discrete datasets.
+    pub neural: NeuralConfig,
 }
 
 fn defaults(p: Preset) -> Value {
@@ -109,11 +114,12 @@ fn defaults(p: Preset) -> Value {
     };
     json!({
         "budget": null, "episode_cost_limit": null, "distance": "wasserstein-entropy", "alpha_w": 1.0,
-        "alpha_h": 0.1, "entropy_base": "counting", "ground_metric": "euclidean", "grid_width": null,
+        "alpha_h": 0.1, "entropy_base": null, "ground_metric": "euclidean", "grid_width": null,
         "reward_optimal_data": false, "solver": "learned", "batch_size": 0, "steps": steps,
         "lr_tables": 1e-2, "lr_scalars": lr_scalars, "lr_policy": 1e-2, "lr_floor": 0.01,
         "lipschitz_penalty": 100.0, "feasibility_tolerance": 0.02, "confidence": 0.95,
         "policy_mode": "stochastic", "checkpoint_every": steps / 5, "report_every": 100,
+        "neural": neural::defaults(p),
     })
 }
 
@@ -147,8 +153,9 @@ impl CopoConfig {
                 "`distance`: \"wasserstein\" (W1 alone) is only available with `solver: \"exact\"`; its dual is degenerate as a learning objective — use \"wasserstein-entropy\"".into(),
             );
         }
+        c.neural.check()?;
         if c.batch_size > 0
-            && c.entropy_base == EntropyBase::Counting
+            && c.entropy_base == Some(EntropyBase::Counting)
             && c.distance == DistanceChoice::WassersteinEntropy
         {
             return Err(
@@ -218,7 +225,7 @@ fn setup(c: &CopoConfig, d: &Dataset) -> Result<Setup, TrainError> {
     } else {
         exact::cmdp_lp(&emp.model, None, 1.0).map_err(|e| TrainError::Compute(format!("reward-optimal LP: {e}")))?
     };
-    let base = match c.entropy_base {
+    let base = match c.entropy_base.unwrap_or(EntropyBase::Counting) {
         EntropyBase::Counting => vec![1.0; ns * na],
         EntropyBase::Data => emp.d_data.clone(),
     };
@@ -404,9 +411,56 @@ impl Copo {
     }
 }
 
+impl Copo {
+    /// Continuous datasets: the neural solver (Algorithm 1's w_R ≡ 1 branch only).
+    fn run_neural(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
+        let c = &self.config;
+        if !c.reward_optimal_data {
+            return Err(TrainError::Config(
+                "continuous dataset: COPO here needs `reward_optimal_data: true` (the data came from a reward-optimal policy, so w_R ≡ 1); the AlgaeDICE + DICE-ratio stages for other data are not implemented yet".into(),
+            ));
+        }
+        if c.entropy_base == Some(EntropyBase::Counting) {
+            return Err(TrainError::Config(
+                "`entropy_base`: \"counting\" sums over every state-action pair, which a continuous dataset cannot do; use \"data\" (the default here)".into(),
+            ));
+        }
+        if c.solver == Solver::Exact {
+            return Err(TrainError::Config(
+                "`solver`: \"exact\" needs discrete observations and actions (a tabular model)".into(),
+            ));
+        }
+        let budget = data::budget(d, c.budget, c.episode_cost_limit)?;
+        let objective = neural::Objective {
+            distance: c.learned_distance(),
+            alpha_w: c.alpha_w,
+            scale: c.alpha_h,
+            budget: budget.beta,
+        };
+        let out = neural::train(
+            &c.neural,
+            &objective,
+            self.seed,
+            c.policy_mode == PolicyMode::Stochastic,
+            budget.source,
+            d,
+            ctx,
+        )?;
+        Ok(TrainOutcome {
+            artifact: out.artifact,
+            result: out.result,
+        })
+    }
+}
+
 impl Trainer for Copo {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
+        if matches!(d.observation_space, crate::dataset::Space::Box { .. })
+            || matches!(d.action_space, crate::dataset::Space::Box { .. })
+        {
+            return self.run_neural(d, ctx);
+        }
         let s = setup(c, d)?;
         let (ns, na) = (s.emp.model.states, s.emp.model.actions);
         ctx.report(&Progress {

@@ -32,6 +32,8 @@ pub struct FisorRuntime {
     pub candidates: usize,
     fast: FrozenActor,
     pub engine: Engine,
+    /// Fast engine: threads one action's candidates may be split across (large networks).
+    pub candidate_threads: usize,
 }
 
 /// The fast-path copies of the actor and the target safety critics.
@@ -92,6 +94,7 @@ impl FisorRuntime {
                 q_h: [critics.q_h[0].to_frozen(), critics.q_h[1].to_frozen()],
             },
             engine: Engine::default(),
+            candidate_threads: 2,
             actor,
             critics,
             schedule,
@@ -117,7 +120,17 @@ impl FisorRuntime {
         let f = &self.fast;
         let (x, q) = with_scratch(|s| {
             let mut x = Vec::with_capacity(n * ad);
-            sample_fast(&f.actor, obs, n, &self.schedule, self.noise, g, &mut x, s);
+            sample_fast(
+                &f.actor,
+                obs,
+                n,
+                &self.schedule,
+                self.noise,
+                g,
+                self.candidate_threads,
+                &mut x,
+                s,
+            );
             let [q0, q1, tmp, ..] = &mut s.bufs;
             f.q_h[0].forward_shared(obs, &x, n, q0, tmp);
             f.q_h[1].forward_shared(obs, &x, n, q1, tmp);

@@ -60,6 +60,30 @@ impl Mlp {
         }
     }
 
+    /// Every layer's weight divided by max(1, σ) (`nn::spectral`); `vs` holds one persistent
+    /// power-iteration vector per layer. Returns the projected network and the largest σ seen.
+    pub fn spectral_project(self, vs: &mut Vec<Vec<f32>>, iters: usize) -> (Self, f32) {
+        vs.resize(self.layers.len(), Vec::new());
+        let mut top = 0.0f32;
+        let layers = self
+            .layers
+            .into_iter()
+            .zip(vs.iter_mut())
+            .map(|(l, v)| {
+                let (l, s) = super::spectral::project_linear(l, v, iters);
+                top = top.max(s);
+                l
+            })
+            .collect();
+        (
+            Self {
+                layers,
+                mish: self.mish,
+            },
+            top,
+        )
+    }
+
     /// A host f32 copy for the inference fast path.
     pub fn to_frozen(&self) -> super::frozen::FrozenMlp {
         super::frozen::FrozenMlp {

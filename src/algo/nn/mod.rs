@@ -10,6 +10,7 @@ pub mod frozen;
 pub mod mlp;
 pub mod resnet;
 pub mod sampling;
+pub mod spectral;
 
 use burn::module::{Param, ParamId};
 use burn::tensor::{Device, Tensor, TensorData};

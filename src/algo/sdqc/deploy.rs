@@ -34,6 +34,8 @@ pub struct SdqcRuntime {
     pub gate: Gate,
     fast: FastSdqc,
     pub engine: Engine,
+    /// Fast engine: threads one action's candidates may be split across (large networks).
+    pub candidate_threads: usize,
 }
 
 /// What the gate decided for one observation.
@@ -85,6 +87,7 @@ impl SdqcRuntime {
             device: device.clone(),
             fast: FastSdqc::new(&reward, &cost, &cost_t, &pi, schedule.steps()),
             engine: Engine::default(),
+            candidate_threads: 2,
             reward,
             cost,
             cost_t,
@@ -124,6 +127,7 @@ impl SdqcRuntime {
                 &self.action_mid,
                 &self.action_half,
                 g,
+                self.candidate_threads,
             ),
             Engine::Burn => self.deploy_burn(obs, n, gate, g),
         }

@@ -60,8 +60,9 @@ impl FastSdqc {
         mid: &[f32],
         half: &[f32],
         g: &mut Rng,
+        threads: usize,
     ) -> Decision {
-        with_scratch(|s| self.deploy_in(obs, n, gate, schedule, noise, mid, half, g, s))
+        with_scratch(|s| self.deploy_in(obs, n, gate, schedule, noise, mid, half, g, threads, s))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -75,6 +76,7 @@ impl FastSdqc {
         mid: &[f32],
         half: &[f32],
         g: &mut Rng,
+        threads: usize,
         s: &mut Scratch,
     ) -> Decision {
         let ad = self.act_dim;
@@ -99,7 +101,7 @@ impl FastSdqc {
             }
         };
         let mut x = Vec::with_capacity(n * ad);
-        sample_candidates(&self.pi[which], &cond, n, schedule, noise, g, &mut x, s);
+        sample_candidates(&self.pi[which], &cond, n, schedule, noise, g, threads, &mut x, s);
         let mut zt = Vec::new();
         self.enc_t.encode(obs, &mut zt, s);
         let [q0, q1, tmp, ..] = &mut s.bufs;

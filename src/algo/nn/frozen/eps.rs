@@ -28,6 +28,14 @@ pub struct FrozenEps {
 }
 
 impl FrozenEps {
+    /// Number of weights (what one ε evaluation streams through).
+    pub fn weights(&self) -> usize {
+        self.w_in.len()
+            + self.step_bias.first().map_or(0, Vec::len)
+            + self.blocks.iter().map(|b| b.up.w.len() + b.down.w.len()).sum::<usize>()
+            + self.out.w.len()
+    }
+
     /// s·W_s for the conditioning row `s` shared by all candidates, [H].
     pub fn project_state(&self, s: &[f32], out: &mut Vec<f32>) {
         let (a, h) = (self.act_dim, self.hidden);

@@ -1,0 +1,589 @@
+//! COPO on continuous datasets (notes §1.7, §2.4, §5.1): the discounted Fenchel–Rockafellar
+//! dual with neural Q_c, a spectrally projected 1-Lipschitz Kantorovich critic g (WE), scalars
+//! λ = softplus(l) and ν, and a tanh-Gaussian actor. One step:
+//!
+//!   e = γ·mask·Q_c(s', a'~π) − Q_c(s, a) − λ·c − ν,   u = e − α_W·g(s, a)   (α_W = 0 for f-divergences)
+//!   J = −α_W·E_{d^R}[g] − σ·E_m[φ*(u/σ)] − λβ − ν − (1−γ)·E_{s0}[Q_c(s0, π)]
+//!
+//! with the WE sign corrected (notes §1.3), m = d^D (entropy relative to the data: the only
+//! choice estimable from samples), (σ, φ*) = (α_H, exp(·−1)) for WE and (α, f_*) for the
+//! f-divergences. The critic variables ascend J (Adam), g is projected to ‖W‖₂ ≤ 1 per layer
+//! after each step; every `actor_every` steps the actor descends J with the critic frozen,
+//! i.e. minimizes −E[sg(φ*'(u/σ))·γ·mask·Q_c(s', π(s'))] − (1−γ)·E[Q_c(s0, π(s0))].
+//!
+//! Only Algorithm 1's first branch is implemented here: the data came from a reward-optimal
+//! policy, so d^R = d^D (w_R ≡ 1). AlgaeDICE + a DICE ratio for other data is not.
+
+use std::collections::BTreeMap;
+
+use burn::module::{Module, Param, ParamId};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
+use burn::tensor::activation::softplus;
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use super::tabular::Distance;
+use crate::algo::baselines::bc::{Encoding, encoding_for};
+use crate::algo::checkpoint;
+use crate::algo::config::{Preset, check_range};
+use crate::algo::nn::mlp::{Activation, Mlp};
+use crate::algo::nn::{host, normal, tensor2};
+use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError};
+use crate::dataset::{Dataset, Space};
+use crate::rng::{Rng, rng};
+
+/// Hyper-parameters of the continuous (neural) solver: `config.neural`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NeuralConfig {
+    /// Width and depth of the actor, Q_c and g MLPs (ReLU).
+    pub hidden: usize,
+    pub layers: usize,
+    pub batch_size: usize,
+    pub steps: u64,
+    /// Discount of the dual (1 = the paper's average-reward form; then ν normalizes d*).
+    pub gamma: f64,
+    pub lr_critic: f64,
+    pub lr_actor: f64,
+    pub lr_scalars: f64,
+    /// Critic steps per actor step.
+    pub actor_every: u64,
+    /// Power iterations per step of the spectral projection (the vectors persist).
+    pub power_iterations: usize,
+    /// Weight of an entropy bonus on π (not in the paper; 0 = off).
+    pub entropy_bonus: f64,
+    /// Initial λ.
+    pub lambda_init: f64,
+}
+
+pub fn defaults(p: Preset) -> Value {
+    let (hidden, batch, steps) = match p {
+        Preset::Tiny => (32, 128, 2_000),
+        Preset::CpuSmall => (64, 256, 20_000),
+        Preset::Paper => (256, 512, 100_000),
+    };
+    json!({
+        "hidden": hidden, "layers": 2, "batch_size": batch, "steps": steps, "gamma": 0.99,
+        "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
+        "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1,
+    })
+}
+
+impl NeuralConfig {
+    pub fn check(&self) -> Result<(), String> {
+        check_range("neural.hidden", self.hidden, 1, 8192)?;
+        check_range("neural.layers", self.layers, 1, 16)?;
+        check_range("neural.batch_size", self.batch_size, 2, 1 << 16)?;
+        check_range("neural.steps", self.steps, 1, 100_000_000)?;
+        check_range("neural.actor_every", self.actor_every, 1, 1_000)?;
+        check_range("neural.power_iterations", self.power_iterations, 1, 1_000)?;
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(format!("`neural.gamma`: {} is outside (0, 1]", self.gamma));
+        }
+        for (k, v) in [
+            ("neural.lr_critic", self.lr_critic),
+            ("neural.lr_actor", self.lr_actor),
+            ("neural.lr_scalars", self.lr_scalars),
+            ("neural.lambda_init", self.lambda_init),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("`{k}`: {v} must be > 0"));
+            }
+        }
+        if !(self.entropy_bonus >= 0.0 && self.entropy_bonus.is_finite()) {
+            return Err(format!("`neural.entropy_bonus`: {} must be >= 0", self.entropy_bonus));
+        }
+        Ok(())
+    }
+}
+
+/// The dual's objective parameters shared with the tabular solver.
+#[derive(Debug, Clone, Copy)]
+pub struct Objective {
+    pub distance: Distance,
+    pub alpha_w: f64,
+    /// σ: α_H (WE) or α (f-divergences).
+    pub scale: f64,
+    pub budget: f64,
+}
+
+/// Q_c and the Kantorovich critic g, both on [normalized s, scaled a].
+#[derive(Module, Debug)]
+pub struct Critic {
+    pub q: Mlp,
+    pub g: Mlp,
+}
+
+#[derive(Module, Debug)]
+pub struct Scalars {
+    pub lambda_raw: Param<Tensor<1>>,
+    pub nu: Param<Tensor<1>>,
+}
+
+fn scalar_param(v: f32, g: &mut Rng, dev: &Device) -> Param<Tensor<1>> {
+    Param::initialized(
+        ParamId::from(g.random::<u64>()),
+        Tensor::from_data(TensorData::new(vec![v], [1]), dev),
+    )
+    .set_require_grad(true)
+}
+
+/// The transitions in network units.
+struct Prepared {
+    od: usize,
+    ad: usize,
+    enc: Encoding,
+    s: Vec<f32>,
+    a: Vec<f32>,
+    c: Vec<f32>,
+    s2: Vec<f32>,
+    mask: Vec<f32>,
+    initial: Vec<usize>,
+    mid: Vec<f32>,
+    half: Vec<f32>,
+}
+
+fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
+    let (Space::Box { .. }, Space::Box { low, high }) = (&d.observation_space, &d.action_space) else {
+        return Err(TrainError::Data(
+            "neural COPO needs box observation and action spaces".into(),
+        ));
+    };
+    let (mid, half): (Vec<f32>, Vec<f32>) = low
+        .iter()
+        .zip(high)
+        .enumerate()
+        .map(|(k, (l, h))| {
+            if l.is_finite() && h.is_finite() && h > l {
+                Ok((((l + h) / 2.0) as f32, ((h - l) / 2.0) as f32))
+            } else {
+                Err(TrainError::Data(format!(
+                    "action dimension {k}: bounds [{l}, {h}] must be finite (the actor squashes into the box)"
+                )))
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .unzip();
+    let all: Vec<usize> = (0..d.len()).collect();
+    let enc = encoding_for(d, &all);
+    let (od, ad) = (d.obs_dim(), mid.len());
+    let mut p = Prepared {
+        od,
+        ad,
+        s: Vec::with_capacity(d.len() * od),
+        a: Vec::with_capacity(d.len() * ad),
+        c: d.costs.clone(),
+        s2: Vec::with_capacity(d.len() * od),
+        mask: d.terminals.iter().map(|t| if *t { 0.0 } else { 1.0 }).collect(),
+        initial: (0..d.len()).filter(|&i| d.initial[i]).collect(),
+        enc,
+        mid,
+        half,
+    };
+    for i in 0..d.len() {
+        p.enc.encode(d.observation(i), &mut p.s);
+        p.enc.encode(&d.next_observations[i * od..(i + 1) * od], &mut p.s2);
+        for (k, x) in d.action(i).iter().enumerate() {
+            p.a.push(((x - p.mid[k]) / p.half[k]).clamp(-1.0, 1.0));
+        }
+    }
+    if p.initial.is_empty() {
+        p.initial.push(0);
+    }
+    Ok(p)
+}
+
+/// a = tanh(μ + σ·ε) and log π(a|s) for the actor's outputs (AlgaeDICE's log σ squashing into
+/// [−5, 2]; the stable tanh correction 2(log 2 − u − softplus(−2u))).
+fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<2>) {
+    let out = actor.forward(s);
+    let [b, _] = out.dims();
+    let mu = out.clone().slice([0..b, 0..ad]);
+    let raw = out.slice([0..b, ad..2 * ad]);
+    let log_std = (raw.tanh() + 1.0) * 3.5 - 5.0;
+    let u = mu + log_std.clone().exp() * eps.clone();
+    let gauss = eps.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    let squash = (u.clone().neg() - softplus(u.clone() * -2.0, 1.0) + std::f64::consts::LN_2) * 2.0;
+    let logp = (gauss - squash).sum_dim(1);
+    (u.tanh(), logp)
+}
+
+/// φ*(y) as a tensor (the f-divergence conjugates; exp clipped as the tabular solver does).
+fn conj_tensor(distance: Distance, y: Tensor<2>) -> Tensor<2> {
+    match distance {
+        Distance::WassersteinEntropy | Distance::Kl => (y.clamp_max(11.0) - 1.0).exp(),
+        Distance::Chi2 => {
+            let yc = y.clamp_min(-1.0);
+            yc.clone() + yc.powi_scalar(2) * 0.5
+        }
+        Distance::SoftChi2 => {
+            let neg = y.clone().clamp_max(0.0).exp() - 1.0;
+            let pos = y.clamp_min(0.0);
+            pos.clone() + pos.powi_scalar(2) * 0.5 + neg
+        }
+    }
+}
+
+struct Batch {
+    s: Tensor<2>,
+    a: Tensor<2>,
+    c: Tensor<2>,
+    s2: Tensor<2>,
+    mask: Tensor<2>,
+    s0: Tensor<2>,
+    eps2: Tensor<2>,
+    eps0: Tensor<2>,
+}
+
+fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
+    let (od, ad) = (p.od, p.ad);
+    let (mut s, mut a, mut c, mut s2, mut m, mut s0) = (
+        Vec::with_capacity(n * od),
+        Vec::with_capacity(n * ad),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n * od),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n * od),
+    );
+    for _ in 0..n {
+        let i = g.random_range(0..p.c.len());
+        s.extend_from_slice(&p.s[i * od..(i + 1) * od]);
+        a.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
+        c.push(p.c[i]);
+        s2.extend_from_slice(&p.s2[i * od..(i + 1) * od]);
+        m.push(p.mask[i]);
+        let j = p.initial[g.random_range(0..p.initial.len())];
+        s0.extend_from_slice(&p.s[j * od..(j + 1) * od]);
+    }
+    Batch {
+        s: tensor2(s, [n, od], dev),
+        a: tensor2(a, [n, ad], dev),
+        c: tensor2(c, [n, 1], dev),
+        s2: tensor2(s2, [n, od], dev),
+        mask: tensor2(m, [n, 1], dev),
+        s0: tensor2(s0, [n, od], dev),
+        eps2: tensor2(normal(n * ad, g), [n, ad], dev),
+        eps0: tensor2(normal(n * ad, g), [n, ad], dev),
+    }
+}
+
+/// Pieces of one evaluation of the dual on a batch.
+struct Dual {
+    j: Tensor<1>,
+    /// u/σ per sample (for the actor's weights φ*'(u/σ)).
+    y: Tensor<2>,
+    lambda: Tensor<1>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn dual(
+    o: &Objective,
+    gamma: f64,
+    critic: &Critic,
+    scalars: &Scalars,
+    b: &Batch,
+    a2: Tensor<2>,
+    a0: Tensor<2>,
+) -> Dual {
+    let q_sa = critic.q.forward(Tensor::cat(vec![b.s.clone(), b.a.clone()], 1));
+    let q_s2 = critic.q.forward(Tensor::cat(vec![b.s2.clone(), a2], 1));
+    let q_0 = critic.q.forward(Tensor::cat(vec![b.s0.clone(), a0], 1));
+    let lambda = softplus(scalars.lambda_raw.val(), 1.0);
+    let nu = scalars.nu.val();
+    let [n, _] = q_sa.dims();
+    let lam2 = lambda.clone().reshape([1, 1]).expand([n, 1]);
+    let nu2 = nu.clone().reshape([1, 1]).expand([n, 1]);
+    let mut u = q_s2 * b.mask.clone() * gamma - q_sa - lam2 * b.c.clone() - nu2;
+    let mut j = lambda.clone() * -o.budget - nu - q_0.mean() * (1.0 - gamma);
+    if o.distance == Distance::WassersteinEntropy {
+        let g = critic.g.forward(Tensor::cat(vec![b.s.clone(), b.a.clone()], 1));
+        j = j - g.clone().mean() * o.alpha_w;
+        u = u - g * o.alpha_w;
+    }
+    let y = u / o.scale;
+    j = j - conj_tensor(o.distance, y.clone()).mean() * o.scale;
+    Dual { j, y, lambda }
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    step: u64,
+    rng: Rng,
+    power: Vec<Vec<f32>>,
+    scalars: BTreeMap<String, f64>,
+}
+
+struct Nets {
+    actor: Mlp,
+    critic: Critic,
+    scalars: Scalars,
+    actor_optim: ModuleOptimizer,
+    critic_optim: ModuleOptimizer,
+    scalar_optim: ModuleOptimizer,
+}
+
+fn compute(e: impl std::fmt::Display) -> TrainError {
+    TrainError::Compute(e.to_string())
+}
+
+fn bytes_of<M: Module>(m: &M) -> Result<Vec<u8>, TrainError> {
+    Ok(m.clone().into_record().into_bytes().map_err(compute)?.to_vec())
+}
+
+fn load<M: Module>(m: M, blob: &[u8]) -> Result<M, TrainError> {
+    Ok(m.load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)?))
+}
+
+impl Nets {
+    fn encode(&self, st: &State) -> Result<Vec<u8>, TrainError> {
+        let (a, c, s) = (
+            bytes_of(&self.actor)?,
+            bytes_of(&self.critic)?,
+            bytes_of(&self.scalars)?,
+        );
+        let oa = self.actor_optim.into_bytes().map_err(compute)?;
+        let oc = self.critic_optim.into_bytes().map_err(compute)?;
+        let os = self.scalar_optim.into_bytes().map_err(compute)?;
+        checkpoint::encode(
+            st,
+            &[
+                ("actor", &a[..]),
+                ("critic", &c[..]),
+                ("scalars", &s[..]),
+                ("actor_optim", &oa[..]),
+                ("critic_optim", &oc[..]),
+                ("scalar_optim", &os[..]),
+            ],
+        )
+    }
+
+    fn decode(self, bytes: &[u8]) -> Result<(Self, State), TrainError> {
+        let (st, blobs): (State, _) = checkpoint::decode(bytes)?;
+        let b = |name| checkpoint::blob(&blobs, name);
+        let opt = |o: ModuleOptimizer, name| -> Result<ModuleOptimizer, TrainError> {
+            o.from_bytes(Bytes::from_bytes_vec(b(name)?.to_vec())).map_err(compute)
+        };
+        Ok((
+            Self {
+                actor: load(self.actor, b("actor")?)?,
+                critic: load(self.critic, b("critic")?)?,
+                scalars: load(self.scalars, b("scalars")?)?,
+                actor_optim: opt(self.actor_optim, "actor_optim")?,
+                critic_optim: opt(self.critic_optim, "critic_optim")?,
+                scalar_optim: opt(self.scalar_optim, "scalar_optim")?,
+            },
+            st,
+        ))
+    }
+}
+
+/// Everything the `copo` job needs from a neural run.
+pub struct Outcome {
+    pub artifact: Artifact,
+    pub result: Value,
+}
+
+/// Trains neural COPO on `d` (w_R ≡ 1) and returns the servable actor and the result block.
+pub fn train(
+    c: &NeuralConfig,
+    o: &Objective,
+    seed: u64,
+    policy_stochastic: bool,
+    budget_source: &str,
+    d: &Dataset,
+    ctx: &mut dyn TrainContext,
+) -> Result<Outcome, TrainError> {
+    let p = prepare(d)?;
+    let (od, ad, h) = (p.od, p.ad, c.hidden);
+    let dev: Device = ctx.device().autodiff();
+    let mut g = rng(seed);
+    let relu = Activation::Relu;
+    let lambda_raw = (c.lambda_init.exp() - 1.0).max(1e-12).ln() as f32; // softplus⁻¹
+    let mut nets = Nets {
+        actor: Mlp::new(od, h, c.layers, 2 * ad, relu, &mut g, &dev),
+        critic: Critic {
+            q: Mlp::new(od + ad, h, c.layers, 1, relu, &mut g, &dev),
+            g: Mlp::new(od + ad, h, c.layers, 1, relu, &mut g, &dev),
+        },
+        scalars: Scalars {
+            lambda_raw: scalar_param(lambda_raw, &mut g, &dev),
+            nu: scalar_param(0.0, &mut g, &dev),
+        },
+        actor_optim: AdamConfig::new().init(),
+        critic_optim: AdamConfig::new().init(),
+        scalar_optim: AdamConfig::new().init(),
+    };
+    let mut st = State {
+        step: 0,
+        rng: g,
+        power: Vec::new(),
+        scalars: BTreeMap::new(),
+    };
+    if let Some(bytes) = ctx.load_checkpoint()? {
+        (nets, st) = nets.decode(&bytes)?;
+    }
+    let uses_g = o.distance == Distance::WassersteinEntropy;
+    if uses_g && st.step == 0 {
+        // Start inside the constraint set (many iterations once; one per step afterwards).
+        let (gnet, _) = nets.critic.g.spectral_project(&mut st.power, 50);
+        nets.critic.g = gnet;
+    }
+    let gamma = c.gamma;
+    while st.step < c.steps {
+        if let Some(stop) = ctx.stop_requested() {
+            if stop == Stop::Shutdown {
+                ctx.save_checkpoint("projection", st.step, nets.encode(&st)?, false)?;
+            }
+            return Err(TrainError::Stopped(stop));
+        }
+        let b = draw(&p, c.batch_size, &mut st.rng, &dev);
+        // Critic ascent: the actor's samples enter as constants.
+        let (a2, _) = sample(&nets.actor, b.s2.clone(), b.eps2.clone(), ad);
+        let (a0, _) = sample(&nets.actor, b.s0.clone(), b.eps0.clone(), ad);
+        let du = dual(o, gamma, &nets.critic, &nets.scalars, &b, a2.detach(), a0.detach());
+        let j_value = f64::from(du.j.clone().into_scalar::<f32>());
+        if !j_value.is_finite() {
+            return Err(TrainError::Compute(format!(
+                "the dual diverged at step {} (J = {j_value}); lower the learning rates",
+                st.step
+            )));
+        }
+        let mut grads = du.j.clone().neg().backward();
+        let gc = GradientsParams::from_module(&mut grads, &nets.critic);
+        let gs = GradientsParams::from_module(&mut grads, &nets.scalars);
+        let y = host(du.y.detach());
+        let lambda = f64::from(du.lambda.into_scalar::<f32>());
+        nets.critic = nets.critic_optim.step(c.lr_critic, nets.critic, gc);
+        nets.scalars = nets.scalar_optim.step(c.lr_scalars, nets.scalars, gs);
+        let mut sigma_g = 0.0;
+        if uses_g {
+            let (gnet, s) = nets.critic.g.spectral_project(&mut st.power, c.power_iterations);
+            nets.critic.g = gnet;
+            sigma_g = s;
+        }
+        // d*/d^D per sample and the batch's cost under d*.
+        let wt: Vec<f32> = y.iter().map(|v| o.distance.conj(f64::from(*v)).1 as f32).collect();
+        let costs = host(b.c.clone());
+        let wsum: f64 = wt.iter().map(|w| f64::from(*w)).sum();
+        let cost = wt.iter().zip(&costs).map(|(w, c)| f64::from(w * c)).sum::<f64>() / wsum.max(1e-12);
+        let mut actor_loss = f64::NAN;
+        if st.step.is_multiple_of(c.actor_every) {
+            let n = c.batch_size;
+            let (a2, logp2) = sample(&nets.actor, b.s2.clone(), b.eps2.clone(), ad);
+            let (a0, _) = sample(&nets.actor, b.s0.clone(), b.eps0.clone(), ad);
+            let q2 = nets.critic.q.forward(Tensor::cat(vec![b.s2.clone(), a2], 1));
+            let q0 = nets.critic.q.forward(Tensor::cat(vec![b.s0.clone(), a0], 1));
+            let w = tensor2(wt.clone(), [n, 1], &dev);
+            let mut loss = (w * b.mask.clone() * q2).mean().neg() * gamma - q0.mean() * (1.0 - gamma);
+            if c.entropy_bonus > 0.0 {
+                loss = loss + logp2.mean() * c.entropy_bonus;
+            }
+            actor_loss = f64::from(loss.clone().into_scalar::<f32>());
+            let mut grads = loss.backward();
+            let ga = GradientsParams::from_module(&mut grads, &nets.actor);
+            nets.actor = nets.actor_optim.step(c.lr_actor, nets.actor, ga);
+        }
+        st.step += 1;
+        st.scalars = BTreeMap::from([
+            ("dual".to_string(), j_value),
+            ("lambda".to_string(), lambda),
+            ("cost".to_string(), cost),
+            ("mass".to_string(), wsum / wt.len() as f64),
+            ("sigma_g".to_string(), f64::from(sigma_g)),
+        ]);
+        if actor_loss.is_finite() {
+            st.scalars.insert("actor_loss".into(), actor_loss);
+        }
+        if st.step.is_multiple_of(100) || st.step == c.steps {
+            ctx.report(&Progress {
+                phase: "projection".into(),
+                step: st.step,
+                total: c.steps,
+                scalars: st.scalars.clone(),
+            });
+        }
+        if st.step.is_multiple_of((c.steps / 5).max(1)) && st.step < c.steps {
+            ctx.save_checkpoint("projection", st.step, nets.encode(&st)?, false)?;
+        }
+    }
+    ctx.save_checkpoint("projection", st.step, nets.encode(&st)?, true)?;
+
+    // The cost and mass of d* over the whole dataset, on the plain device (fixed noise seed).
+    let plain = ctx.device();
+    let (actor, critic, scalars) = (nets.actor.valid(), nets.critic.valid(), nets.scalars.valid());
+    let mut eg = rng(seed ^ 0xc0_90);
+    let (mut wsum, mut wc, mut n) = (0.0f64, 0.0f64, 0usize);
+    let chunk = 4096;
+    let total = p.c.len();
+    let mut i = 0;
+    while i < total {
+        let m = chunk.min(total - i);
+        let s = tensor2(p.s[i * od..(i + m) * od].to_vec(), [m, od], &plain);
+        let s2 = tensor2(p.s2[i * od..(i + m) * od].to_vec(), [m, od], &plain);
+        let j0: Vec<f32> = (0..m)
+            .flat_map(|_| {
+                let j = p.initial[eg.random_range(0..p.initial.len())];
+                p.s[j * od..(j + 1) * od].to_vec()
+            })
+            .collect();
+        let b = Batch {
+            s,
+            a: tensor2(p.a[i * ad..(i + m) * ad].to_vec(), [m, ad], &plain),
+            c: tensor2(p.c[i..i + m].to_vec(), [m, 1], &plain),
+            s2: s2.clone(),
+            mask: tensor2(p.mask[i..i + m].to_vec(), [m, 1], &plain),
+            s0: tensor2(j0, [m, od], &plain),
+            eps2: tensor2(normal(m * ad, &mut eg), [m, ad], &plain),
+            eps0: tensor2(normal(m * ad, &mut eg), [m, ad], &plain),
+        };
+        let (a2, _) = sample(&actor, b.s2.clone(), b.eps2.clone(), ad);
+        let (a0, _) = sample(&actor, b.s0.clone(), b.eps0.clone(), ad);
+        let du = dual(o, gamma, &critic, &scalars, &b, a2, a0);
+        for (y, c) in host(du.y).iter().zip(&p.c[i..i + m]) {
+            let w = o.distance.conj(f64::from(*y)).1;
+            wsum += w;
+            wc += w * f64::from(*c);
+        }
+        n += m;
+        i += m;
+    }
+    let cost_estimate = wc / wsum.max(1e-12);
+    let data_cost = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / total.max(1) as f64;
+    let weights = actor.into_record().into_bytes().map_err(compute)?;
+    let mode = if policy_stochastic {
+        "stochastic"
+    } else {
+        "deterministic"
+    };
+    Ok(Outcome {
+        artifact: Artifact {
+            files: vec![("policy.bpk".into(), weights.to_vec())],
+            serving: json!({
+                "encoding": p.enc,
+                "network": {"hidden": h, "layers": c.layers, "activation": "relu",
+                            "gaussian": {"mode": mode, "log_std_min": -5.0, "log_std_max": 2.0}},
+                "cost_estimate": cost_estimate,
+            }),
+        },
+        result: json!({
+            "solver": "neural",
+            "budget": o.budget,
+            "budget_source": budget_source,
+            "distance": o.distance,
+            "entropy_base": "data",
+            "gamma": gamma,
+            "lambda": st.scalars.get("lambda"),
+            "dual": st.scalars.get("dual"),
+            "critic_sigma": st.scalars.get("sigma_g"),
+            "cost_estimate": cost_estimate,
+            "mass": wsum / n.max(1) as f64,
+            "data_cost": data_cost,
+            "reward_optimal_data": true,
+            "transitions": total,
+        }),
+    })
+}
