@@ -179,7 +179,8 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
     assert!(r["budget_source"].as_str().unwrap().contains("cost_threshold"));
     let (r, _) = run("copo", &d, json!({"solver": "exact", "episode_cost_limit": 40.0})).unwrap();
     assert!((f(&r, "/budget") - 0.4).abs() < 1e-9);
-    // Continuous datasets are refused with the reason.
+    // Continuous datasets go to the neural solver, which needs data from a reward-optimal
+    // policy (w_R ≡ 1): without the flag the job is refused with the reason.
     let bytes = mcap_bytes(
         &transitions(2, 10, 3, 2),
         &declared(box_space(3), box_space(2)),
@@ -189,7 +190,7 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
         .unwrap()
         .dataset;
     let e = run("copo", &cont, json!({"budget": 0.3})).unwrap_err().to_string();
-    assert!(e.contains("discrete") && e.contains("box"), "{e}");
+    assert!(e.contains("reward_optimal_data") && e.contains("not implemented"), "{e}");
 }
 
 #[test]
