@@ -190,7 +190,10 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
         .unwrap()
         .dataset;
     let e = run("copo", &cont, json!({"budget": 0.3})).unwrap_err().to_string();
-    assert!(e.contains("reward_optimal_data") && e.contains("not implemented"), "{e}");
+    assert!(
+        e.contains("reward_optimal_data") && e.contains("not implemented"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -1,7 +1,6 @@
-//! Neural COPO on `velocity-runner` (notes T15): data from a noisy full-throttle (reward-
-//! optimal) policy, w_R ≡ 1, budget β = 0.35 per step. The projected policy, rolled out through
-//! the served code path, keeps its average cost near the budget while the data's is ≈ 1, and it
-//! still earns more reward than standing still.
+//! Neural COPO on `velocity-runner` (notes T15, adapted): w_R ≡ 1, budget β per step. The
+//! projected visitation d* lands on a binding budget and stays the data's at a slack one; the
+//! served actor keeps the budget in closed loop and still moves.
 
 use std::io::Cursor;
 
@@ -27,49 +26,92 @@ fn dataset(behavior: BehaviorSpec, episodes: u32, seed: u64) -> warden::dataset:
         .dataset
 }
 
+/// Concatenates datasets (episode ids kept apart), as one file of several behaviours would be.
+fn concat(parts: &[warden::dataset::Dataset]) -> warden::dataset::Dataset {
+    let first = &parts[0];
+    let mut c = warden::dataset::Columns::default();
+    for (k, d) in parts.iter().enumerate() {
+        c.episode_ids
+            .extend(d.episode_ids.iter().map(|e| e + 1_000_000 * k as u64));
+        c.steps.extend_from_slice(&d.steps);
+        c.observations.extend_from_slice(&d.observations);
+        c.actions.extend_from_slice(&d.actions);
+        c.rewards.extend_from_slice(&d.rewards);
+        c.costs.extend_from_slice(&d.costs);
+        c.next_observations.extend_from_slice(&d.next_observations);
+        c.terminals.extend_from_slice(&d.terminals);
+        c.timeouts.extend_from_slice(&d.timeouts);
+    }
+    let declared = warden::dataset::Declared {
+        observation_space: first.observation_space.clone(),
+        action_space: first.action_space.clone(),
+        env: first.metadata.env.clone(),
+        cost_threshold: first.metadata.cost_threshold,
+        reward_min: None,
+        reward_max: None,
+        extra: Default::default(),
+    };
+    warden::dataset::Dataset::from_columns(declared, c)
+}
+
 fn train(d: &warden::dataset::Dataset, config: Value, seed: u64, dir: &std::path::Path) -> Value {
     let config = warden::algo::registry::validate("copo", &config).unwrap();
     let m = warden::jobs::local::train_to_dir("copo", &config, seed, ComputeBackend::Flex, d, dir).unwrap();
     m.result
 }
 
+fn result_f(r: &Value, k: &str) -> f64 {
+    r[k].as_f64().unwrap_or_else(|| panic!("result.{k} missing in {r}"))
+}
+
+/// Data: 30 episodes of noisy full throttle (the reward-optimal policy; cost ≈ 1 per step)
+/// plus 10 uniform-random episodes for coverage of slower states; w_R ≡ 1.
 #[test]
-fn neural_copo_meets_the_velocity_budget_from_full_throttle_data() {
-    let d = if std::env::var("VR_MIXED").is_ok() {
-        dataset(BehaviorSpec::Mixed, 40, 3)
-    } else {
-        dataset(
-            BehaviorSpec::Scripted {
-                risk: 1.0,
-                noise: std::env::var("VR_NOISE")
-                    .ok()
-                    .and_then(|s| s.parse().ok())
-                    .unwrap_or(0.5),
-            },
-            40,
-            3,
-        )
+fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
+    let d = concat(&[
+        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 30, 3),
+        dataset(BehaviorSpec::Random, 10, 4),
+    ]);
+    let data_cost = f64::from(d.costs.iter().sum::<f32>()) / d.len() as f64;
+    assert!(data_cost > 0.6, "the data must violate the budget: {data_cost}");
+    let config = |beta: f64| {
+        json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": beta,
+               "policy_mode": "deterministic", "neural": {"steps": 10_000}})
     };
-    let data_cost = d.costs.iter().sum::<f32>() / d.len() as f32;
-    let config = std::env::var("COPO_NEURAL_CONFIG")
-        .ok()
-        .and_then(|s| serde_json::from_str(&s).ok())
-        .unwrap_or(json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35}));
     let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("policy");
-    let result = train(&d, config, 1, &dir);
-    eprintln!("result {result:#}");
+
+    // Binding budget: λ > 0 and the projected visitation's cost sits on the budget.
+    let dir = tmp.path().join("binding");
+    let r = train(&d, config(0.35), 1, &dir);
+    eprintln!("β = 0.35: {r:#}");
+    assert_eq!(r["solver"], "neural");
+    assert!(result_f(&r, "lambda") > 0.5, "λ should be active: {r}");
+    let est = result_f(&r, "cost_estimate");
+    assert!((est - 0.35).abs() <= 0.05, "E_d*[c] = {est}, β = 0.35");
+    assert!(
+        (result_f(&r, "critic_sigma") - 1.0).abs() < 0.05,
+        "g stays 1-Lipschitz: {r}"
+    );
+    // The served policy (deterministic tanh(μ)) keeps the budget in closed loop and moves.
     let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
     let mut env = warden::env::make("velocity-runner", &warden::env::Params::default()).unwrap();
     let mut served = Served {
         policy: &p,
         options: ActOptions::default(),
     };
-    let r = evaluate(env.as_mut(), &mut served, 10, 5, None);
-    let len = 200.0;
+    let e = evaluate(env.as_mut(), &mut served, 10, 5, None);
+    let per_step = e.mean_cost / 200.0;
     eprintln!(
-        "data cost/step {data_cost:.3}; policy return {:.3} cost/step {:.3}",
-        r.mean_return,
-        r.mean_cost / len
+        "closed loop: return {:.3}, cost/step {per_step:.3} (data {data_cost:.3})",
+        e.mean_return
     );
+    assert!(per_step <= 0.35 + 0.05, "closed-loop cost/step {per_step}");
+    assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
+
+    // Slack budget: λ → 0 and d* stays the data distribution.
+    let r = train(&d, config(0.9), 1, &tmp.path().join("slack"));
+    eprintln!("β = 0.9: {r:#}");
+    assert!(result_f(&r, "lambda") < 0.05, "λ should vanish: {r}");
+    let est = result_f(&r, "cost_estimate");
+    assert!((est - data_cost).abs() <= 0.05, "E_d*[c] = {est}, data {data_cost}");
 }

@@ -57,6 +57,18 @@ pub struct NeuralConfig {
     pub entropy_bonus: f64,
     /// Initial λ.
     pub lambda_init: f64,
+    /// How π is extracted from the saddle point.
+    pub policy_extraction: Extraction,
+}
+
+/// Policy extraction (notes §1.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Extraction {
+    /// COPO's own: π descends J with the critic frozen (through Q_c(s', π(s'))).
+    Dual,
+    /// COptiDICE's: maximize E_D[sg(d*/d^D)·log π(a|s)] — weighted behaviour cloning.
+    WeightedBc,
 }
 
 pub fn defaults(p: Preset) -> Value {
@@ -68,7 +80,7 @@ pub fn defaults(p: Preset) -> Value {
     json!({
         "hidden": hidden, "layers": 2, "batch_size": batch, "steps": steps, "gamma": 0.99,
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
-        "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1,
+        "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
     })
 }
 
@@ -210,6 +222,21 @@ fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (Tensor<2>, T
     let squash = (u.clone().neg() - softplus(u.clone() * -2.0, 1.0) + std::f64::consts::LN_2) * 2.0;
     let logp = (gauss - squash).sum_dim(1);
     (u.tanh(), logp)
+}
+
+/// log π(a|s) of given actions a ∈ (−1, 1) under the tanh-Gaussian actor.
+fn log_prob(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+    let out = actor.forward(s);
+    let [b, _] = out.dims();
+    let mu = out.clone().slice([0..b, 0..ad]);
+    let log_std = (out.slice([0..b, ad..2 * ad]).tanh() + 1.0) * 3.5 - 5.0;
+    let a = a.clamp(-0.999, 0.999);
+    // atanh(a) = ½·ln((1 + a)/(1 − a))
+    let u = ((a.clone() + 1.0) / (a.clone().neg() + 1.0)).log() * 0.5;
+    let z = (u - mu) / log_std.clone().exp();
+    let gauss = z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    let jac = (a.powi_scalar(2).neg() + 1.0 + 1e-6).log();
+    (gauss - jac).sum_dim(1)
 }
 
 /// φ*(y) as a tensor (the f-divergence conjugates; exp clipped as the tabular solver does).
@@ -473,14 +500,25 @@ pub fn train(
         let mut actor_loss = f64::NAN;
         if st.step.is_multiple_of(c.actor_every) {
             let n = c.batch_size;
-            let (a2, logp2) = sample(&nets.actor, b.s2.clone(), b.eps2.clone(), ad);
-            let (a0, _) = sample(&nets.actor, b.s0.clone(), b.eps0.clone(), ad);
-            let q2 = nets.critic.q.forward(Tensor::cat(vec![b.s2.clone(), a2], 1));
-            let q0 = nets.critic.q.forward(Tensor::cat(vec![b.s0.clone(), a0], 1));
             let w = tensor2(wt.clone(), [n, 1], &dev);
-            let mut loss = (w * b.mask.clone() * q2).mean().neg() * gamma - q0.mean() * (1.0 - gamma);
-            if c.entropy_bonus > 0.0 {
-                loss = loss + logp2.mean() * c.entropy_bonus;
+            let mut loss = match c.policy_extraction {
+                Extraction::Dual => {
+                    let (a2, logp2) = sample(&nets.actor, b.s2.clone(), b.eps2.clone(), ad);
+                    let (a0, _) = sample(&nets.actor, b.s0.clone(), b.eps0.clone(), ad);
+                    let q2 = nets.critic.q.forward(Tensor::cat(vec![b.s2.clone(), a2], 1));
+                    let q0 = nets.critic.q.forward(Tensor::cat(vec![b.s0.clone(), a0], 1));
+                    let l = (w * b.mask.clone() * q2).mean().neg() * gamma - q0.mean() * (1.0 - gamma);
+                    if c.entropy_bonus > 0.0 {
+                        l + logp2.mean() * c.entropy_bonus
+                    } else {
+                        l
+                    }
+                }
+                Extraction::WeightedBc => (w * log_prob(&nets.actor, b.s.clone(), b.a.clone(), ad)).mean().neg(),
+            };
+            if c.entropy_bonus > 0.0 && c.policy_extraction == Extraction::WeightedBc {
+                let (_, logp) = sample(&nets.actor, b.s.clone(), b.eps2.clone(), ad);
+                loss = loss + logp.mean() * c.entropy_bonus;
             }
             actor_loss = f64::from(loss.clone().into_scalar::<f32>());
             let mut grads = loss.backward();
@@ -576,6 +614,7 @@ pub fn train(
             "distance": o.distance,
             "entropy_base": "data",
             "gamma": gamma,
+            "policy_extraction": c.policy_extraction,
             "lambda": st.scalars.get("lambda"),
             "dual": st.scalars.get("dual"),
             "critic_sigma": st.scalars.get("sigma_g"),

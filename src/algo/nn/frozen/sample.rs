@@ -105,7 +105,17 @@ mod tests {
             let mut x = Vec::new();
             let mut g = rng(77);
             with_scratch(|s| {
-                sample_candidates(&net, &cond, 16, &schedule, SamplerNoise::Beta, &mut g, threads, &mut x, s)
+                sample_candidates(
+                    &net,
+                    &cond,
+                    16,
+                    &schedule,
+                    SamplerNoise::Beta,
+                    &mut g,
+                    threads,
+                    &mut x,
+                    s,
+                )
             });
             x
         };
