@@ -360,3 +360,97 @@ async fn eval_job_rolls_out_the_served_policy_and_records_the_resolved_alias() {
     assert_eq!(status, 400, "{body}");
     assert!(body.to_string().contains("sise"), "{body}");
 }
+
+/// T7: closed-form tabular DualDICE on a random 5-state, 2-action MDP (γ = 0.9): uniform
+/// behaviour, a fixed random target policy, 2,000 trajectories of 50 steps from μ. ζ recovers
+/// the true discounted ratio d^π_γ / d^D (true model, empirical d^D) within 5 % and
+/// mean_D[ζ·r] the true normalized value within 2 %.
+#[test]
+fn tabular_dualdice_recovers_the_discounted_ratio() {
+    use rand::RngExt;
+    use warden::algo::copo::{data, dualdice};
+    use warden::env::tabular::TabularModel;
+    let (ns, na, gamma) = (5usize, 2usize, 0.9);
+    let mut g = warden::rng::rng(42);
+    let mut p = vec![0.0; ns * na * ns];
+    for x in 0..ns * na {
+        let row: Vec<f64> = (0..ns).map(|_| g.random::<f64>() + 0.05).collect();
+        let z: f64 = row.iter().sum();
+        for s2 in 0..ns {
+            p[x * ns + s2] = row[s2] / z;
+        }
+    }
+    let r: Vec<f64> = (0..ns * na).map(|_| g.random::<f64>()).collect();
+    let mu = vec![1.0 / ns as f64; ns];
+    let truth = TabularModel {
+        states: ns,
+        actions: na,
+        p: p.clone(),
+        r: r.clone(),
+        c: vec![0.0; ns * na],
+        mu: mu.clone(),
+    };
+    let mut pi = Vec::new();
+    for _ in 0..ns {
+        let a: f64 = 0.15 + 0.7 * g.random::<f64>();
+        pi.extend([a, 1.0 - a]);
+    }
+    // Trajectories under the uniform behaviour.
+    let mut c = warden::dataset::Columns::default();
+    let draw = |g: &mut warden::rng::Rng, probs: &[f64]| {
+        let u: f64 = g.random();
+        let mut acc = 0.0;
+        for (k, q) in probs.iter().enumerate() {
+            acc += q;
+            if u < acc {
+                return k;
+            }
+        }
+        probs.len() - 1
+    };
+    for ep in 0..2000u64 {
+        let mut s = draw(&mut g, &mu);
+        for t in 0..50u32 {
+            let a = g.random_range(0..na);
+            let x = s * na + a;
+            let s2 = draw(&mut g, &p[x * ns..(x + 1) * ns]);
+            c.episode_ids.push(ep);
+            c.steps.push(t);
+            c.observations.push(s as f32);
+            c.actions.push(a as f32);
+            c.rewards.push(r[x] as f32);
+            c.costs.push(0.0);
+            c.next_observations.push(s2 as f32);
+            c.terminals.push(false);
+            c.timeouts.push(t == 49);
+            s = s2;
+        }
+    }
+    let declared = warden::dataset::Declared {
+        observation_space: warden::dataset::Space::Discrete { n: ns as u64 },
+        action_space: warden::dataset::Space::Discrete { n: na as u64 },
+        env: None,
+        cost_threshold: None,
+        reward_min: None,
+        reward_max: None,
+        extra: Default::default(),
+    };
+    let d = warden::dataset::Dataset::from_columns(declared, c);
+    let emp = data::empirical(&d).unwrap();
+    let ratio = dualdice::tabular_dual_dice(&emp, &pi, gamma);
+    assert!(ratio.unseen_mass < 1e-12, "every pair is in the data");
+    let d_true = truth.discounted_occupancy(&pi, gamma);
+    let mut worst: f64 = 0.0;
+    for x in 0..ns * na {
+        let want = d_true[x] / emp.d_data[x];
+        worst = worst.max((ratio.zeta[x] - want).abs() / want);
+    }
+    let v_true: f64 = d_true.iter().zip(&r).map(|(d, r)| d * r).sum();
+    let v_est = dualdice::value(&emp, &ratio);
+    eprintln!("DualDICE: max relative ratio error {worst:.4}; value {v_est:.5} vs {v_true:.5}");
+    assert!(worst < 0.05, "max relative error {worst}");
+    assert!((v_est - v_true).abs() / v_true < 0.02, "{v_est} vs {v_true}");
+    // E_D[ζ] = 1: ζ is a density ratio.
+    let mass: f64 = (0..ns * na).map(|x| emp.d_data[x] * ratio.zeta[x]).sum();
+    assert!((mass - 1.0).abs() < 1e-9, "{mass}");
+}

@@ -4,6 +4,7 @@
 
 pub mod bound;
 pub mod data;
+pub mod dualdice;
 pub mod exact;
 pub mod metric;
 pub mod neural;
