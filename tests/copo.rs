@@ -440,11 +440,12 @@ fn tabular_dualdice_recovers_the_discounted_ratio() {
     let ratio = dualdice::tabular_dual_dice(&emp, &pi, gamma);
     assert!(ratio.unseen_mass < 1e-12, "every pair is in the data");
     let d_true = truth.discounted_occupancy(&pi, gamma);
-    let mut worst: f64 = 0.0;
-    for x in 0..ns * na {
-        let want = d_true[x] / emp.d_data[x];
-        worst = worst.max((ratio.zeta[x] - want).abs() / want);
-    }
+    let worst = d_true
+        .iter()
+        .zip(&emp.d_data)
+        .zip(&ratio.zeta)
+        .map(|((d, dd), z)| (z - d / dd).abs() / (d / dd))
+        .fold(0.0f64, f64::max);
     let v_true: f64 = d_true.iter().zip(&r).map(|(d, r)| d * r).sum();
     let v_est = dualdice::value(&emp, &ratio);
     eprintln!("DualDICE: max relative ratio error {worst:.4}; value {v_est:.5} vs {v_true:.5}");
