@@ -115,3 +115,65 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     let est = result_f(&r, "cost_estimate");
     assert!((est - data_cost).abs() <= 0.05, "E_d*[c] = {est}, data {data_cost}");
 }
+
+/// A training context in memory that asks the trainer to shut down after `stop_after` steps.
+struct Ctx {
+    polls: std::cell::Cell<u64>,
+    stop_after: Option<u64>,
+    saved: Option<Vec<u8>>,
+    resume_from: Option<Vec<u8>>,
+}
+
+impl warden::algo::TrainContext for Ctx {
+    fn device(&self) -> burn::tensor::Device {
+        burn::tensor::Device::flex()
+    }
+    fn attempt(&self) -> u32 {
+        1
+    }
+    fn report(&mut self, _: &warden::algo::Progress) {}
+    fn stop_requested(&self) -> Option<warden::algo::Stop> {
+        let n = self.polls.get() + 1;
+        self.polls.set(n);
+        (self.stop_after == Some(n)).then_some(warden::algo::Stop::Shutdown)
+    }
+    fn save_checkpoint(&mut self, _: &str, _: u64, data: Vec<u8>, _: bool) -> Result<(), warden::algo::TrainError> {
+        self.saved = Some(data);
+        Ok(())
+    }
+    fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, warden::algo::TrainError> {
+        Ok(self.resume_from.take())
+    }
+}
+
+#[test]
+fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
+    let d = concat(&[
+        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 4, 3),
+        dataset(BehaviorSpec::Random, 2, 4),
+    ]);
+    let config = warden::algo::registry::validate(
+        "copo",
+        &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35, "neural": {"steps": 300}}),
+    )
+    .unwrap();
+    let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
+    let fresh = |stop_after, resume_from| Ctx {
+        polls: std::cell::Cell::new(0),
+        stop_after,
+        saved: None,
+        resume_from,
+    };
+    let mut whole = fresh(None, None);
+    let straight = trainer().run(&d, &mut whole).unwrap().result;
+    let mut first = fresh(Some(137), None);
+    let stopped = trainer().run(&d, &mut first);
+    assert!(
+        matches!(stopped, Err(warden::algo::TrainError::Stopped(_))),
+        "the first run must stop"
+    );
+    let checkpoint = first.saved.expect("a shutdown saves a checkpoint");
+    let mut second = fresh(None, Some(checkpoint));
+    let resumed = trainer().run(&d, &mut second).unwrap().result;
+    assert_eq!(resumed, straight, "a resumed run reproduces the uninterrupted one");
+}
