@@ -32,6 +32,50 @@ pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
 /// The evaluation job (no dataset; rolls a served policy out on a built-in environment).
 pub const EVAL: &str = "eval";
 
+/// Prefix of checkpoint ids (an `eval` job's `target_policy` may name one).
+pub const CHECKPOINT_PREFIX: &str = "ckpt_";
+
+/// The job's (resolved) config with its training budget cut at a checkpoint, so that `run`
+/// resumed from that checkpoint builds the artifact the job would have produced had it ended
+/// there — through the same code as a finished job, without training further. Refused where a
+/// checkpoint holds no complete policy.
+pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step: u64) -> Result<Value, String> {
+    let mut c = config.clone();
+    let set = |c: &mut Value, path: &[&str], v: u64| {
+        let mut node = c;
+        for k in &path[..path.len() - 1] {
+            node = &mut node[*k];
+        }
+        node[path[path.len() - 1]] = Value::from(v);
+    };
+    if step == 0 {
+        return Err("a checkpoint at step 0 holds an untrained policy".into());
+    }
+    match algorithm {
+        "bc-all" | "bc-safe" | "fisor" => set(&mut c, &["steps"], step),
+        "copo" => {
+            // Tabular and neural COPO count their own steps; only one of them runs.
+            set(&mut c, &["steps"], step);
+            set(&mut c, &["neural", "steps"], step);
+        }
+        "sdqc" => {
+            if phase != "policies" {
+                return Err(format!(
+                    "this checkpoint is from SDQC's `{phase}` phase; only `policies` (phase 3) checkpoints hold the three policies"
+                ));
+            }
+            let n = |k: &str| config.pointer(k).and_then(Value::as_u64).unwrap_or(0);
+            let before = n("/phase1/steps") + n("/phase2/steps");
+            let in_phase = step.checked_sub(before).filter(|s| *s > 0).ok_or_else(|| {
+                format!("checkpoint step {step} is not inside phase 3 (phases 1–2 take {before} steps)")
+            })?;
+            set(&mut c, &["phase3", "steps"], in_phase);
+        }
+        other => return Err(format!("`{other}` checkpoints cannot be evaluated")),
+    }
+    Ok(c)
+}
+
 /// Whether the algorithm needs a `dataset`.
 pub fn needs_dataset(algorithm: &str) -> bool {
     TRAINING.contains(&algorithm)

@@ -5,6 +5,7 @@
 pub mod context;
 pub mod eval;
 pub mod local;
+pub mod replay;
 pub mod worker;
 
 pub use worker::spawn_workers;

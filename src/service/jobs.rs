@@ -107,15 +107,20 @@ impl Warden {
         if s.algorithm == registry::EVAL {
             // An alias is resolved now, so the job evaluates what the alias meant at submission.
             let asked = config["target_policy"].as_str().unwrap_or_default().to_string();
-            let id = self.resolve_policy(&asked).await?;
-            self.db
-                .policy(&id)
-                .await?
-                .ok_or_else(|| ApiError::not_found(format!("no policy with id `{id}`")))?;
-            if id != asked {
-                config["requested"] = serde_json::Value::String(asked);
+            if asked.starts_with(registry::CHECKPOINT_PREFIX) {
+                // A checkpoint: it must exist and hold a complete policy.
+                self.checkpoint_target(&asked).await?;
+            } else {
+                let id = self.resolve_policy(&asked).await?;
+                self.db
+                    .policy(&id)
+                    .await?
+                    .ok_or_else(|| ApiError::not_found(format!("no policy with id `{id}`")))?;
+                if id != asked {
+                    config["requested"] = serde_json::Value::String(asked);
+                }
+                config["target_policy"] = serde_json::Value::String(id);
             }
-            config["target_policy"] = serde_json::Value::String(id);
         }
         if registry::needs_dataset(&s.algorithm) {
             let id = s

@@ -59,8 +59,93 @@ impl ActRequestOptions {
 }
 
 impl Warden {
-    /// The loaded policy with this id or alias (loaded once, then cached).
+    /// What a checkpoint id refers to: its row, its job, and the job's config cut at it.
+    pub async fn checkpoint_target(
+        &self,
+        id: &str,
+    ) -> Result<(crate::store::CheckpointRow, crate::store::JobRow, serde_json::Value), ApiError> {
+        let row = self.db.checkpoint(id).await?.ok_or_else(|| {
+            ApiError::not_found(format!(
+                "no checkpoint with id `{id}` (it may have been pruned: jobs.keep_checkpoints)"
+            ))
+        })?;
+        let job = self
+            .db
+            .job(&row.job_id)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("checkpoint `{id}`: its job `{}` is gone", row.job_id)))?;
+        let config: serde_json::Value = serde_json::from_str(&job.config)
+            .map_err(|e| ApiError::internal(format!("job {}: stored config: {e}", job.id)))?;
+        let cut = crate::algo::registry::truncate_at_checkpoint(&job.algorithm, &config, &row.phase, row.step as u64)
+            .map_err(|e| ApiError::invalid(format!("checkpoint `{id}`: {e}")))?;
+        Ok((row, job, cut))
+    }
+
+    /// A checkpoint as a served policy: the trainer resumed from it with its budget cut there
+    /// builds the artifact (`jobs::replay`), which is then loaded like any policy and cached.
+    async fn checkpoint_runtime(&self, id: &str) -> Result<Arc<LoadedPolicy>, ApiError> {
+        let (row, job, cut) = self.checkpoint_target(id).await?;
+        let dataset_id = job
+            .dataset_id
+            .clone()
+            .ok_or_else(|| ApiError::invalid(format!("checkpoint `{id}`: its job has no dataset")))?;
+        let dataset = self.load_dataset(&dataset_id).await?;
+        let bytes = self
+            .blobs
+            .read_checkpoint(std::path::Path::new(&row.path), &row.sha256)
+            .map_err(|e| ApiError::internal(format!("checkpoint `{id}`: {e}")))?;
+        let device = self.config.compute.backend.device();
+        let backend = self.config.compute.backend;
+        let (engine, threads) = (self.config.inference.engine, self.config.inference.candidate_threads);
+        let ckpt = id.to_string();
+        let loaded = tokio::task::spawn_blocking(move || -> Result<LoadedPolicy, String> {
+            let outcome = crate::jobs::replay::outcome_at_checkpoint(
+                &job.algorithm,
+                &cut,
+                job.seed as u64,
+                &dataset,
+                bytes,
+                device.clone(),
+            )
+            .map_err(|e| e.to_string())?;
+            let manifest = crate::jobs::manifest_for(
+                &ckpt,
+                &job.algorithm,
+                cut,
+                job.seed as u64,
+                Some(job.id.clone()),
+                Some(dataset_id),
+                dataset.content_hash(),
+                (dataset.observation_space.clone(), dataset.action_space.clone()),
+                &outcome,
+                backend,
+            );
+            let tmp = tempfile::tempdir().map_err(|e| e.to_string())?;
+            let dir = tmp.path().join("artifact");
+            crate::policy::artifact::write_dir(&dir, manifest, &outcome.artifact.files).map_err(|e| e.to_string())?;
+            LoadedPolicy::load_dir(&dir, &device)
+                .map(|p| p.with_engine(engine).with_candidate_threads(threads))
+                .map_err(|e| e.to_string())
+        })
+        .await
+        .map_err(|e| ApiError::internal(e.to_string()))?
+        .map_err(|e| ApiError::invalid(format!("checkpoint `{id}`: {e}")))?;
+        let loaded = Arc::new(loaded);
+        if let Ok(mut c) = self.policy_cache.lock() {
+            c.insert(id.to_string(), loaded.clone());
+        }
+        Ok(loaded)
+    }
+
+    /// The loaded policy with this id or alias (loaded once, then cached). A checkpoint id
+    /// (`ckpt_…`) is turned into a policy first (evaluation jobs).
     pub async fn policy_runtime(&self, id_or_alias: &str) -> Result<Arc<LoadedPolicy>, ApiError> {
+        if id_or_alias.starts_with(crate::algo::registry::CHECKPOINT_PREFIX) {
+            if let Some(p) = self.policy_cache.lock().ok().and_then(|c| c.get(id_or_alias).cloned()) {
+                return Ok(p);
+            }
+            return self.checkpoint_runtime(id_or_alias).await;
+        }
         let id = &self.resolve_policy(id_or_alias).await?;
         if let Some(p) = self.policy_cache.lock().ok().and_then(|c| c.get(id).cloned()) {
             return Ok(p);

@@ -517,6 +517,17 @@ impl Db {
         Ok(())
     }
 
+    /// One checkpoint by id.
+    pub async fn checkpoint(&self, id: &str) -> Result<Option<CheckpointRow>, StoreError> {
+        let row = sqlx::query(
+            "SELECT id, job_id, phase, step, path, sha256, size_bytes, is_final, created_at FROM checkpoints WHERE id = $1",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(row.as_ref().map(checkpoint).transpose()?)
+    }
+
     /// A job's checkpoints, newest first.
     pub async fn checkpoints(&self, job_id: &str) -> Result<Vec<CheckpointRow>, StoreError> {
         let rows = sqlx::query(
