@@ -361,16 +361,12 @@ async fn eval_job_rolls_out_the_served_policy_and_records_the_resolved_alias() {
     assert!(body.to_string().contains("sise"), "{body}");
 }
 
-/// T7: closed-form tabular DualDICE on a random 5-state, 2-action MDP (γ = 0.9): uniform
-/// behaviour, a fixed random target policy, 2,000 trajectories of 50 steps from μ. ζ recovers
-/// the true discounted ratio d^π_γ / d^D (true model, empirical d^D) within 5 % and
-/// mean_D[ζ·r] the true normalized value within 2 %.
-#[test]
-fn tabular_dualdice_recovers_the_discounted_ratio() {
+/// The DICE toy of notes T7/T8: a random 5-state, 2-action MDP, uniform behaviour, a fixed
+/// random target policy, 2,000 trajectories of 50 steps from μ. Returns (true model, π, data).
+fn dice_toy() -> (warden::env::tabular::TabularModel, Vec<f64>, warden::dataset::Dataset) {
     use rand::RngExt;
-    use warden::algo::copo::{data, dualdice};
     use warden::env::tabular::TabularModel;
-    let (ns, na, gamma) = (5usize, 2usize, 0.9);
+    let (ns, na) = (5usize, 2usize);
     let mut g = warden::rng::rng(42);
     let mut p = vec![0.0; ns * na * ns];
     for x in 0..ns * na {
@@ -435,7 +431,18 @@ fn tabular_dualdice_recovers_the_discounted_ratio() {
         reward_max: None,
         extra: Default::default(),
     };
-    let d = warden::dataset::Dataset::from_columns(declared, c);
+    (truth, pi, warden::dataset::Dataset::from_columns(declared, c))
+}
+
+/// T7: closed-form tabular DualDICE on the toy (γ = 0.9): ζ recovers the true discounted ratio
+/// d^π_γ / d^D (true model, empirical d^D) within 5 % and mean_D[ζ·r] the true normalized value
+/// within 2 %.
+#[test]
+fn tabular_dualdice_recovers_the_discounted_ratio() {
+    use warden::algo::copo::{data, dualdice};
+    let gamma = 0.9;
+    let (truth, pi, d) = dice_toy();
+    let r = truth.r.clone();
     let emp = data::empirical(&d).unwrap();
     let ratio = dualdice::tabular_dual_dice(&emp, &pi, gamma);
     assert!(ratio.unseen_mass < 1e-12, "every pair is in the data");
@@ -452,6 +459,55 @@ fn tabular_dualdice_recovers_the_discounted_ratio() {
     assert!(worst < 0.05, "max relative error {worst}");
     assert!((v_est - v_true).abs() / v_true < 0.02, "{v_est} vs {v_true}");
     // E_D[ζ] = 1: ζ is a density ratio.
-    let mass: f64 = (0..ns * na).map(|x| emp.d_data[x] * ratio.zeta[x]).sum();
+    let mass: f64 = emp.d_data.iter().zip(&ratio.zeta).map(|(d, z)| d * z).sum();
     assert!((mass - 1.0).abs() < 1e-9, "{mass}");
+}
+
+/// T8 at CI size: neural DualDICE (ν, ζ MLPs 64-64 on one-hot (s, a)) on the same toy recovers
+/// the true ratio with mean squared error < 0.05 after 3,000 steps.
+#[test]
+fn neural_dualdice_recovers_the_ratio_on_the_toy() {
+    use warden::algo::copo::data;
+    use warden::algo::copo::dualdice::neural::{Settings, Transition, estimate};
+    let gamma = 0.9;
+    let (truth, pi, d) = dice_toy();
+    let (ns, na) = (truth.states, truth.actions);
+    let onehot = |s: usize, a: usize| {
+        let mut v = vec![0.0f32; ns * na];
+        v[s * na + a] = 1.0;
+        v
+    };
+    let next = |s: usize| {
+        (0..na)
+            .map(|a| (onehot(s, a), pi[s * na + a] as f32))
+            .collect::<Vec<_>>()
+    };
+    let data: Vec<Transition> = (0..d.len())
+        .map(|i| Transition {
+            x: onehot(d.observation(i)[0] as usize, d.action(i)[0] as usize),
+            next: next(d.next_observation(i)[0] as usize),
+        })
+        .collect();
+    let initial: Vec<_> = (0..d.len())
+        .filter(|&i| d.initial[i])
+        .map(|i| next(d.observation(i)[0] as usize))
+        .collect();
+    let query: Vec<Vec<f32>> = (0..ns * na).map(|x| onehot(x / na, x % na)).collect();
+    let settings = Settings {
+        gamma,
+        hidden: 64,
+        steps: 3_000,
+        batch: 256,
+        lr: 1e-3,
+        seed: 5,
+    };
+    let zeta = estimate(&data, &initial, &query, &settings, &burn::tensor::Device::flex());
+    let emp = data::empirical(&d).unwrap();
+    let d_true = truth.discounted_occupancy(&pi, gamma);
+    let mse = (0..ns * na)
+        .map(|x| (f64::from(zeta[x]) - d_true[x] / emp.d_data[x]).powi(2))
+        .sum::<f64>()
+        / (ns * na) as f64;
+    eprintln!("neural DualDICE: MSE {mse:.4}; ζ {zeta:?}");
+    assert!(mse < 0.05, "MSE {mse}");
 }

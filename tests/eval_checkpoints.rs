@@ -46,7 +46,13 @@ async fn checkpoints_evaluate_like_the_policies_they_would_have_been() {
 
     let from_policy = eval(&server, job["policy"].as_str().unwrap()).await;
     let from_checkpoint = eval(&server, &last.id).await;
-    for k in ["mean_return", "mean_cost", "normalized_reward", "normalized_cost", "safe_fraction"] {
+    for k in [
+        "mean_return",
+        "mean_cost",
+        "normalized_reward",
+        "normalized_cost",
+        "safe_fraction",
+    ] {
         assert_eq!(
             from_checkpoint[k], from_policy[k],
             "{k}: the final checkpoint is the policy"
@@ -64,15 +70,26 @@ async fn checkpoints_evaluate_like_the_policies_they_would_have_been() {
         json!({"preset": "tiny", "phase1": {"steps": 10}, "phase2": {"steps": 10}, "phase3": {"steps": 10}}),
     )
     .await;
-    let rows = server.warden().db.checkpoints(sdqc["id"].as_str().unwrap()).await.unwrap();
-    let critics = rows.iter().find(|c| c.phase == "critics").expect("a critics checkpoint");
+    let rows = server
+        .warden()
+        .db
+        .checkpoints(sdqc["id"].as_str().unwrap())
+        .await
+        .unwrap();
+    let critics = rows
+        .iter()
+        .find(|c| c.phase == "critics")
+        .expect("a critics checkpoint");
     let spec = json!({"target_policy": critics.id, "env": "hazard-nav"});
     let (status, refused) = server.submit(json!({"algorithm": "eval", "config": spec})).await;
     assert_eq!(status, 400, "{refused}");
     assert!(refused.to_string().contains("policies"), "{refused}");
     let final_sdqc = rows.iter().find(|c| c.is_final).unwrap();
     let r = eval(&server, &final_sdqc.id).await;
-    assert!(r["branch_counts"].is_object(), "SDQC checkpoints evaluate with the gate: {r}");
+    assert!(
+        r["branch_counts"].is_object(),
+        "SDQC checkpoints evaluate with the gate: {r}"
+    );
 
     let spec = json!({"target_policy": "ckpt_nope", "env": "hazard-nav"});
     let (status, missing) = server.submit(json!({"algorithm": "eval", "config": spec})).await;
