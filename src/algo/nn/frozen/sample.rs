@@ -14,6 +14,20 @@ use crate::rng::Rng;
 /// the hand-off costs more than it saves; measured in `warden bench act`).
 pub const SPLIT_MIN_WEIGHTS: usize = 1 << 20;
 
+/// A pool of its own for the candidate split, so served actions never queue behind training
+/// work (burn-flex runs its parallel kernels on rayon's global pool).
+fn split_pool() -> Option<&'static rayon::ThreadPool> {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .thread_name(|i| format!("warden-infer-{i}"))
+            .build()
+            .ok()
+    })
+    .as_ref()
+}
+
 /// The noise of one sampling call: rows of x_T, then one block per step j = T−1 … 1.
 fn draw_noise(n: usize, ad: usize, steps: usize, g: &mut Rng) -> Vec<f32> {
     (0..n * ad * steps.max(1))
@@ -71,10 +85,16 @@ pub fn sample_candidates(
     if threads > 1 && n >= 2 && actor.weights() >= SPLIT_MIN_WEIGHTS {
         let half = n / 2;
         let (lo, hi) = x.split_at_mut(half * ad);
-        rayon::join(
-            || with_scratch(|s| chain(actor, &s_proj, &noise, n, 0..half, schedule, kind, lo, s)),
-            || with_scratch(|s| chain(actor, &s_proj, &noise, n, half..n, schedule, kind, hi, s)),
-        );
+        let a = || with_scratch(|s| chain(actor, &s_proj, &noise, n, 0..half, schedule, kind, lo, s));
+        let b = || with_scratch(|s| chain(actor, &s_proj, &noise, n, half..n, schedule, kind, hi, s));
+        match split_pool() {
+            Some(pool) => {
+                pool.join(a, b);
+            }
+            None => {
+                rayon::join(a, b);
+            }
+        }
     } else {
         chain(actor, &s_proj, &noise, n, 0..n, schedule, kind, x, scratch);
     }
