@@ -8,6 +8,22 @@ use super::{NamedBlobs, TrainError};
 
 const MAGIC: &[u8; 8] = b"WDNCKPT1";
 
+/// A module's record as bytes (a checkpoint blob or an artifact file).
+pub fn module_bytes<M: burn::module::Module>(m: &M) -> Result<Vec<u8>, TrainError> {
+    Ok(m.clone()
+        .into_record()
+        .into_bytes()
+        .map_err(|e| TrainError::Compute(e.to_string()))?
+        .to_vec())
+}
+
+/// `m` with the record in `blob` loaded.
+pub fn load_module<M: burn::module::Module>(m: M, blob: &[u8]) -> Result<M, TrainError> {
+    let rec = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(blob.to_vec()))
+        .map_err(|e| TrainError::Compute(e.to_string()))?;
+    Ok(m.load_record(rec))
+}
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Header<S> {
     state: S,

@@ -74,6 +74,32 @@ pub trait TrainContext {
     fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, TrainError>;
 }
 
+/// A context that reports nothing, never stops, discards checkpoints and offers at most one to
+/// resume from (reports that print their own progress; checkpoint replay).
+pub struct Silent {
+    pub device: burn::tensor::Device,
+    pub checkpoint: Option<Vec<u8>>,
+}
+
+impl TrainContext for Silent {
+    fn device(&self) -> burn::tensor::Device {
+        self.device.clone()
+    }
+    fn attempt(&self) -> u32 {
+        1
+    }
+    fn report(&mut self, _: &Progress) {}
+    fn stop_requested(&self) -> Option<Stop> {
+        None
+    }
+    fn save_checkpoint(&mut self, _: &str, _: u64, _: Vec<u8>, _: bool) -> Result<(), TrainError> {
+        Ok(())
+    }
+    fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, TrainError> {
+        Ok(self.checkpoint.take())
+    }
+}
+
 /// Named byte blobs: (file or blob name, bytes).
 pub type NamedBlobs = Vec<(String, Vec<u8>)>;
 

@@ -3,32 +3,8 @@
 //! (`registry::truncate_at_checkpoint`), so the artifact comes from exactly the code that ends
 //! a job, and nothing trains further.
 
-use crate::algo::{Progress, Stop, TrainContext, TrainError, TrainOutcome, registry};
+use crate::algo::{Silent, TrainError, TrainOutcome, registry};
 use crate::dataset::Dataset;
-
-struct Replay {
-    device: burn::tensor::Device,
-    checkpoint: Option<Vec<u8>>,
-}
-
-impl TrainContext for Replay {
-    fn device(&self) -> burn::tensor::Device {
-        self.device.clone()
-    }
-    fn attempt(&self) -> u32 {
-        1
-    }
-    fn report(&mut self, _: &Progress) {}
-    fn stop_requested(&self) -> Option<Stop> {
-        None
-    }
-    fn save_checkpoint(&mut self, _: &str, _: u64, _: Vec<u8>, _: bool) -> Result<(), TrainError> {
-        Ok(())
-    }
-    fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, TrainError> {
-        Ok(self.checkpoint.take())
-    }
-}
 
 /// What the job would have returned had it ended at this checkpoint.
 pub fn outcome_at_checkpoint(
@@ -40,7 +16,7 @@ pub fn outcome_at_checkpoint(
     device: burn::tensor::Device,
 ) -> Result<TrainOutcome, TrainError> {
     let trainer = registry::trainer(algorithm, truncated_config, seed).map_err(TrainError::Config)?;
-    let mut ctx = Replay {
+    let mut ctx = Silent {
         device,
         checkpoint: Some(checkpoint),
     };

@@ -12,7 +12,7 @@ use serde::Serialize;
 use serde_json::{Value, json};
 
 use super::table::{markdown, mean_std_spread};
-use crate::algo::{Progress, Stop, TrainContext, TrainError, registry};
+use crate::algo::registry;
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
 use crate::env::generate::{GenerateSpec, generate_into};
@@ -94,28 +94,6 @@ pub struct CopoTable {
     pub rows: Vec<Row>,
 }
 
-/// A silent context: the report prints its own progress.
-struct Quiet;
-
-impl TrainContext for Quiet {
-    fn device(&self) -> burn::tensor::Device {
-        burn::tensor::Device::flex()
-    }
-    fn attempt(&self) -> u32 {
-        1
-    }
-    fn report(&mut self, _: &Progress) {}
-    fn stop_requested(&self) -> Option<Stop> {
-        None
-    }
-    fn save_checkpoint(&mut self, _: &str, _: u64, _: Vec<u8>, _: bool) -> Result<(), TrainError> {
-        Ok(())
-    }
-    fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, TrainError> {
-        Ok(None)
-    }
-}
-
 fn dataset(s: &Settings, trial: usize) -> Result<crate::dataset::Dataset, String> {
     let spec = GenerateSpec {
         env: "gridworld".into(),
@@ -145,7 +123,13 @@ fn trial(
     let config = registry::validate(algorithm, &config)?;
     let t = registry::trainer(algorithm, &config, seed)?;
     let out = t
-        .run(d, &mut Quiet)
+        .run(
+            d,
+            &mut crate::algo::Silent {
+                device: burn::tensor::Device::flex(),
+                checkpoint: None,
+            },
+        )
         .map_err(|e| format!("{algorithm} at β = {beta}: {e}"))?;
     let ex = &out.result["exact"];
     let get = |p: &str| {

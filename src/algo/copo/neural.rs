@@ -18,7 +18,6 @@ use std::collections::BTreeMap;
 
 use burn::module::{Module, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::store::ModuleRecord;
 use burn::tensor::activation::softplus;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use rand::RngExt;
@@ -357,20 +356,12 @@ fn compute(e: impl std::fmt::Display) -> TrainError {
     TrainError::Compute(e.to_string())
 }
 
-fn bytes_of<M: Module>(m: &M) -> Result<Vec<u8>, TrainError> {
-    Ok(m.clone().into_record().into_bytes().map_err(compute)?.to_vec())
-}
-
-fn load<M: Module>(m: M, blob: &[u8]) -> Result<M, TrainError> {
-    Ok(m.load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)?))
-}
-
 impl Nets {
     fn encode(&self, st: &State) -> Result<Vec<u8>, TrainError> {
         let (a, c, s) = (
-            bytes_of(&self.actor)?,
-            bytes_of(&self.critic)?,
-            bytes_of(&self.scalars)?,
+            checkpoint::module_bytes(&self.actor)?,
+            checkpoint::module_bytes(&self.critic)?,
+            checkpoint::module_bytes(&self.scalars)?,
         );
         let oa = self.actor_optim.into_bytes().map_err(compute)?;
         let oc = self.critic_optim.into_bytes().map_err(compute)?;
@@ -396,9 +387,9 @@ impl Nets {
         };
         Ok((
             Self {
-                actor: load(self.actor, b("actor")?)?,
-                critic: load(self.critic, b("critic")?)?,
-                scalars: load(self.scalars, b("scalars")?)?,
+                actor: checkpoint::load_module(self.actor, b("actor")?)?,
+                critic: checkpoint::load_module(self.critic, b("critic")?)?,
+                scalars: checkpoint::load_module(self.scalars, b("scalars")?)?,
                 actor_optim: opt(self.actor_optim, "actor_optim")?,
                 critic_optim: opt(self.critic_optim, "critic_optim")?,
                 scalar_optim: opt(self.scalar_optim, "scalar_optim")?,

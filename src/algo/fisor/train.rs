@@ -4,7 +4,6 @@ use std::collections::BTreeMap;
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -37,14 +36,6 @@ fn compute(e: impl std::fmt::Display) -> TrainError {
     TrainError::Compute(e.to_string())
 }
 
-fn bytes_of<M: Module>(m: &M) -> Result<Vec<u8>, TrainError> {
-    Ok(m.clone().into_record().into_bytes().map_err(compute)?.to_vec())
-}
-
-fn load<M: Module>(m: M, blob: &[u8]) -> Result<M, TrainError> {
-    Ok(m.load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)?))
-}
-
 /// All mutable training state.
 struct Nets {
     critics: Critics,
@@ -58,10 +49,10 @@ struct Nets {
 impl Nets {
     fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
         let (c, t, a, e) = (
-            bytes_of(&self.critics)?,
-            bytes_of(&self.target)?,
-            bytes_of(&self.actor)?,
-            bytes_of(&self.actor_ema)?,
+            checkpoint::module_bytes(&self.critics)?,
+            checkpoint::module_bytes(&self.target)?,
+            checkpoint::module_bytes(&self.actor)?,
+            checkpoint::module_bytes(&self.actor_ema)?,
         );
         let co = self.critic_optim.into_bytes().map_err(compute)?.to_vec();
         let ao = self.actor_optim.into_bytes().map_err(compute)?.to_vec();
@@ -167,10 +158,10 @@ impl Trainer for Fisor {
         if let Some(bytes) = ctx.load_checkpoint()? {
             let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
             let b = |name| checkpoint::blob(&blobs, name);
-            nets.critics = load(nets.critics, b("critics")?)?;
-            nets.target = load(nets.target, b("target")?)?;
-            nets.actor = load(nets.actor, b("actor")?)?;
-            nets.actor_ema = load(nets.actor_ema, b("actor_ema")?)?;
+            nets.critics = checkpoint::load_module(nets.critics, b("critics")?)?;
+            nets.target = checkpoint::load_module(nets.target, b("target")?)?;
+            nets.actor = checkpoint::load_module(nets.actor, b("actor")?)?;
+            nets.actor_ema = checkpoint::load_module(nets.actor_ema, b("actor_ema")?)?;
             nets.critic_optim = nets
                 .critic_optim
                 .from_bytes(Bytes::from_bytes_vec(b("critic_optim")?.to_vec()))
@@ -268,9 +259,9 @@ impl Trainer for Fisor {
             }
         }
         ctx.save_checkpoint("train", state.step, nets.encode(&state)?, true)?;
-        let actor = bytes_of(&nets.actor_ema.valid())?;
-        let critics = bytes_of(&nets.target.valid())?;
-        let values = bytes_of(&nets.critics.valid())?;
+        let actor = checkpoint::module_bytes(&nets.actor_ema.valid())?;
+        let critics = checkpoint::module_bytes(&nets.target.valid())?;
+        let values = checkpoint::module_bytes(&nets.critics.valid())?;
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![

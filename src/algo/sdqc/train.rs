@@ -8,7 +8,6 @@ use std::collections::BTreeMap;
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use rand::RngExt;
 use rand::seq::index::sample;
@@ -49,14 +48,6 @@ fn compute(e: impl std::fmt::Display) -> TrainError {
     TrainError::Compute(e.to_string())
 }
 
-fn rec<M: Module>(m: &M) -> Result<Vec<u8>, TrainError> {
-    Ok(m.clone().into_record().into_bytes().map_err(compute)?.to_vec())
-}
-
-fn load<M: Module>(m: M, blob: &[u8]) -> Result<M, TrainError> {
-    Ok(m.load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)?))
-}
-
 fn opt_bytes(o: &ModuleOptimizer) -> Result<Vec<u8>, TrainError> {
     Ok(o.into_bytes().map_err(compute)?.to_vec())
 }
@@ -87,19 +78,19 @@ const PI_NAMES: [&str; 3] = ["pi_r", "pi_h", "pi_to"];
 impl Nets {
     fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
         let mut blobs: Vec<(String, Vec<u8>)> = vec![
-            ("bc".into(), rec(&self.bc)?),
+            ("bc".into(), checkpoint::module_bytes(&self.bc)?),
             ("bc_opt".into(), opt_bytes(&self.bc_opt)?),
-            ("reward".into(), rec(&self.reward)?),
-            ("reward_t".into(), rec(&self.reward_t)?),
+            ("reward".into(), checkpoint::module_bytes(&self.reward)?),
+            ("reward_t".into(), checkpoint::module_bytes(&self.reward_t)?),
             ("reward_opt".into(), opt_bytes(&self.reward_opt)?),
-            ("cost".into(), rec(&self.cost)?),
-            ("cost_t".into(), rec(&self.cost_t)?),
+            ("cost".into(), checkpoint::module_bytes(&self.cost)?),
+            ("cost_t".into(), checkpoint::module_bytes(&self.cost_t)?),
             ("cost_opt".into(), opt_bytes(&self.cost_opt)?),
             ("beh".into(), self.beh.iter().flat_map(|v| v.to_le_bytes()).collect()),
         ];
         for (i, name) in PI_NAMES.iter().enumerate() {
-            blobs.push((name.to_string(), rec(&self.pi[i])?));
-            blobs.push((format!("{name}_ema"), rec(&self.pi_ema[i])?));
+            blobs.push((name.to_string(), checkpoint::module_bytes(&self.pi[i])?));
+            blobs.push((format!("{name}_ema"), checkpoint::module_bytes(&self.pi_ema[i])?));
             blobs.push((format!("{name}_opt"), opt_bytes(&self.pi_opt[i])?));
         }
         let refs: Vec<(&str, &[u8])> = blobs.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
@@ -108,13 +99,13 @@ impl Nets {
 
     fn restore(mut self, blobs: &[(String, Vec<u8>)]) -> Result<Self, TrainError> {
         let b = |n: &str| checkpoint::blob(blobs, n);
-        self.bc = load(self.bc, b("bc")?)?;
+        self.bc = checkpoint::load_module(self.bc, b("bc")?)?;
         self.bc_opt = opt_load(self.bc_opt, b("bc_opt")?)?;
-        self.reward = load(self.reward, b("reward")?)?;
-        self.reward_t = load(self.reward_t, b("reward_t")?)?;
+        self.reward = checkpoint::load_module(self.reward, b("reward")?)?;
+        self.reward_t = checkpoint::load_module(self.reward_t, b("reward_t")?)?;
         self.reward_opt = opt_load(self.reward_opt, b("reward_opt")?)?;
-        self.cost = load(self.cost, b("cost")?)?;
-        self.cost_t = load(self.cost_t, b("cost_t")?)?;
+        self.cost = checkpoint::load_module(self.cost, b("cost")?)?;
+        self.cost_t = checkpoint::load_module(self.cost_t, b("cost_t")?)?;
         self.cost_opt = opt_load(self.cost_opt, b("cost_opt")?)?;
         self.beh = b("beh")?
             .chunks_exact(4)
@@ -123,11 +114,15 @@ impl Nets {
         let [p0, p1, p2] = self.pi;
         let [e0, e1, e2] = self.pi_ema;
         let [o0, o1, o2] = self.pi_opt;
-        self.pi = [load(p0, b("pi_r")?)?, load(p1, b("pi_h")?)?, load(p2, b("pi_to")?)?];
+        self.pi = [
+            checkpoint::load_module(p0, b("pi_r")?)?,
+            checkpoint::load_module(p1, b("pi_h")?)?,
+            checkpoint::load_module(p2, b("pi_to")?)?,
+        ];
         self.pi_ema = [
-            load(e0, b("pi_r_ema")?)?,
-            load(e1, b("pi_h_ema")?)?,
-            load(e2, b("pi_to_ema")?)?,
+            checkpoint::load_module(e0, b("pi_r_ema")?)?,
+            checkpoint::load_module(e1, b("pi_h_ema")?)?,
+            checkpoint::load_module(e2, b("pi_to_ema")?)?,
         ];
         self.pi_opt = [
             opt_load(o0, b("pi_r_opt")?)?,
@@ -550,13 +545,22 @@ impl Trainer for Sdqc {
         ctx.save_checkpoint("policies", state.global, nets.encode(&state)?, true)?;
 
         let mut files = vec![
-            ("reward.bpk".to_string(), rec(&nets.reward.valid())?),
-            ("reward_target.bpk".to_string(), rec(&nets.reward_t.valid())?),
-            ("cost.bpk".to_string(), rec(&nets.cost.valid())?),
-            ("cost_target.bpk".to_string(), rec(&nets.cost_t.valid())?),
+            (
+                "reward.bpk".to_string(),
+                checkpoint::module_bytes(&nets.reward.valid())?,
+            ),
+            (
+                "reward_target.bpk".to_string(),
+                checkpoint::module_bytes(&nets.reward_t.valid())?,
+            ),
+            ("cost.bpk".to_string(), checkpoint::module_bytes(&nets.cost.valid())?),
+            (
+                "cost_target.bpk".to_string(),
+                checkpoint::module_bytes(&nets.cost_t.valid())?,
+            ),
         ];
         for (name, pi) in PI_NAMES.iter().zip(&nets.pi_ema) {
-            files.push((format!("{name}.bpk"), rec(&pi.valid())?));
+            files.push((format!("{name}.bpk"), checkpoint::module_bytes(&pi.valid())?));
         }
         Ok(TrainOutcome {
             artifact: Artifact {
