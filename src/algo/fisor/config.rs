@@ -1,3 +1,4 @@
+use crate::algo::nn::fasttrain::TrainEngine;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
@@ -41,6 +42,9 @@ pub struct FisorConfig {
     pub candidates: usize,
     /// Rescale rewards by max_steps / (R_max − R_min) as FISOR does.
     pub normalize_rewards: bool,
+    /// Engine of the actor's training: `fast` (hand-written backward on GEMM) or `burn`
+    /// (autodiff, the reference). The critics always train on burn.
+    pub train_engine: TrainEngine,
     pub checkpoint_every: u64,
     pub report_every: u64,
     /// Testing aid: fail at this step on the first `fail_attempts` attempts.
@@ -90,6 +94,7 @@ fn defaults(p: Preset) -> Value {
         "gamma": 0.99, "tau": 0.005, "actor_tau": atau, "expectile": 0.9, "cost_expectile": 0.9,
         "reward_temperature": 3.0, "cost_temperature": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
         "cost_scale": 25.0, "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "normalize_rewards": true,
+        "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
 }

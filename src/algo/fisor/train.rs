@@ -13,7 +13,8 @@ use super::config::FisorConfig;
 use super::nets::{Critics, Prepared};
 use crate::algo::iql::{expectile_loss, fisor_weight, safe_expectile_loss};
 use crate::algo::nn::diffusion::VpSchedule;
-use crate::algo::nn::resnet::{EpsNet, masks};
+use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, host_masks};
+use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::{ema, host, normal, tensor2};
 use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer, checkpoint};
 use crate::dataset::Dataset;
@@ -40,33 +41,22 @@ fn compute(e: impl std::fmt::Display) -> TrainError {
 struct Nets {
     critics: Critics,
     target: Critics,
-    actor: EpsNet,
-    actor_ema: EpsNet,
+    actor: EpsLearner,
     critic_optim: ModuleOptimizer,
-    actor_optim: ModuleOptimizer,
 }
 
 impl Nets {
     fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
-        let (c, t, a, e) = (
+        let (c, t) = (
             checkpoint::module_bytes(&self.critics)?,
             checkpoint::module_bytes(&self.target)?,
-            checkpoint::module_bytes(&self.actor)?,
-            checkpoint::module_bytes(&self.actor_ema)?,
         );
         let co = self.critic_optim.into_bytes().map_err(compute)?.to_vec();
-        let ao = self.actor_optim.into_bytes().map_err(compute)?.to_vec();
-        checkpoint::encode(
-            state,
-            &[
-                ("critics", &c),
-                ("target", &t),
-                ("actor", &a),
-                ("actor_ema", &e),
-                ("critic_optim", &co),
-                ("actor_optim", &ao),
-            ],
-        )
+        // The actor's blobs: `actor`, `actor_ema`, `actor_opt`.
+        let actor = self.actor.blobs("actor")?;
+        let mut blobs: Vec<(&str, &[u8])> = vec![("critics", &c), ("target", &t), ("critic_optim", &co)];
+        blobs.extend(actor.iter().map(|(n, b)| (n.as_str(), b.as_slice())));
+        checkpoint::encode(state, &blobs)
     }
 }
 
@@ -139,15 +129,18 @@ impl Trainer for Fisor {
             &dev,
         );
         let target = critics.valid();
-        let actor = EpsNet::new(ad, od, &c.actor, &mut g, &dev);
-        let actor_ema = actor.clone();
+        let actor = EpsLearner::new(
+            c.train_engine,
+            EpsNet::new(ad, od, &c.actor, &mut g, &dev),
+            (ad, od),
+            &c.actor,
+            true,
+        )?;
         let mut nets = Nets {
             critics,
             target,
             actor,
-            actor_ema,
             critic_optim: AdamConfig::new().init(),
-            actor_optim: AdamConfig::new().init(),
         };
         let mut state = State {
             step: 0,
@@ -160,15 +153,10 @@ impl Trainer for Fisor {
             let b = |name| checkpoint::blob(&blobs, name);
             nets.critics = checkpoint::load_module(nets.critics, b("critics")?)?;
             nets.target = checkpoint::load_module(nets.target, b("target")?)?;
-            nets.actor = checkpoint::load_module(nets.actor, b("actor")?)?;
-            nets.actor_ema = checkpoint::load_module(nets.actor_ema, b("actor_ema")?)?;
+            nets.actor.restore(&blobs, "actor")?;
             nets.critic_optim = nets
                 .critic_optim
                 .from_bytes(Bytes::from_bytes_vec(b("critic_optim")?.to_vec()))
-                .map_err(compute)?;
-            nets.actor_optim = nets
-                .actor_optim
-                .from_bytes(Bytes::from_bytes_vec(b("actor_optim")?.to_vec()))
                 .map_err(compute)?;
             state = s;
         }
@@ -192,7 +180,7 @@ impl Trainer for Fisor {
                 let bs = c.actor_batch;
                 let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
                 Prepared::gather(&p.observations, od, &idx, &mut buf);
-                let s = tensor2(buf.clone(), [bs, od], &dev);
+                let s_host = buf.clone();
                 let s_p = tensor2(buf.clone(), [bs, od], &plain);
                 Prepared::gather(&p.actions, ad, &idx, &mut buf);
                 let a_host = buf.clone();
@@ -220,17 +208,20 @@ impl Trainer for Fisor {
                 let zeta = normal(bs * ad, g);
                 let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..schedule.steps())).collect();
                 schedule.noise(&a_host, &zeta, &j, ad, &mut noisy);
-                let t = tensor2(j.iter().map(|&x| x as f32).collect(), [bs, 1], &dev);
-                let m = masks(nets.actor.blocks(), bs, c.actor.hidden, c.actor.dropout, g, &dev);
-                let eps = nets.actor.forward(tensor2(noisy.clone(), [bs, ad], &dev), s, t, &m);
-                let err = (eps - tensor2(zeta, [bs, ad], &dev)).powi_scalar(2).sum_dim(1);
-                let loss = (err * tensor2(w, [bs, 1], &dev)).mean();
-                actor_loss = f64::from(loss.clone().into_scalar::<f32>());
-                let grads = GradientsParams::from_grads(loss.backward(), &nets.actor);
+                let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
+                let batch = EpsBatch {
+                    rows: bs,
+                    noisy: &noisy,
+                    cond: &s_host,
+                    t: &t,
+                    target: &zeta,
+                    weights: Some(&w),
+                    masks: host_masks(c.actor.blocks, bs, c.actor.hidden, c.actor.dropout, g),
+                };
                 let k = state.actor_updates.min(c.actor_lr_decay_steps) as f64 / c.actor_lr_decay_steps.max(1) as f64;
                 let lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * k).cos());
-                nets.actor = nets.actor_optim.step(lr, nets.actor, grads);
-                nets.actor_ema = ema::update(nets.actor_ema, &nets.actor, c.actor_tau);
+                actor_loss = nets.actor.step(lr, batch, &dev)?;
+                nets.actor.ema_update(c.actor_tau);
                 state.actor_updates += 1;
             }
             let idx: Vec<usize> = (0..c.critic_batch).map(|_| g.random_range(0..n)).collect();
@@ -259,7 +250,7 @@ impl Trainer for Fisor {
             }
         }
         ctx.save_checkpoint("train", state.step, nets.encode(&state)?, true)?;
-        let actor = checkpoint::module_bytes(&nets.actor_ema.valid())?;
+        let actor = checkpoint::module_bytes(&nets.actor.ema_net()?.valid())?;
         let critics = checkpoint::module_bytes(&nets.target.valid())?;
         let values = checkpoint::module_bytes(&nets.critics.valid())?;
         Ok(TrainOutcome {

@@ -5,6 +5,7 @@
 pub mod diffusion;
 pub mod ema;
 pub mod encoder;
+pub mod fasttrain;
 pub mod fourier;
 pub mod frozen;
 pub mod mlp;

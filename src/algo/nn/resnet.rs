@@ -77,6 +77,10 @@ impl EpsNet {
         self.blocks.len()
     }
 
+    pub fn hidden(&self) -> usize {
+        self.input.weight.val().dims()[1]
+    }
+
     /// ε prediction for noisy actions `a_t` [B, A], conditioning `s` [B, D], step `t` [B, 1].
     pub fn forward(&self, a_t: Tensor<2>, s: Tensor<2>, t: Tensor<2>, masks: &Masks) -> Tensor<2> {
         let cond = self.cond2.forward(mish(self.cond1.forward(self.time.forward(t))));

@@ -4,6 +4,7 @@ use serde_json::{Value, json};
 use crate::algo::config::{Preset, check_range, resolve};
 use crate::algo::nn::diffusion::SamplerNoise;
 use crate::algo::nn::encoder::EncoderShape;
+use crate::algo::nn::fasttrain::TrainEngine;
 use crate::algo::nn::resnet::EpsNetShape;
 
 /// Phase 1: the diffusion behaviour cloner and the behaviour action sets.
@@ -77,6 +78,10 @@ pub struct SdqcConfig {
     pub diffusion_steps: usize,
     pub sampler_noise: SamplerNoise,
     pub candidates: usize,
+    /// Engine of the diffusion networks' training (behaviour cloner, three policies): `fast`
+    /// (hand-written backward on GEMM) or `burn` (autodiff, the reference). The critics of
+    /// phase 2 always train on burn.
+    pub train_engine: TrainEngine,
     pub checkpoint_every: u64,
     pub report_every: u64,
     /// Testing aid: fail at this global step on the first `fail_attempts` attempts.
@@ -154,7 +159,7 @@ fn defaults(p: Preset) -> Value {
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
                    "state_masks": false},
-        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16,
+        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
 }

@@ -4,8 +4,10 @@
 
 mod config;
 pub mod contrastive;
+pub mod critic_losses;
 mod deploy;
 mod fast;
+pub mod fast_critics;
 pub mod gate;
 mod nets;
 mod train;

@@ -15,13 +15,17 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::config::SdqcConfig;
-use super::contrastive::{contrastive_loss, neighbourhood};
+use super::critic_losses::{StackBatch, cost_loss, reward_loss};
+use super::fast_critics::{CriticBatch, FastStack, Hyper};
 use super::nets::{CostStack, RewardStack};
 use crate::algo::fisor::Prepared;
-use crate::algo::iql::{clipped_exp, expectile_loss, safe_expectile_loss};
+use crate::algo::iql::clipped_exp;
 use crate::algo::nn::diffusion::{ContinuousVp, T_MAX, T_MIN, VpSchedule, dpm_solver};
 use crate::algo::nn::encoder::{EncoderKind, EncoderShape};
-use crate::algo::nn::resnet::{EpsNet, masks};
+use crate::algo::nn::fasttrain::TrainEngine;
+use crate::algo::nn::fasttrain::adam::Adam;
+use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, host_masks};
+use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::{dropout_mask, ema, host, normal, tensor2};
 use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer, checkpoint};
 use crate::dataset::Dataset;
@@ -58,40 +62,62 @@ fn opt_load(o: ModuleOptimizer, blob: &[u8]) -> Result<ModuleOptimizer, TrainErr
 
 /// Every network and optimizer of the run.
 struct Nets {
-    bc: EpsNet,
-    bc_opt: ModuleOptimizer,
+    bc: EpsLearner,
     reward: RewardStack,
     reward_t: RewardStack,
     reward_opt: ModuleOptimizer,
     cost: CostStack,
     cost_t: CostStack,
     cost_opt: ModuleOptimizer,
-    pi: [EpsNet; 3],
-    pi_ema: [EpsNet; 3],
-    pi_opt: [ModuleOptimizer; 3],
+    pi: [EpsLearner; 3],
     /// Behaviour actions [N, K, A] (scaled to [−1, 1]); empty until phase 1 ends.
     beh: Vec<f32>,
+    /// The stacks on the training fast path (reward, cost); when present they hold the
+    /// current parameters and optimizer state, and the burn modules above are written from
+    /// them whenever they are read (checkpoints, phase 3).
+    fast: Option<(FastStack, FastStack)>,
 }
 
 const PI_NAMES: [&str; 3] = ["pi_r", "pi_h", "pi_to"];
 
 impl Nets {
+    /// The stacks as burn modules (written from the fast path when it holds them).
+    fn stacks(&self) -> Result<(RewardStack, RewardStack, CostStack, CostStack), TrainError> {
+        match &self.fast {
+            None => Ok((
+                self.reward.clone(),
+                self.reward_t.clone(),
+                self.cost.clone(),
+                self.cost_t.clone(),
+            )),
+            Some((fr, fc)) => {
+                let (r, rt) = fr
+                    .write_reward(self.reward.clone(), self.reward_t.clone())
+                    .map_err(compute)?;
+                let (c, ct) = fc.write_cost(self.cost.clone(), self.cost_t.clone()).map_err(compute)?;
+                Ok((r, rt, c, ct))
+            }
+        }
+    }
+
     fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
+        let (reward, reward_t, cost, cost_t) = self.stacks()?;
+        let (ro, co) = match &self.fast {
+            Some((fr, fc)) => (fr.adam.to_bytes(), fc.adam.to_bytes()),
+            None => (opt_bytes(&self.reward_opt)?, opt_bytes(&self.cost_opt)?),
+        };
         let mut blobs: Vec<(String, Vec<u8>)> = vec![
-            ("bc".into(), checkpoint::module_bytes(&self.bc)?),
-            ("bc_opt".into(), opt_bytes(&self.bc_opt)?),
-            ("reward".into(), checkpoint::module_bytes(&self.reward)?),
-            ("reward_t".into(), checkpoint::module_bytes(&self.reward_t)?),
-            ("reward_opt".into(), opt_bytes(&self.reward_opt)?),
-            ("cost".into(), checkpoint::module_bytes(&self.cost)?),
-            ("cost_t".into(), checkpoint::module_bytes(&self.cost_t)?),
-            ("cost_opt".into(), opt_bytes(&self.cost_opt)?),
+            ("reward".into(), checkpoint::module_bytes(&reward)?),
+            ("reward_t".into(), checkpoint::module_bytes(&reward_t)?),
+            ("reward_opt".into(), ro),
+            ("cost".into(), checkpoint::module_bytes(&cost)?),
+            ("cost_t".into(), checkpoint::module_bytes(&cost_t)?),
+            ("cost_opt".into(), co),
             ("beh".into(), self.beh.iter().flat_map(|v| v.to_le_bytes()).collect()),
         ];
-        for (i, name) in PI_NAMES.iter().enumerate() {
-            blobs.push((name.to_string(), checkpoint::module_bytes(&self.pi[i])?));
-            blobs.push((format!("{name}_ema"), checkpoint::module_bytes(&self.pi_ema[i])?));
-            blobs.push((format!("{name}_opt"), opt_bytes(&self.pi_opt[i])?));
+        blobs.extend(self.bc.blobs("bc")?);
+        for (pi, name) in self.pi.iter().zip(PI_NAMES) {
+            blobs.extend(pi.blobs(name)?);
         }
         let refs: Vec<(&str, &[u8])> = blobs.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
         checkpoint::encode(state, &refs)
@@ -99,36 +125,35 @@ impl Nets {
 
     fn restore(mut self, blobs: &[(String, Vec<u8>)]) -> Result<Self, TrainError> {
         let b = |n: &str| checkpoint::blob(blobs, n);
-        self.bc = checkpoint::load_module(self.bc, b("bc")?)?;
-        self.bc_opt = opt_load(self.bc_opt, b("bc_opt")?)?;
+        self.bc.restore(blobs, "bc")?;
         self.reward = checkpoint::load_module(self.reward, b("reward")?)?;
         self.reward_t = checkpoint::load_module(self.reward_t, b("reward_t")?)?;
-        self.reward_opt = opt_load(self.reward_opt, b("reward_opt")?)?;
+        if self.fast.is_none() {
+            self.reward_opt = opt_load(self.reward_opt, b("reward_opt")?)?;
+        }
         self.cost = checkpoint::load_module(self.cost, b("cost")?)?;
         self.cost_t = checkpoint::load_module(self.cost_t, b("cost_t")?)?;
-        self.cost_opt = opt_load(self.cost_opt, b("cost_opt")?)?;
+        if self.fast.is_none() {
+            self.cost_opt = opt_load(self.cost_opt, b("cost_opt")?)?;
+        }
         self.beh = b("beh")?
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
-        let [p0, p1, p2] = self.pi;
-        let [e0, e1, e2] = self.pi_ema;
-        let [o0, o1, o2] = self.pi_opt;
-        self.pi = [
-            checkpoint::load_module(p0, b("pi_r")?)?,
-            checkpoint::load_module(p1, b("pi_h")?)?,
-            checkpoint::load_module(p2, b("pi_to")?)?,
-        ];
-        self.pi_ema = [
-            checkpoint::load_module(e0, b("pi_r_ema")?)?,
-            checkpoint::load_module(e1, b("pi_h_ema")?)?,
-            checkpoint::load_module(e2, b("pi_to_ema")?)?,
-        ];
-        self.pi_opt = [
-            opt_load(o0, b("pi_r_opt")?)?,
-            opt_load(o1, b("pi_h_opt")?)?,
-            opt_load(o2, b("pi_to_opt")?)?,
-        ];
+        for (pi, name) in self.pi.iter_mut().zip(PI_NAMES) {
+            pi.restore(blobs, name)?;
+        }
+        if let Some((fr, fc)) = &mut self.fast {
+            let (dims, nr, nc) = (fr.dims(), fr.p.len(), fc.p.len());
+            let adam = |n: &str, len: usize| {
+                Adam::from_bytes(b(n)?, len).map_err(|e| TrainError::Checkpoint(format!("`{n}`: {e}")))
+            };
+            let (ra, ca) = (adam("reward_opt", nr)?, adam("cost_opt", nc)?);
+            *fr = FastStack::reward(&self.reward, &self.reward_t, dims).map_err(compute)?;
+            *fc = FastStack::cost(&self.cost, &self.cost_t, dims).map_err(compute)?;
+            fr.adam = ra;
+            fc.adam = ca;
+        }
         Ok(self)
     }
 }
@@ -190,21 +215,6 @@ fn batch(p: &Prepared, beh: &[f32], k: usize, idx: &[usize], dev: &Device, plain
     }
 }
 
-/// The Q grid input for the contrastive distances: rows (i, k, j) = [z̄_j, a_{anchor i, k}].
-fn q_grid_input(zbar: &[f32], beh: &[f32], anchors: &[usize], m: usize, k: usize, zd: usize, ad: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(anchors.len() * k * m * (zd + ad));
-    for &i in anchors {
-        for kk in 0..k {
-            let act = &beh[(i * k + kk) * ad..(i * k + kk + 1) * ad];
-            for j in 0..m {
-                out.extend_from_slice(&zbar[j * zd..(j + 1) * zd]);
-                out.extend_from_slice(act);
-            }
-        }
-    }
-    out
-}
-
 impl Sdqc {
     fn stop_or_fail(&self, ctx: &mut dyn TrainContext, nets: &Nets, state: &State) -> Result<(), TrainError> {
         if let Some(stop) = ctx.stop_requested() {
@@ -255,15 +265,6 @@ fn phase_name(p: u32) -> &'static str {
     }
 }
 
-/// Brings a no-grad result from the plain device onto the autodiff device as a constant.
-fn to_ad(t: Tensor<2>, dev: &Device) -> Tensor<2> {
-    Tensor::from_data(t.into_data(), dev)
-}
-
-fn scalar(t: Tensor<1>) -> f64 {
-    f64::from(t.into_scalar::<f32>())
-}
-
 impl Trainer for Sdqc {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
@@ -274,25 +275,38 @@ impl Trainer for Sdqc {
         let (od, ad, n) = (p.obs_dim, p.act_dim, p.len());
         let (enc, zd, k) = (c.phase2.encoder, c.phase2.encoder.z_dim, c.phase1.behaviour_actions);
         let mut g = rng(self.seed);
-        let bc = EpsNet::new(ad, od, &c.phase1.net, &mut g, &dev);
+        let eng = c.train_engine;
+        let bc = EpsLearner::new(
+            eng,
+            EpsNet::new(ad, od, &c.phase1.net, &mut g, &dev),
+            (ad, od),
+            &c.phase1.net,
+            false,
+        )?;
         let reward = RewardStack::new(od, ad, &enc, c.phase2.critic_hidden, &mut g, &dev);
         let cost = CostStack::new(od, ad, &enc, c.phase2.critic_hidden, &mut g, &dev);
-        let pi = [zd, zd, 2 * zd].map(|cd| EpsNet::new(ad, cd, &c.phase3.net, &mut g, &dev));
+        let pi_nets = [zd, zd, 2 * zd].map(|cd| (cd, EpsNet::new(ad, cd, &c.phase3.net, &mut g, &dev)));
         let adam = || AdamConfig::new().init();
+        let [p0, p1, p2] = pi_nets.map(|(cd, net)| EpsLearner::new(eng, net, (ad, cd), &c.phase3.net, true));
         let mut nets = Nets {
             bc,
-            bc_opt: adam(),
             reward_t: reward.valid(),
             reward,
             reward_opt: adam(),
             cost_t: cost.valid(),
             cost,
             cost_opt: adam(),
-            pi_ema: pi.clone(),
-            pi,
-            pi_opt: [adam(), adam(), adam()],
+            pi: [p0?, p1?, p2?],
             beh: Vec::new(),
+            fast: None,
         };
+        if eng == TrainEngine::Fast && enc.kind == EncoderKind::Mlp {
+            let dims = (od, ad, enc.hidden, zd, c.phase2.critic_hidden);
+            nets.fast = Some((
+                FastStack::reward(&nets.reward, &nets.reward_t, dims).map_err(compute)?,
+                FastStack::cost(&nets.cost, &nets.cost_t, dims).map_err(compute)?,
+            ));
+        }
         let mut state = State {
             phase: 1,
             step: 0,
@@ -306,6 +320,7 @@ impl Trainer for Sdqc {
             state = s;
         }
         let vp = ContinuousVp::default();
+        let (mut s_buf, mut a_buf, mut s2_buf, mut beh_buf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let sched = VpSchedule::new(c.diffusion_steps);
 
         // Phase 1a: the behaviour cloner (continuous-time ε-prediction).
@@ -314,26 +329,32 @@ impl Trainer for Sdqc {
             let g = &mut state.rng;
             let bs = c.phase1.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            let b = batch(&p, &[], k, &idx, &dev, &plain);
+            Prepared::gather(&p.observations, od, &idx, &mut s_buf);
+            Prepared::gather(&p.actions, ad, &idx, &mut a_buf);
             let ts: Vec<f64> = (0..bs).map(|_| g.random_range(T_MIN..T_MAX)).collect();
             let zeta = normal(bs * ad, g);
             let noisy: Vec<f32> = (0..bs * ad)
                 .map(|i| {
-                    (vp.alpha(ts[i / ad]) * f64::from(b.a_host[i]) + vp.sigma(ts[i / ad]) * f64::from(zeta[i])) as f32
+                    (vp.alpha(ts[i / ad]) * f64::from(a_buf[i]) + vp.sigma(ts[i / ad]) * f64::from(zeta[i])) as f32
                 })
                 .collect();
-            let t = tensor2(ts.iter().map(|v| *v as f32).collect(), [bs, 1], &dev);
-            let m = masks(nets.bc.blocks(), bs, c.phase1.net.hidden, c.phase1.net.dropout, g, &dev);
-            let eps = nets.bc.forward(tensor2(noisy, [bs, ad], &dev), b.s, t, &m);
-            let loss = (eps - tensor2(zeta, [bs, ad], &dev)).powi_scalar(2).sum_dim(1).mean();
-            let l = scalar(loss.clone());
-            let grads = GradientsParams::from_grads(loss.backward(), &nets.bc);
-            nets.bc = nets.bc_opt.step(c.phase1.lr, nets.bc, grads);
+            let t: Vec<f32> = ts.iter().map(|v| *v as f32).collect();
+            let n1 = &c.phase1.net;
+            let batch = EpsBatch {
+                rows: bs,
+                noisy: &noisy,
+                cond: &s_buf,
+                t: &t,
+                target: &zeta,
+                weights: None,
+                masks: host_masks(n1.blocks, bs, n1.hidden, n1.dropout, g),
+            };
+            let l = nets.bc.step(c.phase1.lr, batch, &dev)?;
             self.after_step(ctx, &nets, &mut state, c.phase1.steps, &[("bc_loss", l)])?;
         }
         // Phase 1b: K in-support actions per dataset state with DPM-Solver, in chunks.
         if state.phase == 1 {
-            let bc = nets.bc.valid();
+            let bc = nets.bc.net()?.valid();
             let mut beh = Vec::with_capacity(n * k * ad);
             let chunk = c.phase1.chunk;
             let mut start = 0;
@@ -347,16 +368,27 @@ impl Trainer for Sdqc {
                         s_rep.extend_from_slice(&p.observations[i * od..(i + 1) * od]);
                     }
                 }
-                let s = tensor2(s_rep, [rows, od], &plain);
                 let mut x = normal(rows * ad, &mut state.rng);
-                dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
-                    host(bc.forward(
-                        tensor2(xs.to_vec(), [rows, ad], &plain),
-                        s.clone(),
-                        tensor2(vec![t as f32; rows], [rows, 1], &plain),
-                        &None,
-                    ))
-                });
+                if eng == TrainEngine::Fast {
+                    let learner = &mut nets.bc;
+                    dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
+                        let tv = vec![t as f32; rows];
+                        learner
+                            .eval_host(xs, &s_rep, &tv, rows)
+                            .map(<[f32]>::to_vec)
+                            .unwrap_or_default()
+                    });
+                } else {
+                    let s = tensor2(s_rep, [rows, od], &plain);
+                    dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
+                        host(bc.forward(
+                            tensor2(xs.to_vec(), [rows, ad], &plain),
+                            s.clone(),
+                            tensor2(vec![t as f32; rows], [rows, 1], &plain),
+                            &None,
+                        ))
+                    });
+                }
                 beh.extend(x);
                 start = end;
                 ctx.report(&Progress {
@@ -380,87 +412,93 @@ impl Trainer for Sdqc {
             let g = &mut state.rng;
             let bs = p2.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            let b = batch(&p, &nets.beh, k, &idx, &dev, &plain);
             let anchors: Vec<usize> = sample(g, p2.subset, p2.anchors).into_vec();
             let m = p2.subset;
+            let hp = Hyper {
+                gamma,
+                expectile: c.expectile,
+                k,
+                subset: m,
+                eta: p2.eta,
+                nu: p2.nu,
+                delta: p2.delta,
+                lr: p2.lr,
+                tau: c.tau,
+            };
+            let fast_scalars = if let Some((fr, fc)) = &mut nets.fast {
+                let (s_h, s2_h, a_h) = (&mut s_buf, &mut s2_buf, &mut a_buf);
+                Prepared::gather(&p.observations, od, &idx, s_h);
+                Prepared::gather(&p.next_observations, od, &idx, s2_h);
+                Prepared::gather(&p.actions, ad, &idx, a_h);
+                Prepared::gather(&nets.beh, k * ad, &idx, &mut beh_buf);
+                let col = |v: &[f32]| idx.iter().map(|&i| v[i]).collect::<Vec<f32>>();
+                let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
+                let mut cb = CriticBatch {
+                    rows: bs,
+                    s: s_h,
+                    s2: s2_h,
+                    a: a_h,
+                    signal: &r,
+                    mask: &mask,
+                    beh: &beh_buf,
+                    anchors: &anchors,
+                };
+                let pr = fr.step(&cb, &hp);
+                cb.signal = &h;
+                let pc = fc.step(&cb, &hp);
+                Some([
+                    ("v_r_loss", pr[0]),
+                    ("q_r_loss", pr[1]),
+                    ("contrastive_r", pr[2]),
+                    ("v_low_loss", pc[0]),
+                    ("v_up_loss", pc[1]),
+                    ("q_h_loss", pc[2]),
+                    ("contrastive_h", pc[3]),
+                ])
+            } else {
+                None
+            };
+            if let Some(sc) = fast_scalars {
+                self.after_step(ctx, &nets, &mut state, p2.steps, &sc)?;
+                continue;
+            }
 
-            // Reward stack.
-            let z = nets.reward.enc.forward(b.s.clone(), attn_mask(&enc, bs, od, g, &dev));
-            let frozen = nets.reward.valid();
-            let v_next = to_ad(frozen.v.forward(frozen.enc.forward(b.s2_p.clone(), None)), &dev);
-            let zbar = nets.reward_t.enc.forward(b.s_p.clone(), None);
-            let qbar = to_ad(
-                nets.reward_t.q_agg(Tensor::cat(vec![zbar.clone(), b.a_p.clone()], 1)),
-                &dev,
-            );
-            let l_v = expectile_loss(qbar - nets.reward.v.forward(z.clone()), c.expectile);
-            let y = (b.r.clone() + b.mask.clone() * v_next * gamma).detach();
-            let za = Tensor::cat(vec![z.clone(), b.a.clone()], 1);
-            let l_q = ((nets.reward.q[0].forward(za.clone()) - y.clone()).powi_scalar(2).mean()
-                + (nets.reward.q[1].forward(za) - y).powi_scalar(2).mean())
-                * 0.5;
-            let zbar_h = host(zbar.narrow(0, 0, m));
-            let grid = q_grid_input(&zbar_h, &b.beh, &anchors, m, k, zd, ad);
-            let qg = host(
-                nets.reward_t
-                    .q_agg(tensor2(grid, [anchors.len() * k * m, zd + ad], &plain)),
-            );
-            let nb = neighbourhood(&qg, &anchors, k, m);
-            let l_c = contrastive_loss(z.narrow(0, 0, m), &anchors, &nb, p2.eta, p2.nu, &dev);
-            let (lv, lq, lc) = (scalar(l_v.clone()), scalar(l_q.clone()), scalar(l_c.clone()));
-            let loss = l_v + l_q + l_c * p2.delta;
+            let b = batch(&p, &nets.beh, k, &idx, &dev, &plain);
+            let (attn_r, attn_c) = (attn_mask(&enc, bs, od, g, &dev), attn_mask(&enc, bs, od, g, &dev));
+            let sb = |signal: &Tensor<2>, attn| StackBatch {
+                s: b.s.clone(),
+                a: b.a.clone(),
+                s_p: b.s_p.clone(),
+                s2_p: b.s2_p.clone(),
+                a_p: b.a_p.clone(),
+                signal: signal.clone(),
+                mask: b.mask.clone(),
+                beh: &b.beh,
+                anchors: &anchors,
+                attn,
+            };
+            let (loss, pr) = reward_loss(&nets.reward, &nets.reward_t, sb(&b.r, attn_r), &hp, &dev, &plain);
             let grads = GradientsParams::from_grads(loss.backward(), &nets.reward);
             nets.reward = nets.reward_opt.step(p2.lr, nets.reward, grads);
             nets.reward_t = ema::update(nets.reward_t, &nets.reward.valid(), c.tau);
-
-            // Cost stack.
-            let z = nets.cost.enc.forward(b.s.clone(), attn_mask(&enc, bs, od, g, &dev));
-            let frozen = nets.cost.valid();
-            let v_next = to_ad(frozen.v_low.forward(frozen.enc.forward(b.s2_p.clone(), None)), &dev);
-            let zbar = nets.cost_t.enc.forward(b.s_p.clone(), None);
-            let qbar = to_ad(
-                nets.cost_t.q_agg(Tensor::cat(vec![zbar.clone(), b.a_p.clone()], 1)),
-                &dev,
-            );
-            let l_low = safe_expectile_loss(qbar.clone() - nets.cost.v_low.forward(z.clone()), c.expectile);
-            let l_up = expectile_loss(qbar - nets.cost.v_up.forward(z.clone()), c.expectile);
-            let h = b.h.clone();
-            let y_h = ((h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * b.mask.clone()
-                + h * (b.mask.clone().neg() + 1.0))
-                .detach();
-            let za = Tensor::cat(vec![z.clone(), b.a.clone()], 1);
-            let l_qh = ((nets.cost.q[0].forward(za.clone()) - y_h.clone()).powi_scalar(2).mean()
-                + (nets.cost.q[1].forward(za) - y_h).powi_scalar(2).mean())
-                * 0.5;
-            let zbar_h = host(zbar.narrow(0, 0, m));
-            let grid = q_grid_input(&zbar_h, &b.beh, &anchors, m, k, zd, ad);
-            let qg = host(
-                nets.cost_t
-                    .q_agg(tensor2(grid, [anchors.len() * k * m, zd + ad], &plain)),
-            );
-            let nb = neighbourhood(&qg, &anchors, k, m);
-            let l_ch = contrastive_loss(z.narrow(0, 0, m), &anchors, &nb, p2.eta, p2.nu, &dev);
-            let (llow, lup, lqh, lch) = (
-                scalar(l_low.clone()),
-                scalar(l_up.clone()),
-                scalar(l_qh.clone()),
-                scalar(l_ch.clone()),
-            );
-            let loss = l_low + l_up + l_qh + l_ch * p2.delta;
+            let (loss, pc) = cost_loss(&nets.cost, &nets.cost_t, sb(&b.h, attn_c), &hp, &dev, &plain);
             let grads = GradientsParams::from_grads(loss.backward(), &nets.cost);
             nets.cost = nets.cost_opt.step(p2.lr, nets.cost, grads);
             nets.cost_t = ema::update(nets.cost_t, &nets.cost.valid(), c.tau);
             let sc = [
-                ("v_r_loss", lv),
-                ("q_r_loss", lq),
-                ("contrastive_r", lc),
-                ("v_low_loss", llow),
-                ("v_up_loss", lup),
-                ("q_h_loss", lqh),
-                ("contrastive_h", lch),
+                ("v_r_loss", pr[0]),
+                ("q_r_loss", pr[1]),
+                ("contrastive_r", pr[2]),
+                ("v_low_loss", pc[0]),
+                ("v_up_loss", pc[1]),
+                ("q_h_loss", pc[2]),
+                ("contrastive_h", pc[3]),
             ];
             self.after_step(ctx, &nets, &mut state, p2.steps, &sc)?;
         }
+        // From here on the stacks are read through the burn modules.
+        let (r, rt, cs, ct) = nets.stacks()?;
+        (nets.reward, nets.reward_t, nets.cost, nets.cost_t) = (r, rt, cs, ct);
         if state.phase == 2 {
             state.phase = 3;
             state.step = 0;
@@ -489,7 +527,7 @@ impl Trainer for Sdqc {
                 1,
             )));
             let v_low = host(frozen_c.v_low.forward(zh_p.clone()));
-            let (zr, zh) = (to_ad(zr_p, &dev), to_ad(zh_p, &dev));
+            let (zr, zh) = (host(zr_p), host(zh_p));
             let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
             let mut w = [Vec::with_capacity(bs), Vec::with_capacity(bs), Vec::with_capacity(bs)];
             for i in 0..bs {
@@ -514,25 +552,32 @@ impl Trainer for Sdqc {
                 w[1].push(wh);
                 w[2].push(wto);
             }
-            let conds = [zr.clone(), zh.clone(), Tensor::cat(vec![zr, zh], 1)];
+            let mut both = Vec::with_capacity(bs * 2 * zd);
+            for r in 0..bs {
+                both.extend_from_slice(&zr[r * zd..(r + 1) * zd]);
+                both.extend_from_slice(&zh[r * zd..(r + 1) * zd]);
+            }
+            let conds = [zr, zh, both];
             let mut losses = [0.0f64; 3];
-            for (pi_i, cond) in conds.into_iter().enumerate() {
+            let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;
+            let lr = p3.lr * 0.5 * (1.0 + (std::f64::consts::PI * kk).cos());
+            for (pi_i, cond) in conds.iter().enumerate() {
                 let zeta = normal(bs * ad, g);
                 let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..sched.steps())).collect();
                 let mut noisy = Vec::new();
                 sched.noise(&b.a_host, &zeta, &j, ad, &mut noisy);
-                let t = tensor2(j.iter().map(|&x| x as f32).collect(), [bs, 1], &dev);
-                let mk = masks(nets.pi[pi_i].blocks(), bs, p3.net.hidden, p3.net.dropout, g, &dev);
-                let eps = nets.pi[pi_i].forward(tensor2(noisy, [bs, ad], &dev), cond, t, &mk);
-                let err = (eps - tensor2(zeta, [bs, ad], &dev)).powi_scalar(2).sum_dim(1);
-                let loss = (err * tensor2(std::mem::take(&mut w[pi_i]), [bs, 1], &dev)).mean();
-                losses[pi_i] = scalar(loss.clone());
-                let net = nets.pi[pi_i].clone();
-                let grads = GradientsParams::from_grads(loss.backward(), &net);
-                let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;
-                let lr = p3.lr * 0.5 * (1.0 + (std::f64::consts::PI * kk).cos());
-                nets.pi[pi_i] = nets.pi_opt[pi_i].step(lr, net, grads);
-                nets.pi_ema[pi_i] = ema::update(nets.pi_ema[pi_i].clone(), &nets.pi[pi_i], p3.actor_tau);
+                let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
+                let batch = EpsBatch {
+                    rows: bs,
+                    noisy: &noisy,
+                    cond,
+                    t: &t,
+                    target: &zeta,
+                    weights: Some(&w[pi_i]),
+                    masks: host_masks(p3.net.blocks, bs, p3.net.hidden, p3.net.dropout, g),
+                };
+                losses[pi_i] = nets.pi[pi_i].step(lr, batch, &dev)?;
+                nets.pi[pi_i].ema_update(p3.actor_tau);
             }
             let sc = [
                 ("pi_r_loss", losses[0]),
@@ -559,8 +604,8 @@ impl Trainer for Sdqc {
                 checkpoint::module_bytes(&nets.cost_t.valid())?,
             ),
         ];
-        for (name, pi) in PI_NAMES.iter().zip(&nets.pi_ema) {
-            files.push((format!("{name}.bpk"), checkpoint::module_bytes(&pi.valid())?));
+        for (name, pi) in PI_NAMES.iter().zip(&nets.pi) {
+            files.push((format!("{name}.bpk"), checkpoint::module_bytes(&pi.ema_net()?.valid())?));
         }
         Ok(TrainOutcome {
             artifact: Artifact {

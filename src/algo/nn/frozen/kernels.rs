@@ -47,6 +47,70 @@ pub fn matmul(out: &mut [f32], x: &[f32], w: &[f32], rows: usize, k: usize, n: u
     }
 }
 
+/// `out[m×n] (+)= op(a)·op(b)` with op(a) [m×k] and op(b) [k×n]; `a` is stored row-major as
+/// [m×k] (or [k×m] when `ta`), `b` as [k×n] (or [n×k] when `tb`): transposes are strides, never
+/// copies. `threads` > 1 splits the output blocks over the global rayon pool (the reduction
+/// order of each element is unchanged, so results do not depend on it).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_t(
+    out: &mut [f32],
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    (m, k, n): (usize, usize, usize),
+    accumulate: bool,
+    threads: usize,
+) {
+    assert!(
+        out.len() >= m * n && a.len() >= m * k && b.len() >= k * n,
+        "matmul_t shapes: out {} a {} b {} for {m}×{k}·{k}×{n}",
+        out.len(),
+        a.len(),
+        b.len()
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            out[..m * n].fill(0.0);
+        }
+        return;
+    }
+    let (a_cs, a_rs) = if ta { (m as isize, 1) } else { (1, k as isize) };
+    let (b_cs, b_rs) = if tb { (k as isize, 1) } else { (1, n as isize) };
+    let par = if threads > 1 && m * n * k >= 1 << 18 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the assertion above bounds every index the strides reach.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
 /// Runs `$body` compiled for AVX2+FMA when the CPU has them, else for the baseline target.
 macro_rules! dispatch {
     ($name:ident, $generic:ident, ($($arg:ident: $ty:ty),*)) => {
@@ -120,6 +184,99 @@ fn layer_norm_generic(out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], e
     }
 }
 
+dispatch!(mish_grad, mish_grad_generic, (g: &mut [f32], x: &[f32]));
+dispatch!(
+    layer_norm_train,
+    layer_norm_train_generic,
+    (out: &mut [f32], xhat: &mut [f32], inv: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], eps: f32)
+);
+
+/// `g ← g · Mish′(x)` (training): Mish′ = tanh(sp) + x·σ(x)·(1 − tanh²(sp)), sp = softplus(x),
+/// with tanh(sp) = n/(n + 2), n = eˣ(eˣ + 2).
+#[inline(always)]
+fn mish_grad_generic(g: &mut [f32], x: &[f32]) {
+    for (g, &x) in g.iter_mut().zip(x) {
+        let e = exp(x.min(20.0));
+        let n = e * (e + 2.0);
+        let th = n / (n + 2.0);
+        let sig = e / (1.0 + e);
+        *g *= th + x * sig * (1.0 - th * th);
+    }
+}
+
+/// LayerNorm that also keeps what the backward pass needs: the normalized rows `xhat` and each
+/// row's 1/σ in `inv`.
+#[inline(always)]
+fn layer_norm_train_generic(
+    out: &mut [f32],
+    xhat: &mut [f32],
+    inv: &mut [f32],
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
+    let w = gamma.len();
+    for (((o, xh), xr), iv) in out
+        .chunks_exact_mut(w)
+        .zip(xhat.chunks_exact_mut(w))
+        .zip(x.chunks_exact(w))
+        .zip(inv.iter_mut())
+    {
+        let mean = xr.iter().sum::<f32>() / w as f32;
+        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / w as f32;
+        let r = 1.0 / (var + eps).sqrt();
+        *iv = r;
+        for k in 0..w {
+            xh[k] = (xr[k] - mean) * r;
+            o[k] = xh[k] * gamma[k] + beta[k];
+        }
+    }
+}
+
+/// LayerNorm backward: `dx` (overwritten) from `dy`, the kept `xhat` / `inv`; accumulates
+/// `dgamma` and `dbeta`.
+pub fn layer_norm_backward(
+    dx: &mut [f32],
+    dgamma: &mut [f32],
+    dbeta: &mut [f32],
+    dy: &[f32],
+    xhat: &[f32],
+    inv: &[f32],
+    gamma: &[f32],
+) {
+    let w = gamma.len();
+    let wf = w as f32;
+    for (((dxr, dyr), xh), &iv) in dx
+        .chunks_exact_mut(w)
+        .zip(dy.chunks_exact(w))
+        .zip(xhat.chunks_exact(w))
+        .zip(inv)
+    {
+        let (mut s1, mut s2) = (0.0f32, 0.0f32);
+        for k in 0..w {
+            let d = dyr[k] * gamma[k];
+            dgamma[k] += dyr[k] * xh[k];
+            dbeta[k] += dyr[k];
+            s1 += d;
+            s2 += d * xh[k];
+        }
+        let (m1, m2) = (s1 / wf, s2 / wf);
+        for k in 0..w {
+            dxr[k] = iv * (dyr[k] * gamma[k] - m1 - xh[k] * m2);
+        }
+    }
+}
+
+/// Column sums of a row-major [rows × width] matrix, added to `out` (bias gradients).
+pub fn add_col_sums(out: &mut [f32], x: &[f32]) {
+    for row in x.chunks_exact(out.len()) {
+        for (o, v) in out.iter_mut().zip(row) {
+            *o += v;
+        }
+    }
+}
+
 /// Adds `row` to every row of `out`.
 #[inline(always)]
 fn add_rows_generic(out: &mut [f32], row: &[f32]) {
@@ -171,6 +328,37 @@ mod tests {
                 "{got} vs {want}"
             );
         }
+    }
+
+    #[test]
+    fn transposed_products_match_naive_loops_and_threads_change_nothing() {
+        let (m, k, n) = (70, 90, 50);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            let mut out = vec![0.0f32; m * n];
+            matmul_t(&mut out, &a, ta, &b, tb, (m, k, n), false, 1);
+            for r in 0..m {
+                for c in 0..n {
+                    let want: f32 = (0..k)
+                        .map(|j| {
+                            let x = if ta { a[j * m + r] } else { a[r * k + j] };
+                            let y = if tb { b[c * k + j] } else { b[j * n + c] };
+                            x * y
+                        })
+                        .sum();
+                    assert!((out[r * n + c] - want).abs() < 1e-3, "{ta} {tb} {r} {c}");
+                }
+            }
+        }
+        // Large enough to be split: the split is over output blocks, so bitwise the same.
+        let (m, k, n) = (256, 256, 256);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.013).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.007).cos()).collect();
+        let (mut one, mut two) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
+        matmul_t(&mut one, &a, true, &b, false, (m, k, n), false, 1);
+        matmul_t(&mut two, &a, true, &b, false, (m, k, n), false, 2);
+        assert_eq!(one, two);
     }
 
     #[test]

@@ -1,0 +1,35 @@
+//! The training fast path for the diffusion ε-networks: the network's parameters as one flat
+//! f32 vector, a hand-written forward/backward on GEMM and vectorized host kernels (the same
+//! ones the inference fast path uses), and Adam with burn's update rule. burn's autodiff pays a
+//! fixed cost per tensor op that dominates at these sizes (hundreds of small ops per step);
+//! here a step is a dozen GEMMs over reused buffers.
+//!
+//! The burn modules stay the system of record: checkpoints and artifacts hold burn records,
+//! written from the flat vector at checkpoint time (`flat::unflatten`), so serving, evaluation
+//! of checkpoints and the burn engine read them unchanged. The golden test holds the gradients
+//! to burn autodiff's within 1e-4 relative (different kernels, different summation order).
+
+pub mod adam;
+pub mod eps;
+pub mod flat;
+pub mod learner;
+pub mod mlp;
+
+/// Which implementation trains the diffusion policies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainEngine {
+    /// Flat f32 parameters, hand-written backward on GEMM (default).
+    #[default]
+    Fast,
+    /// burn autodiff on the configured backend (the reference).
+    Burn,
+}
+
+/// p̄ ← (1 − τ)·p̄ + τ·p (target / EMA parameters), in the order burn's `ema::update` computes it.
+pub fn ema(target: &mut [f32], online: &[f32], tau: f64) {
+    let (keep, take) = ((1.0 - tau) as f32, tau as f32);
+    for (t, o) in target.iter_mut().zip(online) {
+        *t = *t * keep + *o * take;
+    }
+}
