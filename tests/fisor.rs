@@ -15,33 +15,56 @@ fn artifact(server: &TestServer, policy: &str) -> (warden::policy::artifact::Man
 async fn fisor_trains_resumes_exactly_and_deploys() {
     let server = TestServer::start().await;
     let ds = upload_generated(&server, "hazard-nav", 4, 9).await;
-    let config = json!({"preset": "tiny", "steps": 60, "checkpoint_every": 20, "report_every": 10});
-    let mut failing = config.clone();
-    failing["fail_at_step"] = json!(35);
-    let (_, a) = server
-        .submit(json!({"algorithm": "fisor", "dataset": ds, "seed": 2, "config": failing}))
-        .await;
-    let (events, job_a) = server.follow(a["id"].as_str().unwrap()).await;
-    assert_eq!(job_a["state"], "succeeded", "{job_a}");
-    assert_eq!(job_a["attempts"], 2);
-    let resumed = events.iter().find(|(k, _)| k == "resumed").expect("resumed");
-    assert_eq!(resumed.1["step"], 20);
-    let (_, b) = server
-        .submit(json!({"algorithm": "fisor", "dataset": ds, "seed": 2, "config": config}))
-        .await;
-    let (_, job_b) = server.follow(b["id"].as_str().unwrap()).await;
-    assert_eq!(job_b["state"], "succeeded");
-    for k in ["v_r_loss", "q_r_loss", "v_h_loss", "q_h_loss", "actor_loss"] {
-        assert!(job_b["result"]["final"][k].as_f64().unwrap().is_finite(), "{k}");
+    // Both training engines: a failure resumes from the last checkpoint and ends bitwise equal
+    // to the uninterrupted run.
+    let mut finals = Vec::new();
+    let mut reference = None;
+    for engine in ["fast", "burn"] {
+        let config = json!({"preset": "tiny", "steps": 60, "checkpoint_every": 20, "report_every": 10,
+                            "train_engine": engine});
+        let mut failing = config.clone();
+        failing["fail_at_step"] = json!(35);
+        let (_, a) = server
+            .submit(json!({"algorithm": "fisor", "dataset": ds, "seed": 2, "config": failing}))
+            .await;
+        let (events, job_a) = server.follow(a["id"].as_str().unwrap()).await;
+        assert_eq!(job_a["state"], "succeeded", "{job_a}");
+        assert_eq!(job_a["attempts"], 2);
+        let resumed = events.iter().find(|(k, _)| k == "resumed").expect("resumed");
+        assert_eq!(resumed.1["step"], 20);
+        let (_, b) = server
+            .submit(json!({"algorithm": "fisor", "dataset": ds, "seed": 2, "config": config}))
+            .await;
+        let (_, job_b) = server.follow(b["id"].as_str().unwrap()).await;
+        assert_eq!(job_b["state"], "succeeded");
+        for k in ["v_r_loss", "q_r_loss", "v_h_loss", "q_h_loss", "actor_loss"] {
+            assert!(job_b["result"]["final"][k].as_f64().unwrap().is_finite(), "{k}");
+        }
+        let (ma, fa) = artifact(&server, job_a["policy"].as_str().unwrap());
+        let (mb, fb) = artifact(&server, job_b["policy"].as_str().unwrap());
+        assert_eq!(
+            ma.files.iter().map(|f| &f.sha256).collect::<Vec<_>>(),
+            mb.files.iter().map(|f| &f.sha256).collect::<Vec<_>>(),
+            "{engine}: resumed == uninterrupted"
+        );
+        assert_eq!(fa.len(), 3);
+        finals.push(job_b["result"]["final"].clone());
+        if engine == "fast" {
+            reference = Some((mb, fb));
+        }
     }
-    let (ma, fa) = artifact(&server, job_a["policy"].as_str().unwrap());
-    let (mb, fb) = artifact(&server, job_b["policy"].as_str().unwrap());
-    assert_eq!(
-        ma.files.iter().map(|f| &f.sha256).collect::<Vec<_>>(),
-        mb.files.iter().map(|f| &f.sha256).collect::<Vec<_>>(),
-        "resumed == uninterrupted"
+    // The critics train on burn under both engines (identical); the actors differ only by
+    // rounding (different kernels), so after 60 steps their losses agree closely.
+    assert_eq!(finals[0]["q_h_loss"], finals[1]["q_h_loss"]);
+    let (fast, burn) = (
+        finals[0]["actor_loss"].as_f64().unwrap(),
+        finals[1]["actor_loss"].as_f64().unwrap(),
     );
-    assert_eq!(fa.len(), 3);
+    assert!(
+        (fast - burn).abs() <= 1e-2 * burn.abs(),
+        "actor loss fast {fast} vs burn {burn}"
+    );
+    let (mb, fb) = reference.expect("fast run");
 
     // Deployment: N candidates, the returned one has the lowest Q_h; actions are in the box.
     let rt = FisorRuntime::load(&mb.serving, &fb, &burn::tensor::Device::flex()).expect("load runtime");

@@ -61,10 +61,28 @@ async fn sdqc_trains_three_phases_resumes_at_boundaries_and_deploys() {
         assert!(last_critics.1["scalars"][k].as_f64().unwrap().is_finite(), "{k}");
     }
 
-    // Failures in phase 2 and in phase 3 resume from the previous boundary and end bitwise equal.
-    for (fail, resume) in [(45, 40), (101, 80)] {
+    // Failures in phase 2 and in phase 3 resume from the previous boundary and end bitwise equal,
+    // under both training engines (the burn engine against its own uninterrupted run).
+    let sha = |m: &warden::policy::artifact::Manifest| {
+        m.files
+            .iter()
+            .map(|f| (f.name.clone(), f.sha256.clone()))
+            .collect::<Vec<_>>()
+    };
+    let mut burn_config = config();
+    burn_config["train_engine"] = json!("burn");
+    let (_, j) = server
+        .submit(json!({"algorithm": "sdqc", "dataset": ds, "seed": 6, "config": burn_config}))
+        .await;
+    let (_, burn_reference) = server.follow(j["id"].as_str().unwrap()).await;
+    assert_eq!(burn_reference["state"], "succeeded", "{burn_reference}");
+    let (mb, _) = artifact(&server, burn_reference["policy"].as_str().unwrap());
+    let (mr, _) = artifact(&server, reference["policy"].as_str().unwrap());
+    assert_ne!(sha(&mb), sha(&mr), "the engines round differently");
+    for (engine, fail, resume) in [("fast", 45, 40), ("fast", 101, 80), ("burn", 101, 80)] {
         let mut c = config();
         c["fail_at_step"] = json!(fail);
+        c["train_engine"] = json!(engine);
         let (_, j) = server
             .submit(json!({"algorithm": "sdqc", "dataset": ds, "seed": 6, "config": c}))
             .await;
@@ -74,17 +92,11 @@ async fn sdqc_trains_three_phases_resumes_at_boundaries_and_deploys() {
         let resumed = events.iter().find(|(k, _)| k == "resumed").expect("resumed");
         assert_eq!(resumed.1["step"], resume);
         let (ma, _) = artifact(&server, job["policy"].as_str().unwrap());
-        let (mr, _) = artifact(&server, reference["policy"].as_str().unwrap());
-        let sha = |m: &warden::policy::artifact::Manifest| {
-            m.files
-                .iter()
-                .map(|f| (f.name.clone(), f.sha256.clone()))
-                .collect::<Vec<_>>()
-        };
+        let want = if engine == "fast" { &mr } else { &mb };
         assert_eq!(
             sha(&ma),
-            sha(&mr),
-            "resumed at step {resume} must equal the uninterrupted run"
+            sha(want),
+            "{engine}: resumed at step {resume} must equal the uninterrupted run"
         );
     }
 
