@@ -374,6 +374,10 @@ enum BenchCmd {
         /// Backends to measure: flex, ndarray, or both.
         #[arg(long, default_value = "flex")]
         backend: String,
+        /// SDQC / FISOR: training engines to measure (comma-separated): fast (the default of
+        /// jobs), burn. Sets the config key `train_engine` for each run.
+        #[arg(long, value_delimiter = ',')]
+        train_engine: Vec<String>,
         #[arg(long, default_value = "hazard-nav")]
         env: String,
         /// Dataset size (rounded up to whole episodes).
@@ -582,6 +586,7 @@ async fn run(cli: Cli) -> Result<()> {
             preset,
             algo_config,
             backend,
+            train_engine,
             env,
             transitions,
             seed,
@@ -592,6 +597,7 @@ async fn run(cli: Cli) -> Result<()> {
                 &preset,
                 &algo_config,
                 &backend,
+                &train_engine,
                 &env,
                 transitions,
                 seed,
@@ -1084,6 +1090,7 @@ async fn bench_train(
     preset: &str,
     algo_config: &str,
     backend: &str,
+    engines: &[String],
     env: &str,
     transitions: u64,
     seed: u64,
@@ -1100,8 +1107,24 @@ async fn bench_train(
     if let Some(o) = config.as_object_mut() {
         o.insert("preset".into(), Value::String(preset.to_string()));
     }
-    let mut results = Vec::new();
+    let mut runs = Vec::new();
     for b in backends {
+        if engines.is_empty() {
+            runs.push((b, config.clone()));
+        }
+        for e in engines {
+            if e != "fast" && e != "burn" {
+                anyhow::bail!("--train-engine {e}: expected fast or burn");
+            }
+            let mut c = config.clone();
+            if let Some(o) = c.as_object_mut() {
+                o.insert("train_engine".into(), Value::String(e.clone()));
+            }
+            runs.push((b, c));
+        }
+    }
+    let mut results = Vec::new();
+    for (b, config) in runs {
         let bar = ProgressBar::new(0);
         bar.set_style(
             ProgressStyle::with_template("{prefix:>18} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
@@ -1127,8 +1150,9 @@ async fn bench_train(
         return print_json(&serde_json::to_value(&results)?);
     }
     for r in &results {
+        let engine = r.config.get("train_engine").and_then(Value::as_str).unwrap_or("-");
         println!(
-            "{} on {} ({} transitions of {env}), backend {}",
+            "{} on {} ({} transitions of {env}), backend {}, train engine {engine}",
             r.algorithm, preset, r.transitions, r.backend
         );
         println!("  {:<20} {:>10} {:>10} {:>12}", "phase", "steps", "seconds", "steps/s");

@@ -208,26 +208,31 @@ impl FastStack {
         Ok((unflatten(online, &self.p)?, unflatten(target, &self.target)?))
     }
 
-    /// z = unit(enc(s)) with parameters `params` into `out` (no gradient kept unless `keep`).
-    fn encode(&mut self, target: bool, s: &[f32], rows: usize, out_is_z: bool) {
+    /// z = unit(enc(s)) into `w.z` (online, activations kept for the backward pass when
+    /// `grad`) or `w.zbar` (target); no-grad evaluations keep nothing.
+    fn encode(&mut self, target: bool, s: &[f32], rows: usize, grad: bool) {
         let (params, work) = if target {
             (&self.target, &mut self.w.enc_t)
         } else {
             (&self.p, &mut self.w.enc)
         };
-        self.l.enc.forward(params, work, s, rows, self.threads);
-        let dst = if out_is_z { &mut self.w.z } else { &mut self.w.zbar };
+        if grad {
+            self.l.enc.forward(params, work, s, rows, self.threads);
+        } else {
+            self.l.enc.infer(params, work, s, rows, self.threads);
+        }
+        let dst = if target { &mut self.w.zbar } else { &mut self.w.z };
         dst.clear();
         dst.extend_from_slice(&work.out);
         let mut norms = Vec::new();
-        unit_rows(dst, self.z, if out_is_z { &mut self.w.norms } else { &mut norms });
+        unit_rows(dst, self.z, if grad { &mut self.w.norms } else { &mut norms });
     }
 
     /// Aggregate of the target Q ensemble (min for reward, max for cost) on rows `za`.
     fn q_agg_target(&mut self, za: &[f32], rows: usize) -> Vec<f32> {
         let mut out = Vec::with_capacity(rows);
-        self.l.q[0].forward(&self.target, &mut self.w.q[0], za, rows, self.threads);
-        self.l.q[1].forward(&self.target, &mut self.w.q[1], za, rows, self.threads);
+        self.l.q[0].infer(&self.target, &mut self.w.q[0], za, rows, self.threads);
+        self.l.q[1].infer(&self.target, &mut self.w.q[1], za, rows, self.threads);
         for r in 0..rows {
             let (a, b) = (self.w.q[0].out[r], self.w.q[1].out[r]);
             out.push(match self.kind {
@@ -258,9 +263,9 @@ impl FastStack {
         debug_assert_eq!(b.s.len(), rows * self.obs);
         self.grad.fill(0.0);
         // Next-state value from the online (pre-step) parameters, no gradient.
-        self.encode(false, b.s2, rows, true);
+        self.encode(false, b.s2, rows, false);
         let z2 = std::mem::take(&mut self.w.z);
-        self.l.heads[0].forward(&self.p, &mut self.w.aux, &z2, rows, th);
+        self.l.heads[0].infer(&self.p, &mut self.w.aux, &z2, rows, th);
         self.w.v_next.clear();
         self.w.v_next.extend_from_slice(&self.w.aux.out);
         self.w.z = z2;

@@ -10,6 +10,7 @@ mod fast;
 pub mod fast_critics;
 pub mod gate;
 mod nets;
+mod phase3_values;
 mod train;
 
 pub use config::SdqcConfig;

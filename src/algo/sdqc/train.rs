@@ -18,6 +18,7 @@ use super::config::SdqcConfig;
 use super::critic_losses::{StackBatch, cost_loss, reward_loss};
 use super::fast_critics::{CriticBatch, FastStack, Hyper};
 use super::nets::{CostStack, RewardStack};
+use super::phase3_values::{Phase3Values, Values};
 use crate::algo::fisor::Prepared;
 use crate::algo::iql::clipped_exp;
 use crate::algo::nn::diffusion::{ContinuousVp, T_MAX, T_MIN, VpSchedule, dpm_solver};
@@ -178,7 +179,6 @@ struct Batch {
     s2_p: Tensor<2>,
     a_p: Tensor<2>,
     a: Tensor<2>,
-    a_host: Vec<f32>,
     r: Tensor<2>,
     h: Tensor<2>,
     mask: Tensor<2>,
@@ -207,7 +207,6 @@ fn batch(p: &Prepared, beh: &[f32], k: usize, idx: &[usize], dev: &Device, plain
         s2_p,
         a_p,
         a: tensor2(a_host.clone(), [b, ad], dev),
-        a_host,
         r: col(&p.rewards),
         h: col(&p.h),
         mask: col(&p.masks),
@@ -508,26 +507,27 @@ impl Trainer for Sdqc {
         // Phase 3: three weighted diffusion policies on the frozen phase-2 networks.
         let p3 = &c.phase3;
         // The phase-2 networks are frozen now: plain-device copies for no-grad forwards.
-        let (frozen_r, frozen_c) = (nets.reward.valid(), nets.cost.valid());
+        let values = Phase3Values::new(
+            eng == TrainEngine::Fast,
+            (&nets.reward, &nets.cost),
+            (&nets.reward_t, &nets.cost_t),
+            &plain,
+        );
         while state.phase == 3 && state.step < p3.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
             let g = &mut state.rng;
             let bs = p3.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            let b = batch(&p, &[], k, &idx, &dev, &plain);
-            let zr_p = frozen_r.enc.forward(b.s_p.clone(), None);
-            let zh_p = frozen_c.enc.forward(b.s_p.clone(), None);
-            let q_r = host(nets.reward_t.q_agg(Tensor::cat(
-                vec![nets.reward_t.enc.forward(b.s_p.clone(), None), b.a_p.clone()],
-                1,
-            )));
-            let v_r = host(frozen_r.v.forward(zr_p.clone()));
-            let q_h = host(nets.cost_t.q_agg(Tensor::cat(
-                vec![nets.cost_t.enc.forward(b.s_p.clone(), None), b.a_p.clone()],
-                1,
-            )));
-            let v_low = host(frozen_c.v_low.forward(zh_p.clone()));
-            let (zr, zh) = (host(zr_p), host(zh_p));
+            Prepared::gather(&p.observations, od, &idx, &mut s_buf);
+            Prepared::gather(&p.actions, ad, &idx, &mut a_buf);
+            let Values {
+                zr,
+                zh,
+                q_r,
+                v_r,
+                q_h,
+                v_low,
+            } = values.eval(&s_buf, &a_buf, bs);
             let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
             let mut w = [Vec::with_capacity(bs), Vec::with_capacity(bs), Vec::with_capacity(bs)];
             for i in 0..bs {
@@ -565,7 +565,7 @@ impl Trainer for Sdqc {
                 let zeta = normal(bs * ad, g);
                 let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..sched.steps())).collect();
                 let mut noisy = Vec::new();
-                sched.noise(&b.a_host, &zeta, &j, ad, &mut noisy);
+                sched.noise(&a_buf, &zeta, &j, ad, &mut noisy);
                 let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
                 let batch = EpsBatch {
                     rows: bs,

@@ -75,6 +75,29 @@ impl MlpLayout {
         }
     }
 
+    /// Forward without keeping activations (target and frozen evaluations): the result in
+    /// `w.out`; a following `backward` is not allowed.
+    pub fn infer(&self, p: &[f32], w: &mut MlpWork, x: &[f32], rows: usize, threads: usize) {
+        let n = self.layers.len();
+        let (mut cur, mut next) = (std::mem::take(&mut w.d), std::mem::take(&mut w.d2));
+        for (i, l) in self.layers.iter().enumerate() {
+            let src: &[f32] = if i == 0 { x } else { &cur };
+            if i + 1 == n {
+                dense(p, *l, src, rows, &mut w.out, threads);
+                break;
+            }
+            dense(p, *l, src, rows, &mut next, threads);
+            if self.mish {
+                mish(&mut next);
+            } else {
+                next.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            std::mem::swap(&mut cur, &mut next);
+        }
+        (w.d, w.d2) = (cur, next);
+        w.rows = 0;
+    }
+
     /// Gradients of the last forward given `dout` [rows × output]: accumulated into `g`, and
     /// the input's gradient written to `dx` when given.
     pub fn backward(

@@ -49,8 +49,9 @@ pub fn matmul(out: &mut [f32], x: &[f32], w: &[f32], rows: usize, k: usize, n: u
 
 /// `out[m×n] (+)= op(a)·op(b)` with op(a) [m×k] and op(b) [k×n]; `a` is stored row-major as
 /// [m×k] (or [k×m] when `ta`), `b` as [k×n] (or [n×k] when `tb`): transposes are strides, never
-/// copies. `threads` > 1 splits the output blocks over the global rayon pool (the reduction
-/// order of each element is unchanged, so results do not depend on it).
+/// copies. `threads` > 1 splits the output blocks of large products (≥ 2^24 multiply-adds;
+/// below that, measured here, waking the pool costs more than it saves) over the global rayon
+/// pool; the reduction order of each element is unchanged, so results do not depend on it.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_t(
     out: &mut [f32],
@@ -80,7 +81,7 @@ pub fn matmul_t(
     }
     let (a_cs, a_rs) = if ta { (m as isize, 1) } else { (1, k as isize) };
     let (b_cs, b_rs) = if tb { (k as isize, 1) } else { (1, n as isize) };
-    let par = if threads > 1 && m * n * k >= 1 << 18 {
+    let par = if threads > 1 && m * n * k >= 1 << 24 {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
@@ -352,7 +353,7 @@ mod tests {
             }
         }
         // Large enough to be split: the split is over output blocks, so bitwise the same.
-        let (m, k, n) = (256, 256, 256);
+        let (m, k, n) = (256, 256, 512);
         let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.013).sin()).collect();
         let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.007).cos()).collect();
         let (mut one, mut two) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
