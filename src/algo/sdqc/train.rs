@@ -58,6 +58,12 @@ fn opt_bytes(o: &ModuleOptimizer) -> Result<Vec<u8>, TrainError> {
 }
 
 fn opt_load(o: ModuleOptimizer, blob: &[u8]) -> Result<ModuleOptimizer, TrainError> {
+    if Adam::is_fast_state(blob) {
+        return Err(TrainError::Checkpoint(
+            "critic optimizer state was written by `train_engine: \"fast\"`; resume with the engine the job started with"
+                .into(),
+        ));
+    }
     o.from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)
 }
 

@@ -49,6 +49,11 @@ impl Adam {
         out
     }
 
+    /// Whether `b` is a state written by [`Adam::to_bytes`] (the fast engine's).
+    pub fn is_fast_state(b: &[u8]) -> bool {
+        b.starts_with(MAGIC)
+    }
+
     /// The state written by [`Adam::to_bytes`] for `n` parameters.
     pub fn from_bytes(b: &[u8], n: usize) -> Result<Self, String> {
         if b.len() < 16 || &b[..8] != MAGIC {

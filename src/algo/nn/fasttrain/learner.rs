@@ -184,6 +184,11 @@ impl EpsLearner {
                     Adam::from_bytes(opt, f.p.len()).map_err(|e| TrainError::Checkpoint(format!("`{name}`: {e}")))?;
             }
             None => {
+                if Adam::is_fast_state(opt) {
+                    return Err(TrainError::Checkpoint(format!(
+                        "`{name}_opt` was written by `train_engine: \"fast\"`; resume with the engine the job started with"
+                    )));
+                }
                 let fresh = std::mem::replace(&mut self.opt, AdamConfig::new().init());
                 self.opt = fresh.from_bytes(Bytes::from_bytes_vec(opt.to_vec())).map_err(compute)?;
             }
@@ -206,4 +211,58 @@ pub fn host_masks(
             .map(|_| crate::algo::nn::dropout_mask(rows * hidden, p, rng))
             .collect()
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::rng;
+
+    #[test]
+    fn blobs_round_trip_per_engine_and_the_other_engine_is_refused() {
+        let dev = Device::flex().autodiff();
+        let shape = EpsNetShape {
+            hidden: 8,
+            blocks: 1,
+            time_dim: 4,
+            cond_dim: 4,
+            dropout: 0.0,
+        };
+        let net = || EpsNet::new(2, 3, &shape, &mut rng(1), &dev);
+        let mut fast = EpsLearner::new(TrainEngine::Fast, net(), (2, 3), &shape, true).unwrap();
+        let rows = 4;
+        let (x, c, t) = (vec![0.1f32; rows * 2], vec![0.2f32; rows * 3], vec![1.0f32; rows]);
+        let b = EpsBatch {
+            rows,
+            noisy: &x,
+            cond: &c,
+            t: &t,
+            target: &x,
+            weights: None,
+            masks: None,
+        };
+        fast.step(1e-3, b, &dev).unwrap();
+        fast.ema_update(0.5);
+        let blobs = fast.blobs("pi").unwrap();
+        let mut again = EpsLearner::new(TrainEngine::Fast, net(), (2, 3), &shape, true).unwrap();
+        again.restore(&blobs, "pi").unwrap();
+        assert_eq!(again.blobs("pi").unwrap(), blobs);
+        let mut burn = EpsLearner::new(TrainEngine::Burn, net(), (2, 3), &shape, true).unwrap();
+        let err = burn
+            .restore(&blobs, "pi")
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("resume with the engine"), "{err}");
+        let burn_blobs = EpsLearner::new(TrainEngine::Burn, net(), (2, 3), &shape, true)
+            .unwrap()
+            .blobs("pi")
+            .unwrap();
+        let err = again
+            .restore(&burn_blobs, "pi")
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("fast training engine"), "{err}");
+    }
 }
