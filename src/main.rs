@@ -329,6 +329,29 @@ enum ReportCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Neural COPO on velocity-runner at full size (notes T15): w_R ≡ 1 data (noisy full
+    /// throttle + random episodes), budget β, several seeds (fresh dataset and training seed
+    /// each), closed-loop evaluation of every policy; about 40 s per seed on 2 cores.
+    CopoNeural {
+        /// Seeds [default: 5].
+        #[arg(long)]
+        seeds: Option<u64>,
+        /// Average per-step cost budget β [default: 0.35].
+        #[arg(long)]
+        budget: Option<f64>,
+        /// Neural COPO steps per run [default: 10000].
+        #[arg(long)]
+        steps: Option<u64>,
+        /// Closed-loop evaluation episodes per policy [default: 10].
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Folder for table.md and table.json [default: warden-reports/copo-neural-<time>].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the result as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -560,6 +583,21 @@ async fn run(cli: Cli) -> Result<()> {
             s.seed = seed;
             report_copo_table(s, out, json).await
         }
+        Command::Report(ReportCmd::CopoNeural {
+            seeds,
+            budget,
+            steps,
+            episodes,
+            out,
+            json,
+        }) => {
+            let mut s = warden::report::copo_neural::Settings::default_run();
+            s.seeds = seeds.unwrap_or(s.seeds);
+            s.budget = budget.unwrap_or(s.budget);
+            s.steps = steps.unwrap_or(s.steps);
+            s.eval_episodes = episodes.unwrap_or(s.eval_episodes);
+            report_copo_neural(s, out, json).await
+        }
         Command::Bench(BenchCmd::Act {
             algorithms,
             presets,
@@ -713,6 +751,29 @@ async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<
         provenance(&table.settings, secs)?
     );
     table.plot(&dir.join("cost-vs-budget.png"))?;
+    publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)
+}
+
+async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Option<PathBuf>, json: bool) -> Result<()> {
+    let dir = report_dir(out, "copo-neural")?;
+    let bar = ProgressBar::new(s.seeds);
+    bar.set_style(
+        ProgressStyle::with_template("copo-neural [{bar:40}] {pos}/{len} seeds {elapsed}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let started = std::time::Instant::now();
+    let b = bar.clone();
+    let table = tokio::task::spawn_blocking(move || warden::report::copo_neural::run(&s, &|done| b.set_position(done)))
+        .await?
+        .map_err(|e| anyhow::anyhow!(e))?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    let md_table = table.markdown();
+    let md = format!(
+        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the deterministic served policy (tanh μ) over the evaluation episodes. Cost UB: the neural trainer does not compute the CoinDICE-style bound yet.\n",
+        provenance(&table.settings, secs)?
+    );
     publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)
 }
 

@@ -177,3 +177,36 @@ fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
     let resumed = trainer().run(&d, &mut second).unwrap().result;
     assert_eq!(resumed, straight, "a resumed run reproduces the uninterrupted one");
 }
+
+/// `warden report copo-neural` at CI size: every seed trains, serves and is evaluated; the
+/// summary is the mean of the rows and the verdicts follow from it.
+#[test]
+fn the_t15_report_runs_at_ci_size() {
+    let mut s = warden::report::copo_neural::Settings::default_run();
+    s.seeds = 2;
+    s.steps = 300;
+    s.preset = "tiny".into();
+    s.throttle_episodes = 4;
+    s.random_episodes = 2;
+    s.eval_episodes = 2;
+    let done = std::cell::Cell::new(0);
+    let r = warden::report::copo_neural::run(&s, &|k| done.set(k)).unwrap();
+    assert_eq!(done.get(), 2);
+    assert_eq!(r.seeds.len(), 2);
+    for row in &r.seeds {
+        assert!((0.0..=1.0).contains(&row.eval_cost_per_step), "{row:?}");
+        assert!(
+            row.data_cost_per_step > 0.5,
+            "full-throttle data violates the budget: {row:?}"
+        );
+        assert!(row.lambda.is_finite() && row.lambda >= 0.0);
+    }
+    assert_ne!(
+        r.seeds[0].data_return, r.seeds[1].data_return,
+        "each seed has its own dataset"
+    );
+    let mean = (r.seeds[0].eval_cost_per_step + r.seeds[1].eval_cost_per_step) / 2.0;
+    assert!((r.mean_eval_cost_per_step - mean).abs() < 1e-12);
+    assert_eq!(r.cost_ok, r.mean_eval_cost_per_step <= s.budget + 0.05);
+    assert!(r.markdown().contains("| mean |"));
+}

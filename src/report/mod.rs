@@ -1,5 +1,6 @@
 //! Reports: plots and tables shared by `warden demo` and `warden report …`.
 
+pub mod copo_neural;
 pub mod copo_table;
 pub mod plot;
 pub mod sdqc_table;

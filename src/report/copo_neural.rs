@@ -1,0 +1,231 @@
+//! `warden report copo-neural`: notes T15 at full size. Neural COPO on `velocity-runner` with
+//! w_R ≡ 1 data (noisy full throttle, the reward-optimal behaviour, plus uniform-random episodes
+//! for coverage), budget β per step, over several seeds — each seed a fresh dataset and a fresh
+//! training seed; every policy evaluated in closed loop through the served code path. T15 asks
+//! for an evaluated average cost ≤ β + 0.05 and a return above a zero-cost baseline; the
+//! baseline here is standing still (action 0: speed 0, cost 0, return 0).
+
+use std::io::Cursor;
+
+use serde::Serialize;
+use serde_json::json;
+
+use crate::algo::ComputeBackend;
+use crate::env::behavior::BehaviorSpec;
+use crate::env::eval::evaluate;
+use crate::env::generate::{GenerateSpec, generate_into};
+use crate::policy::runtime::{ActOptions, LoadedPolicy, Served};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Settings {
+    pub seeds: u64,
+    pub budget: f64,
+    /// Neural COPO steps per training run.
+    pub steps: u64,
+    pub preset: String,
+    /// Noisy full-throttle episodes per dataset.
+    pub throttle_episodes: u32,
+    /// Uniform-random episodes per dataset.
+    pub random_episodes: u32,
+    pub eval_episodes: usize,
+    pub backend: ComputeBackend,
+}
+
+impl Settings {
+    pub fn default_run() -> Self {
+        Self {
+            seeds: 5,
+            budget: 0.35,
+            steps: 10_000,
+            preset: "cpu-small".into(),
+            throttle_episodes: 30,
+            random_episodes: 10,
+            eval_episodes: 10,
+            backend: ComputeBackend::Flex,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedResult {
+    pub seed: u64,
+    pub data_cost_per_step: f64,
+    pub data_return: f64,
+    pub lambda: f64,
+    pub cost_estimate: f64,
+    pub cost_upper_bound: Option<f64>,
+    pub eval_cost_per_step: f64,
+    pub eval_return: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CopoNeural {
+    pub settings: Settings,
+    pub seeds: Vec<SeedResult>,
+    pub mean_eval_cost_per_step: f64,
+    pub mean_eval_return: f64,
+    pub baseline_return: f64,
+    /// T15: mean evaluated cost ≤ β + 0.05.
+    pub cost_ok: bool,
+    /// T15: mean return above the zero-cost baseline's.
+    pub reward_ok: bool,
+}
+
+fn generate(behavior: BehaviorSpec, episodes: u32, seed: u64) -> Result<crate::dataset::Dataset, String> {
+    let spec = GenerateSpec {
+        env: "velocity-runner".into(),
+        params: crate::env::Params::default(),
+        behavior,
+        episodes,
+        seed,
+        layout: Default::default(),
+    };
+    let (cur, _) = generate_into(&spec, Cursor::new(Vec::new()), |_| {}).map_err(|e| e.to_string())?;
+    crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
+        .map(|d| d.dataset)
+        .map_err(|e| e.to_string())
+}
+
+/// One dataset of several behaviours (episode ids kept apart).
+fn concat(parts: &[crate::dataset::Dataset]) -> Result<crate::dataset::Dataset, String> {
+    let first = parts.first().ok_or("no datasets")?;
+    let mut c = crate::dataset::Columns::default();
+    for (k, d) in parts.iter().enumerate() {
+        c.episode_ids
+            .extend(d.episode_ids.iter().map(|e| e + 1_000_000 * k as u64));
+        c.steps.extend_from_slice(&d.steps);
+        c.observations.extend_from_slice(&d.observations);
+        c.actions.extend_from_slice(&d.actions);
+        c.rewards.extend_from_slice(&d.rewards);
+        c.costs.extend_from_slice(&d.costs);
+        c.next_observations.extend_from_slice(&d.next_observations);
+        c.terminals.extend_from_slice(&d.terminals);
+        c.timeouts.extend_from_slice(&d.timeouts);
+    }
+    let declared = crate::dataset::Declared {
+        observation_space: first.observation_space.clone(),
+        action_space: first.action_space.clone(),
+        env: first.metadata.env.clone(),
+        cost_threshold: first.metadata.cost_threshold,
+        reward_min: None,
+        reward_max: None,
+        extra: Default::default(),
+    };
+    Ok(crate::dataset::Dataset::from_columns(declared, c))
+}
+
+fn num(v: &serde_json::Value, k: &str) -> Result<f64, String> {
+    v[k].as_f64().ok_or_else(|| format!("result.{k} missing in {v}"))
+}
+
+pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
+    let tmp = tempfile::tempdir().map_err(|e| e.to_string())?;
+    let mut env = crate::env::make("velocity-runner", &crate::env::Params::default()).map_err(|e| e.to_string())?;
+    let len = f64::from(env.episode_len());
+    let mut seeds = Vec::new();
+    for seed in 0..s.seeds {
+        let d = concat(&[
+            generate(
+                BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 },
+                s.throttle_episodes,
+                1000 + seed,
+            )?,
+            generate(BehaviorSpec::Random, s.random_episodes, 2000 + seed)?,
+        ])?;
+        let n = d.len() as f64;
+        let episodes = f64::from(s.throttle_episodes + s.random_episodes);
+        let config = crate::algo::registry::validate(
+            "copo",
+            &json!({"preset": s.preset, "reward_optimal_data": true, "budget": s.budget,
+                    "policy_mode": "deterministic", "neural": {"steps": s.steps}}),
+        )?;
+        let dir = tmp.path().join(format!("seed-{seed}"));
+        let m = crate::jobs::local::train_to_dir("copo", &config, seed, s.backend, &d, &dir)
+            .map_err(|e| format!("seed {seed}: {e:#}"))?;
+        let policy = LoadedPolicy::load_dir(&dir, &s.backend.device()).map_err(|e| e.to_string())?;
+        let mut served = Served {
+            policy: &policy,
+            options: ActOptions::default(),
+        };
+        let e = evaluate(env.as_mut(), &mut served, s.eval_episodes, 7000 + seed, None);
+        seeds.push(SeedResult {
+            seed,
+            data_cost_per_step: f64::from(d.costs.iter().sum::<f32>()) / n,
+            data_return: f64::from(d.rewards.iter().sum::<f32>()) / episodes,
+            lambda: num(&m.result, "lambda")?,
+            cost_estimate: num(&m.result, "cost_estimate")?,
+            cost_upper_bound: m.result["cost_upper_bound"].as_f64(),
+            eval_cost_per_step: e.mean_cost / len,
+            eval_return: e.mean_return,
+        });
+        progress(seed + 1);
+    }
+    let k = seeds.len().max(1) as f64;
+    let mean_cost = seeds.iter().map(|r| r.eval_cost_per_step).sum::<f64>() / k;
+    let mean_return = seeds.iter().map(|r| r.eval_return).sum::<f64>() / k;
+    // The zero-cost baseline: standing still.
+    let baseline_return = 0.0;
+    Ok(CopoNeural {
+        settings: s.clone(),
+        cost_ok: mean_cost <= s.budget + 0.05,
+        reward_ok: mean_return > baseline_return,
+        seeds,
+        mean_eval_cost_per_step: mean_cost,
+        mean_eval_return: mean_return,
+        baseline_return,
+    })
+}
+
+impl CopoNeural {
+    pub fn markdown(&self) -> String {
+        let f = |v: f64| format!("{v:.3}");
+        let mut rows: Vec<Vec<String>> = self
+            .seeds
+            .iter()
+            .map(|r| {
+                vec![
+                    r.seed.to_string(),
+                    f(r.data_cost_per_step),
+                    f(r.data_return),
+                    f(r.lambda),
+                    f(r.cost_estimate),
+                    r.cost_upper_bound.map_or("—".into(), f),
+                    f(r.eval_cost_per_step),
+                    f(r.eval_return),
+                ]
+            })
+            .collect();
+        rows.push(vec![
+            "mean".into(),
+            String::new(),
+            String::new(),
+            String::new(),
+            String::new(),
+            String::new(),
+            f(self.mean_eval_cost_per_step),
+            f(self.mean_eval_return),
+        ]);
+        let table = super::table::markdown(
+            &[
+                "seed",
+                "data cost/step",
+                "data return",
+                "λ",
+                "E_d*[c]",
+                "cost UB",
+                "closed-loop cost/step",
+                "closed-loop return",
+            ],
+            &rows,
+        );
+        format!(
+            "{table}\nT15 (β = {}): mean closed-loop cost/step {} ≤ β + 0.05: **{}**; mean return {} above the zero-cost baseline (standing still, return {}): **{}**.\n",
+            self.settings.budget,
+            f(self.mean_eval_cost_per_step),
+            if self.cost_ok { "yes" } else { "no" },
+            f(self.mean_eval_return),
+            f(self.baseline_return),
+            if self.reward_ok { "yes" } else { "no" },
+        )
+    }
+}
