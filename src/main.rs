@@ -771,7 +771,7 @@ async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Optio
     let secs = started.elapsed().as_secs_f64();
     let md_table = table.markdown();
     let md = format!(
-        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the deterministic served policy (tanh μ) over the evaluation episodes. Cost UB: the neural trainer does not compute the CoinDICE-style bound yet.\n",
+        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the deterministic served policy (tanh μ) over the evaluation episodes. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate).\n",
         provenance(&table.settings, secs)?
     );
     publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)

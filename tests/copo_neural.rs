@@ -88,6 +88,9 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     assert!(result_f(&r, "lambda") > 0.5, "λ should be active: {r}");
     let est = result_f(&r, "cost_estimate");
     assert!((est - 0.35).abs() <= 0.05, "E_d*[c] = {est}, β = 0.35");
+    let ub = result_f(&r, "cost_upper_bound");
+    assert!(ub > est && ub < est + 0.1, "upper bound {ub} vs estimate {est}");
+    assert_eq!(result_f(&r, "confidence"), 0.95);
     assert!(
         (result_f(&r, "critic_sigma") - 1.0).abs() < 0.05,
         "g stays 1-Lipschitz: {r}"

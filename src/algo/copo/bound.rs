@@ -63,6 +63,43 @@ fn tilt(p: &[f64], l: &[f64], radius: f64) -> Vec<f64> {
     q_of(hi)
 }
 
+/// The same kind of bound for continuous data, where the ratio comes as one weight per sample
+/// (neural COPO's w = d*/d^D, self-normalized): UB = max_{q : KL(q ‖ p̂) ≤ ξ/(2n)}
+/// E_q[w·c] / E_q[w], found as the root of θ ↦ max_q E_q[w·(c − θ)] (decreasing in θ) by
+/// bisection. No control variate χ here (the state function of the tabular bound would need a
+/// learned network), so it is looser than the tabular one; still an asymptotic upper bound.
+pub fn weighted_cost_upper_bound(w: &[f64], c: &[f64], confidence: f64) -> CostBound {
+    let n = w.len().max(1) as f64;
+    let xi = ChiSquared::new(1.0).map(|d| d.inverse_cdf(confidence)).unwrap_or(3.841);
+    let radius = xi / (2.0 * n);
+    let wsum: f64 = w.iter().sum();
+    let point = w.iter().zip(c).map(|(w, c)| w * c).sum::<f64>() / wsum.max(1e-12);
+    let p = vec![1.0 / n; w.len()];
+    let g = |theta: f64| -> f64 {
+        let l: Vec<f64> = w.iter().zip(c).map(|(w, c)| w * (c - theta)).collect();
+        let q = tilt(&p, &l, radius);
+        q.iter().zip(&l).map(|(q, l)| q * l).sum()
+    };
+    let (mut lo, mut hi) = (point, c.iter().copied().fold(point, f64::max));
+    if g(hi) >= 0.0 {
+        lo = hi;
+    }
+    for _ in 0..40 {
+        let mid = 0.5 * (lo + hi);
+        if g(mid) >= 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    CostBound {
+        point,
+        upper: lo.max(point),
+        confidence,
+        radius,
+    }
+}
+
 /// `tau[x]` = d^π(x)/d^D(x) per pair; `samples` the dataset's transitions.
 pub fn cost_upper_bound(samples: &[Sample], tau: &[f64], states: usize, actions: usize, confidence: f64) -> CostBound {
     let n = samples.len().max(1) as f64;
@@ -115,5 +152,37 @@ pub fn cost_upper_bound(samples: &[Sample], tau: &[f64], states: usize, actions:
         upper: best.max(point),
         confidence,
         radius,
+    }
+}
+
+#[cfg(test)]
+mod weighted_tests {
+    use super::*;
+
+    #[test]
+    fn weighted_bound_dominates_the_estimate_and_shrinks_with_more_data() {
+        // w·c samples from a fixed pattern: the estimate stays, the bound tightens with n.
+        let make = |reps: usize| -> (Vec<f64>, Vec<f64>) {
+            let base_w = [0.5, 1.0, 1.5, 2.0, 0.2];
+            let base_c = [0.0, 1.0, 0.0, 1.0, 1.0];
+            let w = (0..reps).flat_map(|_| base_w).collect();
+            let c = (0..reps).flat_map(|_| base_c).collect();
+            (w, c)
+        };
+        let (w, c) = make(40);
+        let small = weighted_cost_upper_bound(&w, &c, 0.95);
+        let want = (1.0 + 2.0 + 0.2) / (0.5 + 1.0 + 1.5 + 2.0 + 0.2);
+        assert!((small.point - want).abs() < 1e-12);
+        assert!(small.upper > small.point && small.upper <= 1.0, "{small:?}");
+        let (w, c) = make(160);
+        let big = weighted_cost_upper_bound(&w, &c, 0.95);
+        assert!((big.point - want).abs() < 1e-12);
+        assert!(big.upper > big.point && big.upper < small.upper, "{big:?} vs {small:?}");
+        // Roughly 1/√n: four times the data, about half the width.
+        let ratio = (big.upper - big.point) / (small.upper - small.point);
+        assert!((0.35..0.7).contains(&ratio), "width ratio {ratio}");
+        // A higher confidence level gives a wider bound.
+        let (w, c) = make(40);
+        assert!(weighted_cost_upper_bound(&w, &c, 0.99).upper > small.upper);
     }
 }

@@ -119,6 +119,8 @@ pub struct Objective {
     /// σ: α_H (WE) or α (f-divergences).
     pub scale: f64,
     pub budget: f64,
+    /// Confidence level of the reported cost upper bound.
+    pub confidence: f64,
 }
 
 /// Q_c and the Kantorovich critic g, both on [normalized s, scaled a].
@@ -546,6 +548,7 @@ pub fn train(
     let (actor, critic, scalars) = (nets.actor.valid(), nets.critic.valid(), nets.scalars.valid());
     let mut eg = rng(seed ^ 0xc0_90);
     let (mut wsum, mut wc, mut n) = (0.0f64, 0.0f64, 0usize);
+    let (mut ws, mut cs) = (Vec::with_capacity(p.c.len()), Vec::with_capacity(p.c.len()));
     let chunk = 4096;
     let total = p.c.len();
     let mut i = 0;
@@ -576,11 +579,14 @@ pub fn train(
             let w = o.distance.conj(f64::from(*y)).1;
             wsum += w;
             wc += w * f64::from(*c);
+            ws.push(w);
+            cs.push(f64::from(*c));
         }
         n += m;
         i += m;
     }
     let cost_estimate = wc / wsum.max(1e-12);
+    let bound = super::bound::weighted_cost_upper_bound(&ws, &cs, o.confidence);
     let data_cost = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / total.max(1) as f64;
     let weights = actor.into_record().into_bytes().map_err(compute)?;
     let mode = if policy_stochastic {
@@ -610,6 +616,8 @@ pub fn train(
             "dual": st.scalars.get("dual"),
             "critic_sigma": st.scalars.get("sigma_g"),
             "cost_estimate": cost_estimate,
+            "cost_upper_bound": bound.upper,
+            "confidence": bound.confidence,
             "mass": wsum / n.max(1) as f64,
             "data_cost": data_cost,
             "reward_optimal_data": true,

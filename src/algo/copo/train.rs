@@ -436,6 +436,7 @@ impl Copo {
             alpha_w: c.alpha_w,
             scale: c.alpha_h,
             budget: budget.beta,
+            confidence: c.confidence,
         };
         let out = neural::train(
             &c.neural,
