@@ -278,7 +278,8 @@ enum ReportCmd {
     /// SDQC vs FISOR vs BC-Safe on hazard-nav, circle and velocity-runner (normalized reward /
     /// cost), the generalization test (train with few hazards, evaluate with fewer and more) and
     /// the SDQC policy ablation; evaluated through the served code path. The default run trains
-    /// 11 cpu-small policies: about an hour on 2 cores (57 min measured).
+    /// 11 cpu-small policies: about 15 minutes on 2 cores (13 min measured with the fast
+    /// training engine; 57 min with `train_engine: "burn"`).
     SdqcTable {
         /// CI size: hazard-nav only, tiny presets, 4-episode datasets, 2 evaluation episodes.
         #[arg(long)]
