@@ -102,11 +102,24 @@ impl Db {
     /// Deletes a dataset row unless a queued or running job references it. `Ok(false)` when
     /// there was no such dataset; `Conflict` names a referencing job.
     pub async fn delete_dataset(&self, id: &str) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        // One guarded write statement, not a read-then-write transaction: on SQLite (WAL) a
+        // deferred transaction that read before another connection's commit cannot upgrade to a
+        // writer (SQLITE_BUSY at once, which the busy timeout does not cover).
+        let res = sqlx::query(
+            "DELETE FROM datasets WHERE id = $1 AND NOT EXISTS \
+             (SELECT 1 FROM jobs WHERE dataset_id = $1 AND state IN ('queued', 'running'))",
+        )
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        if res.rows_affected() > 0 {
+            return Ok(true);
+        }
+        // Nothing deleted: either there is no such dataset or an active job holds it.
         let active =
             sqlx::query("SELECT id FROM jobs WHERE dataset_id = $1 AND state IN ('queued', 'running') LIMIT 1")
                 .bind(id)
-                .fetch_optional(&mut *tx)
+                .fetch_optional(&self.pool)
                 .await?;
         if let Some(j) = active {
             let job: String = j.try_get("id")?;
@@ -114,11 +127,6 @@ impl Db {
                 "dataset `{id}` is used by job `{job}`, which is queued or running; cancel it or wait for it to finish"
             )));
         }
-        let res = sqlx::query("DELETE FROM datasets WHERE id = $1")
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
-        Ok(res.rows_affected() > 0)
+        Ok(false)
     }
 }
