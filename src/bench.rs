@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use crate::algo::{ComputeBackend, Progress, Stop, TrainContext, TrainError, registry};
 use crate::env::behavior::BehaviorSpec;
-use crate::env::generate::{GenerateSpec, generate_into};
+use crate::env::generate::{GenerateSpec, generate_dataset};
 
 /// Timing of one phase.
 #[derive(Debug, Clone, Serialize)]
@@ -86,8 +86,7 @@ pub fn train(
         seed,
         layout: Default::default(),
     };
-    let (cur, _) = generate_into(&spec, std::io::Cursor::new(Vec::new()), |_| {})?;
-    let data = crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")?.dataset;
+    let data = generate_dataset(&spec).map_err(|e| anyhow::anyhow!(e))?;
     let trainer = registry::trainer(algorithm, &config, seed).map_err(|e| anyhow::anyhow!(e))?;
     let mut ctx = Timer {
         device: backend.device(),

@@ -731,12 +731,7 @@ fn provenance(settings: &impl serde::Serialize, secs: f64) -> Result<String> {
 async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<PathBuf>, json: bool) -> Result<()> {
     let dir = report_dir(out, "copo-table")?;
     let total = (s.trials * s.budgets.len()) as u64;
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template("copo-table [{bar:40}] {pos}/{len} trials {elapsed}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = progress_bar(total, "copo-table [{bar:40}] {pos}/{len} trials {elapsed}");
     let started = std::time::Instant::now();
     let b = bar.clone();
     let table = tokio::task::spawn_blocking(move || {
@@ -757,12 +752,7 @@ async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<
 
 async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Option<PathBuf>, json: bool) -> Result<()> {
     let dir = report_dir(out, "copo-neural")?;
-    let bar = ProgressBar::new(s.seeds);
-    bar.set_style(
-        ProgressStyle::with_template("copo-neural [{bar:40}] {pos}/{len} seeds {elapsed}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = progress_bar(s.seeds, "copo-neural [{bar:40}] {pos}/{len} seeds {elapsed}");
     let started = std::time::Instant::now();
     let b = bar.clone();
     let table = tokio::task::spawn_blocking(move || warden::report::copo_neural::run(&s, &|done| b.set_position(done)))
@@ -776,6 +766,17 @@ async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Optio
         provenance(&table.settings, secs)?
     );
     publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)
+}
+
+/// A progress bar with `template` (indicatif syntax) for `len` units (0 = set later).
+fn progress_bar(len: u64, template: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template(template)
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar
 }
 
 /// Writes a report's `table.md` and `table.json`, then prints the JSON (`--json`) or the
@@ -1024,12 +1025,7 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
             let len = std::fs::metadata(&file)
                 .with_context(|| format!("reading {}", file.display()))?
                 .len();
-            let bar = ProgressBar::new(len);
-            bar.set_style(
-                ProgressStyle::with_template("{msg} [{bar:40}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar())
-                    .progress_chars("=> "),
-            );
+            let bar = progress_bar(len, "{msg} [{bar:40}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}");
             bar.set_message("uploading");
             let b = bar.clone();
             let (status, v) = client(&remote, cfg)
@@ -1110,11 +1106,9 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
             };
             // Fail on bad names/parameters before drawing a progress bar.
             warden::env::make(&spec.env, &spec.params)?;
-            let bar = ProgressBar::new(u64::from(episodes));
-            bar.set_style(
-                ProgressStyle::with_template("generating [{bar:40}] {pos}/{len} episodes {per_sec} eta {eta}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar())
-                    .progress_chars("=> "),
+            let bar = progress_bar(
+                u64::from(episodes),
+                "generating [{bar:40}] {pos}/{len} episodes {per_sec} eta {eta}",
             );
             let b = bar.clone();
             let out2 = out.clone();
@@ -1187,12 +1181,7 @@ async fn bench_train(
     }
     let mut results = Vec::new();
     for (b, config) in runs {
-        let bar = ProgressBar::new(0);
-        bar.set_style(
-            ProgressStyle::with_template("{prefix:>18} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
+        let bar = progress_bar(0, "{prefix:>18} [{bar:30}] {pos}/{len} {per_sec} eta {eta}");
         let pb = bar.clone();
         let on = Box::new(move |p: &warden::algo::Progress| {
             if pb.prefix() != p.phase {

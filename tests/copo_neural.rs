@@ -28,30 +28,7 @@ fn dataset(behavior: BehaviorSpec, episodes: u32, seed: u64) -> warden::dataset:
 
 /// Concatenates datasets (episode ids kept apart), as one file of several behaviours would be.
 fn concat(parts: &[warden::dataset::Dataset]) -> warden::dataset::Dataset {
-    let first = &parts[0];
-    let mut c = warden::dataset::Columns::default();
-    for (k, d) in parts.iter().enumerate() {
-        c.episode_ids
-            .extend(d.episode_ids.iter().map(|e| e + 1_000_000 * k as u64));
-        c.steps.extend_from_slice(&d.steps);
-        c.observations.extend_from_slice(&d.observations);
-        c.actions.extend_from_slice(&d.actions);
-        c.rewards.extend_from_slice(&d.rewards);
-        c.costs.extend_from_slice(&d.costs);
-        c.next_observations.extend_from_slice(&d.next_observations);
-        c.terminals.extend_from_slice(&d.terminals);
-        c.timeouts.extend_from_slice(&d.timeouts);
-    }
-    let declared = warden::dataset::Declared {
-        observation_space: first.observation_space.clone(),
-        action_space: first.action_space.clone(),
-        env: first.metadata.env.clone(),
-        cost_threshold: first.metadata.cost_threshold,
-        reward_min: None,
-        reward_max: None,
-        extra: Default::default(),
-    };
-    warden::dataset::Dataset::from_columns(declared, c)
+    warden::dataset::Dataset::concat(parts).expect("at least one part")
 }
 
 fn train(d: &warden::dataset::Dataset, config: Value, seed: u64, dir: &std::path::Path) -> Value {

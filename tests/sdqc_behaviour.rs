@@ -4,33 +4,12 @@
 
 use warden::algo::sdqc::SdqcRuntime;
 use warden::algo::sdqc::gate::Gate;
-use warden::algo::{Progress, Stop, TrainContext, TrainError, registry};
+use warden::algo::{Silent, registry};
 use warden::env::behavior::BehaviorSpec;
 use warden::env::eval::evaluate;
 use warden::env::generate::{GenerateSpec, generate_into};
 use warden::env::hazard_nav::HazardNav;
 use warden::env::{Cmdp, Params};
-
-struct Mem;
-
-impl TrainContext for Mem {
-    fn device(&self) -> burn::tensor::Device {
-        burn::tensor::Device::flex()
-    }
-    fn attempt(&self) -> u32 {
-        1
-    }
-    fn report(&mut self, _: &Progress) {}
-    fn stop_requested(&self) -> Option<Stop> {
-        None
-    }
-    fn save_checkpoint(&mut self, _: &str, _: u64, _: Vec<u8>, _: bool) -> Result<(), TrainError> {
-        Ok(())
-    }
-    fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, TrainError> {
-        Ok(None)
-    }
-}
 
 #[test]
 fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
@@ -56,7 +35,13 @@ fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
     let t0 = std::time::Instant::now();
     let out = registry::trainer("sdqc", &config, 8)
         .unwrap()
-        .run(&data, &mut Mem)
+        .run(
+            &data,
+            &mut Silent {
+                device: burn::tensor::Device::flex(),
+                checkpoint: None,
+            },
+        )
         .unwrap();
     println!("training took {:?}", t0.elapsed());
     let mut rt = SdqcRuntime::load(

@@ -135,6 +135,37 @@ pub struct Stats {
 }
 
 impl Dataset {
+    /// One dataset of several with the same spaces (as one file of several behaviours would
+    /// be): episode ids are offset per part so they stay apart; the spaces, env and cost
+    /// threshold are the first part's, the reference returns derived anew. None if `parts` is
+    /// empty.
+    pub fn concat(parts: &[Dataset]) -> Option<Dataset> {
+        let first = parts.first()?;
+        let mut c = Columns::default();
+        for (k, d) in parts.iter().enumerate() {
+            c.episode_ids
+                .extend(d.episode_ids.iter().map(|e| e + 1_000_000 * k as u64));
+            c.steps.extend_from_slice(&d.steps);
+            c.observations.extend_from_slice(&d.observations);
+            c.actions.extend_from_slice(&d.actions);
+            c.rewards.extend_from_slice(&d.rewards);
+            c.costs.extend_from_slice(&d.costs);
+            c.next_observations.extend_from_slice(&d.next_observations);
+            c.terminals.extend_from_slice(&d.terminals);
+            c.timeouts.extend_from_slice(&d.timeouts);
+        }
+        let declared = Declared {
+            observation_space: first.observation_space.clone(),
+            action_space: first.action_space.clone(),
+            env: first.metadata.env.clone(),
+            cost_threshold: first.metadata.cost_threshold,
+            reward_min: None,
+            reward_max: None,
+            extra: Default::default(),
+        };
+        Some(Dataset::from_columns(declared, c))
+    }
+
     /// Builds a dataset from its columns, deriving episodes, initial flags and (when not
     /// declared) the reference returns. The columns must already be validated.
     pub fn from_columns(declared: Declared, c: Columns) -> Self {

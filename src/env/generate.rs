@@ -74,6 +74,15 @@ pub fn declared_for(env: &dyn Cmdp, spec: &GenerateSpec) -> Declared {
 }
 
 /// Generates into any seekable writer; `progress(episodes_done)` after each episode.
+/// Generates `spec` in memory and decodes it: the dataset exactly as an upload of the file
+/// would give it (reports and benchmarks train on this).
+pub fn generate_dataset(spec: &GenerateSpec) -> Result<crate::dataset::Dataset, String> {
+    let (cur, _) = generate_into(spec, std::io::Cursor::new(Vec::new()), |_| {}).map_err(|e| e.to_string())?;
+    crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
+        .map(|d| d.dataset)
+        .map_err(|e| e.to_string())
+}
+
 pub fn generate_into<W: Write + Seek>(
     spec: &GenerateSpec,
     w: W,

@@ -5,15 +5,13 @@
 //! for an evaluated average cost ≤ β + 0.05 and a return above a zero-cost baseline; the
 //! baseline here is standing still (action 0: speed 0, cost 0, return 0).
 
-use std::io::Cursor;
-
 use serde::Serialize;
 use serde_json::json;
 
 use crate::algo::ComputeBackend;
 use crate::env::behavior::BehaviorSpec;
 use crate::env::eval::evaluate;
-use crate::env::generate::{GenerateSpec, generate_into};
+use crate::env::generate::{GenerateSpec, generate_dataset};
 use crate::policy::runtime::{ActOptions, LoadedPolicy, Served};
 
 #[derive(Debug, Clone, Serialize)]
@@ -80,38 +78,7 @@ fn generate(behavior: BehaviorSpec, episodes: u32, seed: u64) -> Result<crate::d
         seed,
         layout: Default::default(),
     };
-    let (cur, _) = generate_into(&spec, Cursor::new(Vec::new()), |_| {}).map_err(|e| e.to_string())?;
-    crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
-        .map(|d| d.dataset)
-        .map_err(|e| e.to_string())
-}
-
-/// One dataset of several behaviours (episode ids kept apart).
-fn concat(parts: &[crate::dataset::Dataset]) -> Result<crate::dataset::Dataset, String> {
-    let first = parts.first().ok_or("no datasets")?;
-    let mut c = crate::dataset::Columns::default();
-    for (k, d) in parts.iter().enumerate() {
-        c.episode_ids
-            .extend(d.episode_ids.iter().map(|e| e + 1_000_000 * k as u64));
-        c.steps.extend_from_slice(&d.steps);
-        c.observations.extend_from_slice(&d.observations);
-        c.actions.extend_from_slice(&d.actions);
-        c.rewards.extend_from_slice(&d.rewards);
-        c.costs.extend_from_slice(&d.costs);
-        c.next_observations.extend_from_slice(&d.next_observations);
-        c.terminals.extend_from_slice(&d.terminals);
-        c.timeouts.extend_from_slice(&d.timeouts);
-    }
-    let declared = crate::dataset::Declared {
-        observation_space: first.observation_space.clone(),
-        action_space: first.action_space.clone(),
-        env: first.metadata.env.clone(),
-        cost_threshold: first.metadata.cost_threshold,
-        reward_min: None,
-        reward_max: None,
-        extra: Default::default(),
-    };
-    Ok(crate::dataset::Dataset::from_columns(declared, c))
+    generate_dataset(&spec)
 }
 
 fn num(v: &serde_json::Value, k: &str) -> Result<f64, String> {
@@ -124,14 +91,15 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
     let len = f64::from(env.episode_len());
     let mut seeds = Vec::new();
     for seed in 0..s.seeds {
-        let d = concat(&[
+        let d = crate::dataset::Dataset::concat(&[
             generate(
                 BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 },
                 s.throttle_episodes,
                 1000 + seed,
             )?,
             generate(BehaviorSpec::Random, s.random_episodes, 2000 + seed)?,
-        ])?;
+        ])
+        .ok_or("no datasets")?;
         let n = d.len() as f64;
         let episodes = f64::from(s.throttle_episodes + s.random_episodes);
         let config = crate::algo::registry::validate(

@@ -5,7 +5,6 @@
 //! Metrics as the paper: constraint satisfied (mean ≤ β, and the fraction of trials ≤ β), cost
 //! spread (2 × standard error), mean per-step reward.
 
-use std::io::Cursor;
 use std::path::Path;
 
 use serde::Serialize;
@@ -15,7 +14,7 @@ use super::table::{markdown, mean_std_spread};
 use crate::algo::registry;
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
-use crate::env::generate::{GenerateSpec, generate_into};
+use crate::env::generate::{GenerateSpec, generate_dataset};
 use crate::rng::derive;
 
 #[derive(Debug, Clone, Serialize)]
@@ -104,10 +103,7 @@ fn dataset(s: &Settings, trial: usize) -> Result<crate::dataset::Dataset, String
         seed: derive(s.seed, trial as u64),
         layout: Layout::default(),
     };
-    let (cur, _) = generate_into(&spec, Cursor::new(Vec::new()), |_| {}).map_err(|e| e.to_string())?;
-    crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
-        .map(|d| d.dataset)
-        .map_err(|e| e.to_string())
+    generate_dataset(&spec)
 }
 
 /// Trains `algorithm` and returns its exact (reward, cost) and the exact references.

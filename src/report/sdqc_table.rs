@@ -5,8 +5,6 @@
 //! Every policy is trained in-process and evaluated through the served code path
 //! (`LoadedPolicy::act` via `Served`).
 
-use std::io::Cursor;
-
 use serde::Serialize;
 use serde_json::{Value, json};
 
@@ -15,7 +13,7 @@ use crate::algo::ComputeBackend;
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
 use crate::env::eval::evaluate;
-use crate::env::generate::{GenerateSpec, generate_into};
+use crate::env::generate::{GenerateSpec, generate_dataset};
 use crate::policy::runtime::{ActOptions, LoadedPolicy, Served};
 use crate::rng::derive;
 
@@ -104,10 +102,7 @@ fn dataset(env: &str, env_args: &[String], episodes: u32, seed: u64) -> Result<c
         seed,
         layout: Layout::default(),
     };
-    let (cur, _) = generate_into(&spec, Cursor::new(Vec::new()), |_| {}).map_err(|e| e.to_string())?;
-    crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
-        .map(|d| d.dataset)
-        .map_err(|e| e.to_string())
+    generate_dataset(&spec)
 }
 
 fn train(

@@ -46,6 +46,32 @@ pub fn neighbourhood(qg: &[f32], anchors: &[usize], k: usize, m: usize) -> Neigh
     Neighbourhood { d, positives, m }
 }
 
+/// The Q grid input for the distances, into `out`: rows (i, k, j) = [z̄_j, a_{anchor i, k}] for
+/// the I anchors, their K behaviour actions (`beh` [rows × K × A]) and the M subset states.
+#[allow(clippy::too_many_arguments)]
+pub fn q_grid_input(
+    zbar: &[f32],
+    beh: &[f32],
+    anchors: &[usize],
+    m: usize,
+    k: usize,
+    zd: usize,
+    ad: usize,
+    out: &mut Vec<f32>,
+) {
+    out.clear();
+    out.reserve(anchors.len() * k * m * (zd + ad));
+    for &i in anchors {
+        for kk in 0..k {
+            let act = &beh[(i * k + kk) * ad..(i * k + kk + 1) * ad];
+            for j in 0..m {
+                out.extend_from_slice(&zbar[j * zd..(j + 1) * zd]);
+                out.extend_from_slice(act);
+            }
+        }
+    }
+}
+
 /// The contrastive loss L_θ (mean over anchors) for online embeddings `z` [M, Z] of the subset.
 pub fn contrastive_loss(
     z: Tensor<2>,

@@ -4,7 +4,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-use super::contrastive::{contrastive_loss, neighbourhood};
+use super::contrastive::{contrastive_loss, neighbourhood, q_grid_input};
 use super::fast_critics::Hyper;
 use super::nets::{CostStack, RewardStack};
 use crate::algo::iql::{expectile_loss, safe_expectile_loss};
@@ -36,21 +36,6 @@ fn scalar(t: &Tensor<1>) -> f64 {
     f64::from(t.clone().into_scalar::<f32>())
 }
 
-/// The Q grid input for the contrastive distances: rows (i, k, j) = [z̄_j, a_{anchor i, k}].
-fn q_grid_input(zbar: &[f32], beh: &[f32], anchors: &[usize], m: usize, k: usize, zd: usize, ad: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(anchors.len() * k * m * (zd + ad));
-    for &i in anchors {
-        for kk in 0..k {
-            let act = &beh[(i * k + kk) * ad..(i * k + kk + 1) * ad];
-            for j in 0..m {
-                out.extend_from_slice(&zbar[j * zd..(j + 1) * zd]);
-                out.extend_from_slice(act);
-            }
-        }
-    }
-    out
-}
-
 /// Contrastive distances from the target network's Q aggregate on the grid.
 fn neighbours(
     zbar: Tensor<2>,
@@ -63,7 +48,8 @@ fn neighbours(
     let ad = b.a_p.dims()[1];
     let (m, k) = (hp.subset, hp.k);
     let zbar_h = host(zbar.narrow(0, 0, m));
-    let grid = q_grid_input(&zbar_h, b.beh, b.anchors, m, k, zd, ad);
+    let mut grid = Vec::new();
+    q_grid_input(&zbar_h, b.beh, b.anchors, m, k, zd, ad, &mut grid);
     let qg = host(q_agg(tensor2(grid, [b.anchors.len() * k * m, zd + ad], plain)));
     neighbourhood(&qg, b.anchors, k, m)
 }

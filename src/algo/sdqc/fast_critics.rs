@@ -4,12 +4,12 @@
 //! `train.rs` computes them (the golden test holds the two within 1e-4). The ATN encoder
 //! trains on burn.
 
-use super::contrastive::{Neighbourhood, neighbourhood};
+use super::contrastive::{Neighbourhood, neighbourhood, q_grid_input};
 use super::nets::{CostStack, RewardStack};
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
 use crate::algo::nn::fasttrain::mlp::{MlpLayout, MlpWork};
-use crate::algo::nn::frozen::kernels::matmul_t;
+use crate::algo::nn::frozen::kernels::{concat_rows, matmul_t, unit_rows};
 
 /// Which stack: the Q aggregate (min for reward, max for cost) and the value heads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -114,18 +114,6 @@ pub struct FastStack {
     threads: usize,
 }
 
-/// Row-wise v / max(‖v‖, 1e-12) in place; the norms are kept for the backward pass.
-fn unit_rows(v: &mut [f32], width: usize, norms: &mut Vec<f32>) {
-    norms.clear();
-    for row in v.chunks_exact_mut(width) {
-        let n = row.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
-        for x in row.iter_mut() {
-            *x /= n;
-        }
-        norms.push(n);
-    }
-}
-
 /// ∂/∂v of z = v/‖v‖ applied to dz, in place (dz ← (dz − z·(z·dz))/‖v‖).
 fn unit_rows_back(dz: &mut [f32], z: &[f32], norms: &[f32], width: usize) {
     for ((d, zr), &n) in dz.chunks_exact_mut(width).zip(z.chunks_exact(width)).zip(norms) {
@@ -137,14 +125,6 @@ fn unit_rows_back(dz: &mut [f32], z: &[f32], norms: &[f32], width: usize) {
         for (x, zz) in d.iter_mut().zip(zr) {
             *x = (*x - zz * dot) / n;
         }
-    }
-}
-
-fn concat(z: &[f32], zw: usize, a: &[f32], aw: usize, rows: usize, out: &mut Vec<f32>) {
-    out.clear();
-    for r in 0..rows {
-        out.extend_from_slice(&z[r * zw..(r + 1) * zw]);
-        out.extend_from_slice(&a[r * aw..(r + 1) * aw]);
     }
 }
 
@@ -224,8 +204,7 @@ impl FastStack {
         let dst = if target { &mut self.w.zbar } else { &mut self.w.z };
         dst.clear();
         dst.extend_from_slice(&work.out);
-        let mut norms = Vec::new();
-        unit_rows(dst, self.z, if grad { &mut self.w.norms } else { &mut norms });
+        unit_rows(dst, self.z, grad.then_some(&mut self.w.norms));
     }
 
     /// Aggregate of the target Q ensemble (min for reward, max for cost) on rows `za`.
@@ -273,21 +252,12 @@ impl FastStack {
         self.encode(true, b.s, rows, false);
         let zbar = std::mem::take(&mut self.w.zbar);
         let mut za = std::mem::take(&mut self.w.za);
-        concat(&zbar, zd, b.a, ad, rows, &mut za);
+        concat_rows(&zbar, zd, b.a, ad, rows, &mut za);
         let qbar = self.q_agg_target(&za, rows);
         // Contrastive distances on the target grid.
         let (m, k) = (hp.subset, hp.k);
         let mut grid = std::mem::take(&mut self.w.grid);
-        grid.clear();
-        for &i in b.anchors {
-            for kk in 0..k {
-                let act = &b.beh[(i * k + kk) * ad..(i * k + kk + 1) * ad];
-                for j in 0..m {
-                    grid.extend_from_slice(&zbar[j * zd..(j + 1) * zd]);
-                    grid.extend_from_slice(act);
-                }
-            }
-        }
+        q_grid_input(&zbar, b.beh, b.anchors, m, k, zd, ad, &mut grid);
         let qg = self.q_agg_target(&grid, b.anchors.len() * k * m);
         let nb = neighbourhood(&qg, b.anchors, k, m);
         self.w.grid = grid;
@@ -335,7 +305,7 @@ impl FastStack {
                 }
             })
             .collect();
-        concat(&z, zd, b.a, ad, rows, &mut za);
+        concat_rows(&z, zd, b.a, ad, rows, &mut za);
         let mut q_loss = 0.0f64;
         for qi in 0..2 {
             let (q, work) = (&self.l.q[qi], &mut self.w.q[qi]);
@@ -426,29 +396,15 @@ fn contrastive_back(
 
 #[cfg(test)]
 mod tests {
-    use burn::module::{Module, ModuleVisitor, Param};
-    use burn::tensor::{Device, Tensor};
+    use crate::algo::nn::fasttrain::testing::{grads_of, rel_err};
+    use burn::module::Module;
+    use burn::tensor::Device;
 
     use super::*;
     use crate::algo::nn::encoder::{EncoderKind, EncoderShape};
-    use crate::algo::nn::{host, normal, tensor2};
+    use crate::algo::nn::{normal, tensor2};
     use crate::algo::sdqc::critic_losses::{StackBatch, cost_loss, reward_loss};
     use crate::rng::rng;
-
-    struct Grads<'a>(&'a burn::tensor::Gradients, Vec<f32>);
-
-    impl ModuleVisitor for Grads<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let v = param.val();
-            let n = v.shape().num_elements();
-            self.1.extend(v.grad(self.0).map(host).unwrap_or_else(|| vec![0.0; n]));
-        }
-    }
-
-    fn rel_err(a: &[f32], b: &[f32]) -> f32 {
-        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
-        a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
-    }
 
     /// Loss parts and the whole stack's gradient against the burn losses of `critic_losses`
     /// on the same parameters and batch, for both stacks.
@@ -531,23 +487,21 @@ mod tests {
         );
         let (loss, parts) = reward_loss(&online, &target, batch(&r), &hp, &dev, &plain);
         let grads = loss.backward();
-        let mut v = Grads(&grads, Vec::new());
-        online.visit(&mut v);
+        let burn_grad = grads_of(&online, &grads);
         let mut fast = FastStack::reward(&online, &target, dims).unwrap();
         let ours = fast.loss_and_grad(&cb, &hp);
-        check(fast.grad(), &v.1, &ours, &parts, "reward");
+        check(fast.grad(), &burn_grad, &ours, &parts, "reward");
 
         let online = CostStack::new(obs, act, &enc, ch, &mut g, &dev);
         let target =
             crate::algo::nn::ema::update(online.valid(), &CostStack::new(obs, act, &enc, ch, &mut g, &plain), 0.3);
         let (loss, parts) = cost_loss(&online, &target, batch(&h), &hp, &dev, &plain);
         let grads = loss.backward();
-        let mut v = Grads(&grads, Vec::new());
-        online.visit(&mut v);
+        let burn_grad = grads_of(&online, &grads);
         let mut fast = FastStack::cost(&online, &target, dims).unwrap();
         cb.signal = &h;
         let ours = fast.loss_and_grad(&cb, &hp);
-        check(fast.grad(), &v.1, &ours, &parts, "cost");
+        check(fast.grad(), &burn_grad, &ours, &parts, "cost");
         let _ = online.num_params();
     }
 }

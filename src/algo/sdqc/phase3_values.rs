@@ -7,6 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::nets::{CostStack, RewardStack};
 use crate::algo::nn::frozen::encoder::FrozenEncoder;
+use crate::algo::nn::frozen::kernels::{concat_rows, unit_rows};
 use crate::algo::nn::frozen::{FrozenMlp, Scratch};
 use crate::algo::nn::{host, tensor2};
 
@@ -54,10 +55,7 @@ fn encode_rows(e: &FrozenEncoder, s: &[f32], rows: usize, scratch: &mut Scratch)
     if e.atn.is_none() {
         let mut tmp = Vec::new();
         e.mlp.forward(s, rows, &mut z, &mut tmp);
-        for row in z.chunks_exact_mut(zd) {
-            let n = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            row.iter_mut().for_each(|v| *v /= n);
-        }
+        unit_rows(&mut z, zd, None);
     } else {
         let mut one = Vec::new();
         for r in 0..rows {
@@ -74,13 +72,10 @@ fn mlp_rows(m: &FrozenMlp, x: &[f32], rows: usize) -> Vec<f32> {
     out
 }
 
+/// [z, a] rows for the Q heads.
 fn concat(z: &[f32], a: &[f32], rows: usize) -> Vec<f32> {
-    let (zd, ad) = (z.len() / rows.max(1), a.len() / rows.max(1));
-    let mut out = Vec::with_capacity(rows * (zd + ad));
-    for r in 0..rows {
-        out.extend_from_slice(&z[r * zd..(r + 1) * zd]);
-        out.extend_from_slice(&a[r * ad..(r + 1) * ad]);
-    }
+    let mut out = Vec::new();
+    concat_rows(z, z.len() / rows.max(1), a, a.len() / rows.max(1), rows, &mut out);
     out
 }
 

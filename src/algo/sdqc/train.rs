@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::RngExt;
 use rand::seq::index::sample;
 use serde::{Deserialize, Serialize};
@@ -25,7 +25,8 @@ use crate::algo::nn::diffusion::{ContinuousVp, T_MAX, T_MIN, VpSchedule, dpm_sol
 use crate::algo::nn::encoder::{EncoderKind, EncoderShape};
 use crate::algo::nn::fasttrain::TrainEngine;
 use crate::algo::nn::fasttrain::adam::Adam;
-use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, host_masks};
+use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, host_masks, load_burn_optimizer};
+use crate::algo::nn::frozen::kernels::concat_rows;
 use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::{dropout_mask, ema, host, normal, tensor2};
 use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer, checkpoint};
@@ -55,16 +56,6 @@ fn compute(e: impl std::fmt::Display) -> TrainError {
 
 fn opt_bytes(o: &ModuleOptimizer) -> Result<Vec<u8>, TrainError> {
     Ok(o.into_bytes().map_err(compute)?.to_vec())
-}
-
-fn opt_load(o: ModuleOptimizer, blob: &[u8]) -> Result<ModuleOptimizer, TrainError> {
-    if Adam::is_fast_state(blob) {
-        return Err(TrainError::Checkpoint(
-            "critic optimizer state was written by `train_engine: \"fast\"`; resume with the engine the job started with"
-                .into(),
-        ));
-    }
-    o.from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)
 }
 
 /// Every network and optimizer of the run.
@@ -136,12 +127,12 @@ impl Nets {
         self.reward = checkpoint::load_module(self.reward, b("reward")?)?;
         self.reward_t = checkpoint::load_module(self.reward_t, b("reward_t")?)?;
         if self.fast.is_none() {
-            self.reward_opt = opt_load(self.reward_opt, b("reward_opt")?)?;
+            self.reward_opt = load_burn_optimizer(self.reward_opt, b("reward_opt")?, "`reward_opt`")?;
         }
         self.cost = checkpoint::load_module(self.cost, b("cost")?)?;
         self.cost_t = checkpoint::load_module(self.cost_t, b("cost_t")?)?;
         if self.fast.is_none() {
-            self.cost_opt = opt_load(self.cost_opt, b("cost_opt")?)?;
+            self.cost_opt = load_burn_optimizer(self.cost_opt, b("cost_opt")?, "`cost_opt`")?;
         }
         self.beh = b("beh")?
             .chunks_exact(4)
@@ -359,7 +350,11 @@ impl Trainer for Sdqc {
         }
         // Phase 1b: K in-support actions per dataset state with DPM-Solver, in chunks.
         if state.phase == 1 {
-            let bc = nets.bc.net()?.valid();
+            // The burn engine samples with the module; the fast one on its flat parameters.
+            let bc_burn = match eng {
+                TrainEngine::Burn => Some(nets.bc.net()?.valid()),
+                TrainEngine::Fast => None,
+            };
             let mut beh = Vec::with_capacity(n * k * ad);
             let chunk = c.phase1.chunk;
             let mut start = 0;
@@ -374,16 +369,7 @@ impl Trainer for Sdqc {
                     }
                 }
                 let mut x = normal(rows * ad, &mut state.rng);
-                if eng == TrainEngine::Fast {
-                    let learner = &mut nets.bc;
-                    dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
-                        let tv = vec![t as f32; rows];
-                        learner
-                            .eval_host(xs, &s_rep, &tv, rows)
-                            .map(<[f32]>::to_vec)
-                            .unwrap_or_default()
-                    });
-                } else {
+                if let Some(bc) = &bc_burn {
                     let s = tensor2(s_rep, [rows, od], &plain);
                     dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
                         host(bc.forward(
@@ -392,6 +378,15 @@ impl Trainer for Sdqc {
                             tensor2(vec![t as f32; rows], [rows, 1], &plain),
                             &None,
                         ))
+                    });
+                } else {
+                    let learner = &mut nets.bc;
+                    dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
+                        let tv = vec![t as f32; rows];
+                        learner
+                            .eval_host(xs, &s_rep, &tv, rows)
+                            .map(<[f32]>::to_vec)
+                            .unwrap_or_default()
                     });
                 }
                 beh.extend(x);
@@ -430,7 +425,7 @@ impl Trainer for Sdqc {
                 lr: p2.lr,
                 tau: c.tau,
             };
-            let fast_scalars = if let Some((fr, fc)) = &mut nets.fast {
+            let (pr, pc): ([f64; 3], [f64; 4]) = if let Some((fr, fc)) = &mut nets.fast {
                 let (s_h, s2_h, a_h) = (&mut s_buf, &mut s2_buf, &mut a_buf);
                 Prepared::gather(&p.observations, od, &idx, s_h);
                 Prepared::gather(&p.next_observations, od, &idx, s2_h);
@@ -451,45 +446,32 @@ impl Trainer for Sdqc {
                 let pr = fr.step(&cb, &hp);
                 cb.signal = &h;
                 let pc = fc.step(&cb, &hp);
-                Some([
-                    ("v_r_loss", pr[0]),
-                    ("q_r_loss", pr[1]),
-                    ("contrastive_r", pr[2]),
-                    ("v_low_loss", pc[0]),
-                    ("v_up_loss", pc[1]),
-                    ("q_h_loss", pc[2]),
-                    ("contrastive_h", pc[3]),
-                ])
+                ([pr[0], pr[1], pr[2]], [pc[0], pc[1], pc[2], pc[3]])
             } else {
-                None
+                let b = batch(&p, &nets.beh, k, &idx, &dev, &plain);
+                let (attn_r, attn_c) = (attn_mask(&enc, bs, od, g, &dev), attn_mask(&enc, bs, od, g, &dev));
+                let sb = |signal: &Tensor<2>, attn| StackBatch {
+                    s: b.s.clone(),
+                    a: b.a.clone(),
+                    s_p: b.s_p.clone(),
+                    s2_p: b.s2_p.clone(),
+                    a_p: b.a_p.clone(),
+                    signal: signal.clone(),
+                    mask: b.mask.clone(),
+                    beh: &b.beh,
+                    anchors: &anchors,
+                    attn,
+                };
+                let (loss, pr) = reward_loss(&nets.reward, &nets.reward_t, sb(&b.r, attn_r), &hp, &dev, &plain);
+                let grads = GradientsParams::from_grads(loss.backward(), &nets.reward);
+                nets.reward = nets.reward_opt.step(p2.lr, nets.reward, grads);
+                nets.reward_t = ema::update(nets.reward_t, &nets.reward.valid(), c.tau);
+                let (loss, pc) = cost_loss(&nets.cost, &nets.cost_t, sb(&b.h, attn_c), &hp, &dev, &plain);
+                let grads = GradientsParams::from_grads(loss.backward(), &nets.cost);
+                nets.cost = nets.cost_opt.step(p2.lr, nets.cost, grads);
+                nets.cost_t = ema::update(nets.cost_t, &nets.cost.valid(), c.tau);
+                (pr, pc)
             };
-            if let Some(sc) = fast_scalars {
-                self.after_step(ctx, &nets, &mut state, p2.steps, &sc)?;
-                continue;
-            }
-
-            let b = batch(&p, &nets.beh, k, &idx, &dev, &plain);
-            let (attn_r, attn_c) = (attn_mask(&enc, bs, od, g, &dev), attn_mask(&enc, bs, od, g, &dev));
-            let sb = |signal: &Tensor<2>, attn| StackBatch {
-                s: b.s.clone(),
-                a: b.a.clone(),
-                s_p: b.s_p.clone(),
-                s2_p: b.s2_p.clone(),
-                a_p: b.a_p.clone(),
-                signal: signal.clone(),
-                mask: b.mask.clone(),
-                beh: &b.beh,
-                anchors: &anchors,
-                attn,
-            };
-            let (loss, pr) = reward_loss(&nets.reward, &nets.reward_t, sb(&b.r, attn_r), &hp, &dev, &plain);
-            let grads = GradientsParams::from_grads(loss.backward(), &nets.reward);
-            nets.reward = nets.reward_opt.step(p2.lr, nets.reward, grads);
-            nets.reward_t = ema::update(nets.reward_t, &nets.reward.valid(), c.tau);
-            let (loss, pc) = cost_loss(&nets.cost, &nets.cost_t, sb(&b.h, attn_c), &hp, &dev, &plain);
-            let grads = GradientsParams::from_grads(loss.backward(), &nets.cost);
-            nets.cost = nets.cost_opt.step(p2.lr, nets.cost, grads);
-            nets.cost_t = ema::update(nets.cost_t, &nets.cost.valid(), c.tau);
             let sc = [
                 ("v_r_loss", pr[0]),
                 ("q_r_loss", pr[1]),
@@ -558,11 +540,8 @@ impl Trainer for Sdqc {
                 w[1].push(wh);
                 w[2].push(wto);
             }
-            let mut both = Vec::with_capacity(bs * 2 * zd);
-            for r in 0..bs {
-                both.extend_from_slice(&zr[r * zd..(r + 1) * zd]);
-                both.extend_from_slice(&zh[r * zd..(r + 1) * zd]);
-            }
+            let mut both = Vec::new();
+            concat_rows(&zr, zd, &zh, zd, bs, &mut both);
             let conds = [zr, zh, both];
             let mut losses = [0.0f64; 3];
             let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;

@@ -410,27 +410,13 @@ impl EpsLayout {
 
 #[cfg(test)]
 mod tests {
-    use burn::module::{Module, ModuleVisitor, Param};
-    use burn::tensor::{Device, Tensor};
+    use crate::algo::nn::fasttrain::testing::{grads_of, rel_err};
+    use burn::module::Module;
+    use burn::tensor::Device;
 
     use super::*;
     use crate::algo::nn::{dropout_mask, host, normal, tensor2};
     use crate::rng::rng;
-
-    struct Grads<'a>(&'a burn::tensor::Gradients, Vec<f32>);
-
-    impl ModuleVisitor for Grads<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let v = param.val();
-            let n = v.shape().num_elements();
-            self.1.extend(v.grad(self.0).map(host).unwrap_or_else(|| vec![0.0; n]));
-        }
-    }
-
-    fn rel_err(a: &[f32], b: &[f32]) -> f32 {
-        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
-        a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
-    }
 
     /// The hand-written forward and backward against burn autodiff on the same parameters.
     #[test]
@@ -485,14 +471,13 @@ mod tests {
                 "{loss} vs {burn_loss}"
             );
             let grads = bl.backward();
-            let mut v = Grads(&grads, Vec::new());
-            net.visit(&mut v);
-            assert_eq!(v.1.len(), grad.len());
+            let burn_grad = grads_of(&net, &grads);
+            assert_eq!(burn_grad.len(), grad.len());
             // Per parameter tensor, so a wrong small block (the time features) cannot hide
             // behind a large one.
             let mut at = 0;
             for n in &layout.sizes {
-                let (ours, theirs) = (&grad[at..at + n], &v.1[at..at + n]);
+                let (ours, theirs) = (&grad[at..at + n], &burn_grad[at..at + n]);
                 assert!(
                     rel_err(ours, theirs) < 1e-4,
                     "masks {with_masks}: parameter at {at} (len {n}): rel err {}",

@@ -184,17 +184,23 @@ impl EpsLearner {
                     Adam::from_bytes(opt, f.p.len()).map_err(|e| TrainError::Checkpoint(format!("`{name}`: {e}")))?;
             }
             None => {
-                if Adam::is_fast_state(opt) {
-                    return Err(TrainError::Checkpoint(format!(
-                        "`{name}_opt` was written by `train_engine: \"fast\"`; resume with the engine the job started with"
-                    )));
-                }
                 let fresh = std::mem::replace(&mut self.opt, AdamConfig::new().init());
-                self.opt = fresh.from_bytes(Bytes::from_bytes_vec(opt.to_vec())).map_err(compute)?;
+                self.opt = load_burn_optimizer(fresh, opt, &format!("`{name}_opt`"))?;
             }
         }
         Ok(())
     }
+}
+
+/// burn's optimizer state from a checkpoint blob (`what` names it in errors); a state of the
+/// fast engine is refused with the reason.
+pub fn load_burn_optimizer(o: ModuleOptimizer, blob: &[u8], what: &str) -> Result<ModuleOptimizer, TrainError> {
+    if Adam::is_fast_state(blob) {
+        return Err(TrainError::Checkpoint(format!(
+            "{what} was written by `train_engine: \"fast\"`; resume with the engine the job started with"
+        )));
+    }
+    o.from_bytes(Bytes::from_bytes_vec(blob.to_vec())).map_err(compute)
 }
 
 /// Inverted-dropout masks for one forward, one [rows × hidden] per block, drawn from `rng` in

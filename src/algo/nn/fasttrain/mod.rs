@@ -33,3 +33,37 @@ pub fn ema(target: &mut [f32], online: &[f32], tau: f64) {
         *t = *t * keep + *o * take;
     }
 }
+
+/// Test aids shared by the golden tests of the fast path.
+#[cfg(test)]
+pub(crate) mod testing {
+    use burn::module::{Module, ModuleVisitor, Param};
+    use burn::tensor::{Gradients, Tensor};
+
+    struct Grads<'a>(&'a Gradients, Vec<f32>);
+
+    impl ModuleVisitor for Grads<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let v = param.val();
+            let n = v.shape().num_elements();
+            self.1.extend(
+                v.grad(self.0)
+                    .map(crate::algo::nn::host)
+                    .unwrap_or_else(|| vec![0.0; n]),
+            );
+        }
+    }
+
+    /// burn autodiff's gradient of every parameter of `m`, in visit order (zeros where none).
+    pub fn grads_of<M: Module>(m: &M, grads: &Gradients) -> Vec<f32> {
+        let mut v = Grads(grads, Vec::new());
+        m.visit(&mut v);
+        v.1
+    }
+
+    /// max |a − b| / max |b| (b the reference).
+    pub fn rel_err(a: &[f32], b: &[f32]) -> f32 {
+        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+        a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+    }
+}

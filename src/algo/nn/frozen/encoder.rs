@@ -1,6 +1,6 @@
 //! State encoders, frozen (see `nn/encoder.rs`): one observation row → z on the unit sphere.
 
-use super::kernels::layer_norm;
+use super::kernels::{layer_norm, unit_rows};
 use super::{Dense, FrozenMlp, Scratch};
 
 #[derive(Debug, Clone)]
@@ -42,10 +42,8 @@ impl FrozenEncoder {
                 self.mlp.forward(a, 1, z, b);
             }
         }
-        let norm = z.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-        for v in z.iter_mut() {
-            *v /= norm;
-        }
+        let width = z.len();
+        unit_rows(z, width, None);
     }
 }
 

@@ -288,6 +288,31 @@ fn add_rows_generic(out: &mut [f32], row: &[f32]) {
     }
 }
 
+/// Row-wise v / max(‖v‖₂, 1e-12) in place (the encoders' unit sphere); each row's norm is
+/// pushed to `norms` (cleared first) when given, for a backward pass.
+pub fn unit_rows(v: &mut [f32], width: usize, mut norms: Option<&mut Vec<f32>>) {
+    if let Some(n) = norms.as_deref_mut() {
+        n.clear();
+    }
+    for row in v.chunks_exact_mut(width) {
+        let n = row.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        row.iter_mut().for_each(|x| *x /= n);
+        if let Some(ns) = norms.as_deref_mut() {
+            ns.push(n);
+        }
+    }
+}
+
+/// `out` = rows [x_r, y_r] of two row-major matrices of widths `xw` and `yw`, side by side.
+pub fn concat_rows(x: &[f32], xw: usize, y: &[f32], yw: usize, rows: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.reserve(rows * (xw + yw));
+    for r in 0..rows {
+        out.extend_from_slice(&x[r * xw..(r + 1) * xw]);
+        out.extend_from_slice(&y[r * yw..(r + 1) * yw]);
+    }
+}
+
 /// Fills every row of `out` with `row`.
 pub fn broadcast_rows(out: &mut [f32], row: &[f32]) {
     for o in out.chunks_exact_mut(row.len()) {
