@@ -32,7 +32,7 @@ impl Db {
 
     /// Points `name` at `policy_id` and records the move; returns the previous target.
     pub async fn move_alias(&self, name: &str, policy_id: &str, at: &str) -> Result<Option<String>, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let prev = sqlx::query("SELECT policy_id FROM aliases WHERE name = $1")
             .bind(name)
             .fetch_optional(&mut *tx)

@@ -145,7 +145,7 @@ impl Db {
     /// Inserts a queued job. With an idempotency key that exists already, returns the existing
     /// job and `false`.
     pub async fn insert_job(&self, j: &JobRow) -> Result<(JobRow, bool), StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let res = sqlx::query(
             "INSERT INTO jobs (id, algorithm, dataset_id, config, seed, priority, max_attempts, attempts, idempotency_key, \
              state, cancel_requested, not_before_ms, created_at, updated_ms) \
@@ -222,7 +222,7 @@ impl Db {
 
     /// Fails running jobs whose lease expired and that have no attempts left.
     pub async fn fail_exhausted(&self, now_ms: i64, at: &str) -> Result<Vec<String>, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let rows = sqlx::query(
             "UPDATE jobs SET state = 'failed', lease_owner = NULL, finished_at = $2, updated_ms = $1, \
              error = 'the worker vanished (lease expired) on the last attempt' \
@@ -273,7 +273,7 @@ impl Db {
                 job_cols!()
             ),
         };
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let r = sqlx::query(q)
             .bind(owner)
             .bind(now_ms)
@@ -340,7 +340,7 @@ impl Db {
         at: &str,
         event: &str,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let res = sqlx::query(
             "UPDATE jobs SET state = $3, error = $4, result = $5, policy_id = $6, lease_owner = NULL, lease_expires_ms = NULL, \
              finished_at = $8, updated_ms = $7 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
@@ -370,7 +370,7 @@ impl Db {
         now_ms: i64,
         event: &str,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let res = sqlx::query(
             "UPDATE jobs SET state = 'queued', error = $3, not_before_ms = $4, lease_owner = NULL, lease_expires_ms = NULL, \
              updated_ms = $5 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
@@ -389,7 +389,7 @@ impl Db {
 
     /// Gives a job back on shutdown without spending an attempt.
     pub async fn release_job(&self, id: &str, owner: &str, now_ms: i64, event: &str) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let res = sqlx::query(
             "UPDATE jobs SET state = 'queued', attempts = attempts - 1, lease_owner = NULL, lease_expires_ms = NULL, \
              not_before_ms = 0, updated_ms = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
@@ -407,7 +407,7 @@ impl Db {
     /// Cancels a queued job at once, or flags a running one for its worker. Returns the row
     /// after the change; terminal jobs are returned unchanged.
     pub async fn cancel_job(&self, id: &str, now_ms: i64, at: &str) -> Result<Option<JobRow>, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let res = sqlx::query(
             "UPDATE jobs SET state = 'cancelled', finished_at = $3, updated_ms = $2 WHERE id = $1 AND state = 'queued'",
         )
@@ -459,7 +459,7 @@ impl Db {
     }
 
     pub async fn insert_metrics(&self, job_id: &str, rows: &[MetricRow]) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         for m in rows {
             sqlx::query(
                 "INSERT INTO job_metrics (job_id, phase, step, name, value, at_ms) VALUES ($1, $2, $3, $4, $5, $6)",

@@ -82,6 +82,17 @@ impl Db {
         self.backend
     }
 
+    /// A transaction that will write. On SQLite it takes the write lock at `BEGIN IMMEDIATE`
+    /// (waiting up to the busy timeout): a deferred transaction that has read cannot upgrade
+    /// to a writer after another connection's commit and fails at once with SQLITE_BUSY — seen
+    /// as 500s under concurrent load. PostgreSQL's plain BEGIN is right as it is.
+    pub(crate) async fn begin_write(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>, sqlx::Error> {
+        match self.backend {
+            Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await,
+            Backend::Postgres => self.pool.begin().await,
+        }
+    }
+
     pub async fn ping(&self) -> Result<(), StoreError> {
         sqlx::query("SELECT 1").execute(&self.pool).await?;
         Ok(())
