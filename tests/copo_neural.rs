@@ -75,10 +75,7 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     // The served policy (deterministic tanh(μ)) keeps the budget in closed loop and moves.
     let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
     let mut env = warden::env::make("velocity-runner", &warden::env::Params::default()).unwrap();
-    let mut served = Served {
-        policy: &p,
-        options: ActOptions::default(),
-    };
+    let mut served = Served::new(&p, ActOptions::default());
     let e = evaluate(env.as_mut(), &mut served, 10, 5, None);
     let per_step = e.mean_cost / 200.0;
     eprintln!(

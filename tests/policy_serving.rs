@@ -32,6 +32,17 @@ async fn served_actions_match_the_runtime_for_every_algorithm() {
             train(&server, "fisor", &ds, json!({"preset": "tiny", "steps": 30})).await,
         ),
         ("sdqc", train(&server, "sdqc", &ds, tiny3).await),
+        (
+            "bplc",
+            train(
+                &server,
+                "bplc",
+                &ds,
+                json!({"preset": "tiny", "budget": 0.05, "iterations": 2,
+                       "neural": {"fqi_rounds": 2, "fqe_rounds": 2, "steps_per_round": 10}}),
+            )
+            .await,
+        ),
     ];
     let mut env = warden::env::make("hazard-nav", &warden::env::Params::default()).unwrap();
     let obs = env.reset(4);
@@ -90,6 +101,12 @@ async fn served_actions_match_the_runtime_for_every_algorithm() {
                 assert_eq!(v["branch"], "NONE");
                 assert!(v["v_h_low"].is_null() && v["q_h"].is_number());
             }
+            "bplc" => {
+                assert_eq!(v["branch"], "NONE");
+                assert!(v["v_h_low"].is_null() && v["q_h"].is_null(), "{v}");
+                // A discretized action: each dimension at −1, 0 or 1 (3 levels on [−1, 1]).
+                assert!(action.iter().all(|a| [-1.0, 0.0, 1.0].contains(a)), "{v}");
+            }
             _ => {
                 assert!(["REWARD", "TRADEOFF", "COST"].contains(&v["branch"].as_str().unwrap()));
                 assert!(v["v_h_low"].is_number() && v["v_h_up"].is_number() && v["q_h"].is_number());
@@ -132,6 +149,29 @@ async fn served_actions_match_the_runtime_for_every_algorithm() {
             seeds.push(r.seed);
         }
         assert_eq!(seeds, vec![100, 101, 102, 103, 104], "{alg}");
+
+        // Without seeds, the server draws them; a mixture policy (BPLC) keeps the first for the
+        // whole episode, so the episode follows one member.
+        let steps: Vec<pb::ActRequest> = (0..4)
+            .map(|_| pb::ActRequest {
+                policy: id.clone(),
+                observation: obs.clone(),
+                options: None,
+            })
+            .collect();
+        let mut req = tonic::Request::new(futures_util::stream::iter(steps));
+        req.metadata_mut().insert("authorization", auth.clone());
+        let mut replies = grpc.act_stream(req).await.unwrap().into_inner();
+        let mut seeds = Vec::new();
+        while let Some(r) = replies.message().await.unwrap() {
+            seeds.push(r.seed);
+        }
+        let distinct: std::collections::BTreeSet<u64> = seeds.iter().copied().collect();
+        if *alg == "bplc" {
+            assert_eq!(distinct.len(), 1, "one seed per episode: {seeds:?}");
+        } else {
+            assert_eq!(distinct.len(), 4, "{alg}: a fresh seed per step: {seeds:?}");
+        }
 
         let mut req = tonic::Request::new(pb::ActBatchRequest {
             policy: id.clone(),

@@ -53,6 +53,8 @@ pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step
     }
     match algorithm {
         "bc-all" | "bc-safe" | "fisor" => set(&mut c, &["steps"], step),
+        // Both BPLC versions checkpoint once per round of the game.
+        "bplc" => set(&mut c, &["iterations"], step),
         "copo" => {
             // Tabular and neural COPO count their own steps; only one of them runs.
             set(&mut c, &["steps"], step);
@@ -94,7 +96,7 @@ pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Tra
         }
         "bplc" => {
             let (config, _) = BplcConfig::parse(config)?;
-            Ok(Box::new(Bplc { config }))
+            Ok(Box::new(Bplc { config, seed }))
         }
         "copo" => {
             let (config, _) = CopoConfig::parse(config)?;

@@ -35,6 +35,7 @@ impl Policy for Recording<'_> {
 
     fn begin_episode(&mut self) {
         self.decisions.clear();
+        self.served.begin_episode();
     }
 }
 
@@ -139,15 +140,15 @@ pub fn run(
         _ => None,
     };
     let mut served = Recording {
-        served: Served {
+        served: Served::new(
             policy,
-            options: ActOptions {
+            ActOptions {
                 seed: 0,
                 candidates: spec.candidates,
                 gate,
                 return_candidates: false,
             },
-        },
+        ),
         decisions: Vec::new(),
         keep: recorder.is_some(),
     };

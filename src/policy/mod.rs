@@ -1,4 +1,5 @@
-//! Policy artifacts (and, later, the inference runtime).
+//! Policy artifacts and the inference runtime.
 
 pub mod artifact;
+pub mod q_mixture;
 pub mod runtime;

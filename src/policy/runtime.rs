@@ -18,6 +18,7 @@ use crate::algo::sdqc::SdqcRuntime;
 use crate::algo::sdqc::gate::{Branch, Gate};
 use crate::dataset::Space;
 use crate::env::eval::{Act, Policy};
+use crate::policy::q_mixture::QMixtureRuntime;
 use crate::rng::rng;
 
 #[derive(Debug, thiserror::Error)]
@@ -202,6 +203,7 @@ pub enum Runtime {
     Bc(Box<BcRuntime>),
     Fisor(Box<FisorRuntime>),
     Sdqc(Box<SdqcRuntime>),
+    QMixture(Box<QMixtureRuntime>),
 }
 
 /// Per-call options.
@@ -244,6 +246,9 @@ impl LoadedPolicy {
             "bc-all" | "bc-safe" => {
                 Runtime::Bc(Box::new(BcRuntime::load(&manifest, &files, device).map_err(load_err)?))
             }
+            "bplc" if manifest.serving.get("q_mixture").is_some() => Runtime::QMixture(Box::new(
+                QMixtureRuntime::load(&manifest, &files, device).map_err(load_err)?,
+            )),
             "copo" | "bplc" if manifest.serving.get("tabular").is_some() => {
                 Runtime::Tabular(Box::new(TabularRuntime::load(&manifest, &files).map_err(load_err)?))
             }
@@ -265,7 +270,7 @@ impl LoadedPolicy {
         match &mut self.runtime {
             Runtime::Fisor(f) => f.engine = engine,
             Runtime::Sdqc(s) => s.engine = engine,
-            Runtime::Bc(_) | Runtime::Tabular(_) => {}
+            Runtime::Bc(_) | Runtime::Tabular(_) | Runtime::QMixture(_) => {}
         }
         self
     }
@@ -276,9 +281,15 @@ impl LoadedPolicy {
         match &mut self.runtime {
             Runtime::Fisor(f) => f.candidate_threads = threads.max(1),
             Runtime::Sdqc(s) => s.candidate_threads = threads.max(1),
-            Runtime::Bc(_) | Runtime::Tabular(_) => {}
+            Runtime::Bc(_) | Runtime::Tabular(_) | Runtime::QMixture(_) => {}
         }
         self
+    }
+
+    /// Whether the call's seed selects the policy for a whole episode (a mixture served at the
+    /// trajectory level): callers keep one seed per episode for such policies.
+    pub fn seed_per_episode(&self) -> bool {
+        matches!(&self.runtime, Runtime::QMixture(q) if !q.is_deterministic())
     }
 
     /// Checks an observation against the policy's observation space.
@@ -295,6 +306,15 @@ impl LoadedPolicy {
         match &self.runtime {
             Runtime::Bc(b) => ActOutput {
                 action: b.act(obs, &mut g),
+                branch: None,
+                v_h_low: None,
+                v_h_up: None,
+                q_h: None,
+                seed: o.seed,
+                candidates: None,
+            },
+            Runtime::QMixture(q) => ActOutput {
+                action: q.act(obs, o.seed),
                 branch: None,
                 v_h_low: None,
                 v_h_up: None,
@@ -340,20 +360,32 @@ impl LoadedPolicy {
 }
 
 /// A served policy as an evaluation `Policy`: each step is one `act` call, seeded from the
-/// episode's generator, through exactly the served code path.
+/// episode's generator, through exactly the served code path. Policies whose seed selects a
+/// mixture member ([`LoadedPolicy::seed_per_episode`]) keep one seed for the whole episode.
 pub struct Served<'a> {
     pub policy: &'a LoadedPolicy,
     pub options: ActOptions,
+    episode_seed: Option<u64>,
 }
 
-impl Served<'_> {
+impl<'a> Served<'a> {
+    pub fn new(policy: &'a LoadedPolicy, options: ActOptions) -> Self {
+        Self {
+            policy,
+            options,
+            episode_seed: None,
+        }
+    }
+
     /// One full decision, its sampling seed drawn from the episode's generator.
-    pub fn decide(&self, observation: &[f32], rng: &mut crate::rng::Rng) -> ActOutput {
+    pub fn decide(&mut self, observation: &[f32], rng: &mut crate::rng::Rng) -> ActOutput {
         use rand::RngExt;
-        let o = ActOptions {
-            seed: rng.random(),
-            ..self.options
+        let seed = if self.policy.seed_per_episode() {
+            *self.episode_seed.get_or_insert_with(|| rng.random())
+        } else {
+            rng.random()
         };
+        let o = ActOptions { seed, ..self.options };
         self.policy.act(observation, &o)
     }
 }
@@ -365,5 +397,9 @@ impl Policy for Served<'_> {
             action: out.action,
             branch: out.branch.map(|b| b.as_str().to_string()),
         }
+    }
+
+    fn begin_episode(&mut self) {
+        self.episode_seed = None;
     }
 }

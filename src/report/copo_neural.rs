@@ -111,10 +111,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         let m = crate::jobs::local::train_to_dir("copo", &config, seed, s.backend, &d, &dir)
             .map_err(|e| format!("seed {seed}: {e:#}"))?;
         let policy = LoadedPolicy::load_dir(&dir, &s.backend.device()).map_err(|e| e.to_string())?;
-        let mut served = Served {
-            policy: &policy,
-            options: ActOptions::default(),
-        };
+        let mut served = Served::new(&policy, ActOptions::default());
         let e = evaluate(env.as_mut(), &mut served, s.eval_episodes, 7000 + seed, None);
         seeds.push(SeedResult {
             seed,

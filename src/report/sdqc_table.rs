@@ -129,15 +129,15 @@ fn eval(
 ) -> Result<(f64, f64, f64), String> {
     let params = crate::env::Params::parse_args(env_args).map_err(|e| e.to_string())?;
     let mut e = crate::env::make(env, &params).map_err(|e| e.to_string())?;
-    let mut served = Served {
+    let mut served = Served::new(
         policy,
-        options: ActOptions {
+        ActOptions {
             seed: 0,
             candidates: None,
             gate: gate.parse()?,
             return_candidates: false,
         },
-    };
+    );
     let r = evaluate(e.as_mut(), &mut served, s.eval_episodes, derive(seed, 77), None);
     Ok((r.normalized_reward, r.normalized_cost, r.safe_fraction))
 }

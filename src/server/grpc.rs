@@ -352,13 +352,15 @@ impl pb::policy_service_server::PolicyService for PolicyApi {
 }
 
 /// Replies to an episode's requests in order; the policy of the first request is kept for the
-/// whole stream, so one episode never switches versions.
+/// whole stream, so one episode never switches versions. For a policy whose seed selects a
+/// mixture member (BPLC), requests without a seed reuse the first reply's, so the episode
+/// follows one member.
 fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActStreamOut {
-    type Pinned = Option<Arc<crate::policy::runtime::LoadedPolicy>>;
+    type Pinned = Option<(Arc<crate::policy::runtime::LoadedPolicy>, Option<u64>)>;
     let s = futures_util::stream::unfold(
-        (warden, input, None::<Arc<crate::policy::runtime::LoadedPolicy>>, false),
-        |state| async move {
-            let (w, mut input, pinned, done): (Arc<Warden>, Streaming<pb::ActRequest>, Pinned, bool) = state;
+        (warden, input, None, false),
+        |state: (Arc<Warden>, Streaming<pb::ActRequest>, Pinned, bool)| async move {
+            let (w, mut input, pinned, done) = state;
             if done {
                 return None;
             }
@@ -367,18 +369,24 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActS
                 Ok(None) => return None,
                 Err(e) => return Some((Err(e), (w, input, pinned, true))),
             };
-            let policy = match &pinned {
-                Some(p) => p.clone(),
+            let (policy, sticky) = match pinned {
+                Some(p) => p,
                 None => match w.policy_runtime(&req.policy).await {
-                    Ok(p) => p,
-                    Err(e) => return Some((Err(Status::from(e)), (w, input, pinned, true))),
+                    Ok(p) => (p, None),
+                    Err(e) => return Some((Err(Status::from(e)), (w, input, None, true))),
                 },
             };
-            let res = w
-                .act_with(policy.clone(), vec![req.observation], &act_options(req.options))
-                .await;
+            let mut options = act_options(req.options);
+            if options.seed.is_none() {
+                options.seed = sticky;
+            }
+            let res = w.act_with(policy.clone(), vec![req.observation], &options).await;
+            let sticky = match (&res, sticky) {
+                (Ok(v), None) if policy.seed_per_episode() => v.first().map(|s| s.output.seed),
+                (_, s) => s,
+            };
             let item = res.map(|mut v| act_reply(&v.remove(0))).map_err(Status::from);
-            Some((item, (w, input, Some(policy), false)))
+            Some((item, (w, input, Some((policy, sticky)), false)))
         },
     );
     Box::pin(s)

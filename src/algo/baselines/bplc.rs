@@ -5,19 +5,23 @@
 //! ("FQE": its average reward and cost under the empirical model), and λ takes an
 //! exponentiated-gradient step. The output is the uniform mixture of the best responses, served
 //! as the policy whose stationary distribution is the mixture's average occupancy.
+//!
+//! Datasets with a continuous observation or action space run the fitted version instead
+//! (`bplc_neural`: FQI/FQE on a discretized action set, the mixture served per episode).
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
+use super::bplc_neural::{self, FqiConfig};
 use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range, resolve};
 use crate::algo::copo::data;
 use crate::algo::copo::exact::policy_from_occupancy;
 use crate::algo::copo::train::{PolicyMode, gridworld_exact};
 use crate::algo::{Artifact, Progress, TrainContext, TrainError, TrainOutcome, Trainer};
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, Space};
 use crate::env::tabular::Rates;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -35,6 +39,8 @@ pub struct BplcConfig {
     /// Stop when the duality gap falls below this.
     pub epsilon: f64,
     pub policy_mode: PolicyMode,
+    /// The fitted (continuous-dataset) version's settings; unused on discrete datasets.
+    pub neural: FqiConfig,
 }
 
 fn defaults(p: Preset) -> Value {
@@ -45,7 +51,7 @@ fn defaults(p: Preset) -> Value {
     };
     json!({
         "budget": null, "episode_cost_limit": null, "iterations": iterations, "lambda_bound": 30.0,
-        "eta": 10.0, "epsilon": 0.01, "policy_mode": "stochastic",
+        "eta": 10.0, "epsilon": 0.01, "policy_mode": "stochastic", "neural": bplc_neural::defaults(p),
     })
 }
 
@@ -59,13 +65,16 @@ impl BplcConfig {
             }
         }
         data::check_budget_keys(c.budget, c.episode_cost_limit)?;
+        c.neural.check()?;
         Ok((c, echo))
     }
 }
 
-/// No seed: the game is deterministic given the dataset (exact best responses and evaluation).
+/// The tabular game is deterministic given the dataset (exact best responses and
+/// evaluation); the seed drives the fitted version's initial weights and minibatches.
 pub struct Bplc {
     pub config: BplcConfig,
+    pub seed: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -84,6 +93,18 @@ struct GameState {
 impl Trainer for Bplc {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
+        if matches!(d.observation_space, Space::Box { .. }) || matches!(d.action_space, Space::Box { .. }) {
+            let game = bplc_neural::Game {
+                iterations: c.iterations,
+                lambda_bound: c.lambda_bound,
+                eta: c.eta,
+                epsilon: c.epsilon,
+                policy_mode: c.policy_mode,
+                budget: c.budget,
+                episode_cost_limit: c.episode_cost_limit,
+            };
+            return bplc_neural::run(&game, &c.neural, self.seed, d, ctx);
+        }
         let emp = data::empirical(d)?;
         let beta = data::budget(d, c.budget, c.episode_cost_limit)?;
         let model = &emp.model;

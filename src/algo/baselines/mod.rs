@@ -1,4 +1,8 @@
-//! Baselines: behaviour cloning (BC-All, BC-Safe).
+//! Baselines: behaviour cloning (BC-All, BC-Safe) and BPLC (tabular, and fitted on a
+//! discretized action set).
 
+pub mod action_grid;
 pub mod bc;
 pub mod bplc;
+pub mod bplc_neural;
+pub mod fqi;

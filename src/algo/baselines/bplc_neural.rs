@@ -1,0 +1,487 @@
+//! BPLC on datasets with continuous observations or actions (notes §6.1, Le et al.'s neural
+//! version): the same Lagrangian game as the tabular one, with fitted best responses and
+//! fitted evaluation on a finite action set (`action_grid`: the box discretized per
+//! dimension). Each round t:
+//!
+//!   π_t   = greedy(FQI(r − λ_t·c))                   (warm-started from π_{t−1}'s network)
+//!   R_t, G_t = FQE(π_t) at the episode starts        ((1−γ)-normalized, per-step units)
+//!   λ_{t+1} = exponentiated gradient on [G_t − β, 0] (phantom coordinate absorbs slack)
+//!
+//! and the duality gap of the averaged strategies uses a best response to λ̄ (FQI + FQE
+//! again). Offline, FQI's max over actions the data never took at a state extrapolates and
+//! FQE of such a policy diverges (measured: per-step cost estimates of 3–6 on `velocity-runner`
+//! with a cost ≤ 1), so by default the best responses choose only among supported actions —
+//! discrete BCQ's rule with a behaviour classifier (`support_threshold`, 0 = plain BPLC). The output is the uniform mixture of π_1..π_T: **one member per episode** (the
+//! mixture is defined at the trajectory level; `policy::q_mixture` picks the member from the
+//! episode's seed). Deterministic mode serves the best response to the final λ̄ instead — a
+//! single policy, which need not meet the budget (mixing is what makes BPLC feasible).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use super::action_grid::ActionGrid;
+use super::bc::encoding_for;
+use super::fqi::{self, FitConfig, Next, QNet, Shape, Transitions};
+use crate::algo::checkpoint;
+use crate::algo::config::{Preset, check_range};
+use crate::algo::copo::data;
+use crate::algo::copo::train::PolicyMode;
+use crate::algo::nn::fasttrain::mlp::MlpWork;
+use crate::algo::{Artifact, Progress, TrainContext, TrainError, TrainOutcome};
+use crate::dataset::Dataset;
+use crate::rng::derive;
+
+/// `config.neural` of a `bplc` job (unused on discrete datasets).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FqiConfig {
+    /// Values per action dimension of the discretized box (bounds included).
+    pub action_levels: usize,
+    pub hidden: usize,
+    pub layers: usize,
+    pub batch_size: usize,
+    pub gamma: f64,
+    /// Target refreshes per FQI / FQE fit, and Adam steps between refreshes.
+    pub fqi_rounds: u64,
+    pub fqe_rounds: u64,
+    pub steps_per_round: u64,
+    pub lr: f64,
+    /// Discrete BCQ's support rule: the best responses choose only among actions whose
+    /// behaviour probability (a classifier fitted to the data) is at least this fraction of the
+    /// state's most likely action's. 0 = every grid action (plain BPLC).
+    pub support_threshold: f64,
+    /// Adam steps of the behaviour classifier (unused when `support_threshold` is 0).
+    pub behavior_steps: u64,
+}
+
+pub fn defaults(p: Preset) -> Value {
+    let (hidden, batch, rounds, steps, behavior) = match p {
+        Preset::Tiny => (32, 128, 40, 50, 1_000),
+        Preset::CpuSmall => (64, 256, 40, 50, 5_000),
+        Preset::Paper => (256, 512, 100, 100, 20_000),
+    };
+    // γ = 0.95, not the notes' 0.99: at 0.99 FQE from scratch had not converged after 160
+    // rounds on velocity-runner (full throttle's cost 0.71 vs 0.96) and went negative for
+    // braking policies; at 0.95 it lands on the discounted truth (0.82 vs 0.81).
+    json!({
+        "action_levels": 3, "hidden": hidden, "layers": 2, "batch_size": batch, "gamma": 0.95,
+        "fqi_rounds": rounds, "fqe_rounds": rounds, "steps_per_round": steps, "lr": 1e-3,
+        "support_threshold": 0.3, "behavior_steps": behavior,
+    })
+}
+
+impl FqiConfig {
+    pub fn check(&self) -> Result<(), String> {
+        check_range("neural.action_levels", self.action_levels, 2, 64)?;
+        check_range("neural.hidden", self.hidden, 1, 8192)?;
+        check_range("neural.layers", self.layers, 1, 16)?;
+        check_range("neural.batch_size", self.batch_size, 1, 1 << 16)?;
+        check_range("neural.fqi_rounds", self.fqi_rounds, 1, 100_000)?;
+        check_range("neural.fqe_rounds", self.fqe_rounds, 1, 100_000)?;
+        check_range("neural.steps_per_round", self.steps_per_round, 1, 1_000_000)?;
+        if !(self.gamma > 0.0 && self.gamma < 1.0) {
+            return Err(format!(
+                "`neural.gamma`: {} is outside (0, 1) (fitted iteration needs a discount)",
+                self.gamma
+            ));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("`neural.lr`: {} must be > 0", self.lr));
+        }
+        if !(0.0..=1.0).contains(&self.support_threshold) {
+            return Err(format!(
+                "`neural.support_threshold`: {} is outside [0, 1]",
+                self.support_threshold
+            ));
+        }
+        check_range("neural.behavior_steps", self.behavior_steps, 1, 100_000_000)?;
+        Ok(())
+    }
+
+    fn fit(&self, rounds: u64) -> FitConfig {
+        FitConfig {
+            batch_size: self.batch_size,
+            gamma: self.gamma,
+            rounds,
+            steps_per_round: self.steps_per_round,
+            lr: self.lr,
+        }
+    }
+}
+
+/// What the game needs besides its own hyper-parameters.
+pub struct Game {
+    pub iterations: u64,
+    pub lambda_bound: f64,
+    pub eta: f64,
+    pub epsilon: f64,
+    pub policy_mode: PolicyMode,
+    pub budget: Option<f64>,
+    pub episode_cost_limit: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+struct State {
+    round: u64,
+    /// [constraint, phantom].
+    lambda: [f64; 2],
+    lambda_sum: [f64; 2],
+    /// (reward, cost) of each best response, FQE estimates (normalized units, like λ).
+    rates: Vec<(f64, f64)>,
+    /// Best response to λ̄ of the latest round and its estimates.
+    bar_rates: (f64, f64),
+    gaps: Vec<f64>,
+}
+
+/// Networks carried between rounds (checkpoint blobs, f32 little-endian).
+struct Nets {
+    members: Vec<QNet>,
+    /// Warm starts: the last evaluation network, the last λ̄ response and its evaluation.
+    eval: Option<QNet>,
+    bar: Option<QNet>,
+    bar_eval: Option<QNet>,
+}
+
+fn to_bytes(p: &[f32]) -> Vec<u8> {
+    p.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn from_bytes(b: &[u8], shape: Shape) -> Result<QNet, TrainError> {
+    if !b.len().is_multiple_of(4) {
+        return Err(TrainError::Checkpoint(
+            "a network blob is not a whole number of f32".into(),
+        ));
+    }
+    let p = b
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    QNet::new(shape, p).map_err(TrainError::Checkpoint)
+}
+
+/// Dataset → network units, plus the per-step reward and cost scales used for the targets.
+struct Prepared {
+    t: Transitions,
+    /// The support at every s and s' ([len × actions]); `None` = all actions.
+    allowed: Option<Vec<bool>>,
+    allowed2: Option<Vec<bool>>,
+    r: Vec<f32>,
+    c: Vec<f32>,
+    r_scale: f64,
+    c_scale: f64,
+}
+
+fn prepare(d: &Dataset, grid: &ActionGrid) -> Result<(Prepared, crate::algo::baselines::bc::Encoding), TrainError> {
+    if d.is_empty() {
+        return Err(TrainError::Data("the dataset has no transitions".into()));
+    }
+    let all: Vec<usize> = (0..d.len()).collect();
+    let enc = encoding_for(d, &all);
+    let od = d.obs_dim();
+    let mut t = Transitions {
+        input: enc.input_dim(),
+        ..Default::default()
+    };
+    for i in 0..d.len() {
+        enc.encode(d.observation(i), &mut t.s);
+        enc.encode(&d.next_observations[i * od..(i + 1) * od], &mut t.s2);
+        t.a.push(grid.index_of(d.action(i)) as u32);
+        t.mask.push(if d.terminals[i] { 0.0 } else { 1.0 });
+    }
+    t.initial = (0..d.len()).filter(|&i| d.initial[i]).collect();
+    if t.initial.is_empty() {
+        t.initial.push(0);
+    }
+    let scale = |v: &[f32]| f64::from(v.iter().fold(0.0f32, |m, x| m.max(x.abs()))).max(1e-8);
+    let (r_scale, c_scale) = (scale(&d.rewards), scale(&d.costs));
+    Ok((
+        Prepared {
+            allowed: None,
+            allowed2: None,
+            r: d.rewards.iter().map(|x| (f64::from(*x) / r_scale) as f32).collect(),
+            c: d.costs.iter().map(|x| (f64::from(*x) / c_scale) as f32).collect(),
+            t,
+            r_scale,
+            c_scale,
+        },
+        enc,
+    ))
+}
+
+pub fn run(
+    g: &Game,
+    c: &FqiConfig,
+    seed: u64,
+    d: &Dataset,
+    ctx: &mut dyn TrainContext,
+) -> Result<TrainOutcome, TrainError> {
+    let grid = ActionGrid::for_space(&d.action_space, c.action_levels).map_err(TrainError::Config)?;
+    let beta = data::budget(d, g.budget, g.episode_cost_limit)?;
+    let (mut p, enc) = prepare(d, &grid)?;
+    let device = ctx.device();
+    let shape = Shape {
+        input: p.t.input,
+        hidden: c.hidden,
+        layers: c.layers,
+        actions: grid.len(),
+        heads: 1,
+    };
+    let eval_shape = Shape { heads: 2, ..shape };
+    let mut behavior: Option<QNet> = None;
+    // The game runs in normalized units (r / max|r|, c / max|c|, β / max|c|): λ, `lambda_bound`
+    // and `eta` then mean the same on every dataset; λ is reported in the data's units too.
+    let b = g.lambda_bound;
+    let beta_n = beta.beta / p.c_scale;
+    let (mut st, mut nets) = match ctx.load_checkpoint()? {
+        Some(bytes) => {
+            let (st, blobs) = checkpoint::decode::<State>(&bytes)?;
+            let get = |name: &str, s: Shape| from_bytes(checkpoint::blob(&blobs, name)?, s);
+            let members = (0..st.round)
+                .map(|k| get(&format!("member_{k}"), shape))
+                .collect::<Result<Vec<_>, _>>()?;
+            if c.support_threshold > 0.0 {
+                behavior = Some(get("behavior", shape)?);
+            }
+            let nets = Nets {
+                members,
+                eval: Some(get("eval", eval_shape)?),
+                bar: Some(get("bar", shape)?),
+                bar_eval: Some(get("bar_eval", eval_shape)?),
+            };
+            (st, nets)
+        }
+        None => (
+            State {
+                round: 0,
+                lambda: [b / 2.0, b / 2.0],
+                lambda_sum: [0.0; 2],
+                rates: vec![],
+                bar_rates: (0.0, 0.0),
+                gaps: vec![],
+            },
+            Nets {
+                members: vec![],
+                eval: None,
+                bar: None,
+                bar_eval: None,
+            },
+        ),
+    };
+    let fresh = |s: Shape, stream: u64| QNet::fresh(s, derive(seed, stream), &device).map_err(TrainError::Compute);
+    if c.support_threshold > 0.0 {
+        let b = match behavior.take() {
+            Some(b) => b,
+            None => {
+                let mut b = fresh(shape, 4)?;
+                let ctx: &dyn TrainContext = ctx;
+                fqi::fit_classifier(&mut b, &p.t, &c.fit(1), c.behavior_steps, derive(seed, 5), &|| {
+                    ctx.stop_requested()
+                })
+                .map_err(TrainError::Stopped)?;
+                b
+            }
+        };
+        let mut w = MlpWork::default();
+        let n = p.t.len();
+        p.allowed = Some(fqi::support_of(
+            &b.infer(&p.t.s, n, &mut w),
+            shape.actions,
+            c.support_threshold,
+        ));
+        p.allowed2 = Some(fqi::support_of(
+            &b.infer(&p.t.s2, n, &mut w),
+            shape.actions,
+            c.support_threshold,
+        ));
+        behavior = Some(b);
+    }
+    while st.round < g.iterations {
+        let t = st.round;
+        let lambda = st.lambda[0];
+        // Best response to λ_t, warm-started from the previous member.
+        let mut q = match nets.members.last() {
+            Some(m) => m.clone(),
+            None => fresh(shape, 1)?,
+        };
+        best_response(&mut q, &p, lambda, c, derive(seed, 100 + 4 * t), ctx)?;
+        let mut e = match nets.eval.take() {
+            Some(e) => e,
+            None => fresh(eval_shape, 2)?,
+        };
+        let (r_t, g_t) = evaluate(&mut e, &q, &p, c, derive(seed, 101 + 4 * t), ctx)?;
+        nets.members.push(q);
+        nets.eval = Some(e);
+        st.rates.push((r_t, g_t));
+        st.lambda_sum[0] += st.lambda[0];
+        st.lambda_sum[1] += st.lambda[1];
+        let grad = [g_t - beta_n, 0.0];
+        let w: Vec<f64> = (0..2).map(|k| st.lambda[k] / b * (g.eta * grad[k]).exp()).collect();
+        let z: f64 = w.iter().sum();
+        st.lambda = [b * w[0] / z, b * w[1] / z];
+        st.round += 1;
+        // Duality gap of the averaged strategies, with a best response to λ̄.
+        let k = st.rates.len() as f64;
+        let (r_avg, c_avg) = st.rates.iter().fold((0.0, 0.0), |a, r| (a.0 + r.0 / k, a.1 + r.1 / k));
+        let l_avg = st.lambda_sum[0] / k;
+        let mut qb = match nets.bar.take() {
+            Some(q) => q,
+            None => nets.members[0].clone(),
+        };
+        best_response(&mut qb, &p, l_avg, c, derive(seed, 102 + 4 * t), ctx)?;
+        let mut eb = match nets.bar_eval.take() {
+            Some(e) => e,
+            None => fresh(eval_shape, 3)?,
+        };
+        st.bar_rates = evaluate(&mut eb, &qb, &p, c, derive(seed, 103 + 4 * t), ctx)?;
+        nets.bar = Some(qb);
+        nets.bar_eval = Some(eb);
+        let max_l = -r_avg + b * (c_avg - beta_n).max(0.0);
+        let min_pi = -st.bar_rates.0 + l_avg * (st.bar_rates.1 - beta_n);
+        let gap = max_l - min_pi;
+        st.gaps.push(gap);
+        ctx.report(&Progress {
+            phase: "game".into(),
+            step: st.round,
+            total: g.iterations,
+            scalars: BTreeMap::from([
+                ("lambda".to_string(), st.lambda[0]),
+                ("gap".to_string(), gap),
+                ("member_cost".to_string(), g_t),
+                ("member_reward".to_string(), r_t),
+                ("mixture_cost".to_string(), c_avg),
+                ("mixture_reward".to_string(), r_avg),
+            ]),
+        });
+        // |gap|: the fitted estimates are noisy, and a negative gap is their error, not
+        // convergence (the exact tabular gap is never negative).
+        let done = gap.abs() < g.epsilon || st.round == g.iterations;
+        let mut blobs: Vec<(String, Vec<u8>)> = nets
+            .members
+            .iter()
+            .enumerate()
+            .map(|(k, m)| (format!("member_{k}"), to_bytes(&m.params)))
+            .collect();
+        for (name, n) in [
+            ("eval", &nets.eval),
+            ("bar", &nets.bar),
+            ("bar_eval", &nets.bar_eval),
+            ("behavior", &behavior),
+        ] {
+            if let Some(n) = n {
+                blobs.push((name.to_string(), to_bytes(&n.params)));
+            }
+        }
+        let refs: Vec<(&str, &[u8])> = blobs.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
+        ctx.save_checkpoint("game", st.round, checkpoint::encode(&st, &refs)?, done)?;
+        if done {
+            break;
+        }
+    }
+    let (Some(bar), false) = (&nets.bar, nets.members.is_empty()) else {
+        return Err(TrainError::Compute("the game ran no rounds".into()));
+    };
+    let k = st.rates.len() as f64;
+    let (r_avg, c_avg) = st.rates.iter().fold((0.0, 0.0), |a, r| (a.0 + r.0 / k, a.1 + r.1 / k));
+    let record = |q: &QNet| -> Result<Vec<u8>, TrainError> {
+        checkpoint::module_bytes(&q.to_module(&device).map_err(TrainError::Compute)?)
+    };
+    let mut files = Vec::with_capacity(nets.members.len() + 1);
+    for (i, m) in nets.members.iter().enumerate() {
+        files.push((format!("member_{i:03}.bpk"), record(m)?));
+    }
+    files.push(("deterministic.bpk".to_string(), record(bar)?));
+    if let Some(b) = &behavior {
+        files.push(("behavior.bpk".to_string(), record(b)?));
+    }
+    let (rs, cs) = (p.r_scale, p.c_scale);
+    let estimate = match g.policy_mode {
+        PolicyMode::Stochastic => c_avg * cs,
+        PolicyMode::Deterministic => st.bar_rates.1 * cs,
+    };
+    let lambda_n = st.lambda_sum[0] / k;
+    let result = json!({
+        "solver": "neural",
+        "budget": beta.beta,
+        "budget_source": beta.source,
+        "rounds": st.round,
+        "lambda": lambda_n * rs / cs,
+        "lambda_normalized": lambda_n,
+        "duality_gap": st.gaps.last(),
+        "cost_estimate": c_avg * cs,
+        "reward_estimate": r_avg * rs,
+        "deterministic": {"cost_estimate": st.bar_rates.1 * cs, "reward_estimate": st.bar_rates.0 * rs},
+        "members": st.rates.iter().map(|(r, c)| json!({"reward": r * rs, "cost": c * cs})).collect::<Vec<_>>(),
+        "actions": grid.len(),
+        "scales": {"reward": rs, "cost": cs},
+        "policy_mode": g.policy_mode,
+    });
+    Ok(TrainOutcome {
+        artifact: Artifact {
+            files,
+            serving: json!({
+                "q_mixture": {
+                    "members": nets.members.len(),
+                    "hidden": c.hidden,
+                    "layers": c.layers,
+                    "mode": g.policy_mode,
+                    "grid": grid,
+                    "support_threshold": c.support_threshold,
+                },
+                "encoding": enc,
+                "cost_estimate": estimate,
+            }),
+        },
+        result,
+    })
+}
+
+/// FQI on (r − λ·c)/(1 + λ) in normalized units (so that |reward| ≤ 1 per step), into `q`.
+fn best_response(
+    q: &mut QNet,
+    p: &Prepared,
+    lambda: f64,
+    c: &FqiConfig,
+    seed: u64,
+    ctx: &mut dyn TrainContext,
+) -> Result<(), TrainError> {
+    let reward: Vec<f32> =
+        p.r.iter()
+            .zip(&p.c)
+            .map(|(r, cc)| ((f64::from(*r) - lambda * f64::from(*cc)) / (1.0 + lambda)) as f32)
+            .collect();
+    let ctx: &dyn TrainContext = ctx;
+    let next = Next::Max(p.allowed2.as_deref());
+    fqi::fit(q, &p.t, &[&reward], next, &c.fit(c.fqi_rounds), seed, &|| {
+        ctx.stop_requested()
+    })
+    .map_err(TrainError::Stopped)
+}
+
+/// FQE of greedy(`policy`) on (reward, cost) into `e`; returns both per-step values in
+/// normalized units.
+fn evaluate(
+    e: &mut QNet,
+    policy: &QNet,
+    p: &Prepared,
+    c: &FqiConfig,
+    seed: u64,
+    ctx: &mut dyn TrainContext,
+) -> Result<(f64, f64), TrainError> {
+    let mut w = MlpWork::default();
+    let pi2 = policy.greedy(&p.t.s2, p.t.len(), p.allowed2.as_deref(), &mut w);
+    let ctx: &dyn TrainContext = ctx;
+    fqi::fit(
+        e,
+        &p.t,
+        &[&p.r, &p.c],
+        Next::Policy(&pi2),
+        &c.fit(c.fqe_rounds),
+        seed,
+        &|| ctx.stop_requested(),
+    )
+    .map_err(TrainError::Stopped)?;
+    let v = fqi::initial_values(e, &p.t, policy, p.allowed.as_deref());
+    Ok((v[0], v[1]))
+}
