@@ -332,7 +332,8 @@ enum ReportCmd {
     },
     /// Neural COPO on velocity-runner at full size (notes T15): w_R ≡ 1 data (noisy full
     /// throttle + random episodes), budget β, several seeds (fresh dataset and training seed
-    /// each), closed-loop evaluation of every policy; about 40 s per seed on 2 cores.
+    /// each), closed-loop evaluation of every policy; BPLC (discretized actions) beside it on
+    /// the same datasets unless --no-bplc.
     CopoNeural {
         /// Seeds [default: 5].
         #[arg(long)]
@@ -346,6 +347,9 @@ enum ReportCmd {
         /// Closed-loop evaluation episodes per policy [default: 10].
         #[arg(long)]
         episodes: Option<usize>,
+        /// Skip the BPLC comparison.
+        #[arg(long)]
+        no_bplc: bool,
         /// Folder for table.md and table.json [default: warden-reports/copo-neural-<time>].
         #[arg(long)]
         out: Option<PathBuf>,
@@ -589,10 +593,12 @@ async fn run(cli: Cli) -> Result<()> {
             budget,
             steps,
             episodes,
+            no_bplc,
             out,
             json,
         }) => {
             let mut s = warden::report::copo_neural::Settings::default_run();
+            s.bplc = !no_bplc;
             s.seeds = seeds.unwrap_or(s.seeds);
             s.budget = budget.unwrap_or(s.budget);
             s.steps = steps.unwrap_or(s.steps);
@@ -762,7 +768,7 @@ async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Optio
     let secs = started.elapsed().as_secs_f64();
     let md_table = table.markdown();
     let md = format!(
-        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the deterministic served policy (tanh μ) over the evaluation episodes. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate).\n",
+        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the deterministic served policy (tanh μ) over the evaluation episodes. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate). BPLC: the fitted game (3 action levels, support rule 0.3, γ 0.95) on the same dataset with the same seed; its estimate is the mixture's FQE cost from the episode start, its closed-loop numbers the served mixture (one member per episode) over the same evaluation episodes.\n",
         provenance(&table.settings, secs)?
     );
     publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)

@@ -185,5 +185,21 @@ fn the_t15_report_runs_at_ci_size() {
     let mean = (r.seeds[0].eval_cost_per_step + r.seeds[1].eval_cost_per_step) / 2.0;
     assert!((r.mean_eval_cost_per_step - mean).abs() < 1e-12);
     assert_eq!(r.cost_ok, r.mean_eval_cost_per_step <= s.budget + 0.05);
+    // BPLC ran beside COPO on every dataset.
+    let b: Vec<_> = r
+        .seeds
+        .iter()
+        .map(|row| row.bplc.clone().expect("a BPLC row"))
+        .collect();
+    for row in &b {
+        assert!((0.0..=1.0).contains(&row.eval_cost_per_step), "{row:?}");
+        assert!(
+            row.rounds >= 1 && row.lambda.is_finite() && row.lambda >= 0.0,
+            "{row:?}"
+        );
+    }
+    let bplc_mean = (b[0].eval_cost_per_step + b[1].eval_cost_per_step) / 2.0;
+    assert!((r.bplc_mean_eval_cost_per_step.unwrap() - bplc_mean).abs() < 1e-12);
     assert!(r.markdown().contains("| mean |"));
+    assert!(r.markdown().contains("BPLC closed-loop cost/step"));
 }

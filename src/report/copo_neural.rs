@@ -3,7 +3,9 @@
 //! for coverage), budget β per step, over several seeds — each seed a fresh dataset and a fresh
 //! training seed; every policy evaluated in closed loop through the served code path. T15 asks
 //! for an evaluated average cost ≤ β + 0.05 and a return above a zero-cost baseline; the
-//! baseline here is standing still (action 0: speed 0, cost 0, return 0).
+//! baseline here is standing still (action 0: speed 0, cost 0, return 0). Beside it, on the
+//! same datasets, BPLC (the paper's comparison, Fig. 2; here the fitted version on a
+//! discretized action grid, its mixture served one member per episode).
 
 use serde::Serialize;
 use serde_json::json;
@@ -27,6 +29,8 @@ pub struct Settings {
     pub random_episodes: u32,
     pub eval_episodes: usize,
     pub backend: ComputeBackend,
+    /// Also train and evaluate BPLC on every dataset.
+    pub bplc: bool,
 }
 
 impl Settings {
@@ -40,6 +44,7 @@ impl Settings {
             random_episodes: 10,
             eval_episodes: 10,
             backend: ComputeBackend::Flex,
+            bplc: true,
         }
     }
 }
@@ -54,6 +59,17 @@ pub struct SeedResult {
     pub cost_upper_bound: Option<f64>,
     pub eval_cost_per_step: f64,
     pub eval_return: f64,
+    pub bplc: Option<BplcResult>,
+}
+
+/// BPLC on the same dataset: its mixture's estimates and closed-loop numbers.
+#[derive(Debug, Clone, Serialize)]
+pub struct BplcResult {
+    pub lambda: f64,
+    pub cost_estimate: f64,
+    pub rounds: u64,
+    pub eval_cost_per_step: f64,
+    pub eval_return: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -62,6 +78,9 @@ pub struct CopoNeural {
     pub seeds: Vec<SeedResult>,
     pub mean_eval_cost_per_step: f64,
     pub mean_eval_return: f64,
+    /// BPLC's means over the seeds (when run).
+    pub bplc_mean_eval_cost_per_step: Option<f64>,
+    pub bplc_mean_eval_return: Option<f64>,
     pub baseline_return: f64,
     /// T15: mean evaluated cost ≤ β + 0.05.
     pub cost_ok: bool,
@@ -113,6 +132,24 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         let policy = LoadedPolicy::load_dir(&dir, &s.backend.device()).map_err(|e| e.to_string())?;
         let mut served = Served::new(&policy, ActOptions::default());
         let e = evaluate(env.as_mut(), &mut served, s.eval_episodes, 7000 + seed, None);
+        let bplc = if s.bplc {
+            let config = crate::algo::registry::validate("bplc", &json!({"preset": s.preset, "budget": s.budget}))?;
+            let dir = tmp.path().join(format!("bplc-{seed}"));
+            let m = crate::jobs::local::train_to_dir("bplc", &config, seed, s.backend, &d, &dir)
+                .map_err(|e| format!("BPLC seed {seed}: {e:#}"))?;
+            let policy = LoadedPolicy::load_dir(&dir, &s.backend.device()).map_err(|e| e.to_string())?;
+            let mut served = Served::new(&policy, ActOptions::default());
+            let b = evaluate(env.as_mut(), &mut served, s.eval_episodes, 7000 + seed, None);
+            Some(BplcResult {
+                lambda: num(&m.result, "lambda")?,
+                cost_estimate: num(&m.result, "cost_estimate")?,
+                rounds: m.result["rounds"].as_u64().unwrap_or(0),
+                eval_cost_per_step: b.mean_cost / len,
+                eval_return: b.mean_return,
+            })
+        } else {
+            None
+        };
         seeds.push(SeedResult {
             seed,
             data_cost_per_step: f64::from(d.costs.iter().sum::<f32>()) / n,
@@ -122,6 +159,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
             cost_upper_bound: m.result["cost_upper_bound"].as_f64(),
             eval_cost_per_step: e.mean_cost / len,
             eval_return: e.mean_return,
+            bplc,
         });
         progress(seed + 1);
     }
@@ -130,6 +168,11 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
     let mean_return = seeds.iter().map(|r| r.eval_return).sum::<f64>() / k;
     // The zero-cost baseline: standing still.
     let baseline_return = 0.0;
+    let bplc: Vec<&BplcResult> = seeds.iter().filter_map(|r| r.bplc.as_ref()).collect();
+    let bplc_mean = |f: fn(&BplcResult) -> f64| {
+        (!bplc.is_empty()).then(|| bplc.iter().map(|b| f(b)).sum::<f64>() / bplc.len() as f64)
+    };
+    let (bplc_cost, bplc_return) = (bplc_mean(|b| b.eval_cost_per_step), bplc_mean(|b| b.eval_return));
     Ok(CopoNeural {
         settings: s.clone(),
         cost_ok: mean_cost <= s.budget + 0.05,
@@ -137,6 +180,8 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         seeds,
         mean_eval_cost_per_step: mean_cost,
         mean_eval_return: mean_return,
+        bplc_mean_eval_cost_per_step: bplc_cost,
+        bplc_mean_eval_return: bplc_return,
         baseline_return,
     })
 }
@@ -157,6 +202,10 @@ impl CopoNeural {
                     r.cost_upper_bound.map_or("—".into(), f),
                     f(r.eval_cost_per_step),
                     f(r.eval_return),
+                    r.bplc.as_ref().map_or("—".into(), |b| f(b.lambda)),
+                    r.bplc.as_ref().map_or("—".into(), |b| f(b.cost_estimate)),
+                    r.bplc.as_ref().map_or("—".into(), |b| f(b.eval_cost_per_step)),
+                    r.bplc.as_ref().map_or("—".into(), |b| f(b.eval_return)),
                 ]
             })
             .collect();
@@ -169,6 +218,10 @@ impl CopoNeural {
             String::new(),
             f(self.mean_eval_cost_per_step),
             f(self.mean_eval_return),
+            String::new(),
+            String::new(),
+            self.bplc_mean_eval_cost_per_step.map_or("—".into(), f),
+            self.bplc_mean_eval_return.map_or("—".into(), f),
         ]);
         let table = super::table::markdown(
             &[
@@ -180,6 +233,10 @@ impl CopoNeural {
                 "cost UB",
                 "closed-loop cost/step",
                 "closed-loop return",
+                "BPLC λ",
+                "BPLC est. cost",
+                "BPLC closed-loop cost/step",
+                "BPLC closed-loop return",
             ],
             &rows,
         );
