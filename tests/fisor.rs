@@ -53,9 +53,15 @@ async fn fisor_trains_resumes_exactly_and_deploys() {
             reference = Some((mb, fb));
         }
     }
-    // The critics train on burn under both engines (identical); the actors differ only by
-    // rounding (different kernels), so after 60 steps their losses agree closely.
-    assert_eq!(finals[0]["q_h_loss"], finals[1]["q_h_loss"]);
+    // Critics and actor differ between the engines only by rounding (different kernels), so
+    // after 60 steps their losses agree closely.
+    for k in ["v_r_loss", "q_r_loss", "v_h_loss", "q_h_loss"] {
+        let (fast, burn) = (finals[0][k].as_f64().unwrap(), finals[1][k].as_f64().unwrap());
+        assert!(
+            (fast - burn).abs() <= 1e-3 * burn.abs().max(1e-3),
+            "{k}: fast {fast} vs burn {burn}"
+        );
+    }
     let (fast, burn) = (
         finals[0]["actor_loss"].as_f64().unwrap(),
         finals[1]["actor_loss"].as_f64().unwrap(),

@@ -10,6 +10,7 @@
 
 mod config;
 mod deploy;
+mod fast_critics;
 mod nets;
 mod train;
 

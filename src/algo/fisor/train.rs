@@ -4,16 +4,21 @@ use std::collections::BTreeMap;
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Bytes, Device, Tensor};
+use burn::tensor::{Device, Tensor};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::config::FisorConfig;
+use super::fast_critics::{Batch as CriticBatch, FastCritics, Hyper};
 use super::nets::{Critics, Prepared};
 use crate::algo::iql::{expectile_loss, fisor_weight, safe_expectile_loss};
 use crate::algo::nn::diffusion::VpSchedule;
+use crate::algo::nn::fasttrain::TrainEngine;
+use crate::algo::nn::fasttrain::adam::Adam;
+use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
 use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, host_masks};
+use crate::algo::nn::mlp::Activation;
 use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::{ema, host, normal, tensor2};
 use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer, checkpoint};
@@ -43,15 +48,28 @@ struct Nets {
     target: Critics,
     actor: EpsLearner,
     critic_optim: ModuleOptimizer,
+    /// The critics on the training fast path; when present they hold the current parameters
+    /// and optimizer state, and the burn modules above are written from them when read.
+    fast: Option<FastCritics>,
 }
 
 impl Nets {
+    /// The critics and their target as burn modules (written from the fast path when it
+    /// holds them).
+    fn critic_modules(&self) -> Result<(Critics, Critics), TrainError> {
+        match &self.fast {
+            None => Ok((self.critics.clone(), self.target.clone())),
+            Some(f) => f.write(self.critics.clone(), self.target.clone()).map_err(compute),
+        }
+    }
+
     fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
-        let (c, t) = (
-            checkpoint::module_bytes(&self.critics)?,
-            checkpoint::module_bytes(&self.target)?,
-        );
-        let co = self.critic_optim.into_bytes().map_err(compute)?.to_vec();
+        let (critics, target) = self.critic_modules()?;
+        let (c, t) = (checkpoint::module_bytes(&critics)?, checkpoint::module_bytes(&target)?);
+        let co = match &self.fast {
+            Some(f) => f.adam.to_bytes(),
+            None => self.critic_optim.into_bytes().map_err(compute)?.to_vec(),
+        };
         // The actor's blobs: `actor`, `actor_ema`, `actor_opt`.
         let actor = self.actor.blobs("actor")?;
         let mut blobs: Vec<(&str, &[u8])> = vec![("critics", &c), ("target", &t), ("critic_optim", &co)];
@@ -67,9 +85,10 @@ fn to_ad(t: Tensor<2>, dev: &Device) -> Tensor<2> {
 
 /// One critic update's loss. Target and frozen (no-grad) forwards run on the plain device, so
 /// no autodiff graph is built for them.
-fn critic_loss(
+pub(super) fn critic_loss(
     c: &FisorConfig,
-    nets: &Nets,
+    critics: &Critics,
+    target: &Critics,
     p: &Prepared,
     idx: &[usize],
     devs: (&Device, &Device),
@@ -87,25 +106,21 @@ fn critic_loss(
     let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
     let sa = Tensor::cat(vec![s.clone(), a], 1);
     let sa_p = Tensor::cat(vec![s_p, a_p], 1);
-    let frozen = nets.critics.valid();
+    let frozen = critics.valid();
     let gamma = c.gamma;
 
-    let q_r_bar = to_ad(nets.target.q_r_min(sa_p.clone()), dev);
-    let l_vr = expectile_loss(q_r_bar - nets.critics.v_r.forward(s.clone()), c.expectile);
+    let q_r_bar = to_ad(target.q_r_min(sa_p.clone()), dev);
+    let l_vr = expectile_loss(q_r_bar - critics.v_r.forward(s.clone()), c.expectile);
     let y_r = r + mask.clone() * to_ad(frozen.v_r.forward(s2_p.clone()), dev) * gamma;
-    let l_qr = (nets.critics.q_r[0].forward(sa.clone()) - y_r.clone())
-        .powi_scalar(2)
-        .mean()
-        + (nets.critics.q_r[1].forward(sa.clone()) - y_r).powi_scalar(2).mean();
+    let l_qr = (critics.q_r[0].forward(sa.clone()) - y_r.clone()).powi_scalar(2).mean()
+        + (critics.q_r[1].forward(sa.clone()) - y_r).powi_scalar(2).mean();
 
-    let q_h_bar = to_ad(nets.target.q_h_max(sa_p), dev);
-    let l_vh = safe_expectile_loss(q_h_bar - nets.critics.v_h.forward(s), c.cost_expectile);
+    let q_h_bar = to_ad(target.q_h_max(sa_p), dev);
+    let l_vh = safe_expectile_loss(q_h_bar - critics.v_h.forward(s), c.cost_expectile);
     let v_next = to_ad(frozen.v_h.forward(s2_p), dev);
     let y_h = (h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * mask.clone() + h * (mask.neg() + 1.0);
-    let l_qh = (nets.critics.q_h[0].forward(sa.clone()) - y_h.clone())
-        .powi_scalar(2)
-        .mean()
-        + (nets.critics.q_h[1].forward(sa) - y_h).powi_scalar(2).mean();
+    let l_qh = (critics.q_h[0].forward(sa.clone()) - y_h.clone()).powi_scalar(2).mean()
+        + (critics.q_h[1].forward(sa) - y_h).powi_scalar(2).mean();
     let (l_qr, l_qh) = (l_qr * 0.5, l_qh * 0.5);
     let parts = [&l_vr, &l_qr, &l_vh, &l_qh].map(|t| f64::from(t.clone().into_scalar::<f32>()));
     (l_vr + l_qr + l_vh + l_qh, parts)
@@ -141,7 +156,10 @@ impl Trainer for Fisor {
             target,
             actor,
             critic_optim: AdamConfig::new().init(),
+            fast: None,
         };
+        let shape = (od, ad, c.critic_hidden, c.critic_layers);
+        let mish = c.critic_activation == Activation::Mish;
         let mut state = State {
             step: 0,
             actor_updates: 0,
@@ -154,12 +172,32 @@ impl Trainer for Fisor {
             nets.critics = checkpoint::load_module(nets.critics, b("critics")?)?;
             nets.target = checkpoint::load_module(nets.target, b("target")?)?;
             nets.actor.restore(&blobs, "actor")?;
-            nets.critic_optim = nets
-                .critic_optim
-                .from_bytes(Bytes::from_bytes_vec(b("critic_optim")?.to_vec()))
-                .map_err(compute)?;
+            let blob = b("critic_optim")?;
+            match c.train_engine {
+                TrainEngine::Burn => {
+                    nets.critic_optim = load_burn_optimizer(nets.critic_optim, blob, "`critic_optim`")?;
+                }
+                TrainEngine::Fast => {
+                    let mut f = FastCritics::new(&nets.critics.valid(), &nets.target, shape, mish).map_err(compute)?;
+                    f.adam = Adam::from_bytes(blob, f.p.len()).map_err(|e| {
+                        TrainError::Checkpoint(format!(
+                            "`critic_optim`: {e} (was the job started with `train_engine: \"burn\"`? resume with the engine it started with)"
+                        ))
+                    })?;
+                    nets.fast = Some(f);
+                }
+            }
             state = s;
+        } else if c.train_engine == TrainEngine::Fast {
+            nets.fast = Some(FastCritics::new(&nets.critics.valid(), &nets.target, shape, mish).map_err(compute)?);
         }
+        let hyper = Hyper {
+            gamma: c.gamma,
+            expectile: c.expectile,
+            cost_expectile: c.cost_expectile,
+            lr: c.lr,
+            tau: c.tau,
+        };
         let schedule = VpSchedule::new(c.diffusion_steps);
         let mut buf = Vec::new();
         let mut noisy = Vec::new();
@@ -184,13 +222,19 @@ impl Trainer for Fisor {
                 let s_p = tensor2(buf.clone(), [bs, od], &plain);
                 Prepared::gather(&p.actions, ad, &idx, &mut buf);
                 let a_host = buf.clone();
-                let sa_p = Tensor::cat(vec![s_p.clone(), tensor2(a_host.clone(), [bs, ad], &plain)], 1);
-                let frozen = nets.critics.valid();
-                let (v_h, q_h) = (
-                    host(frozen.v_h.forward(s_p.clone())),
-                    host(nets.target.q_h_max(sa_p.clone())),
-                );
-                let (v_r, q_r) = (host(frozen.v_r.forward(s_p)), host(nets.target.q_r_min(sa_p)));
+                let [v_h, q_h, q_r, v_r] = match &mut nets.fast {
+                    Some(f) => f.actor_values(&s_host, &a_host, bs),
+                    None => {
+                        let sa_p = Tensor::cat(vec![s_p.clone(), tensor2(a_host.clone(), [bs, ad], &plain)], 1);
+                        let frozen = nets.critics.valid();
+                        [
+                            host(frozen.v_h.forward(s_p.clone())),
+                            host(nets.target.q_h_max(sa_p.clone())),
+                            host(nets.target.q_r_min(sa_p)),
+                            host(frozen.v_r.forward(s_p)),
+                        ]
+                    }
+                };
                 let w: Vec<f32> = (0..bs)
                     .map(|i| {
                         fisor_weight(
@@ -225,10 +269,33 @@ impl Trainer for Fisor {
                 state.actor_updates += 1;
             }
             let idx: Vec<usize> = (0..c.critic_batch).map(|_| g.random_range(0..n)).collect();
-            let (loss, parts) = critic_loss(c, &nets, &p, &idx, (&dev, &plain), &mut buf);
-            let grads = GradientsParams::from_grads(loss.backward(), &nets.critics);
-            nets.critics = nets.critic_optim.step(c.lr, nets.critics, grads);
-            nets.target = ema::update(nets.target, &nets.critics.valid(), c.tau);
+            let parts = match &mut nets.fast {
+                Some(f) => {
+                    let col = |v: &[f32]| idx.iter().map(|&i| v[i]).collect::<Vec<f32>>();
+                    let (mut s, mut s2, mut a) = (Vec::new(), Vec::new(), Vec::new());
+                    Prepared::gather(&p.observations, od, &idx, &mut s);
+                    Prepared::gather(&p.next_observations, od, &idx, &mut s2);
+                    Prepared::gather(&p.actions, ad, &idx, &mut a);
+                    let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
+                    let b = CriticBatch {
+                        rows: idx.len(),
+                        s: &s,
+                        s2: &s2,
+                        a: &a,
+                        r: &r,
+                        h: &h,
+                        mask: &mask,
+                    };
+                    f.step(&b, &hyper)
+                }
+                None => {
+                    let (loss, parts) = critic_loss(c, &nets.critics, &nets.target, &p, &idx, (&dev, &plain), &mut buf);
+                    let grads = GradientsParams::from_grads(loss.backward(), &nets.critics);
+                    nets.critics = nets.critic_optim.step(c.lr, nets.critics, grads);
+                    nets.target = ema::update(nets.target, &nets.critics.valid(), c.tau);
+                    parts
+                }
+            };
             state.step += 1;
             if state.step.is_multiple_of(c.report_every) || state.step == c.steps {
                 state.scalars = BTreeMap::from([
@@ -251,8 +318,9 @@ impl Trainer for Fisor {
         }
         ctx.save_checkpoint("train", state.step, nets.encode(&state)?, true)?;
         let actor = checkpoint::module_bytes(&nets.actor.ema_net()?.valid())?;
-        let critics = checkpoint::module_bytes(&nets.target.valid())?;
-        let values = checkpoint::module_bytes(&nets.critics.valid())?;
+        let (online, target) = nets.critic_modules()?;
+        let critics = checkpoint::module_bytes(&target.valid())?;
+        let values = checkpoint::module_bytes(&online.valid())?;
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![
