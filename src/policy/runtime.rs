@@ -229,6 +229,21 @@ pub struct ActOutput {
     pub candidates: Option<Vec<(Vec<f32>, f32)>>,
 }
 
+impl ActOutput {
+    /// A decision with no safety values (BC, COPO, BPLC).
+    fn action_only(action: Vec<f32>, seed: u64) -> Self {
+        Self {
+            action,
+            branch: None,
+            v_h_low: None,
+            v_h_up: None,
+            q_h: None,
+            seed,
+            candidates: None,
+        }
+    }
+}
+
 pub struct LoadedPolicy {
     pub manifest: Manifest,
     pub runtime: Runtime,
@@ -304,33 +319,9 @@ impl LoadedPolicy {
     pub fn act(&self, obs: &[f32], o: &ActOptions) -> ActOutput {
         let mut g = rng(o.seed);
         match &self.runtime {
-            Runtime::Bc(b) => ActOutput {
-                action: b.act(obs, &mut g),
-                branch: None,
-                v_h_low: None,
-                v_h_up: None,
-                q_h: None,
-                seed: o.seed,
-                candidates: None,
-            },
-            Runtime::QMixture(q) => ActOutput {
-                action: q.act(obs, o.seed),
-                branch: None,
-                v_h_low: None,
-                v_h_up: None,
-                q_h: None,
-                seed: o.seed,
-                candidates: None,
-            },
-            Runtime::Tabular(t) => ActOutput {
-                action: t.act(obs, &mut g),
-                branch: None,
-                v_h_low: None,
-                v_h_up: None,
-                q_h: None,
-                seed: o.seed,
-                candidates: None,
-            },
+            Runtime::Bc(b) => ActOutput::action_only(b.act(obs, &mut g), o.seed),
+            Runtime::QMixture(q) => ActOutput::action_only(q.act(obs, o.seed), o.seed),
+            Runtime::Tabular(t) => ActOutput::action_only(t.act(obs, &mut g), o.seed),
             Runtime::Fisor(f) => {
                 let d = f.deploy(obs, o.candidates.unwrap_or(f.candidates), &mut g);
                 ActOutput {

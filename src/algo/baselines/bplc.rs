@@ -70,6 +70,30 @@ impl BplcConfig {
     }
 }
 
+/// One exponentiated-gradient step of λ on the simplex {λ ≥ 0, Σλ = B} over [constraint,
+/// phantom], with gradient [G − β, 0] (the phantom coordinate absorbs slack).
+pub(crate) fn eg_step(lambda: [f64; 2], cost: f64, beta: f64, b: f64, eta: f64) -> [f64; 2] {
+    let grad = [cost - beta, 0.0];
+    let w = [0, 1].map(|k| lambda[k] / b * (eta * grad[k]).exp());
+    let z = w[0] + w[1];
+    [b * w[0] / z, b * w[1] / z]
+}
+
+/// The mean (reward, cost) of the best responses so far: the uniform mixture's rates.
+pub(crate) fn mean_rates(rates: &[(f64, f64)]) -> (f64, f64) {
+    let k = rates.len().max(1) as f64;
+    rates.iter().fold((0.0, 0.0), |a, r| (a.0 + r.0 / k, a.1 + r.1 / k))
+}
+
+/// The duality gap of the averaged strategies with L(π, λ) = −R + λ(G − β): max over λ of
+/// L(π̄, λ) (all of B on the constraint if violated, else on the phantom) minus L at λ̄'s best
+/// response `br` = (reward, cost).
+pub(crate) fn duality_gap(avg: (f64, f64), beta: f64, b: f64, l_avg: f64, br: (f64, f64)) -> f64 {
+    let max_l = -avg.0 + b * (avg.1 - beta).max(0.0);
+    let min_pi = -br.0 + l_avg * (br.1 - beta);
+    max_l - min_pi
+}
+
 /// The tabular game is deterministic given the dataset (exact best responses and
 /// evaluation); the seed drives the fitted version's initial weights and minibatches.
 pub struct Bplc {
@@ -139,20 +163,13 @@ impl Trainer for Bplc {
             st.rates.push((rates.reward, rates.cost));
             st.lambda_sum[0] += st.lambda[0];
             st.lambda_sum[1] += st.lambda[1];
-            // Exponentiated gradient on [G − β, 0] (the phantom coordinate absorbs slack).
-            let grad = [rates.cost - beta.beta, 0.0];
-            let w: Vec<f64> = (0..2).map(|k| st.lambda[k] / b * (c.eta * grad[k]).exp()).collect();
-            let z: f64 = w.iter().sum();
-            st.lambda = [b * w[0] / z, b * w[1] / z];
+            st.lambda = eg_step(st.lambda, rates.cost, beta.beta, b, c.eta);
             st.round += 1;
             // Duality gap of the averaged strategies.
-            let k = st.rates.len() as f64;
-            let (r_avg, c_avg) = st.rates.iter().fold((0.0, 0.0), |a, r| (a.0 + r.0 / k, a.1 + r.1 / k));
-            let l_avg = st.lambda_sum[0] / k;
-            let max_l = -r_avg + b * (c_avg - beta.beta).max(0.0);
+            let (r_avg, c_avg) = mean_rates(&st.rates);
+            let l_avg = st.lambda_sum[0] / st.rates.len() as f64;
             let (_, _, br) = best_response(l_avg);
-            let min_pi = -br.reward + l_avg * (br.cost - beta.beta);
-            let gap = max_l - min_pi;
+            let gap = duality_gap((r_avg, c_avg), beta.beta, b, l_avg, (br.reward, br.cost));
             st.gaps.push(gap);
             ctx.report(&Progress {
                 phase: "game".into(),

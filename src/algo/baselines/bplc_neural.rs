@@ -23,6 +23,7 @@ use serde_json::{Value, json};
 
 use super::action_grid::ActionGrid;
 use super::bc::encoding_for;
+use super::bplc::{duality_gap, eg_step, mean_rates};
 use super::fqi::{self, FitConfig, Next, QNet, Shape, Transitions};
 use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range};
@@ -316,15 +317,11 @@ pub fn run(
         st.rates.push((r_t, g_t));
         st.lambda_sum[0] += st.lambda[0];
         st.lambda_sum[1] += st.lambda[1];
-        let grad = [g_t - beta_n, 0.0];
-        let w: Vec<f64> = (0..2).map(|k| st.lambda[k] / b * (g.eta * grad[k]).exp()).collect();
-        let z: f64 = w.iter().sum();
-        st.lambda = [b * w[0] / z, b * w[1] / z];
+        st.lambda = eg_step(st.lambda, g_t, beta_n, b, g.eta);
         st.round += 1;
         // Duality gap of the averaged strategies, with a best response to λ̄.
-        let k = st.rates.len() as f64;
-        let (r_avg, c_avg) = st.rates.iter().fold((0.0, 0.0), |a, r| (a.0 + r.0 / k, a.1 + r.1 / k));
-        let l_avg = st.lambda_sum[0] / k;
+        let (r_avg, c_avg) = mean_rates(&st.rates);
+        let l_avg = st.lambda_sum[0] / st.rates.len() as f64;
         let mut qb = match nets.bar.take() {
             Some(q) => q,
             None => nets.members[0].clone(),
@@ -337,9 +334,7 @@ pub fn run(
         st.bar_rates = evaluate(&mut eb, &qb, &p, c, derive(seed, 103 + 4 * t), ctx)?;
         nets.bar = Some(qb);
         nets.bar_eval = Some(eb);
-        let max_l = -r_avg + b * (c_avg - beta_n).max(0.0);
-        let min_pi = -st.bar_rates.0 + l_avg * (st.bar_rates.1 - beta_n);
-        let gap = max_l - min_pi;
+        let gap = duality_gap((r_avg, c_avg), beta_n, b, l_avg, st.bar_rates);
         st.gaps.push(gap);
         ctx.report(&Progress {
             phase: "game".into(),
@@ -383,7 +378,7 @@ pub fn run(
         return Err(TrainError::Compute("the game ran no rounds".into()));
     };
     let k = st.rates.len() as f64;
-    let (r_avg, c_avg) = st.rates.iter().fold((0.0, 0.0), |a, r| (a.0 + r.0 / k, a.1 + r.1 / k));
+    let (r_avg, c_avg) = mean_rates(&st.rates);
     let record = |q: &QNet| -> Result<Vec<u8>, TrainError> {
         checkpoint::module_bytes(&q.to_module(&device).map_err(TrainError::Compute)?)
     };
