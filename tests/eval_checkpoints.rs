@@ -1,7 +1,7 @@
 //! `eval` jobs whose `target_policy` is a checkpoint id: the checkpoint becomes a policy through
 //! the trainer's own ending code (resumed there with its budget cut), so evaluating a job's
 //! final checkpoint gives exactly the result of evaluating its policy; an intermediate
-//! checkpoint evaluates too; checkpoints without a complete policy are refused at submission.
+//! checkpoint evaluates too (FISOR, BPLC); checkpoints without a complete policy are refused at submission.
 
 mod common;
 
@@ -61,6 +61,35 @@ async fn checkpoints_evaluate_like_the_policies_they_would_have_been() {
     let early = eval(&server, &middle.id).await;
     assert_eq!(early["episodes"].as_u64(), Some(4), "{early}");
     assert!(early["mean_return"].is_number());
+
+    // BPLC (fitted, on hazard-nav's box actions): one checkpoint per round of the game; the
+    // final one is the policy, an earlier one the mixture of the rounds so far.
+    let bplc = train(
+        &server,
+        "bplc",
+        &ds,
+        json!({"preset": "tiny", "budget": 0.05, "iterations": 3, "epsilon": 1e-12,
+               "neural": {"fqi_rounds": 2, "fqe_rounds": 2, "steps_per_round": 10, "behavior_steps": 50}}),
+    )
+    .await;
+    let rows = server
+        .warden()
+        .db
+        .checkpoints(bplc["id"].as_str().unwrap())
+        .await
+        .unwrap();
+    let last = rows.iter().find(|c| c.is_final).expect("a final checkpoint");
+    assert_eq!(last.step, 3);
+    let from_policy = eval(&server, bplc["policy"].as_str().unwrap()).await;
+    let from_checkpoint = eval(&server, &last.id).await;
+    for k in ["mean_return", "mean_cost"] {
+        assert_eq!(
+            from_checkpoint[k], from_policy[k],
+            "BPLC {k}: the final checkpoint is the policy"
+        );
+    }
+    let first = rows.iter().find(|c| c.step == 1).expect("the round-1 checkpoint");
+    assert!(eval(&server, &first.id).await["mean_return"].is_number());
 
     // SDQC: only phase-3 checkpoints hold the policies.
     let sdqc = train(
