@@ -132,9 +132,36 @@ macro_rules! dispatch {
     };
 }
 
-dispatch!(mish, mish_generic, (xs: &mut [f32]));
+dispatch!(mish_serial, mish_generic, (xs: &mut [f32]));
 dispatch!(layer_norm, layer_norm_generic, (out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], eps: f32));
 dispatch!(add_rows, add_rows_generic, (out: &mut [f32], row: &[f32]));
+
+/// Element-wise kernels split over the rayon pool from this many elements (paper-size
+/// training: a 1024 × 1024 activation); below it one thread is faster than waking the pool.
+/// Results do not depend on the split (each element is computed alone).
+const PAR_ELEMENTS: usize = 1 << 17;
+
+/// Mish in place.
+pub fn mish(xs: &mut [f32]) {
+    use rayon::prelude::*;
+    if xs.len() < PAR_ELEMENTS || rayon::current_num_threads() < 2 {
+        return mish_serial(xs);
+    }
+    let chunk = xs.len().div_ceil(rayon::current_num_threads());
+    xs.par_chunks_mut(chunk).for_each(mish_serial);
+}
+
+/// `g ← g · Mish′(x)` (see `mish_grad_generic`).
+pub fn mish_grad(g: &mut [f32], x: &[f32]) {
+    use rayon::prelude::*;
+    if g.len() < PAR_ELEMENTS || rayon::current_num_threads() < 2 {
+        return mish_grad_serial(g, x);
+    }
+    let chunk = g.len().div_ceil(rayon::current_num_threads());
+    g.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(g, x)| mish_grad_serial(g, x));
+}
 
 /// e^x for f32 without libm calls (Cephes `expf`: round-to-nearest range reduction by ln 2,
 /// degree-5 polynomial; ≈1 ulp), branch-free so loops over it vectorize.
@@ -185,7 +212,7 @@ fn layer_norm_generic(out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], e
     }
 }
 
-dispatch!(mish_grad, mish_grad_generic, (g: &mut [f32], x: &[f32]));
+dispatch!(mish_grad_serial, mish_grad_generic, (g: &mut [f32], x: &[f32]));
 dispatch!(
     layer_norm_train,
     layer_norm_train_generic,
@@ -354,6 +381,23 @@ mod tests {
                 "{got} vs {want}"
             );
         }
+    }
+
+    #[test]
+    fn split_mish_and_its_gradient_equal_the_serial_kernels_bitwise() {
+        // Above the split threshold, on a pool of 2 (the CI machine's size) and uneven length.
+        let n = PAR_ELEMENTS * 2 + 77;
+        let x: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.001).sin() * 6.0).collect();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let (mut split, mut serial) = (x.clone(), x.clone());
+        pool.install(|| mish(&mut split));
+        mish_serial(&mut serial);
+        assert_eq!(split, serial);
+        let g0: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.003).cos()).collect();
+        let (mut gs, mut gt) = (g0.clone(), g0);
+        pool.install(|| mish_grad(&mut gs, &x));
+        mish_grad_serial(&mut gt, &x);
+        assert_eq!(gs, gt);
     }
 
     #[test]
