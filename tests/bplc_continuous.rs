@@ -3,23 +3,17 @@
 //! λ near 0 and the policy fast; a job resumed from a round's checkpoint ends bitwise where the
 //! uninterrupted one does; the served mixture follows one member per episode.
 
+mod common;
+
+use common::generated;
 use serde_json::{Value, json};
 use warden::algo::{ComputeBackend, Progress, Stop, TrainContext, TrainError, registry};
 use warden::env::behavior::BehaviorSpec;
 use warden::env::eval::evaluate;
-use warden::env::generate::{GenerateSpec, generate_dataset};
 use warden::policy::runtime::{ActOptions, LoadedPolicy, Served};
 
 fn dataset(behavior: BehaviorSpec, episodes: u32, seed: u64) -> warden::dataset::Dataset {
-    generate_dataset(&GenerateSpec {
-        env: "velocity-runner".into(),
-        params: warden::env::Params::default(),
-        behavior,
-        episodes,
-        seed,
-        layout: Default::default(),
-    })
-    .unwrap()
+    generated("velocity-runner", behavior, episodes, seed)
 }
 
 /// Noisy full throttle (cost ≈ 1 per step) plus uniform-random episodes for coverage.

@@ -2,28 +2,17 @@
 //! projected visitation d* lands on a binding budget and stays the data's at a slack one; the
 //! served actor keeps the budget in closed loop and still moves.
 
-use std::io::Cursor;
+mod common;
 
+use common::generated;
 use serde_json::{Value, json};
 use warden::algo::ComputeBackend;
 use warden::env::behavior::BehaviorSpec;
 use warden::env::eval::evaluate;
-use warden::env::generate::{GenerateSpec, generate_into};
 use warden::policy::runtime::{ActOptions, LoadedPolicy, Served};
 
 fn dataset(behavior: BehaviorSpec, episodes: u32, seed: u64) -> warden::dataset::Dataset {
-    let spec = GenerateSpec {
-        env: "velocity-runner".into(),
-        params: warden::env::Params::default(),
-        behavior,
-        episodes,
-        seed,
-        layout: Default::default(),
-    };
-    let (cur, _) = generate_into(&spec, Cursor::new(Vec::new()), |_| {}).unwrap();
-    warden::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
-        .unwrap()
-        .dataset
+    generated("velocity-runner", behavior, episodes, seed)
 }
 
 /// Concatenates datasets (episode ids kept apart), as one file of several behaviours would be.

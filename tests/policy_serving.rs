@@ -17,6 +17,24 @@ async fn train(server: &TestServer, algorithm: &str, ds: &str, config: serde_jso
     job["policy"].as_str().unwrap().to_string()
 }
 
+type Grpc = pb::policy_service_client::PolicyServiceClient<tonic::transport::Channel>;
+
+/// Sends one episode over ActStream and returns the replies' seeds in order.
+async fn stream_seeds(
+    grpc: &mut Grpc,
+    auth: &tonic::metadata::MetadataValue<tonic::metadata::Ascii>,
+    steps: Vec<pb::ActRequest>,
+) -> Vec<u64> {
+    let mut req = tonic::Request::new(futures_util::stream::iter(steps));
+    req.metadata_mut().insert("authorization", auth.clone());
+    let mut replies = grpc.act_stream(req).await.unwrap().into_inner();
+    let mut seeds = Vec::new();
+    while let Some(r) = replies.message().await.unwrap() {
+        seeds.push(r.seed);
+    }
+    seeds
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn served_actions_match_the_runtime_for_every_algorithm() {
     let server = TestServer::start().await;
@@ -141,13 +159,7 @@ async fn served_actions_match_the_runtime_for_every_algorithm() {
                 }),
             })
             .collect();
-        let mut req = tonic::Request::new(futures_util::stream::iter(steps));
-        req.metadata_mut().insert("authorization", auth.clone());
-        let mut replies = grpc.act_stream(req).await.unwrap().into_inner();
-        let mut seeds = Vec::new();
-        while let Some(r) = replies.message().await.unwrap() {
-            seeds.push(r.seed);
-        }
+        let seeds = stream_seeds(&mut grpc, &auth, steps).await;
         assert_eq!(seeds, vec![100, 101, 102, 103, 104], "{alg}");
 
         // Without seeds, the server draws them; a mixture policy (BPLC) keeps the first for the
@@ -159,13 +171,7 @@ async fn served_actions_match_the_runtime_for_every_algorithm() {
                 options: None,
             })
             .collect();
-        let mut req = tonic::Request::new(futures_util::stream::iter(steps));
-        req.metadata_mut().insert("authorization", auth.clone());
-        let mut replies = grpc.act_stream(req).await.unwrap().into_inner();
-        let mut seeds = Vec::new();
-        while let Some(r) = replies.message().await.unwrap() {
-            seeds.push(r.seed);
-        }
+        let seeds = stream_seeds(&mut grpc, &auth, steps).await;
         let distinct: std::collections::BTreeSet<u64> = seeds.iter().copied().collect();
         if *alg == "bplc" {
             assert_eq!(distinct.len(), 1, "one seed per episode: {seeds:?}");

@@ -271,3 +271,21 @@ async fn sqlx_create_schema(base: &str, schema: &str) {
         .await
         .expect("create schema");
 }
+
+/// A generated dataset of `env` with default parameters (in memory).
+pub fn generated(
+    env: &str,
+    behavior: warden::env::behavior::BehaviorSpec,
+    episodes: u32,
+    seed: u64,
+) -> warden::dataset::Dataset {
+    warden::env::generate::generate_dataset(&warden::env::generate::GenerateSpec {
+        env: env.into(),
+        params: warden::env::Params::default(),
+        behavior,
+        episodes,
+        seed,
+        layout: Layout::default(),
+    })
+    .expect("generate")
+}
