@@ -87,7 +87,7 @@ pub fn artifact(algorithm: &str, preset: &str, backend: ComputeBackend, dir: &st
     let data = crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")?.dataset;
     let config =
         crate::algo::registry::validate(algorithm, &quick_config(algorithm, preset)).map_err(anyhow::Error::msg)?;
-    crate::jobs::local::train_to_dir(algorithm, &config, 1, backend, &data, dir)?;
+    crate::jobs::local::train_to_dir_quiet(algorithm, &config, 1, backend, &data, dir)?;
     Ok(())
 }
 

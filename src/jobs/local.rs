@@ -81,7 +81,8 @@ impl TrainContext for LocalContext {
     }
 }
 
-/// Trains `algorithm` on `dataset` and writes the artifact to `out`. Blocking.
+/// Trains `algorithm` on `dataset` and writes the artifact to `out`, drawing a progress bar
+/// on stderr (when it is a terminal). Blocking.
 pub fn train_to_dir(
     algorithm: &str,
     config: &serde_json::Value,
@@ -90,13 +91,38 @@ pub fn train_to_dir(
     dataset: &Dataset,
     out: &Path,
 ) -> anyhow::Result<Manifest> {
-    let trainer = registry::trainer(algorithm, config, seed).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template("{prefix:>8} [{bar:40}] {pos}/{len} {per_sec} eta {eta} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),
     );
+    train_with_bar(algorithm, config, seed, backend, dataset, out, bar)
+}
+
+/// [`train_to_dir`] without a bar of its own: for callers that draw their own progress
+/// (reports, benchmarks), so two bars do not fight over the terminal.
+pub fn train_to_dir_quiet(
+    algorithm: &str,
+    config: &serde_json::Value,
+    seed: u64,
+    backend: ComputeBackend,
+    dataset: &Dataset,
+    out: &Path,
+) -> anyhow::Result<Manifest> {
+    train_with_bar(algorithm, config, seed, backend, dataset, out, ProgressBar::hidden())
+}
+
+fn train_with_bar(
+    algorithm: &str,
+    config: &serde_json::Value,
+    seed: u64,
+    backend: ComputeBackend,
+    dataset: &Dataset,
+    out: &Path,
+    bar: ProgressBar,
+) -> anyhow::Result<Manifest> {
+    let trainer = registry::trainer(algorithm, config, seed).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let dir = PathBuf::from(format!("{}.checkpoints", out.display()));
     let mut ctx = LocalContext {
         device: backend.device(),

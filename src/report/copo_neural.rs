@@ -127,7 +127,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
                     "policy_mode": "deterministic", "neural": {"steps": s.steps}}),
         )?;
         let dir = tmp.path().join(format!("seed-{seed}"));
-        let m = crate::jobs::local::train_to_dir("copo", &config, seed, s.backend, &d, &dir)
+        let m = crate::jobs::local::train_to_dir_quiet("copo", &config, seed, s.backend, &d, &dir)
             .map_err(|e| format!("seed {seed}: {e:#}"))?;
         let policy = LoadedPolicy::load_dir(&dir, &s.backend.device()).map_err(|e| e.to_string())?;
         let mut served = Served::new(&policy, ActOptions::default());
@@ -135,7 +135,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         let bplc = if s.bplc {
             let config = crate::algo::registry::validate("bplc", &json!({"preset": s.preset, "budget": s.budget}))?;
             let dir = tmp.path().join(format!("bplc-{seed}"));
-            let m = crate::jobs::local::train_to_dir("bplc", &config, seed, s.backend, &d, &dir)
+            let m = crate::jobs::local::train_to_dir_quiet("bplc", &config, seed, s.backend, &d, &dir)
                 .map_err(|e| format!("BPLC seed {seed}: {e:#}"))?;
             let policy = LoadedPolicy::load_dir(&dir, &s.backend.device()).map_err(|e| e.to_string())?;
             let mut served = Served::new(&policy, ActOptions::default());

@@ -113,7 +113,7 @@ fn train(
     dir: &std::path::Path,
 ) -> Result<LoadedPolicy, String> {
     let config = crate::algo::registry::validate(algorithm, &json!({"preset": s.preset}))?;
-    crate::jobs::local::train_to_dir(algorithm, &config, seed, s.backend, d, dir)
+    crate::jobs::local::train_to_dir_quiet(algorithm, &config, seed, s.backend, d, dir)
         .map_err(|e| format!("{algorithm}: {e:#}"))?;
     LoadedPolicy::load_dir(dir, &s.backend.device()).map_err(|e| e.to_string())
 }
