@@ -24,6 +24,25 @@ pub fn load_module<M: burn::module::Module>(m: M, blob: &[u8]) -> Result<M, Trai
     Ok(m.load_record(rec))
 }
 
+/// f32 values as a little-endian blob.
+pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// The values of a blob written by [`f32_bytes`]; `name` names it in the error.
+pub fn f32s(blob: &[u8], name: &str) -> Result<Vec<f32>, TrainError> {
+    if !blob.len().is_multiple_of(4) {
+        return Err(TrainError::Checkpoint(format!(
+            "blob `{name}`: {} bytes are not a whole number of f32",
+            blob.len()
+        )));
+    }
+    Ok(blob
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect())
+}
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Header<S> {
     state: S,

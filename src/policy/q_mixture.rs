@@ -7,7 +7,6 @@
 //! response to the game's averaged λ. Every member acts under the training's support rule
 //! (argmax over the actions the behaviour classifier deems supported), as it was fitted.
 
-use burn::module::Module;
 use burn::tensor::Device;
 
 use crate::algo::baselines::action_grid::ActionGrid;
@@ -32,11 +31,9 @@ fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp,
     let bytes = files
         .iter()
         .find(|f| f.0 == name)
-        .map(|f| f.1.clone())
+        .map(|f| f.1.as_slice())
         .ok_or(format!("missing {name}"))?;
-    let rec = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-        .map_err(|e| format!("{name}: {e}"))?;
-    Ok(template.load_record(rec))
+    crate::algo::checkpoint::load_module(template, bytes).map_err(|e| format!("{name}: {e}"))
 }
 
 impl QMixtureRuntime {

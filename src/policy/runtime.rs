@@ -4,7 +4,6 @@
 
 use std::path::Path;
 
-use burn::module::Module;
 use burn::tensor::Device;
 use serde_json::Value;
 
@@ -95,13 +94,11 @@ impl BcRuntime {
         let bytes = files
             .iter()
             .find(|f| f.0 == "policy.bpk")
-            .map(|f| f.1.clone())
+            .map(|f| f.1.as_slice())
             .ok_or("missing policy.bpk")?;
-        let rec = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-            .map_err(|e| e.to_string())?;
         Ok(Self {
             device: device.clone(),
-            net: mlp.load_record(rec),
+            net: crate::algo::checkpoint::load_module(mlp, bytes).map_err(|e| e.to_string())?,
             encoding,
             gaussian,
         })

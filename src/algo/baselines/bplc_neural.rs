@@ -145,23 +145,6 @@ struct Nets {
     bar_eval: Option<QNet>,
 }
 
-fn to_bytes(p: &[f32]) -> Vec<u8> {
-    p.iter().flat_map(|v| v.to_le_bytes()).collect()
-}
-
-fn from_bytes(b: &[u8], shape: Shape) -> Result<QNet, TrainError> {
-    if !b.len().is_multiple_of(4) {
-        return Err(TrainError::Checkpoint(
-            "a network blob is not a whole number of f32".into(),
-        ));
-    }
-    let p = b
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    QNet::new(shape, p).map_err(TrainError::Checkpoint)
-}
-
 /// Dataset → network units, plus the per-step reward and cost scales used for the targets.
 struct Prepared {
     t: Transitions,
@@ -238,7 +221,9 @@ pub fn run(
     let (mut st, mut nets) = match ctx.load_checkpoint()? {
         Some(bytes) => {
             let (st, blobs) = checkpoint::decode::<State>(&bytes)?;
-            let get = |name: &str, s: Shape| from_bytes(checkpoint::blob(&blobs, name)?, s);
+            let get = |name: &str, s: Shape| {
+                QNet::new(s, checkpoint::f32s(checkpoint::blob(&blobs, name)?, name)?).map_err(TrainError::Checkpoint)
+            };
             let members = (0..st.round)
                 .map(|k| get(&format!("member_{k}"), shape))
                 .collect::<Result<Vec<_>, _>>()?;
@@ -356,7 +341,7 @@ pub fn run(
             .members
             .iter()
             .enumerate()
-            .map(|(k, m)| (format!("member_{k}"), to_bytes(&m.params)))
+            .map(|(k, m)| (format!("member_{k}"), checkpoint::f32_bytes(&m.params)))
             .collect();
         for (name, n) in [
             ("eval", &nets.eval),
@@ -365,7 +350,7 @@ pub fn run(
             ("behavior", &behavior),
         ] {
             if let Some(n) = n {
-                blobs.push((name.to_string(), to_bytes(&n.params)));
+                blobs.push((name.to_string(), checkpoint::f32_bytes(&n.params)));
             }
         }
         let refs: Vec<(&str, &[u8])> = blobs.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();

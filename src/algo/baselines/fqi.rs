@@ -171,6 +171,69 @@ pub fn support_of(logits: &[f32], actions: usize, tau: f64) -> Vec<bool> {
     out
 }
 
+/// Minibatch Adam on one network for one fit: optimizer state, the batch generator and
+/// reused buffers.
+struct Sgd {
+    g: Rng,
+    adam: Adam,
+    grad: Vec<f32>,
+    work: MlpWork,
+    xb: Vec<f32>,
+    idx: Vec<usize>,
+    dout: Vec<f32>,
+}
+
+impl Sgd {
+    fn new(net: &QNet, seed: u64) -> Self {
+        Self {
+            g: rng(seed),
+            adam: Adam::new(net.params.len()),
+            grad: vec![0.0; net.params.len()],
+            work: MlpWork::default(),
+            xb: Vec::new(),
+            idx: Vec::new(),
+            dout: Vec::new(),
+        }
+    }
+
+    /// `steps` Adam steps on batches of `b` transitions drawn uniformly from `t`;
+    /// `dout_of(outputs, batch indices, dout)` writes ∂loss/∂outputs into the zeroed `dout`.
+    #[allow(clippy::too_many_arguments)]
+    fn steps(
+        &mut self,
+        net: &mut QNet,
+        t: &Transitions,
+        b: usize,
+        steps: u64,
+        lr: f64,
+        stop: &dyn Fn() -> Option<Stop>,
+        mut dout_of: impl FnMut(&[f32], &[usize], &mut [f32]),
+    ) -> Result<(), Stop> {
+        let (inp, width) = (net.shape.input, net.shape.heads * net.shape.actions);
+        self.dout.resize(b * width, 0.0);
+        for _ in 0..steps {
+            if let Some(s) = stop() {
+                return Err(s);
+            }
+            self.xb.clear();
+            self.idx.clear();
+            for _ in 0..b {
+                let i = self.g.random_range(0..t.len());
+                self.xb.extend_from_slice(&t.s[i * inp..(i + 1) * inp]);
+                self.idx.push(i);
+            }
+            net.layout.forward(&net.params, &mut self.work, &self.xb, b, 1);
+            self.dout.iter_mut().for_each(|d| *d = 0.0);
+            dout_of(&self.work.out, &self.idx, &mut self.dout);
+            self.grad.iter_mut().for_each(|v| *v = 0.0);
+            net.layout
+                .backward(&net.params, &mut self.grad, &mut self.work, &self.dout, None, 1);
+            self.adam.step(&mut net.params, &self.grad, lr);
+        }
+        Ok(())
+    }
+}
+
 /// Fits a behaviour classifier (logits over the grid actions) to the data's actions by
 /// softmax cross-entropy: `steps` Adam steps on minibatches.
 pub fn fit_classifier(
@@ -181,42 +244,21 @@ pub fn fit_classifier(
     seed: u64,
     stop: &dyn Fn() -> Option<Stop>,
 ) -> Result<(), Stop> {
-    let (na, inp) = (net.shape.actions, net.shape.input);
-    let n = t.len();
+    let na = net.shape.actions;
     let b = c.batch_size;
-    let mut g: Rng = rng(seed);
-    let mut adam = Adam::new(net.params.len());
-    let mut grad = vec![0.0f32; net.params.len()];
-    let mut work = MlpWork::default();
-    let (mut xb, mut ab) = (Vec::with_capacity(b * inp), Vec::with_capacity(b));
-    let mut dout = vec![0.0f32; b * na];
-    for _ in 0..steps {
-        if let Some(s) = stop() {
-            return Err(s);
-        }
-        xb.clear();
-        ab.clear();
-        for _ in 0..b {
-            let i = g.random_range(0..n);
-            xb.extend_from_slice(&t.s[i * inp..(i + 1) * inp]);
-            ab.push(t.a[i] as usize);
-        }
-        net.layout.forward(&net.params, &mut work, &xb, b, 1);
+    let mut sgd = Sgd::new(net, seed);
+    sgd.steps(net, t, b, steps, c.lr, stop, |out, idx, dout| {
         // d/dlogits of the mean cross-entropy: (softmax − onehot) / B.
-        for k in 0..b {
-            let row = &work.out[k * na..(k + 1) * na];
+        for (k, &i) in idx.iter().enumerate() {
+            let row = &out[k * na..(k + 1) * na];
             let m = row.iter().fold(f32::NEG_INFINITY, |a, x| a.max(*x));
             let z: f32 = row.iter().map(|l| (l - m).exp()).sum();
             for j in 0..na {
                 let p = (row[j] - m).exp() / z;
-                dout[k * na + j] = (p - if j == ab[k] { 1.0 } else { 0.0 }) / b as f32;
+                dout[k * na + j] = (p - if j == t.a[i] as usize { 1.0 } else { 0.0 }) / b as f32;
             }
         }
-        grad.iter_mut().for_each(|v| *v = 0.0);
-        net.layout.backward(&net.params, &mut grad, &mut work, &dout, None, 1);
-        adam.step(&mut net.params, &grad, c.lr);
-    }
-    Ok(())
+    })
 }
 
 /// How a target picks a' at s'.
@@ -239,25 +281,16 @@ pub fn fit(
     seed: u64,
     stop: &dyn Fn() -> Option<Stop>,
 ) -> Result<(), Stop> {
-    let (na, heads, inp) = (net.shape.actions, net.shape.heads, net.shape.input);
+    let (na, heads) = (net.shape.actions, net.shape.heads);
     let width = na * heads;
     let n = t.len();
     debug_assert_eq!(rewards.len(), heads);
     let gamma = c.gamma as f32;
-    let mut g: Rng = rng(seed);
-    let mut adam = Adam::new(net.params.len());
-    let mut grad = vec![0.0f32; net.params.len()];
-    let mut work = MlpWork::default();
+    let mut sgd = Sgd::new(net, seed);
     let mut y = vec![0.0f32; n * heads];
     let b = c.batch_size;
-    let (mut xb, mut yb, mut ab) = (
-        Vec::with_capacity(b * inp),
-        Vec::with_capacity(b * heads),
-        Vec::with_capacity(b),
-    );
-    let mut dout = vec![0.0f32; b * width];
     for _ in 0..c.rounds {
-        let q2 = net.infer(&t.s2, n, &mut work);
+        let q2 = net.infer(&t.s2, n, &mut sgd.work);
         for i in 0..n {
             let row = &q2[i * width..(i + 1) * width];
             for (h, r) in rewards.iter().enumerate() {
@@ -270,33 +303,16 @@ pub fn fit(
                 y[i * heads + h] = (1.0 - gamma) * r[i] + gamma * t.mask[i] * v;
             }
         }
-        for _ in 0..c.steps_per_round {
-            if let Some(s) = stop() {
-                return Err(s);
-            }
-            xb.clear();
-            yb.clear();
-            ab.clear();
-            for _ in 0..b {
-                let i = g.random_range(0..n);
-                xb.extend_from_slice(&t.s[i * inp..(i + 1) * inp]);
-                yb.extend_from_slice(&y[i * heads..(i + 1) * heads]);
-                ab.push(t.a[i] as usize);
-            }
-            net.layout.forward(&net.params, &mut work, &xb, b, 1);
-            dout.iter_mut().for_each(|d| *d = 0.0);
-            // d/dQ of the mean over the batch and heads of (Q − y)².
-            let scale = 2.0 / (b * heads) as f32;
-            for k in 0..b {
+        // d/dQ of the mean over the batch and heads of (Q − y)², at the taken actions.
+        let scale = 2.0 / (b * heads) as f32;
+        sgd.steps(net, t, b, c.steps_per_round, c.lr, stop, |out, idx, dout| {
+            for (k, &i) in idx.iter().enumerate() {
                 for h in 0..heads {
-                    let col = k * width + h * na + ab[k];
-                    dout[col] = scale * (work.out[col] - yb[k * heads + h]);
+                    let col = k * width + h * na + t.a[i] as usize;
+                    dout[col] = scale * (out[col] - y[i * heads + h]);
                 }
             }
-            grad.iter_mut().for_each(|v| *v = 0.0);
-            net.layout.backward(&net.params, &mut grad, &mut work, &dout, None, 1);
-            adam.step(&mut net.params, &grad, c.lr);
-        }
+        })?;
     }
     Ok(())
 }

@@ -200,6 +200,8 @@ impl Trainer for Fisor {
         };
         let schedule = VpSchedule::new(c.diffusion_steps);
         let mut buf = Vec::new();
+        // The fast critics' batch columns: s, s', a, r, h, mask (reused every step).
+        let mut fast_buf: [Vec<f32>; 6] = Default::default();
         let mut noisy = Vec::new();
         while state.step < c.steps {
             if let Some(stop) = ctx.stop_requested() {
@@ -271,20 +273,21 @@ impl Trainer for Fisor {
             let idx: Vec<usize> = (0..c.critic_batch).map(|_| g.random_range(0..n)).collect();
             let parts = match &mut nets.fast {
                 Some(f) => {
-                    let col = |v: &[f32]| idx.iter().map(|&i| v[i]).collect::<Vec<f32>>();
-                    let (mut s, mut s2, mut a) = (Vec::new(), Vec::new(), Vec::new());
-                    Prepared::gather(&p.observations, od, &idx, &mut s);
-                    Prepared::gather(&p.next_observations, od, &idx, &mut s2);
-                    Prepared::gather(&p.actions, ad, &idx, &mut a);
-                    let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
+                    let [s, s2, a, r, h, mask] = &mut fast_buf;
+                    Prepared::gather(&p.observations, od, &idx, s);
+                    Prepared::gather(&p.next_observations, od, &idx, s2);
+                    Prepared::gather(&p.actions, ad, &idx, a);
+                    Prepared::gather(&p.rewards, 1, &idx, r);
+                    Prepared::gather(&p.h, 1, &idx, h);
+                    Prepared::gather(&p.masks, 1, &idx, mask);
                     let b = CriticBatch {
                         rows: idx.len(),
-                        s: &s,
-                        s2: &s2,
-                        a: &a,
-                        r: &r,
-                        h: &h,
-                        mask: &mask,
+                        s,
+                        s2,
+                        a,
+                        r,
+                        h,
+                        mask,
                     };
                     f.step(&b, &hyper)
                 }

@@ -111,7 +111,7 @@ impl Nets {
             ("cost".into(), checkpoint::module_bytes(&cost)?),
             ("cost_t".into(), checkpoint::module_bytes(&cost_t)?),
             ("cost_opt".into(), co),
-            ("beh".into(), self.beh.iter().flat_map(|v| v.to_le_bytes()).collect()),
+            ("beh".into(), checkpoint::f32_bytes(&self.beh)),
         ];
         blobs.extend(self.bc.blobs("bc")?);
         for (pi, name) in self.pi.iter().zip(PI_NAMES) {
@@ -134,10 +134,7 @@ impl Nets {
         if self.fast.is_none() {
             self.cost_opt = load_burn_optimizer(self.cost_opt, b("cost_opt")?, "`cost_opt`")?;
         }
-        self.beh = b("beh")?
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        self.beh = checkpoint::f32s(b("beh")?, "beh")?;
         for (pi, name) in self.pi.iter_mut().zip(PI_NAMES) {
             pi.restore(blobs, name)?;
         }
