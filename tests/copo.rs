@@ -179,8 +179,8 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
     assert!(r["budget_source"].as_str().unwrap().contains("cost_threshold"));
     let (r, _) = run("copo", &d, json!({"solver": "exact", "episode_cost_limit": 40.0})).unwrap();
     assert!((f(&r, "/budget") - 0.4).abs() < 1e-9);
-    // Continuous datasets go to the neural solver, which needs data from a reward-optimal
-    // policy (w_R ≡ 1): without the flag the job is refused with the reason.
+    // Continuous datasets go to the neural solver; without `reward_optimal_data` it runs
+    // Algorithm 1's stages A (AlgaeDICE) and B (DualDICE at γ < 1) first.
     let bytes = mcap_bytes(
         &transitions(2, 10, 3, 2),
         &declared(box_space(3), box_space(2)),
@@ -189,11 +189,19 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
     let cont = warden::dataset::decode(&bytes[..], "/warden/transitions")
         .unwrap()
         .dataset;
-    let e = run("copo", &cont, json!({"budget": 0.3})).unwrap_err().to_string();
-    assert!(
-        e.contains("reward_optimal_data") && e.contains("not implemented"),
-        "{e}"
-    );
+    let short = json!({"preset": "tiny", "budget": 0.3,
+                       "neural": {"steps": 20, "reward_policy": {"steps": 20}, "ratio": {"steps": 20}}});
+    let (r, _) = run("copo", &cont, short).unwrap();
+    assert_eq!(r["reward_optimal_data"], false, "{r}");
+    assert_eq!(r["reward_ratio"]["estimator"], "dual-dice", "{r}");
+    assert!((f(&r, "/budget") - 0.3).abs() < 1e-9);
+    // DualDICE cannot run at γ = 1: the config is refused with the alternative.
+    let e = warden::algo::registry::validate(
+        "copo",
+        &json!({"budget": 0.3, "neural": {"gamma": 1.0, "ratio": {"estimator": "dual-dice"}}}),
+    )
+    .unwrap_err();
+    assert!(e.contains("gradient-dice"), "{e}");
 }
 
 #[test]
@@ -463,13 +471,16 @@ fn tabular_dualdice_recovers_the_discounted_ratio() {
     assert!((mass - 1.0).abs() < 1e-9, "{mass}");
 }
 
-/// T8 at CI size: neural DualDICE (ν, ζ MLPs 64-64 on one-hot (s, a)) on the same toy recovers
-/// the true ratio with mean squared error < 0.05 after 3,000 steps.
-#[test]
-fn neural_dualdice_recovers_the_ratio_on_the_toy() {
+/// Mean squared error of a neural ratio estimator (ν, ζ MLPs 64-64 on one-hot (s, a)) on the
+/// DICE toy against the true d^π/d^D: discounted at γ < 1, stationary at γ = 1.
+fn neural_ratio_mse(
+    estimator: warden::algo::copo::dualdice::neural::Estimator,
+    gamma: f64,
+    steps: u64,
+    lr: f64,
+) -> f64 {
     use warden::algo::copo::data;
     use warden::algo::copo::dualdice::neural::{Settings, Transition, estimate};
-    let gamma = 0.9;
     let (truth, pi, d) = dice_toy();
     let (ns, na) = (truth.states, truth.actions);
     let onehot = |s: usize, a: usize| {
@@ -494,20 +505,49 @@ fn neural_dualdice_recovers_the_ratio_on_the_toy() {
         .collect();
     let query: Vec<Vec<f32>> = (0..ns * na).map(|x| onehot(x / na, x % na)).collect();
     let settings = Settings {
+        estimator,
         gamma,
         hidden: 64,
-        steps: 3_000,
+        steps,
         batch: 256,
-        lr: 1e-3,
+        lr,
+        norm_weight: 1.0,
         seed: 5,
     };
     let zeta = estimate(&data, &initial, &query, &settings, &burn::tensor::Device::flex());
     let emp = data::empirical(&d).unwrap();
-    let d_true = truth.discounted_occupancy(&pi, gamma);
+    let d_true = if gamma < 1.0 {
+        truth.discounted_occupancy(&pi, gamma)
+    } else {
+        truth.average_occupancy(&pi)
+    };
     let mse = (0..ns * na)
         .map(|x| (f64::from(zeta[x]) - d_true[x] / emp.d_data[x]).powi(2))
         .sum::<f64>()
         / (ns * na) as f64;
-    eprintln!("neural DualDICE: MSE {mse:.4}; ζ {zeta:?}");
+    eprintln!("{estimator:?} at γ = {gamma}: MSE {mse:.4}; ζ {zeta:?}");
+    mse
+}
+
+/// T8 at CI size: neural DualDICE on the toy recovers the true ratio with mean squared error
+/// < 0.05 after 3,000 steps.
+#[test]
+fn neural_dualdice_recovers_the_ratio_on_the_toy() {
+    use warden::algo::copo::dualdice::neural::Estimator;
+    let mse = neural_ratio_mse(Estimator::DualDice, 0.9, 3_000, 1e-3);
     assert!(mse < 0.05, "MSE {mse}");
+}
+
+/// GradientDICE (stage B's estimator at γ = 1) approaches the stationary ratio of the toy, and
+/// the discounted one at γ = 0.9, after 3,000 steps at lr 3e-4 (measured MSE 0.045 / 0.065).
+/// Known limitation, kept visible: with networks and Adam its descent–ascent is not stable —
+/// at lr 1e-3 it diverges (MSE 2,588 at γ = 1) and at 3e-4 it drifts off again by 6,000 steps
+/// (MSE 3.6) — so this pins the working regime, and the README says so.
+#[test]
+fn neural_gradientdice_approaches_the_ratio_at_gamma_one_and_below() {
+    use warden::algo::copo::dualdice::neural::Estimator;
+    for gamma in [1.0, 0.9] {
+        let mse = neural_ratio_mse(Estimator::GradientDice, gamma, 3_000, 3e-4);
+        assert!(mse < 0.1, "γ = {gamma}: MSE {mse}");
+    }
 }

@@ -87,6 +87,8 @@ struct Ctx {
     polls: std::cell::Cell<u64>,
     stop_after: Option<u64>,
     saved: Option<Vec<u8>>,
+    /// Phase and step of the last checkpoint saved.
+    saved_at: Option<(String, u64)>,
     resume_from: Option<Vec<u8>>,
 }
 
@@ -103,8 +105,15 @@ impl warden::algo::TrainContext for Ctx {
         self.polls.set(n);
         (self.stop_after == Some(n)).then_some(warden::algo::Stop::Shutdown)
     }
-    fn save_checkpoint(&mut self, _: &str, _: u64, data: Vec<u8>, _: bool) -> Result<(), warden::algo::TrainError> {
+    fn save_checkpoint(
+        &mut self,
+        phase: &str,
+        step: u64,
+        data: Vec<u8>,
+        _: bool,
+    ) -> Result<(), warden::algo::TrainError> {
         self.saved = Some(data);
+        self.saved_at = Some((phase.to_string(), step));
         Ok(())
     }
     fn load_checkpoint(&mut self) -> Result<Option<Vec<u8>>, warden::algo::TrainError> {
@@ -128,6 +137,7 @@ fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
         polls: std::cell::Cell::new(0),
         stop_after,
         saved: None,
+        saved_at: None,
         resume_from,
     };
     let mut whole = fresh(None, None);
@@ -191,4 +201,120 @@ fn the_t15_report_runs_at_ci_size() {
     assert!((r.bplc_mean_eval_cost_per_step.unwrap() - bplc_mean).abs() < 1e-12);
     assert!(r.markdown().contains("| mean |"));
     assert!(r.markdown().contains("BPLC closed-loop cost/step"));
+}
+
+/// Data that is not reward-optimal: mostly cautious cruising just under v_max and uniform-random
+/// episodes, a few noisy full-throttle ones (cost ≈ 0.2 per step in all), so Algorithm 1 runs
+/// all three stages and the reward-optimal visitation exceeds the budget.
+fn mostly_cautious_data(seed: u64) -> warden::dataset::Dataset {
+    concat(&[
+        dataset(BehaviorSpec::Scripted { risk: 0.0, noise: 0.5 }, 20, seed),
+        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 6, seed + 1),
+        dataset(BehaviorSpec::Random, 14, seed + 2),
+    ])
+}
+
+/// Algorithm 1 stages A–C (notes §2.1b–2.3): AlgaeDICE's π_R (trained offline) runs faster than
+/// the data — DualDICE's estimate of its reward and cost per step is well above the data's —
+/// λ binds, the projection moves the cost from d^{π_R}'s down toward β, and the served policy
+/// keeps the budget in closed loop while moving.
+#[test]
+fn neural_copo_runs_algorithm_1_stages_a_to_c_on_non_optimal_data() {
+    let d = mostly_cautious_data(21);
+    let n = d.len() as f64;
+    let data_cost = f64::from(d.costs.iter().sum::<f32>()) / n;
+    let data_reward = f64::from(d.rewards.iter().sum::<f32>()) / n;
+    assert!(data_cost < 0.3, "the data alone keeps the budget: {data_cost}");
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("staged");
+    let r = train(
+        &d,
+        json!({"preset": "tiny", "budget": 0.35, "policy_mode": "deterministic",
+               "neural": {"steps": 6_000, "reward_policy": {"steps": 8_000}, "ratio": {"steps": 3_000}}}),
+        1,
+        &dir,
+    );
+    eprintln!("staged: {r:#}\ndata cost/step {data_cost:.3}, reward/step {data_reward:.4}");
+    assert_eq!(r["reward_optimal_data"], false);
+    assert_eq!(r["reward_policy"]["algorithm"], "algaedice");
+    assert_eq!(r["reward_policy"]["steps"], 8_000);
+    let ratio = &r["reward_ratio"];
+    assert_eq!(ratio["estimator"], "dual-dice");
+    let (rw, rc) = (result_f(ratio, "reward_estimate"), result_f(ratio, "cost_estimate"));
+    assert!(rw > 2.0 * data_reward, "π_R's reward {rw} vs the data's {data_reward}");
+    assert!(rc > 0.6, "π_R runs above v_max most of the time: cost {rc}");
+    assert!(result_f(ratio, "effective_sample_fraction") > 0.05, "{ratio}");
+    assert!(result_f(&r, "lambda") > 0.5, "the budget binds against d^R: {r}");
+    let est = result_f(&r, "cost_estimate");
+    assert!(
+        est < rc - 0.2,
+        "the projection lowers the cost: E_d*[c] {est} vs E_dR[c] {rc}"
+    );
+    assert!(result_f(&r, "cost_upper_bound") >= est);
+    let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
+    let mut env = warden::env::make("velocity-runner", &warden::env::Params::default()).unwrap();
+    let mut served = Served::new(&p, ActOptions::default());
+    let e = evaluate(env.as_mut(), &mut served, 10, 5, None);
+    let per_step = e.mean_cost / 200.0;
+    eprintln!("closed loop: return {:.3}, cost/step {per_step:.3}", e.mean_return);
+    assert!(per_step <= 0.35 + 0.05, "closed-loop cost/step {per_step}");
+    assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
+}
+
+/// A staged run (stages A–C, 60 steps each) stopped inside each stage and resumed from the
+/// shutdown checkpoint ends bitwise where the uninterrupted run ends; the checkpoints carry the
+/// stage's phase and the job-wide step, and only projection checkpoints are evaluable.
+#[test]
+fn staged_copo_resumes_inside_every_stage_to_the_same_result() {
+    let d = concat(&[
+        dataset(BehaviorSpec::Scripted { risk: 0.0, noise: 0.5 }, 2, 3),
+        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 1, 4),
+        dataset(BehaviorSpec::Random, 2, 5),
+    ]);
+    let config = warden::algo::registry::validate(
+        "copo",
+        &json!({"preset": "tiny", "budget": 0.35,
+                "neural": {"steps": 60, "reward_policy": {"steps": 60}, "ratio": {"steps": 60}}}),
+    )
+    .unwrap();
+    let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
+    let fresh = |stop_after, resume_from| Ctx {
+        polls: std::cell::Cell::new(0),
+        stop_after,
+        saved: None,
+        saved_at: None,
+        resume_from,
+    };
+    let mut whole = fresh(None, None);
+    let straight = trainer().run(&d, &mut whole).unwrap().result;
+    assert_eq!(straight["reward_optimal_data"], false);
+    assert_eq!(
+        whole.saved_at,
+        Some(("weighted-projection".to_string(), 180)),
+        "the final checkpoint is the projection's, numbered job-wide"
+    );
+    // One poll per step: polls 30 / 90 / 150 fall on step 29 of stage A / B / C.
+    for (stop_after, phase, step) in [
+        (30, "reward-policy", 29),
+        (90, "ratio", 89),
+        (150, "weighted-projection", 149),
+    ] {
+        let mut first = fresh(Some(stop_after), None);
+        let stopped = trainer().run(&d, &mut first);
+        assert!(
+            matches!(stopped, Err(warden::algo::TrainError::Stopped(_))),
+            "the run stopped at poll {stop_after} must report it"
+        );
+        assert_eq!(first.saved_at, Some((phase.to_string(), step)));
+        let mut second = fresh(None, first.saved.take());
+        let resumed = trainer().run(&d, &mut second).unwrap().result;
+        assert_eq!(resumed, straight, "resumed inside `{phase}`");
+        let cut = warden::algo::registry::truncate_at_checkpoint("copo", &config, phase, step);
+        if phase == "weighted-projection" {
+            assert_eq!(cut.unwrap()["neural"]["steps"], 29);
+        } else {
+            let e = cut.unwrap_err();
+            assert!(e.contains("only `weighted-projection` checkpoints"), "{e}");
+        }
+    }
 }

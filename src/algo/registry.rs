@@ -56,9 +56,15 @@ pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step
         // Both BPLC versions checkpoint once per round of the game.
         "bplc" => set(&mut c, &["iterations"], step),
         "copo" => {
-            // Tabular and neural COPO count their own steps; only one of them runs.
-            set(&mut c, &["steps"], step);
-            set(&mut c, &["neural", "steps"], step);
+            // Tabular and neural COPO count their own steps; only one of them runs. The staged
+            // continuous run (Algorithm 1 stages A–C) numbers its checkpoints job-wide.
+            let own = if phase == "projection" {
+                step
+            } else {
+                super::copo::staged::projection_step(config, phase, step)?
+            };
+            set(&mut c, &["steps"], own);
+            set(&mut c, &["neural", "steps"], own);
         }
         "sdqc" => {
             if phase != "policies" {

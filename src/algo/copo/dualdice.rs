@@ -45,18 +45,24 @@ pub fn value(emp: &Empirical, ratio: &Ratio) -> f64 {
         .sum()
 }
 
-/// Neural DualDICE (dice_rl `neural_dual_dice.py`, f(x) = x²/2 so f*(x) = x²/2) on feature
-/// vectors of (s, a): ν and ζ are ReLU MLPs;
-///   residual = ν(s,a) − γ·E_{a'∼π}ν(s',a'),
-///   ζ minimizes ½ζ² − residual·ζ (so ζ → residual = d^π_γ/d^D),
-///   ν minimizes −(½ζ² − residual·ζ) − (1−γ)·E_{s0, a0∼π}ν(s0,a0),
-/// each with its own Adam, gradients of one loss reaching only its own network.
+/// Neural DICE ratio estimators on feature vectors of (s, a), ν (critic) and ζ (ratio) as ReLU
+/// MLPs, each with its own Adam and gradients of one loss reaching only its own variables:
+///
+/// - DualDICE (dice_rl `neural_dual_dice.py`, f(x) = x²/2 so f*(x) = x²/2; γ < 1 only):
+///   residual = ν(s,a) − γ·E_{a'∼π}ν(s',a'); ζ minimizes ½ζ² − residual·ζ (so ζ → residual =
+///   d^π_γ/d^D); ν minimizes −(½ζ² − residual·ζ) − (1−γ)·E_{s0, a0∼π}ν(s0,a0).
+/// - GradientDICE (Zhang et al. 2020; notes §2.2c; also γ = 1): min over τ = ζ, max over f = ν
+///   and a scalar u of (1−γ)f(s0,a0) + γτ·f(s',a') − τ·f(s,a) − ½f(s,a)² + λ_n(uτ − u − ½u²);
+///   the normalization term makes E_D[τ] = 1, so it needs no initial-state term at γ = 1.
 pub mod neural {
-    use burn::module::Module;
-    use burn::optim::{AdamConfig, GradientsParams};
-    use burn::tensor::{Device, Tensor};
+    use burn::module::{Module, Param, ParamId};
+    use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+    use burn::tensor::{Bytes, Device, Tensor, TensorData};
     use rand::RngExt;
+    use serde::{Deserialize, Serialize};
 
+    use crate::algo::TrainError;
+    use crate::algo::checkpoint;
     use crate::algo::nn::mlp::{Activation, Mlp};
     use crate::algo::nn::{host, tensor2};
     use crate::rng::{Rng, rng};
@@ -68,13 +74,23 @@ pub mod neural {
         pub next: Vec<(Vec<f32>, f32)>,
     }
 
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "kebab-case")]
+    pub enum Estimator {
+        DualDice,
+        GradientDice,
+    }
+
     #[derive(Debug, Clone, Copy)]
     pub struct Settings {
+        pub estimator: Estimator,
         pub gamma: f64,
         pub hidden: usize,
         pub steps: u64,
         pub batch: usize,
         pub lr: f64,
+        /// λ_n of GradientDICE's normalization term (unused by DualDICE).
+        pub norm_weight: f64,
         pub seed: u64,
     }
 
@@ -94,6 +110,163 @@ pub mod neural {
         v.reshape([n, per]).sum_dim(1)
     }
 
+    /// ν with GradientDICE's scalar u (one optimizer for both).
+    #[derive(Module, Debug)]
+    struct Critic {
+        nu: Mlp,
+        u: Param<Tensor<1>>,
+    }
+
+    /// A resumable estimator: the networks, their optimizers and the batch generator.
+    pub struct Learner {
+        s: Settings,
+        dim: usize,
+        dev: Device,
+        g: Rng,
+        critic: Critic,
+        zeta: Mlp,
+        opt_nu: ModuleOptimizer,
+        opt_zeta: ModuleOptimizer,
+        /// Steps taken.
+        pub step: u64,
+    }
+
+    /// Losses of one step (for progress reports).
+    #[derive(Debug, Clone, Copy)]
+    pub struct StepLosses {
+        pub zeta: f64,
+        pub nu: f64,
+    }
+
+    impl Learner {
+        /// Fresh networks for features of length `dim`, on the autodiff form of `device`.
+        pub fn new(s: Settings, dim: usize, device: &Device) -> Self {
+            let dev = device.clone().autodiff();
+            let mut g: Rng = rng(s.seed);
+            let nu = Mlp::new(dim, s.hidden, 2, 1, Activation::Relu, &mut g, &dev);
+            let zeta = Mlp::new(dim, s.hidden, 2, 1, Activation::Relu, &mut g, &dev);
+            // u's id comes from the seed, not `g`, so DualDICE draws the same batches as before u existed.
+            let u = Param::initialized(
+                ParamId::from(s.seed ^ 0x0067_7261_6469_6365),
+                Tensor::from_data(TensorData::new(vec![0.0f32], [1]), &dev),
+            )
+            .set_require_grad(true);
+            Self {
+                s,
+                dim,
+                dev,
+                g,
+                critic: Critic { nu, u },
+                zeta,
+                opt_nu: AdamConfig::new().init(),
+                opt_zeta: AdamConfig::new().init(),
+                step: 0,
+            }
+        }
+
+        /// One minibatch step of both players on `data` with initial pairs `initial`.
+        pub fn step(&mut self, data: &[Transition], initial: &[Transition]) -> StepLosses {
+            let (s, dim, dev) = (self.s, self.dim, self.dev.clone());
+            let g = &mut self.g;
+            let batch: Vec<&Transition> = (0..s.batch).map(|_| &data[g.random_range(0..data.len())]).collect();
+            let starts: Vec<&Transition> = (0..s.batch)
+                .map(|_| &initial[g.random_range(0..initial.len())])
+                .collect();
+            let x = stack(&batch.iter().map(|t| &t.x[..]).collect::<Vec<_>>(), dim, &dev);
+            let nu = &self.critic.nu;
+            let nu_sa = nu.forward(x.clone());
+            let nu_next = expected(nu, &batch, dim, &dev);
+            let nu0 = expected(nu, &starts, dim, &dev);
+            let z = self.zeta.forward(x);
+            let (zeta_loss, nu_loss) = match s.estimator {
+                Estimator::DualDice => {
+                    let residual = nu_sa - nu_next * s.gamma;
+                    // ζ's step: ν's residual as a constant; ν's step: ζ as a constant.
+                    let zl = (z.clone().powi_scalar(2) * 0.5 - residual.clone().detach() * z.clone()).mean();
+                    let nl = (z.clone().detach().powi_scalar(2) * -0.5 + residual * z.detach()).mean()
+                        - nu0.mean() * (1.0 - s.gamma);
+                    (zl, nl)
+                }
+                Estimator::GradientDice => {
+                    let [n, _] = z.dims();
+                    let u = self.critic.u.val().reshape([1, 1]).expand([n, 1]);
+                    // τ descends the τ-terms of L with f and u constant.
+                    let coef = nu_next.clone().detach() * s.gamma - nu_sa.clone().detach()
+                        + u.clone().detach() * s.norm_weight;
+                    let zl = (z.clone() * coef).mean();
+                    // f and u ascend L with τ constant.
+                    let zd = z.detach();
+                    let l = nu0.mean() * (1.0 - s.gamma)
+                        + (zd.clone() * (nu_next * s.gamma - nu_sa.clone()) - nu_sa.powi_scalar(2) * 0.5
+                            + (u.clone() * zd - u.clone() - u.powi_scalar(2) * 0.5) * s.norm_weight)
+                            .mean();
+                    (zl, l.neg())
+                }
+            };
+            let losses = StepLosses {
+                zeta: f64::from(zeta_loss.clone().into_scalar::<f32>()),
+                nu: f64::from(nu_loss.clone().into_scalar::<f32>()),
+            };
+            let gz = GradientsParams::from_grads(zeta_loss.backward(), &self.zeta);
+            let gn = GradientsParams::from_grads(nu_loss.backward(), &self.critic);
+            self.zeta = self.opt_zeta.step(s.lr, self.zeta.clone(), gz);
+            self.critic = self.opt_nu.step(s.lr, self.critic.clone(), gn);
+            self.step += 1;
+            losses
+        }
+
+        /// ζ at every `query` feature vector (inference device, in chunks).
+        pub fn query(&self, query: &[Vec<f32>], device: &Device) -> Vec<f32> {
+            let plain = self.zeta.valid();
+            let mut out = Vec::with_capacity(query.len());
+            for chunk in query.chunks(4096) {
+                let q: Vec<&[f32]> = chunk.iter().map(|q| &q[..]).collect();
+                out.extend(host(plain.forward(stack(&q, self.dim, device))));
+            }
+            out
+        }
+
+        /// The learner's state as a checkpoint.
+        pub fn encode(&self) -> Result<Vec<u8>, TrainError> {
+            let c = checkpoint::module_bytes(&self.critic)?;
+            let z = checkpoint::module_bytes(&self.zeta)?;
+            let on = self.opt_nu.into_bytes().map_err(compute)?;
+            let oz = self.opt_zeta.into_bytes().map_err(compute)?;
+            checkpoint::encode(
+                &(self.step, &self.g),
+                &[
+                    ("critic", &c[..]),
+                    ("zeta", &z[..]),
+                    ("opt_nu", &on[..]),
+                    ("opt_zeta", &oz[..]),
+                ],
+            )
+        }
+
+        /// Restores a state written by [`Learner::encode`] into a learner built with the same settings.
+        pub fn decode(mut self, bytes: &[u8]) -> Result<Self, TrainError> {
+            let ((step, g), blobs): ((u64, Rng), _) = checkpoint::decode(bytes)?;
+            let b = |name| checkpoint::blob(&blobs, name);
+            self.critic = checkpoint::load_module(self.critic, b("critic")?)?;
+            self.zeta = checkpoint::load_module(self.zeta, b("zeta")?)?;
+            self.opt_nu = self
+                .opt_nu
+                .from_bytes(Bytes::from_bytes_vec(b("opt_nu")?.to_vec()))
+                .map_err(compute)?;
+            self.opt_zeta = self
+                .opt_zeta
+                .from_bytes(Bytes::from_bytes_vec(b("opt_zeta")?.to_vec()))
+                .map_err(compute)?;
+            self.step = step;
+            self.g = g;
+            Ok(self)
+        }
+    }
+
+    fn compute(e: impl std::fmt::Display) -> TrainError {
+        TrainError::Compute(e.to_string())
+    }
+
     /// Trains ν, ζ on `data` with initial pairs `initial` (features, π-weights as in `next`)
     /// and returns ζ at every `query` feature vector.
     pub fn estimate(
@@ -103,12 +276,8 @@ pub mod neural {
         s: &Settings,
         device: &Device,
     ) -> Vec<f32> {
-        let dev = device.clone().autodiff();
         let dim = data.first().map_or(0, |t| t.x.len());
-        let mut g: Rng = rng(s.seed);
-        let mut nu = Mlp::new(dim, s.hidden, 2, 1, Activation::Relu, &mut g, &dev);
-        let mut zeta = Mlp::new(dim, s.hidden, 2, 1, Activation::Relu, &mut g, &dev);
-        let (mut opt_nu, mut opt_zeta) = (AdamConfig::new().init(), AdamConfig::new().init());
+        let mut l = Learner::new(*s, dim, device);
         let init: Vec<Transition> = initial
             .iter()
             .map(|next| Transition {
@@ -117,24 +286,8 @@ pub mod neural {
             })
             .collect();
         for _ in 0..s.steps {
-            let batch: Vec<&Transition> = (0..s.batch).map(|_| &data[g.random_range(0..data.len())]).collect();
-            let starts: Vec<&Transition> = (0..s.batch).map(|_| &init[g.random_range(0..init.len())]).collect();
-            let x = stack(&batch.iter().map(|t| &t.x[..]).collect::<Vec<_>>(), dim, &dev);
-            let residual = nu.forward(x.clone()) - expected(&nu, &batch, dim, &dev) * s.gamma;
-            let nu0 = expected(&nu, &starts, dim, &dev);
-            let z = zeta.forward(x);
-            // ζ's step: ν's residual as a constant.
-            let zeta_loss = (z.clone().powi_scalar(2) * 0.5 - residual.clone().detach() * z.clone()).mean();
-            let gz = GradientsParams::from_grads(zeta_loss.backward(), &zeta);
-            // ν's step: ζ as a constant.
-            let nu_loss = (z.clone().detach().powi_scalar(2) * -0.5 + residual * z.detach()).mean()
-                - nu0.mean() * (1.0 - s.gamma);
-            let gn = GradientsParams::from_grads(nu_loss.backward(), &nu);
-            zeta = opt_zeta.step(s.lr, zeta, gz);
-            nu = opt_nu.step(s.lr, nu, gn);
+            l.step(data, &init);
         }
-        let plain = zeta.valid();
-        let q: Vec<&[f32]> = query.iter().map(|q| &q[..]).collect();
-        host(plain.forward(stack(&q, dim, device)))
+        l.query(query, device)
     }
 }

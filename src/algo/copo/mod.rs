@@ -2,12 +2,15 @@
 //! reward-optimal visitation onto the cost-feasible set through the Fenchel–Rockafellar dual.
 //! See `copo-dice-notes.md` for the derivation and every correction taken here.
 
+pub mod algae;
 pub mod bound;
 pub mod data;
 pub mod dualdice;
 pub mod exact;
 pub mod metric;
 pub mod neural;
+pub mod ratio;
+pub mod staged;
 pub mod tabular;
 pub mod train;
 

@@ -58,6 +58,10 @@ pub struct NeuralConfig {
     pub lambda_init: f64,
     /// How π is extracted from the saddle point.
     pub policy_extraction: Extraction,
+    /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
+    pub reward_policy: super::algae::AlgaeConfig,
+    /// Algorithm 1 stage B (the DICE ratio w_R of π_R) when the data is not reward-optimal.
+    pub ratio: super::ratio::RatioConfig,
 }
 
 /// Policy extraction (notes §1.5).
@@ -80,6 +84,7 @@ pub fn defaults(p: Preset) -> Value {
         "hidden": hidden, "layers": 2, "batch_size": batch, "steps": steps, "gamma": 0.99,
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
+        "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
 }
 
@@ -107,6 +112,9 @@ impl NeuralConfig {
         if !(self.entropy_bonus >= 0.0 && self.entropy_bonus.is_finite()) {
             return Err(format!("`neural.entropy_bonus`: {} must be >= 0", self.entropy_bonus));
         }
+        self.reward_policy.check()?;
+        self.ratio.check()?;
+        self.ratio.estimator_for(self.gamma)?;
         Ok(())
     }
 }
@@ -145,21 +153,27 @@ fn scalar_param(v: f32, g: &mut Rng, dev: &Device) -> Param<Tensor<1>> {
 }
 
 /// The transitions in network units.
-struct Prepared {
-    od: usize,
-    ad: usize,
-    enc: Encoding,
-    s: Vec<f32>,
-    a: Vec<f32>,
-    c: Vec<f32>,
-    s2: Vec<f32>,
-    mask: Vec<f32>,
-    initial: Vec<usize>,
-    mid: Vec<f32>,
-    half: Vec<f32>,
+pub(super) struct Prepared {
+    pub od: usize,
+    pub ad: usize,
+    pub enc: Encoding,
+    pub s: Vec<f32>,
+    pub a: Vec<f32>,
+    /// Rewards divided by max |r| (stage A's scale; the projection never reads them).
+    pub r: Vec<f32>,
+    /// max |r| of the data (1 when every reward is 0).
+    pub r_scale: f64,
+    pub c: Vec<f32>,
+    pub s2: Vec<f32>,
+    pub mask: Vec<f32>,
+    pub initial: Vec<usize>,
+    pub mid: Vec<f32>,
+    pub half: Vec<f32>,
+    /// w_R(s, a) per transition (Algorithm 1 stage B); None = w_R ≡ 1.
+    pub w_r: Option<Vec<f32>>,
 }
 
-fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
+pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
     let (Space::Box { .. }, Space::Box { low, high }) = (&d.observation_space, &d.action_space) else {
         return Err(TrainError::Data(
             "neural COPO needs box observation and action spaces".into(),
@@ -184,11 +198,15 @@ fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
     let all: Vec<usize> = (0..d.len()).collect();
     let enc = encoding_for(d, &all);
     let (od, ad) = (d.obs_dim(), mid.len());
+    let r_scale = d.rewards.iter().fold(0.0f32, |m, r| m.max(r.abs()));
+    let r_scale = if r_scale > 0.0 { r_scale } else { 1.0 };
     let mut p = Prepared {
         od,
         ad,
         s: Vec::with_capacity(d.len() * od),
         a: Vec::with_capacity(d.len() * ad),
+        r: d.rewards.iter().map(|r| r / r_scale).collect(),
+        r_scale: f64::from(r_scale),
         c: d.costs.clone(),
         s2: Vec::with_capacity(d.len() * od),
         mask: d.terminals.iter().map(|t| if *t { 0.0 } else { 1.0 }).collect(),
@@ -196,6 +214,7 @@ fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
         enc,
         mid,
         half,
+        w_r: None,
     };
     for i in 0..d.len() {
         p.enc.encode(d.observation(i), &mut p.s);
@@ -212,7 +231,7 @@ fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
 
 /// a = tanh(μ + σ·ε) and log π(a|s) for the actor's outputs (AlgaeDICE's log σ squashing into
 /// [−5, 2]; the stable tanh correction 2(log 2 − u − softplus(−2u))).
-fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<2>) {
+pub(super) fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<2>) {
     let out = actor.forward(s);
     let [b, _] = out.dims();
     let mu = out.clone().slice([0..b, 0..ad]);
@@ -256,22 +275,27 @@ fn conj_tensor(distance: Distance, y: Tensor<2>) -> Tensor<2> {
     }
 }
 
-struct Batch {
-    s: Tensor<2>,
-    a: Tensor<2>,
-    c: Tensor<2>,
-    s2: Tensor<2>,
-    mask: Tensor<2>,
-    s0: Tensor<2>,
-    eps2: Tensor<2>,
-    eps0: Tensor<2>,
+pub(super) struct Batch {
+    pub s: Tensor<2>,
+    pub a: Tensor<2>,
+    pub r: Tensor<2>,
+    pub c: Tensor<2>,
+    /// w_R of each sample (None when w_R ≡ 1).
+    pub w: Option<Tensor<2>>,
+    pub s2: Tensor<2>,
+    pub mask: Tensor<2>,
+    pub s0: Tensor<2>,
+    pub eps2: Tensor<2>,
+    pub eps0: Tensor<2>,
 }
 
-fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
+pub(super) fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
     let (od, ad) = (p.od, p.ad);
-    let (mut s, mut a, mut c, mut s2, mut m, mut s0) = (
+    let (mut s, mut a, mut r, mut c, mut w, mut s2, mut m, mut s0) = (
         Vec::with_capacity(n * od),
         Vec::with_capacity(n * ad),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
         Vec::with_capacity(n),
         Vec::with_capacity(n * od),
         Vec::with_capacity(n),
@@ -281,7 +305,11 @@ fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
         let i = g.random_range(0..p.c.len());
         s.extend_from_slice(&p.s[i * od..(i + 1) * od]);
         a.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
+        r.push(p.r[i]);
         c.push(p.c[i]);
+        if let Some(wr) = &p.w_r {
+            w.push(wr[i]);
+        }
         s2.extend_from_slice(&p.s2[i * od..(i + 1) * od]);
         m.push(p.mask[i]);
         let j = p.initial[g.random_range(0..p.initial.len())];
@@ -290,7 +318,9 @@ fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
     Batch {
         s: tensor2(s, [n, od], dev),
         a: tensor2(a, [n, ad], dev),
+        r: tensor2(r, [n, 1], dev),
         c: tensor2(c, [n, 1], dev),
+        w: p.w_r.is_some().then(|| tensor2(w, [n, 1], dev)),
         s2: tensor2(s2, [n, od], dev),
         mask: tensor2(m, [n, 1], dev),
         s0: tensor2(s0, [n, od], dev),
@@ -327,14 +357,33 @@ fn dual(
     let nu2 = nu.clone().reshape([1, 1]).expand([n, 1]);
     let mut u = q_s2 * b.mask.clone() * gamma - q_sa - lam2 * b.c.clone() - nu2;
     let mut j = lambda.clone() * -o.budget - nu - q_0.mean() * (1.0 - gamma);
+    // E_{d^R}[h] = Σ w_R·h / Σ w_R within the batch (notes §2.3): WE weights only its W1 term
+    // (the entropy is relative to m = d^D), the f-divergences weight everything.
+    let wmean = |h: Tensor<2>| match &b.w {
+        Some(w) => (h * w.clone()).sum() / (w.clone().sum() + 1e-6),
+        None => h.mean(),
+    };
     if o.distance == Distance::WassersteinEntropy {
         let g = critic.g.forward(Tensor::cat(vec![b.s.clone(), b.a.clone()], 1));
-        j = j - g.clone().mean() * o.alpha_w;
+        j = j - wmean(g.clone()) * o.alpha_w;
         u = u - g * o.alpha_w;
+        let y = u / o.scale;
+        j = j - conj_tensor(o.distance, y.clone()).mean() * o.scale;
+        return Dual { j, y, lambda };
     }
     let y = u / o.scale;
-    j = j - conj_tensor(o.distance, y.clone()).mean() * o.scale;
+    j = j - wmean(conj_tensor(o.distance, y.clone())) * o.scale;
     Dual { j, y, lambda }
+}
+
+/// d*/d^D of one sample from u/σ: φ*'(u/σ) relative to the dual's base measure, which is d^D
+/// for WE's entropy and d^R = w_R·d^D for the f-divergences.
+fn density(o: &Objective, y: f32, w_r: Option<f32>) -> f64 {
+    let base = o.distance.conj(f64::from(y)).1;
+    match (o.distance, w_r) {
+        (Distance::WassersteinEntropy, _) | (_, None) => base,
+        (_, Some(w)) => base * f64::from(w),
+    }
 }
 
 #[derive(Serialize, Deserialize)]
@@ -407,17 +456,17 @@ pub struct Outcome {
     pub result: Value,
 }
 
-/// Trains neural COPO on `d` (w_R ≡ 1) and returns the servable actor and the result block.
-pub fn train(
+/// Trains neural COPO on the prepared data (w_R from `p.w_r`, ≡ 1 when absent) and returns
+/// the servable actor and the result block.
+pub(super) fn train(
     c: &NeuralConfig,
     o: &Objective,
     seed: u64,
     policy_stochastic: bool,
     budget_source: &str,
-    d: &Dataset,
+    p: &Prepared,
     ctx: &mut dyn TrainContext,
 ) -> Result<Outcome, TrainError> {
-    let p = prepare(d)?;
     let (od, ad, h) = (p.od, p.ad, c.hidden);
     let dev: Device = ctx.device().autodiff();
     let mut g = rng(seed);
@@ -460,7 +509,7 @@ pub fn train(
             }
             return Err(TrainError::Stopped(stop));
         }
-        let b = draw(&p, c.batch_size, &mut st.rng, &dev);
+        let b = draw(p, c.batch_size, &mut st.rng, &dev);
         // Critic ascent: the actor's samples enter as constants.
         let (a2, _) = sample(&nets.actor, b.s2.clone(), b.eps2.clone(), ad);
         let (a0, _) = sample(&nets.actor, b.s0.clone(), b.eps0.clone(), ad);
@@ -486,7 +535,12 @@ pub fn train(
             sigma_g = s;
         }
         // d*/d^D per sample and the batch's cost under d*.
-        let wt: Vec<f32> = y.iter().map(|v| o.distance.conj(f64::from(*v)).1 as f32).collect();
+        let wr = b.w.as_ref().map(|w| host(w.clone()));
+        let wt: Vec<f32> = y
+            .iter()
+            .enumerate()
+            .map(|(k, v)| density(o, *v, wr.as_ref().map(|w| w[k])) as f32)
+            .collect();
         let costs = host(b.c.clone());
         let wsum: f64 = wt.iter().map(|w| f64::from(*w)).sum();
         let cost = wt.iter().zip(&costs).map(|(w, c)| f64::from(w * c)).sum::<f64>() / wsum.max(1e-12);
@@ -565,7 +619,9 @@ pub fn train(
         let b = Batch {
             s,
             a: tensor2(p.a[i * ad..(i + m) * ad].to_vec(), [m, ad], &plain),
+            r: tensor2(p.r[i..i + m].to_vec(), [m, 1], &plain),
             c: tensor2(p.c[i..i + m].to_vec(), [m, 1], &plain),
+            w: p.w_r.as_ref().map(|w| tensor2(w[i..i + m].to_vec(), [m, 1], &plain)),
             s2: s2.clone(),
             mask: tensor2(p.mask[i..i + m].to_vec(), [m, 1], &plain),
             s0: tensor2(j0, [m, od], &plain),
@@ -575,8 +631,8 @@ pub fn train(
         let (a2, _) = sample(&actor, b.s2.clone(), b.eps2.clone(), ad);
         let (a0, _) = sample(&actor, b.s0.clone(), b.eps0.clone(), ad);
         let du = dual(o, gamma, &critic, &scalars, &b, a2, a0);
-        for (y, c) in host(du.y).iter().zip(&p.c[i..i + m]) {
-            let w = o.distance.conj(f64::from(*y)).1;
+        for (k, (y, c)) in host(du.y).iter().zip(&p.c[i..i + m]).enumerate() {
+            let w = density(o, *y, p.w_r.as_ref().map(|w| w[i + k]));
             wsum += w;
             wc += w * f64::from(*c);
             ws.push(w);
@@ -620,7 +676,7 @@ pub fn train(
             "confidence": bound.confidence,
             "mass": wsum / n.max(1) as f64,
             "data_cost": data_cost,
-            "reward_optimal_data": true,
+            "reward_optimal_data": p.w_r.is_none(),
             "transitions": total,
         }),
     })

@@ -412,14 +412,10 @@ impl Copo {
 }
 
 impl Copo {
-    /// Continuous datasets: the neural solver (Algorithm 1's w_R ≡ 1 branch only).
+    /// Continuous datasets: the neural solver, after AlgaeDICE π_R and its DICE ratio w_R
+    /// unless the data came from a reward-optimal policy (then w_R ≡ 1).
     fn run_neural(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
-        if !c.reward_optimal_data {
-            return Err(TrainError::Config(
-                "continuous dataset: COPO here needs `reward_optimal_data: true` (the data came from a reward-optimal policy, so w_R ≡ 1); the AlgaeDICE + DICE-ratio stages for other data are not implemented yet".into(),
-            ));
-        }
         if c.entropy_base == Some(EntropyBase::Counting) {
             return Err(TrainError::Config(
                 "`entropy_base`: \"counting\" sums over every state-action pair, which a continuous dataset cannot do; use \"data\" (the default here)".into(),
@@ -438,15 +434,13 @@ impl Copo {
             budget: budget.beta,
             confidence: c.confidence,
         };
-        let out = neural::train(
-            &c.neural,
-            &objective,
-            self.seed,
-            c.policy_mode == PolicyMode::Stochastic,
-            budget.source,
-            d,
-            ctx,
-        )?;
+        let stochastic = c.policy_mode == PolicyMode::Stochastic;
+        let p = neural::prepare(d)?;
+        let out = if c.reward_optimal_data {
+            neural::train(&c.neural, &objective, self.seed, stochastic, budget.source, &p, ctx)?
+        } else {
+            super::staged::run(&c.neural, &objective, self.seed, stochastic, budget.source, p, ctx)?
+        };
         Ok(TrainOutcome {
             artifact: out.artifact,
             result: out.result,

@@ -7,9 +7,11 @@ struct Collect(Vec<Tensor<1>>);
 
 impl ModuleVisitor for Collect {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        let v = param.val();
+        // Detach before reshaping: an op on a live parameter whose result never reaches a
+        // backward pass stays in the autodiff graph and every later backward pays for it.
+        let v = param.val().detach();
         let n = v.shape().num_elements();
-        self.0.push(v.reshape([n]).detach());
+        self.0.push(v.reshape([n]));
     }
 }
 

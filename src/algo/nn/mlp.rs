@@ -84,6 +84,12 @@ impl Mlp {
         )
     }
 
+    /// The weights of every layer but the output head ([in, out] each), for regularizers.
+    pub fn trunk_weights(&self) -> Vec<Tensor<2>> {
+        let n = self.layers.len().saturating_sub(1);
+        self.layers[..n].iter().map(|l| l.weight.val()).collect()
+    }
+
     /// A host f32 copy for the inference fast path.
     pub fn to_frozen(&self) -> super::frozen::FrozenMlp {
         super::frozen::FrozenMlp {
