@@ -92,6 +92,18 @@ struct Ctx {
     resume_from: Option<Vec<u8>>,
 }
 
+impl Ctx {
+    fn new(stop_after: Option<u64>, resume_from: Option<Vec<u8>>) -> Self {
+        Self {
+            polls: std::cell::Cell::new(0),
+            stop_after,
+            saved: None,
+            saved_at: None,
+            resume_from,
+        }
+    }
+}
+
 impl warden::algo::TrainContext for Ctx {
     fn device(&self) -> burn::tensor::Device {
         burn::tensor::Device::flex()
@@ -133,13 +145,7 @@ fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
     )
     .unwrap();
     let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
-    let fresh = |stop_after, resume_from| Ctx {
-        polls: std::cell::Cell::new(0),
-        stop_after,
-        saved: None,
-        saved_at: None,
-        resume_from,
-    };
+    let fresh = Ctx::new;
     let mut whole = fresh(None, None);
     let straight = trainer().run(&d, &mut whole).unwrap().result;
     let mut first = fresh(Some(137), None);
@@ -278,13 +284,7 @@ fn staged_copo_resumes_inside_every_stage_to_the_same_result() {
     )
     .unwrap();
     let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
-    let fresh = |stop_after, resume_from| Ctx {
-        polls: std::cell::Cell::new(0),
-        stop_after,
-        saved: None,
-        saved_at: None,
-        resume_from,
-    };
+    let fresh = Ctx::new;
     let mut whole = fresh(None, None);
     let straight = trainer().run(&d, &mut whole).unwrap().result;
     assert_eq!(straight["reward_optimal_data"], false);

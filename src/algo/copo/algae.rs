@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 
 use burn::module::{Module, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
@@ -27,6 +27,7 @@ use serde_json::{Value, json};
 use super::neural::{Batch, Prepared, draw, sample};
 use crate::algo::config::{Preset, check_range};
 use crate::algo::nn::ema;
+use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::{Progress, Stop, TrainContext, TrainError, checkpoint};
 use crate::rng::{Rng, rng};
@@ -194,9 +195,7 @@ impl Nets {
     fn decode(self, bytes: &[u8]) -> Result<(Self, State), TrainError> {
         let (st, blobs): (State, _) = checkpoint::decode(bytes)?;
         let b = |name| checkpoint::blob(&blobs, name);
-        let opt = |o: ModuleOptimizer, name| -> Result<ModuleOptimizer, TrainError> {
-            o.from_bytes(Bytes::from_bytes_vec(b(name)?.to_vec())).map_err(compute)
-        };
+        let opt = |o, name| load_burn_optimizer(o, b(name)?, name);
         Ok((
             Self {
                 actor: checkpoint::load_module(self.actor, b("actor")?)?,

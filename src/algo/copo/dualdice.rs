@@ -57,12 +57,13 @@ pub fn value(emp: &Empirical, ratio: &Ratio) -> f64 {
 pub mod neural {
     use burn::module::{Module, Param, ParamId};
     use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-    use burn::tensor::{Bytes, Device, Tensor, TensorData};
+    use burn::tensor::{Device, Tensor, TensorData};
     use rand::RngExt;
     use serde::{Deserialize, Serialize};
 
     use crate::algo::TrainError;
     use crate::algo::checkpoint;
+    use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
     use crate::algo::nn::mlp::{Activation, Mlp};
     use crate::algo::nn::{host, tensor2};
     use crate::rng::{Rng, rng};
@@ -249,14 +250,8 @@ pub mod neural {
             let b = |name| checkpoint::blob(&blobs, name);
             self.critic = checkpoint::load_module(self.critic, b("critic")?)?;
             self.zeta = checkpoint::load_module(self.zeta, b("zeta")?)?;
-            self.opt_nu = self
-                .opt_nu
-                .from_bytes(Bytes::from_bytes_vec(b("opt_nu")?.to_vec()))
-                .map_err(compute)?;
-            self.opt_zeta = self
-                .opt_zeta
-                .from_bytes(Bytes::from_bytes_vec(b("opt_zeta")?.to_vec()))
-                .map_err(compute)?;
+            self.opt_nu = load_burn_optimizer(self.opt_nu, b("opt_nu")?, "opt_nu")?;
+            self.opt_zeta = load_burn_optimizer(self.opt_zeta, b("opt_zeta")?, "opt_zeta")?;
             self.step = step;
             self.g = g;
             Ok(self)
