@@ -24,12 +24,12 @@ use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use super::neural::{Batch, Prepared, draw, sample};
+use super::neural::{Batch, Prepared, cadence, draw, sample};
 use crate::algo::config::{Preset, check_range};
 use crate::algo::nn::ema;
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
 use crate::algo::nn::mlp::{Activation, Mlp};
-use crate::algo::{Progress, Stop, TrainContext, TrainError, checkpoint};
+use crate::algo::{Stop, TrainContext, TrainError, checkpoint};
 use crate::rng::{Rng, rng};
 
 /// `config.neural.reward_policy`.
@@ -380,17 +380,7 @@ pub(super) fn train(
         if actor_value.is_finite() {
             st.scalars.insert("actor_loss".into(), actor_value);
         }
-        if st.step.is_multiple_of(100) || st.step == c.steps {
-            ctx.report(&Progress {
-                phase: "reward-policy".into(),
-                step: st.step,
-                total: c.steps,
-                scalars: st.scalars.clone(),
-            });
-        }
-        if st.step.is_multiple_of((c.steps / 5).max(1)) && st.step < c.steps {
-            ctx.save_checkpoint("reward-policy", st.step, nets.encode(&st)?, false)?;
-        }
+        cadence(ctx, "reward-policy", st.step, c.steps, &st.scalars, || nets.encode(&st))?;
     }
     ctx.save_checkpoint("reward-policy", st.step, nets.encode(&st)?, true)?;
     Ok(RewardPolicy {

@@ -449,6 +449,30 @@ impl Nets {
     }
 }
 
+/// The cadence the neural stages share: progress every 100 steps and at the end, a checkpoint
+/// at every fifth of the run (the final one is the caller's).
+pub(super) fn cadence(
+    ctx: &mut dyn TrainContext,
+    phase: &str,
+    step: u64,
+    total: u64,
+    scalars: &BTreeMap<String, f64>,
+    encode: impl FnOnce() -> Result<Vec<u8>, TrainError>,
+) -> Result<(), TrainError> {
+    if step.is_multiple_of(100) || step == total {
+        ctx.report(&Progress {
+            phase: phase.into(),
+            step,
+            total,
+            scalars: scalars.clone(),
+        });
+    }
+    if step.is_multiple_of((total / 5).max(1)) && step < total {
+        ctx.save_checkpoint(phase, step, encode()?, false)?;
+    }
+    Ok(())
+}
+
 /// Everything the `copo` job needs from a neural run.
 pub struct Outcome {
     pub artifact: Artifact,
@@ -582,17 +606,7 @@ pub(super) fn train(
         if actor_loss.is_finite() {
             st.scalars.insert("actor_loss".into(), actor_loss);
         }
-        if st.step.is_multiple_of(100) || st.step == c.steps {
-            ctx.report(&Progress {
-                phase: "projection".into(),
-                step: st.step,
-                total: c.steps,
-                scalars: st.scalars.clone(),
-            });
-        }
-        if st.step.is_multiple_of((c.steps / 5).max(1)) && st.step < c.steps {
-            ctx.save_checkpoint("projection", st.step, nets.encode(&st)?, false)?;
-        }
+        cadence(ctx, "projection", st.step, c.steps, &st.scalars, || nets.encode(&st))?;
     }
     ctx.save_checkpoint("projection", st.step, nets.encode(&st)?, true)?;
 

@@ -7,11 +7,11 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use super::dualdice::neural::{Estimator, Learner, Settings, Transition};
-use super::neural::{Prepared, sample};
+use super::neural::{Prepared, cadence, sample};
 use crate::algo::config::{Preset, check_range};
 use crate::algo::nn::mlp::Mlp;
 use crate::algo::nn::{host, normal, tensor2};
-use crate::algo::{Progress, Stop, TrainContext, TrainError};
+use crate::algo::{Stop, TrainContext, TrainError};
 use crate::rng::{derive, rng};
 
 /// `config.neural.ratio`.
@@ -176,18 +176,8 @@ pub(super) fn train(
                 learner.step, l.zeta, l.nu
             )));
         }
-        let step = learner.step;
-        if step.is_multiple_of(100) || step == c.steps {
-            ctx.report(&Progress {
-                phase: "ratio".into(),
-                step,
-                total: c.steps,
-                scalars: [("zeta_loss".to_string(), l.zeta), ("nu_loss".to_string(), l.nu)].into(),
-            });
-        }
-        if step.is_multiple_of((c.steps / 5).max(1)) && step < c.steps {
-            ctx.save_checkpoint("ratio", step, learner.encode()?, false)?;
-        }
+        let scalars = [("zeta_loss".to_string(), l.zeta), ("nu_loss".to_string(), l.nu)].into();
+        cadence(ctx, "ratio", learner.step, c.steps, &scalars, || learner.encode())?;
     }
     ctx.save_checkpoint("ratio", learner.step, learner.encode()?, true)?;
     let query: Vec<Vec<f32>> = data.iter().map(|t| t.x.clone()).collect();
