@@ -217,12 +217,11 @@ pub mod neural {
         }
 
         /// ζ at every `query` feature vector (inference device, in chunks).
-        pub fn query(&self, query: &[Vec<f32>], device: &Device) -> Vec<f32> {
+        pub fn query(&self, query: &[&[f32]], device: &Device) -> Vec<f32> {
             let plain = self.zeta.valid();
             let mut out = Vec::with_capacity(query.len());
             for chunk in query.chunks(4096) {
-                let q: Vec<&[f32]> = chunk.iter().map(|q| &q[..]).collect();
-                out.extend(host(plain.forward(stack(&q, self.dim, device))));
+                out.extend(host(plain.forward(stack(chunk, self.dim, device))));
             }
             out
         }
@@ -283,6 +282,7 @@ pub mod neural {
         for _ in 0..s.steps {
             l.step(data, &init);
         }
-        l.query(query, device)
+        let q: Vec<&[f32]> = query.iter().map(|q| &q[..]).collect();
+        l.query(&q, device)
     }
 }

@@ -283,6 +283,8 @@ pub(super) struct Batch {
     pub c: Tensor<2>,
     /// w_R of each sample (None when w_R ≡ 1).
     pub w: Option<Tensor<2>>,
+    /// The same weights on the host (for the per-sample d*/d^D without a read-back).
+    pub w_host: Option<Vec<f32>>,
     pub s2: Tensor<2>,
     pub mask: Tensor<2>,
     pub s0: Tensor<2>,
@@ -321,7 +323,8 @@ pub(super) fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
         a: tensor2(a, [n, ad], dev),
         r: tensor2(r, [n, 1], dev),
         c: tensor2(c, [n, 1], dev),
-        w: p.w_r.is_some().then(|| tensor2(w, [n, 1], dev)),
+        w: p.w_r.is_some().then(|| tensor2(w.clone(), [n, 1], dev)),
+        w_host: p.w_r.is_some().then_some(w),
         s2: tensor2(s2, [n, od], dev),
         mask: tensor2(m, [n, 1], dev),
         s0: tensor2(s0, [n, od], dev),
@@ -558,11 +561,10 @@ pub(super) fn train(
             sigma_g = s;
         }
         // d*/d^D per sample and the batch's cost under d*.
-        let wr = b.w.as_ref().map(|w| host(w.clone()));
         let wt: Vec<f32> = y
             .iter()
             .enumerate()
-            .map(|(k, v)| density(o, *v, wr.as_ref().map(|w| w[k])) as f32)
+            .map(|(k, v)| density(o, *v, b.w_host.as_ref().map(|w| w[k])) as f32)
             .collect();
         let costs = host(b.c.clone());
         let wsum: f64 = wt.iter().map(|w| f64::from(*w)).sum();
@@ -635,6 +637,7 @@ pub(super) fn train(
             r: tensor2(p.r[i..i + m].to_vec(), [m, 1], &plain),
             c: tensor2(p.c[i..i + m].to_vec(), [m, 1], &plain),
             w: p.w_r.as_ref().map(|w| tensor2(w[i..i + m].to_vec(), [m, 1], &plain)),
+            w_host: None,
             s2: s2.clone(),
             mask: tensor2(p.mask[i..i + m].to_vec(), [m, 1], &plain),
             s0: tensor2(j0, [m, od], &plain),

@@ -180,7 +180,7 @@ pub(super) fn train(
         cadence(ctx, "ratio", learner.step, c.steps, &scalars, || learner.encode())?;
     }
     ctx.save_checkpoint("ratio", learner.step, learner.encode()?, true)?;
-    let query: Vec<Vec<f32>> = data.iter().map(|t| t.x.clone()).collect();
+    let query: Vec<&[f32]> = data.iter().map(|t| &t.x[..]).collect();
     let raw = learner.query(&query, &plain);
     let clipped = raw
         .iter()
@@ -197,7 +197,8 @@ pub(super) fn train(
             }
         })
         .collect();
-    Ok((w.clone(), summary(&w, p, estimator, learner.step, clipped)))
+    let summary = summary(&w, p, estimator, learner.step, clipped);
+    Ok((w, summary))
 }
 
 /// What the ratio says about π_R: its mass, spread, and the reward and cost of d^{π_R} next to

@@ -54,6 +54,16 @@ struct Carry {
     blobs: Vec<(&'static str, Vec<u8>)>,
 }
 
+impl Carry {
+    fn blob(&self, name: &str, stage: &str) -> Result<&[u8], TrainError> {
+        self.blobs
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, b)| &b[..])
+            .ok_or_else(|| TrainError::Checkpoint(format!("the {stage}-stage checkpoint lacks `{name}`")))
+    }
+}
+
 /// The job's context as one stage sees it.
 struct StageCtx<'a> {
     outer: &'a mut dyn TrainContext,
@@ -125,8 +135,9 @@ pub(super) fn run(
     let a_steps = c.reward_policy.steps;
 
     // Stage B needs π_R: trained here, or restored from the envelope.
-    let ratio_done = stage == Stage::Projection;
-    if !ratio_done {
+    let w = if stage == Stage::Projection {
+        checkpoint::f32s(carry.blob("ratio", PHASE_PROJECTION)?, "ratio")?
+    } else {
         let pi_r = if stage == Stage::RewardPolicy {
             let mut sc = StageCtx {
                 stage: Stage::RewardPolicy,
@@ -142,12 +153,8 @@ pub(super) fn run(
                 .push(("reward_policy", checkpoint::module_bytes(&out.actor)?));
             out.actor
         } else {
-            let blob = carry
-                .blobs
-                .iter()
-                .find(|(n, _)| *n == "reward_policy")
-                .ok_or_else(|| TrainError::Checkpoint("the ratio-stage checkpoint lacks π_R".into()))?;
-            checkpoint::load_module(policy_shell(&c.reward_policy, &p, &plain), &blob.1)?
+            let blob = carry.blob("reward_policy", PHASE_RATIO)?;
+            checkpoint::load_module(policy_shell(&c.reward_policy, &p, &plain), blob)?
         };
         let mut sc = StageCtx {
             stage: Stage::Ratio,
@@ -160,13 +167,8 @@ pub(super) fn run(
         carry.summaries.insert("reward_ratio".into(), summary);
         // π_R is not needed past stage B.
         carry.blobs = vec![("ratio", checkpoint::f32_bytes(&w))];
-    }
-    let w = carry
-        .blobs
-        .iter()
-        .find(|(n, _)| *n == "ratio")
-        .ok_or_else(|| TrainError::Checkpoint("the projection-stage checkpoint lacks w_R".into()))
-        .and_then(|(_, b)| checkpoint::f32s(b, "ratio"))?;
+        w
+    };
     if w.len() != p.c.len() {
         return Err(TrainError::Checkpoint(format!(
             "the checkpoint's w_R has {} values for {} transitions",
