@@ -201,7 +201,13 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
         &json!({"budget": 0.3, "neural": {"gamma": 1.0, "ratio": {"estimator": "dual-dice"}}}),
     )
     .unwrap_err();
-    assert!(e.contains("gradient-dice"), "{e}");
+    assert!(e.contains("normalized-dice") && e.contains("gradient-dice"), "{e}");
+    // At γ = 1 the default ratio estimator is normalized DICE, and the whole job runs.
+    let avg = json!({"preset": "tiny", "budget": 0.3,
+                     "neural": {"gamma": 1.0, "steps": 20, "reward_policy": {"steps": 20}, "ratio": {"steps": 20}}});
+    let (r, _) = run("copo", &cont, avg).unwrap();
+    assert_eq!(r["reward_ratio"]["estimator"], "normalized-dice", "{r}");
+    assert!(r["reward_ratio"]["mean"].as_f64().unwrap() > 0.0, "{r}");
 }
 
 #[test]
@@ -549,5 +555,18 @@ fn neural_gradientdice_approaches_the_ratio_at_gamma_one_and_below() {
     for gamma in [1.0, 0.9] {
         let mse = neural_ratio_mse(Estimator::GradientDice, gamma, 3_000, 3e-4);
         assert!(mse < 0.1, "γ = {gamma}: MSE {mse}");
+    }
+}
+
+/// Normalized DICE (dice_rl's unified estimator; stage B's default at γ = 1) recovers the
+/// stationary ratio of the toy and the discounted one at γ = 0.9, and stays there: the error
+/// after three times as many steps is still small (GradientDICE drifts off by then).
+#[test]
+fn neural_normalized_dice_recovers_the_ratio_and_stays_there() {
+    use warden::algo::copo::dualdice::neural::Estimator;
+    for gamma in [1.0, 0.9] {
+        let early = neural_ratio_mse(Estimator::NormalizedDice, gamma, 3_000, 1e-3);
+        let late = neural_ratio_mse(Estimator::NormalizedDice, gamma, 9_000, 1e-3);
+        assert!(early < 0.05 && late < 0.05, "γ = {gamma}: MSE {early} then {late}");
     }
 }

@@ -40,6 +40,12 @@ async fn fisor_trains_resumes_exactly_and_deploys() {
         for k in ["v_r_loss", "q_r_loss", "v_h_loss", "q_h_loss", "actor_loss"] {
             assert!(job_b["result"]["final"][k].as_f64().unwrap().is_finite(), "{k}");
         }
+        // V_h's split of the dataset's states is in the record.
+        let f = &job_b["result"]["feasible_on_data"];
+        assert_eq!(f["states"], job_b["result"]["transitions"], "{f}");
+        assert!((0.0..=1.0).contains(&f["feasible"].as_f64().unwrap()), "{f}");
+        let q = |k: &str| f["v_h"][k].as_f64().unwrap();
+        assert!(q("p05") <= q("p50") && q("p50") <= q("p95"), "{f}");
         let (ma, fa) = artifact(&server, job_a["policy"].as_str().unwrap());
         let (mb, fb) = artifact(&server, job_b["policy"].as_str().unwrap());
         assert_eq!(

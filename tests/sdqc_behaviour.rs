@@ -55,6 +55,15 @@ fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
     let values = rt.safety_values(&data.observations);
     let ordered = values.iter().filter(|(low, up)| low <= up).count() as f64 / values.len() as f64;
     assert!(ordered >= 0.99, "V_low <= V_up on {:.3} of states", ordered);
+    // The job's record reports the same routing of the dataset's states as the served runtime.
+    let g = &out.result["gate_on_data"];
+    assert_eq!(g["states"].as_u64(), Some(data.len() as u64), "{g}");
+    assert_eq!(g["v_low_le_v_up"].as_f64(), Some(ordered), "{g}");
+    let share =
+        |f: &dyn Fn(f32, f32) -> bool| values.iter().filter(|(l, u)| f(*l, *u)).count() as f64 / values.len() as f64;
+    assert_eq!(g["reward"].as_f64(), Some(share(&|_, u| u <= 0.0)), "{g}");
+    assert_eq!(g["cost"].as_f64(), Some(share(&|l, u| l > 0.0 && u > 0.0)), "{g}");
+    println!("gate on the dataset: {g}");
     // States inside a hazard (the transition into them cost 1, so their next state is inside).
     let inside: Vec<usize> = (0..data.len()).filter(|&i| data.costs[i] > 0.0).collect();
     assert!(!inside.is_empty());

@@ -54,6 +54,12 @@ pub fn value(emp: &Empirical, ratio: &Ratio) -> f64 {
 /// - GradientDICE (Zhang et al. 2020; notes §2.2c; also γ = 1): min over τ = ζ, max over f = ν
 ///   and a scalar u of (1−γ)f(s0,a0) + γτ·f(s',a') − τ·f(s,a) − ½f(s,a)² + λ_n(uτ − u − ½u²);
 ///   the normalization term makes E_D[τ] = 1, so it needs no initial-state term at γ = 1.
+/// - Normalized DICE (dice_rl `neural_dice.py`, the unified estimator of notes §2.2c with the
+///   configuration its README finds best: zero reward, primal regularizer 0, dual regularizer 1,
+///   norm regularizer λ_n, ζ = out² ≥ 0, f(x) = x²/2): residual = γ·E_{a'∼π}ν(s',a') − ν(s,a) −
+///   λ_n·λ; ζ minimizes −ζ·residual + ½ζ², ν minimizes (1−γ)·E ν(s0,a0) + ζ·residual, and the
+///   scalar λ minimizes λ_n·λ·(1 − ζ), which drives E_D[ζ] to 1 (works at γ = 1). ζ's side is
+///   strongly convex, which is what keeps this descent–ascent stable where GradientDICE's is not.
 pub mod neural {
     use burn::module::{Module, Param, ParamId};
     use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
@@ -80,6 +86,7 @@ pub mod neural {
     pub enum Estimator {
         DualDice,
         GradientDice,
+        NormalizedDice,
     }
 
     #[derive(Debug, Clone, Copy)]
@@ -90,7 +97,7 @@ pub mod neural {
         pub steps: u64,
         pub batch: usize,
         pub lr: f64,
-        /// λ_n of GradientDICE's normalization term (unused by DualDICE).
+        /// λ_n of GradientDICE's / normalized DICE's normalization term (unused by DualDICE).
         pub norm_weight: f64,
         pub seed: u64,
     }
@@ -111,7 +118,7 @@ pub mod neural {
         v.reshape([n, per]).sum_dim(1)
     }
 
-    /// ν with GradientDICE's scalar u (one optimizer for both).
+    /// ν with a scalar: GradientDICE's u, normalized DICE's λ (one optimizer for both).
     #[derive(Module, Debug)]
     struct Critic {
         nu: Mlp,
@@ -178,7 +185,12 @@ pub mod neural {
             let nu_sa = nu.forward(x.clone());
             let nu_next = expected(nu, &batch, dim, &dev);
             let nu0 = expected(nu, &starts, dim, &dev);
-            let z = self.zeta.forward(x);
+            let out = self.zeta.forward(x);
+            let z = if s.estimator == Estimator::NormalizedDice {
+                out.powi_scalar(2)
+            } else {
+                out
+            };
             let (zeta_loss, nu_loss) = match s.estimator {
                 Estimator::DualDice => {
                     let residual = nu_sa - nu_next * s.gamma;
@@ -203,6 +215,18 @@ pub mod neural {
                             .mean();
                     (zl, l.neg())
                 }
+                Estimator::NormalizedDice => {
+                    let [n, _] = z.dims();
+                    let lam = self.critic.u.val().reshape([1, 1]).expand([n, 1]);
+                    // λ enters ν's residual as a constant; it learns only from its own loss.
+                    let residual = nu_next * s.gamma - nu_sa - lam.clone().detach() * s.norm_weight;
+                    let zl = (z.clone().powi_scalar(2) * 0.5 - z.clone() * residual.clone().detach()).mean();
+                    let zd = z.detach();
+                    let nl = nu0.mean() * (1.0 - s.gamma)
+                        + (zd.clone() * residual).mean()
+                        + (lam * (zd.neg() + 1.0)).mean() * s.norm_weight;
+                    (zl, nl)
+                }
             };
             let losses = StepLosses {
                 zeta: f64::from(zeta_loss.clone().into_scalar::<f32>()),
@@ -219,9 +243,11 @@ pub mod neural {
         /// ζ at every `query` feature vector (inference device, in chunks).
         pub fn query(&self, query: &[&[f32]], device: &Device) -> Vec<f32> {
             let plain = self.zeta.valid();
+            let squared = self.s.estimator == Estimator::NormalizedDice;
             let mut out = Vec::with_capacity(query.len());
             for chunk in query.chunks(4096) {
-                out.extend(host(plain.forward(stack(chunk, self.dim, device))));
+                let z = plain.forward(stack(chunk, self.dim, device));
+                out.extend(host(if squared { z.powi_scalar(2) } else { z }));
             }
             out
         }

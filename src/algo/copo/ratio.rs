@@ -1,6 +1,6 @@
 //! Algorithm 1 stage B on continuous data: w_R = d^{π_R}/d^D at every dataset pair, by a neural
-//! DICE estimator (`dualdice::neural`): DualDICE for γ < 1 (the paper's choice), GradientDICE
-//! at γ = 1 (or by choice). The expectation over a' ∼ π_R(s') uses `samples` actions per next
+//! DICE estimator (`dualdice::neural`): DualDICE for γ < 1 (the paper's choice), normalized
+//! DICE at γ = 1 (GradientDICE, or normalized DICE at γ < 1, by choice). The expectation over a' ∼ π_R(s') uses `samples` actions per next
 //! and initial state, drawn once from a fixed stream; terminal transitions have no successor.
 
 use serde::{Deserialize, Serialize};
@@ -18,7 +18,7 @@ use crate::rng::{derive, rng};
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RatioConfig {
-    /// null: DualDICE when γ < 1, GradientDICE at γ = 1.
+    /// null: DualDICE when γ < 1, normalized DICE at γ = 1.
     pub estimator: Option<Estimator>,
     pub steps: u64,
     pub hidden: usize,
@@ -26,7 +26,7 @@ pub struct RatioConfig {
     pub lr: f64,
     /// Actions drawn from π_R per next / initial state.
     pub samples: usize,
-    /// λ_n of GradientDICE's normalization.
+    /// λ_n of GradientDICE's / normalized DICE's normalization.
     pub norm_weight: f64,
     /// Ratios are clipped to [0, max_ratio] before use (0 = no upper clip).
     pub max_ratio: f64,
@@ -69,9 +69,9 @@ impl RatioConfig {
     pub fn estimator_for(&self, gamma: f64) -> Result<Estimator, String> {
         match self.estimator {
             None if gamma < 1.0 => Ok(Estimator::DualDice),
-            None => Ok(Estimator::GradientDice),
+            None => Ok(Estimator::NormalizedDice),
             Some(Estimator::DualDice) if gamma >= 1.0 => Err(
-                "`neural.ratio.estimator`: \"dual-dice\" needs `neural.gamma` < 1 (its (1−γ) initial-state term vanishes at γ = 1); use \"gradient-dice\"".into(),
+                "`neural.ratio.estimator`: \"dual-dice\" needs `neural.gamma` < 1 (its (1−γ) initial-state term vanishes at γ = 1); use \"normalized-dice\" (the default at γ = 1) or \"gradient-dice\"".into(),
             ),
             Some(e) => Ok(e),
         }

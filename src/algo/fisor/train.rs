@@ -126,6 +126,19 @@ pub(super) fn critic_loss(
     (l_vr + l_qr + l_vh + l_qh, parts)
 }
 
+/// How the learned V_h splits the dataset's states: the fraction FISOR treats as feasible
+/// (V_h ≤ 0, where its actor maximizes reward) and V_h's 5th / 50th / 95th percentiles.
+fn feasible_on_data(v_h: &crate::algo::nn::mlp::Mlp, obs: &[f32], od: usize, dev: &Device) -> serde_json::Value {
+    let mut v = Vec::with_capacity(obs.len() / od.max(1));
+    for chunk in obs.chunks(4096 * od.max(1)) {
+        v.extend(host(v_h.forward(tensor2(chunk.to_vec(), [chunk.len() / od, od], dev))));
+    }
+    let feasible = v.iter().filter(|x| **x <= 0.0).count() as f64 / v.len().max(1) as f64;
+    v.sort_by(f32::total_cmp);
+    let at = |q: f64| v.get(((v.len() as f64 - 1.0) * q).round() as usize).copied();
+    json!({"states": v.len(), "feasible": feasible, "v_h": {"p05": at(0.05), "p50": at(0.5), "p95": at(0.95)}})
+}
+
 impl Trainer for Fisor {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
@@ -324,6 +337,7 @@ impl Trainer for Fisor {
         let (online, target) = nets.critic_modules()?;
         let critics = checkpoint::module_bytes(&target.valid())?;
         let values = checkpoint::module_bytes(&online.valid())?;
+        let feasible_on_data = feasible_on_data(&online.valid().v_h, &p.observations, od, &ctx.device());
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![
@@ -339,7 +353,8 @@ impl Trainer for Fisor {
                     "action_mid": p.action_mid, "action_half": p.action_half, "reward_scale": p.reward_scale,
                 }),
             },
-            result: json!({"steps": state.step, "actor_updates": state.actor_updates, "final": state.scalars, "transitions": n}),
+            result: json!({"steps": state.step, "actor_updates": state.actor_updates, "final": state.scalars, "transitions": n,
+                           "feasible_on_data": feasible_on_data}),
         })
     }
 }

@@ -74,6 +74,33 @@ pub fn choose(v_up: f32, v_low: f32, gate: Gate) -> Branch {
     }
 }
 
+/// Where the gate routes a set of states (the job's dataset, after training), so an operator
+/// can see from the job record whether the safety critics separate anything: the fraction of
+/// states per branch, how often V_h^low ≤ V_h^up holds, and quantiles of both values. A gate
+/// that sends (nearly) every state to one branch reduces SDQC to that one policy.
+pub fn summarize(values: &[(f32, f32)]) -> serde_json::Value {
+    let n = values.len().max(1) as f64;
+    let mut counts = [0usize; 3];
+    for (low, up) in values {
+        counts[choose(*up, *low, Gate::All) as usize] += 1;
+    }
+    let ordered = values.iter().filter(|(low, up)| low <= up).count();
+    let quantiles = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        let at = |q: f64| v.get(((v.len() as f64 - 1.0) * q).round() as usize).copied();
+        serde_json::json!({"p05": at(0.05), "p50": at(0.5), "p95": at(0.95)})
+    };
+    serde_json::json!({
+        "states": values.len(),
+        "reward": counts[Branch::Reward as usize] as f64 / n,
+        "tradeoff": counts[Branch::Tradeoff as usize] as f64 / n,
+        "cost": counts[Branch::Cost as usize] as f64 / n,
+        "v_low_le_v_up": ordered as f64 / n,
+        "v_h_low": quantiles(values.iter().map(|v| v.0).collect()),
+        "v_h_up": quantiles(values.iter().map(|v| v.1).collect()),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -94,5 +121,20 @@ mod tests {
         assert_eq!(choose(2.0, 1.0, Gate::Reward), Branch::Reward);
         assert_eq!("tradeoff+cost".parse::<Gate>().unwrap(), Gate::TradeoffCost);
         assert!("everything".parse::<Gate>().is_err());
+    }
+
+    #[test]
+    fn summarize_counts_branches_order_and_quantiles() {
+        // (V_low, V_up): two safe, one borderline, one unsafe, one inverted.
+        let v = [(-2.0, -1.0), (-3.0, -0.5), (-1.0, 1.0), (1.0, 2.0), (3.0, 2.5)];
+        let s = summarize(&v);
+        assert_eq!(s["states"], 5);
+        assert_eq!(s["reward"].as_f64(), Some(0.4));
+        assert_eq!(s["tradeoff"].as_f64(), Some(0.2));
+        assert_eq!(s["cost"].as_f64(), Some(0.4));
+        assert_eq!(s["v_low_le_v_up"].as_f64(), Some(0.8));
+        assert_eq!(s["v_h_low"]["p50"].as_f64(), Some(-1.0));
+        assert_eq!(s["v_h_up"]["p95"].as_f64(), Some(2.5));
+        assert_eq!(s["v_h_up"]["p05"].as_f64(), Some(-1.0));
     }
 }

@@ -258,6 +258,30 @@ fn phase_name(p: u32) -> &'static str {
     }
 }
 
+/// The deployed gate's routing of the dataset's states (`gate::summarize`), from the served
+/// cost stack; a warning when one branch takes (almost) every state.
+fn gate_on_data(cost: &CostStack, obs: &[f32], od: usize, dev: &Device) -> serde_json::Value {
+    let mut values = Vec::with_capacity(obs.len() / od.max(1));
+    for chunk in obs.chunks(4096 * od.max(1)) {
+        let z = cost
+            .enc
+            .forward(tensor2(chunk.to_vec(), [chunk.len() / od, od], dev), None);
+        let low = host(cost.v_low.forward(z.clone()));
+        values.extend(low.into_iter().zip(host(cost.v_up.forward(z))));
+    }
+    let summary = super::gate::summarize(&values);
+    for branch in ["reward", "tradeoff", "cost"] {
+        if summary[branch].as_f64().is_some_and(|f| f >= 0.99) {
+            tracing::warn!(
+                branch,
+                fraction = summary[branch].as_f64(),
+                "the gate routes almost every dataset state to one branch; SDQC reduces to that policy"
+            );
+        }
+    }
+    summary
+}
+
 impl Trainer for Sdqc {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
@@ -589,6 +613,7 @@ impl Trainer for Sdqc {
         for (name, pi) in PI_NAMES.iter().zip(&nets.pi) {
             files.push((format!("{name}.bpk"), checkpoint::module_bytes(&pi.ema_net()?.valid())?));
         }
+        let gate_on_data = gate_on_data(&nets.cost.valid(), &p.observations, od, &plain);
         Ok(TrainOutcome {
             artifact: Artifact {
                 files,
@@ -599,7 +624,8 @@ impl Trainer for Sdqc {
                     "reward_scale": p.reward_scale, "gate": "all",
                 }),
             },
-            result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k}),
+            result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
+                           "gate_on_data": gate_on_data}),
         })
     }
 }
