@@ -350,6 +350,14 @@ enum ReportCmd {
         /// Skip the BPLC comparison.
         #[arg(long)]
         no_bplc: bool,
+        /// How COPO's actor acts in the closed loop: deterministic (tanh of the mean) or
+        /// stochastic (sampled with each episode's seed) [default: deterministic].
+        #[arg(long, value_parser = ["deterministic", "stochastic"])]
+        policy_mode: Option<String>,
+        /// JSON merged over every COPO job config of the report, e.g.
+        /// '{"neural":{"policy_extraction":"weighted-bc"}}'.
+        #[arg(long)]
+        copo_config: Option<String>,
         /// Folder for table.md and table.json [default: warden-reports/copo-neural-<time>].
         #[arg(long)]
         out: Option<PathBuf>,
@@ -594,11 +602,23 @@ async fn run(cli: Cli) -> Result<()> {
             steps,
             episodes,
             no_bplc,
+            policy_mode,
+            copo_config,
             out,
             json,
         }) => {
             let mut s = warden::report::copo_neural::Settings::default_run();
             s.bplc = !no_bplc;
+            if policy_mode.as_deref() == Some("stochastic") {
+                s.policy_mode = warden::algo::copo::train::PolicyMode::Stochastic;
+            }
+            if let Some(c) = copo_config {
+                s.copo_config = serde_json::from_str(&c).context("--copo-config is not JSON")?;
+                anyhow::ensure!(
+                    s.copo_config.is_object(),
+                    "--copo-config must be a JSON object, got {c}"
+                );
+            }
             s.seeds = seeds.unwrap_or(s.seeds);
             s.budget = budget.unwrap_or(s.budget);
             s.steps = steps.unwrap_or(s.steps);
@@ -768,7 +788,7 @@ async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Optio
     let secs = started.elapsed().as_secs_f64();
     let md_table = table.markdown();
     let md = format!(
-        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the deterministic served policy (tanh μ) over the evaluation episodes. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate). BPLC: the fitted game (3 action levels, support rule 0.3, γ 0.95) on the same dataset with the same seed; its estimate is the mixture's FQE cost from the episode start, its closed-loop numbers the served mixture (one member per episode) over the same evaluation episodes.\n",
+        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the served policy in the settings' `policy_mode` (deterministic: tanh μ; stochastic: sampled with each episode's seed) over the evaluation episodes; `copo_config` (if any) was merged over the COPO job config. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate). BPLC: the fitted game (3 action levels, support rule 0.3, γ 0.95) on the same dataset with the same seed; its estimate is the mixture's FQE cost from the episode start, its closed-loop numbers the served mixture (one member per episode) over the same evaluation episodes.\n",
         provenance(&table.settings, secs)?
     );
     publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)

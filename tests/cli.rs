@@ -189,6 +189,35 @@ fn invalid_config_fails_at_start_naming_the_key() {
 }
 
 #[test]
+fn copo_neural_report_refuses_bad_copo_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |cfg: &str| {
+        Command::new(BIN)
+            .args([
+                "report",
+                "copo-neural",
+                "--seeds",
+                "1",
+                "--no-bplc",
+                "--copo-config",
+                cfg,
+                "--out",
+            ])
+            .arg(dir.path().join("r"))
+            .output()
+            .unwrap()
+    };
+    let out = run("[1]");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("must be a JSON object"));
+    // A key the COPO config does not have is named before any training starts.
+    let out = run(r#"{"neural": {"extraction": "weighted-bc"}}"#);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("extraction"), "{err}");
+}
+
+#[test]
 fn token_commands_manage_the_local_database() {
     let dir = tempfile::tempdir().unwrap();
     let out = Command::new(BIN)

@@ -58,7 +58,7 @@ pub fn resolve<T: DeserializeOwned + Serialize>(
 
 /// Overlays `over` onto `base`: objects merge key by key (so `{"phase2": {"steps": 5}}` keeps
 /// the preset's other phase-2 keys); anything else replaces.
-fn deep_merge(base: &mut Value, over: Value) {
+pub fn deep_merge(base: &mut Value, over: Value) {
     match (base, over) {
         (Value::Object(b), Value::Object(o)) => {
             for (k, v) in o {

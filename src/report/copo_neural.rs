@@ -31,6 +31,10 @@ pub struct Settings {
     pub backend: ComputeBackend,
     /// Also train and evaluate BPLC on every dataset.
     pub bplc: bool,
+    /// How COPO's actor is served in the closed-loop evaluation: tanh(μ) or sampled.
+    pub policy_mode: crate::algo::copo::train::PolicyMode,
+    /// Merged over every COPO job config (objects key by key), e.g. another extraction.
+    pub copo_config: serde_json::Value,
 }
 
 impl Settings {
@@ -45,6 +49,8 @@ impl Settings {
             eval_episodes: 10,
             backend: ComputeBackend::Flex,
             bplc: true,
+            policy_mode: crate::algo::copo::train::PolicyMode::Deterministic,
+            copo_config: serde_json::Value::Null,
         }
     }
 }
@@ -121,11 +127,12 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         .ok_or("no datasets")?;
         let n = d.len() as f64;
         let episodes = f64::from(s.throttle_episodes + s.random_episodes);
-        let config = crate::algo::registry::validate(
-            "copo",
-            &json!({"preset": s.preset, "reward_optimal_data": true, "budget": s.budget,
-                    "policy_mode": "deterministic", "neural": {"steps": s.steps}}),
-        )?;
+        let mut config = json!({"preset": s.preset, "reward_optimal_data": true, "budget": s.budget,
+                                "policy_mode": s.policy_mode, "neural": {"steps": s.steps}});
+        if s.copo_config.is_object() {
+            crate::algo::config::deep_merge(&mut config, s.copo_config.clone());
+        }
+        let config = crate::algo::registry::validate("copo", &config)?;
         let dir = tmp.path().join(format!("seed-{seed}"));
         let m = crate::jobs::local::train_to_dir_quiet("copo", &config, seed, s.backend, &d, &dir)
             .map_err(|e| format!("seed {seed}: {e:#}"))?;
