@@ -267,6 +267,46 @@ fn neural_copo_runs_algorithm_1_stages_a_to_c_on_non_optimal_data() {
     assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
 }
 
+/// The paper's average-reward setting (γ = 1 in every stage): AlgaeDICE's γ = 1 form, the
+/// default ratio estimator there (normalized DICE) and the average-reward projection, on the
+/// same data as the discounted run above. Known and kept visible: on this data ζ has the right
+/// shape (π_R's reward and cost) but its mass collapses (E_D[ζ] ≈ 0.002, effective sample
+/// fraction ≈ 0.4 %) — π_R's actions are off the data's support almost everywhere. Stage C
+/// self-normalizes per batch, so it still binds and lowers the cost, but with about one
+/// effective sample per batch its estimate misses the budget (E_d*[c] 0.418 here, 0.328 after
+/// 10,000 ratio steps; β = 0.35), which is why the budget is not asserted at γ = 1. A primal
+/// regularizer on ν restores the mass but flattens the shape (measured, not kept).
+#[test]
+fn neural_copo_runs_algorithm_1_at_gamma_one_with_normalized_dice() {
+    let d = mostly_cautious_data(21);
+    let n = d.len() as f64;
+    let data_reward = f64::from(d.rewards.iter().sum::<f32>()) / n;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("average");
+    let r = train(
+        &d,
+        json!({"preset": "tiny", "budget": 0.35, "policy_mode": "deterministic",
+               "neural": {"gamma": 1.0, "steps": 6_000, "reward_policy": {"steps": 8_000, "gamma": 1.0},
+                          "ratio": {"steps": 3_000}}}),
+        1,
+        &dir,
+    );
+    eprintln!("γ = 1: {r:#}\ndata reward/step {data_reward:.4}");
+    let ratio = &r["reward_ratio"];
+    assert_eq!(ratio["estimator"], "normalized-dice");
+    let (rw, rc) = (result_f(ratio, "reward_estimate"), result_f(ratio, "cost_estimate"));
+    assert!(rw > 2.0 * data_reward, "π_R's reward {rw} vs the data's {data_reward}");
+    assert!(rc > 0.6, "π_R runs above v_max most of the time: cost {rc}");
+    assert!(result_f(ratio, "max") > 0.0, "{ratio}");
+    assert!(result_f(&r, "lambda") > 0.5, "the budget binds against d^R: {r}");
+    let est = result_f(&r, "cost_estimate");
+    assert!(
+        est < rc - 0.2,
+        "the projection lowers the cost: E_d*[c] {est} vs E_dR[c] {rc}"
+    );
+    eprintln!("γ = 1: E_d*[c] {est:.3} against β = 0.35 (not asserted, see above)");
+}
+
 /// A staged run (stages A–C, 60 steps each) stopped inside each stage and resumed from the
 /// shutdown checkpoint ends bitwise where the uninterrupted run ends; the checkpoints carry the
 /// stage's phase and the job-wide step, and only projection checkpoints are evaluable.
