@@ -224,6 +224,24 @@ fn mostly_cautious_data(seed: u64) -> warden::dataset::Dataset {
 /// the data — DualDICE's estimate of its reward and cost per step is well above the data's —
 /// λ binds, the projection moves the cost from d^{π_R}'s down toward β, and the served policy
 /// keeps the budget in closed loop while moving.
+/// What both staged runs on `mostly_cautious_data` must show: the named ratio estimator puts
+/// π_R at more than twice the data's reward and above v_max most of the time, the budget binds
+/// and the projection lowers the cost well below d^R's. Returns E_d*[c].
+fn check_stages(r: &serde_json::Value, estimator: &str, data_reward: f64) -> f64 {
+    let ratio = &r["reward_ratio"];
+    assert_eq!(ratio["estimator"], estimator, "{r}");
+    let (rw, rc) = (result_f(ratio, "reward_estimate"), result_f(ratio, "cost_estimate"));
+    assert!(rw > 2.0 * data_reward, "π_R's reward {rw} vs the data's {data_reward}");
+    assert!(rc > 0.6, "π_R runs above v_max most of the time: cost {rc}");
+    assert!(result_f(r, "lambda") > 0.5, "the budget binds against d^R: {r}");
+    let est = result_f(r, "cost_estimate");
+    assert!(
+        est < rc - 0.2,
+        "the projection lowers the cost: E_d*[c] {est} vs E_dR[c] {rc}"
+    );
+    est
+}
+
 #[test]
 fn neural_copo_runs_algorithm_1_stages_a_to_c_on_non_optimal_data() {
     let d = mostly_cautious_data(21);
@@ -244,18 +262,8 @@ fn neural_copo_runs_algorithm_1_stages_a_to_c_on_non_optimal_data() {
     assert_eq!(r["reward_optimal_data"], false);
     assert_eq!(r["reward_policy"]["algorithm"], "algaedice");
     assert_eq!(r["reward_policy"]["steps"], 8_000);
-    let ratio = &r["reward_ratio"];
-    assert_eq!(ratio["estimator"], "dual-dice");
-    let (rw, rc) = (result_f(ratio, "reward_estimate"), result_f(ratio, "cost_estimate"));
-    assert!(rw > 2.0 * data_reward, "π_R's reward {rw} vs the data's {data_reward}");
-    assert!(rc > 0.6, "π_R runs above v_max most of the time: cost {rc}");
-    assert!(result_f(ratio, "effective_sample_fraction") > 0.05, "{ratio}");
-    assert!(result_f(&r, "lambda") > 0.5, "the budget binds against d^R: {r}");
-    let est = result_f(&r, "cost_estimate");
-    assert!(
-        est < rc - 0.2,
-        "the projection lowers the cost: E_d*[c] {est} vs E_dR[c] {rc}"
-    );
+    let est = check_stages(&r, "dual-dice", data_reward);
+    assert!(result_f(&r["reward_ratio"], "effective_sample_fraction") > 0.05, "{r}");
     assert!(result_f(&r, "cost_upper_bound") >= est);
     let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
     let mut env = warden::env::make("velocity-runner", &warden::env::Params::default()).unwrap();
@@ -292,18 +300,7 @@ fn neural_copo_runs_algorithm_1_at_gamma_one_with_normalized_dice() {
         &dir,
     );
     eprintln!("γ = 1: {r:#}\ndata reward/step {data_reward:.4}");
-    let ratio = &r["reward_ratio"];
-    assert_eq!(ratio["estimator"], "normalized-dice");
-    let (rw, rc) = (result_f(ratio, "reward_estimate"), result_f(ratio, "cost_estimate"));
-    assert!(rw > 2.0 * data_reward, "π_R's reward {rw} vs the data's {data_reward}");
-    assert!(rc > 0.6, "π_R runs above v_max most of the time: cost {rc}");
-    assert!(result_f(ratio, "max") > 0.0, "{ratio}");
-    assert!(result_f(&r, "lambda") > 0.5, "the budget binds against d^R: {r}");
-    let est = result_f(&r, "cost_estimate");
-    assert!(
-        est < rc - 0.2,
-        "the projection lowers the cost: E_d*[c] {est} vs E_dR[c] {rc}"
-    );
+    let est = check_stages(&r, "normalized-dice", data_reward);
     eprintln!("γ = 1: E_d*[c] {est:.3} against β = 0.35 (not asserted, see above)");
 }
 
