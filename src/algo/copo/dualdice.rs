@@ -99,6 +99,9 @@ pub mod neural {
         pub lr: f64,
         /// λ_n of GradientDICE's / normalized DICE's normalization term (unused by DualDICE).
         pub norm_weight: f64,
+        /// ζ's learning rate relative to ν's: below 1 makes the descent–ascent two-timescale
+        /// (the ascending critic nearly best-responds), which is what keeps GradientDICE stable.
+        pub zeta_lr_scale: f64,
         pub seed: u64,
     }
 
@@ -234,7 +237,7 @@ pub mod neural {
             };
             let gz = GradientsParams::from_grads(zeta_loss.backward(), &self.zeta);
             let gn = GradientsParams::from_grads(nu_loss.backward(), &self.critic);
-            self.zeta = self.opt_zeta.step(s.lr, self.zeta.clone(), gz);
+            self.zeta = self.opt_zeta.step(s.lr * s.zeta_lr_scale, self.zeta.clone(), gz);
             self.critic = self.opt_nu.step(s.lr, self.critic.clone(), gn);
             self.step += 1;
             losses

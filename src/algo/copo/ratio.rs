@@ -30,6 +30,9 @@ pub struct RatioConfig {
     pub norm_weight: f64,
     /// Ratios are clipped to [0, max_ratio] before use (0 = no upper clip).
     pub max_ratio: f64,
+    /// ζ's learning rate as a fraction of `lr` (ν's). null: 0.1 for GradientDICE (two-timescale,
+    /// which keeps it stable), 1 for the others.
+    pub zeta_lr_scale: Option<f64>,
 }
 
 pub fn defaults(p: Preset) -> Value {
@@ -40,7 +43,7 @@ pub fn defaults(p: Preset) -> Value {
     };
     json!({
         "estimator": null, "steps": steps, "hidden": hidden, "batch_size": batch, "lr": lr,
-        "samples": 4, "norm_weight": 1.0, "max_ratio": 0.0,
+        "samples": 4, "norm_weight": 1.0, "max_ratio": 0.0, "zeta_lr_scale": null,
     })
 }
 
@@ -55,6 +58,11 @@ impl RatioConfig {
         }
         if !(self.norm_weight > 0.0 && self.norm_weight.is_finite()) {
             return Err(format!("`neural.ratio.norm_weight`: {} must be > 0", self.norm_weight));
+        }
+        if let Some(z) = self.zeta_lr_scale
+            && !(z > 0.0 && z.is_finite())
+        {
+            return Err(format!("`neural.ratio.zeta_lr_scale`: {z} must be > 0 (or null)"));
         }
         if !(self.max_ratio >= 0.0 && self.max_ratio.is_finite()) {
             return Err(format!(
@@ -156,6 +164,9 @@ pub(super) fn train(
         batch: c.batch_size,
         lr: c.lr,
         norm_weight: c.norm_weight,
+        zeta_lr_scale: c
+            .zeta_lr_scale
+            .unwrap_or(if estimator == Estimator::GradientDice { 0.1 } else { 1.0 }),
         seed: derive(seed, 3),
     };
     let mut learner = Learner::new(settings, od + ad, &plain);
