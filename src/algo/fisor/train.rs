@@ -17,7 +17,7 @@ use crate::algo::nn::diffusion::VpSchedule;
 use crate::algo::nn::fasttrain::TrainEngine;
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
-use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, host_masks};
+use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, HostMasks};
 use crate::algo::nn::mlp::Activation;
 use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::{ema, host, normal, tensor2};
@@ -216,6 +216,7 @@ impl Trainer for Fisor {
         // The fast critics' batch columns: s, s', a, r, h, mask (reused every step).
         let mut fast_buf: [Vec<f32>; 6] = Default::default();
         let mut noisy = Vec::new();
+        let mut actor_masks = HostMasks::default();
         while state.step < c.steps {
             if let Some(stop) = ctx.stop_requested() {
                 if stop == Stop::Shutdown {
@@ -268,6 +269,7 @@ impl Trainer for Fisor {
                 let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..schedule.steps())).collect();
                 schedule.noise(&a_host, &zeta, &j, ad, &mut noisy);
                 let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
+                let masks = actor_masks.draw(c.actor.blocks, bs, c.actor.hidden, c.actor.dropout, g);
                 let batch = EpsBatch {
                     rows: bs,
                     noisy: &noisy,
@@ -275,7 +277,7 @@ impl Trainer for Fisor {
                     t: &t,
                     target: &zeta,
                     weights: Some(&w),
-                    masks: host_masks(c.actor.blocks, bs, c.actor.hidden, c.actor.dropout, g),
+                    masks,
                 };
                 let k = state.actor_updates.min(c.actor_lr_decay_steps) as f64 / c.actor_lr_decay_steps.max(1) as f64;
                 let lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * k).cos());

@@ -59,8 +59,14 @@ pub fn normal(n: usize, rng: &mut Rng) -> Vec<f32> {
 
 /// An inverted-dropout mask (1/(1-p) kept, 0 dropped) drawn on the host.
 pub fn dropout_mask(n: usize, p: f64, rng: &mut Rng) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n);
+    fill_dropout_mask(&mut out, n, p, rng);
+    out
+}
+
+/// [`dropout_mask`] into a reused buffer (the same draws, so the same mask).
+pub fn fill_dropout_mask(out: &mut Vec<f32>, n: usize, p: f64, rng: &mut Rng) {
     let keep = (1.0 - p) as f32;
-    (0..n)
-        .map(|_| if rng.random::<f64>() < p { 0.0 } else { 1.0 / keep })
-        .collect()
+    out.clear();
+    out.extend((0..n).map(|_| if rng.random::<f64>() < p { 0.0 } else { 1.0 / keep }));
 }

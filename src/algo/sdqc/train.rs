@@ -25,7 +25,7 @@ use crate::algo::nn::diffusion::{ContinuousVp, T_MAX, T_MIN, VpSchedule, dpm_sol
 use crate::algo::nn::encoder::{EncoderKind, EncoderShape};
 use crate::algo::nn::fasttrain::TrainEngine;
 use crate::algo::nn::fasttrain::adam::Adam;
-use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, host_masks, load_burn_optimizer};
+use crate::algo::nn::fasttrain::learner::{EpsBatch, EpsLearner, HostMasks, load_burn_optimizer};
 use crate::algo::nn::frozen::kernels::concat_rows;
 use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::{dropout_mask, ema, host, normal, tensor2};
@@ -341,6 +341,7 @@ impl Trainer for Sdqc {
         let sched = VpSchedule::new(c.diffusion_steps);
 
         // Phase 1a: the behaviour cloner (continuous-time ε-prediction).
+        let mut bc_masks = HostMasks::default();
         while state.phase == 1 && state.step < c.phase1.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
             let g = &mut state.rng;
@@ -357,6 +358,7 @@ impl Trainer for Sdqc {
                 .collect();
             let t: Vec<f32> = ts.iter().map(|v| *v as f32).collect();
             let n1 = &c.phase1.net;
+            let masks = bc_masks.draw(n1.blocks, bs, n1.hidden, n1.dropout, g);
             let batch = EpsBatch {
                 rows: bs,
                 noisy: &noisy,
@@ -364,7 +366,7 @@ impl Trainer for Sdqc {
                 t: &t,
                 target: &zeta,
                 weights: None,
-                masks: host_masks(n1.blocks, bs, n1.hidden, n1.dropout, g),
+                masks,
             };
             let l = nets.bc.step(c.phase1.lr, batch, &dev)?;
             self.after_step(ctx, &nets, &mut state, c.phase1.steps, &[("bc_loss", l)])?;
@@ -522,6 +524,7 @@ impl Trainer for Sdqc {
             (&nets.reward_t, &nets.cost_t),
             &plain,
         );
+        let mut pi_masks = HostMasks::default();
         while state.phase == 3 && state.step < p3.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
             let g = &mut state.rng;
@@ -573,6 +576,7 @@ impl Trainer for Sdqc {
                 let mut noisy = Vec::new();
                 sched.noise(&a_buf, &zeta, &j, ad, &mut noisy);
                 let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
+                let masks = pi_masks.draw(p3.net.blocks, bs, p3.net.hidden, p3.net.dropout, g);
                 let batch = EpsBatch {
                     rows: bs,
                     noisy: &noisy,
@@ -580,7 +584,7 @@ impl Trainer for Sdqc {
                     t: &t,
                     target: &zeta,
                     weights: Some(&w[pi_i]),
-                    masks: host_masks(p3.net.blocks, bs, p3.net.hidden, p3.net.dropout, g),
+                    masks,
                 };
                 losses[pi_i] = nets.pi[pi_i].step(lr, batch, &dev)?;
                 nets.pi[pi_i].ema_update(p3.actor_tau);

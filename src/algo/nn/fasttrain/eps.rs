@@ -4,7 +4,7 @@
 
 use crate::algo::nn::LN_EPS;
 use crate::algo::nn::frozen::kernels::{
-    add_col_sums, broadcast_rows, layer_norm_backward, layer_norm_train, matmul_t, mish, mish_grad,
+    add_col_sums, broadcast_rows, layer_norm_backward, layer_norm_train, matmul_t, mish_grad, mish_into,
 };
 use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
 
@@ -226,9 +226,7 @@ impl EpsLayout {
             }
         }
         dense(p, self.cond1, &w.tf, rows, &mut w.c1, threads);
-        w.m1.clear();
-        w.m1.extend_from_slice(&w.c1);
-        mish(&mut w.m1);
+        mish_into(sized(&mut w.m1, w.c1.len()), &w.c1);
         let (a, ci, cd) = (self.act, self.cond_in, self.cond2.o);
         // x0 = [a_t, cond_in, time conditioning]; the time part is written by the cond2 layer.
         let width = a + ci + cd;
@@ -281,19 +279,14 @@ impl EpsLayout {
                 LN_EPS as f32,
             );
             dense(p, b.up, &w.ln[i], rows, &mut w.u[i], threads);
-            let mu = &mut w.mu[i];
-            mu.clear();
-            mu.extend_from_slice(&w.u[i]);
-            mish(mu);
+            mish_into(sized(&mut w.mu[i], w.u[i].len()), &w.u[i]);
             let next = &mut rest[0];
-            dense(p, b.down, mu, rows, next, threads);
+            dense(p, b.down, &w.mu[i], rows, next, threads);
             for (n, r) in next.iter_mut().zip(x) {
                 *n += r;
             }
         }
-        w.mo.clear();
-        w.mo.extend_from_slice(&w.h[nb]);
-        mish(&mut w.mo);
+        mish_into(sized(&mut w.mo, w.h[nb].len()), &w.h[nb]);
         dense(p, self.out, &w.mo, rows, &mut w.out, threads);
     }
 

@@ -36,7 +36,7 @@ pub struct EpsBatch<'a> {
     pub t: &'a [f32],
     pub target: &'a [f32],
     pub weights: Option<&'a [f32]>,
-    pub masks: Option<Vec<Vec<f32>>>,
+    pub masks: Option<&'a [Vec<f32>]>,
 }
 
 pub struct EpsLearner {
@@ -84,7 +84,7 @@ impl EpsLearner {
         let threads = self.threads;
         if let Some(f) = &mut self.fast {
             f.grad.fill(0.0);
-            let masks = b.masks.as_deref();
+            let masks = b.masks;
             f.layout
                 .forward(&f.p, &mut f.work, b.noisy, b.cond, b.t, masks, b.rows, threads);
             let loss = f
@@ -97,7 +97,7 @@ impl EpsLearner {
         let hidden = self.net.hidden();
         let masks = b
             .masks
-            .map(|ms| ms.into_iter().map(|m| tensor2(m, [rows, hidden], dev)).collect());
+            .map(|ms| ms.iter().map(|m| tensor2(m.clone(), [rows, hidden], dev)).collect());
         let eps = self.net.forward(
             tensor2(b.noisy.to_vec(), [rows, a], dev),
             tensor2(b.cond.to_vec(), [rows, ci], dev),
@@ -204,25 +204,56 @@ pub fn load_burn_optimizer(o: ModuleOptimizer, blob: &[u8], what: &str) -> Resul
 }
 
 /// Inverted-dropout masks for one forward, one [rows × hidden] per block, drawn from `rng` in
-/// the order `resnet::masks` draws them (so both engines see the same masks); `None` for p = 0.
-pub fn host_masks(
-    blocks: usize,
-    rows: usize,
-    hidden: usize,
-    p: f64,
-    rng: &mut crate::rng::Rng,
-) -> Option<Vec<Vec<f32>>> {
-    (p > 0.0).then(|| {
-        (0..blocks)
-            .map(|_| crate::algo::nn::dropout_mask(rows * hidden, p, rng))
-            .collect()
-    })
+/// the order `resnet::masks` draws them (so both engines see the same masks), kept from step to
+/// step so the paper-size actors (3 × 1024 × 256 per update) do not allocate and fault in
+/// fresh pages every time.
+#[derive(Debug, Default)]
+pub struct HostMasks {
+    bufs: Vec<Vec<f32>>,
+}
+
+impl HostMasks {
+    /// Draws the masks for one forward; `None` (and no draws) for p = 0.
+    pub fn draw(
+        &mut self,
+        blocks: usize,
+        rows: usize,
+        hidden: usize,
+        p: f64,
+        rng: &mut crate::rng::Rng,
+    ) -> Option<&[Vec<f32>]> {
+        if p <= 0.0 {
+            return None;
+        }
+        self.bufs.resize_with(blocks, Vec::new);
+        for b in &mut self.bufs[..blocks] {
+            crate::algo::nn::fill_dropout_mask(b, rows * hidden, p, rng);
+        }
+        Some(&self.bufs[..blocks])
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rng::rng;
+    use rand::RngExt as _;
+
+    /// Reused buffers draw exactly the masks fresh ones would, step after step.
+    #[test]
+    fn host_masks_are_the_fresh_draws() {
+        let (mut a, mut b) = (rng(3), rng(3));
+        let mut masks = HostMasks::default();
+        for rows in [5, 9, 2] {
+            let got = masks.draw(2, rows, 4, 0.25, &mut a).unwrap().to_vec();
+            let want: Vec<Vec<f32>> = (0..2)
+                .map(|_| crate::algo::nn::dropout_mask(rows * 4, 0.25, &mut b))
+                .collect();
+            assert_eq!(got, want);
+        }
+        assert!(masks.draw(2, 5, 4, 0.0, &mut a).is_none());
+        assert_eq!(a.random::<u64>(), b.random::<u64>(), "p = 0 draws nothing");
+    }
 
     #[test]
     fn blobs_round_trip_per_engine_and_the_other_engine_is_refused() {

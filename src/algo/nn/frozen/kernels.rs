@@ -133,6 +133,7 @@ macro_rules! dispatch {
 }
 
 dispatch!(mish_serial, mish_generic, (xs: &mut [f32]));
+dispatch!(mish_into_serial, mish_into_generic, (out: &mut [f32], x: &[f32]));
 dispatch!(layer_norm, layer_norm_generic, (out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], eps: f32));
 dispatch!(add_rows, add_rows_generic, (out: &mut [f32], row: &[f32]));
 
@@ -149,6 +150,20 @@ pub fn mish(xs: &mut [f32]) {
     }
     let chunk = xs.len().div_ceil(rayon::current_num_threads());
     xs.par_chunks_mut(chunk).for_each(mish_serial);
+}
+
+/// `out ← Mish(x)` (bitwise what [`mish`] computes in place; saves the copy when the input
+/// must be kept for the backward pass).
+pub fn mish_into(out: &mut [f32], x: &[f32]) {
+    use rayon::prelude::*;
+    assert_eq!(out.len(), x.len(), "mish_into lengths");
+    if x.len() < PAR_ELEMENTS || rayon::current_num_threads() < 2 {
+        return mish_into_serial(out, x);
+    }
+    let chunk = x.len().div_ceil(rayon::current_num_threads());
+    out.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(o, x)| mish_into_serial(o, x));
 }
 
 /// `g ← g · Mish′(x)` (see `mish_grad_generic`).
@@ -195,6 +210,13 @@ pub fn mish1(x: f32) -> f32 {
 fn mish_generic(xs: &mut [f32]) {
     for v in xs {
         *v = mish1(*v);
+    }
+}
+
+#[inline(always)]
+fn mish_into_generic(out: &mut [f32], x: &[f32]) {
+    for (o, v) in out.iter_mut().zip(x) {
+        *o = mish1(*v);
     }
 }
 
@@ -393,6 +415,12 @@ mod tests {
         pool.install(|| mish(&mut split));
         mish_serial(&mut serial);
         assert_eq!(split, serial);
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let mut into = vec![f32::NAN; n];
+            pool.install(|| mish_into(&mut into, &x));
+            assert_eq!(into, serial, "mish_into on {threads} thread(s)");
+        }
         let g0: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.003).cos()).collect();
         let (mut gs, mut gt) = (g0.clone(), g0);
         pool.install(|| mish_grad(&mut gs, &x));
