@@ -155,27 +155,25 @@ pub fn mish(xs: &mut [f32]) {
 /// `out ← Mish(x)` (bitwise what [`mish`] computes in place; saves the copy when the input
 /// must be kept for the backward pass).
 pub fn mish_into(out: &mut [f32], x: &[f32]) {
-    use rayon::prelude::*;
     assert_eq!(out.len(), x.len(), "mish_into lengths");
-    if x.len() < PAR_ELEMENTS || rayon::current_num_threads() < 2 {
-        return mish_into_serial(out, x);
-    }
-    let chunk = x.len().div_ceil(rayon::current_num_threads());
-    out.par_chunks_mut(chunk)
-        .zip(x.par_chunks(chunk))
-        .for_each(|(o, x)| mish_into_serial(o, x));
+    split_pairs(out, x, mish_into_serial);
 }
 
 /// `g ← g · Mish′(x)` (see `mish_grad_generic`).
 pub fn mish_grad(g: &mut [f32], x: &[f32]) {
+    split_pairs(g, x, mish_grad_serial);
+}
+
+/// `f(out, x)` over matching chunks, split over the rayon pool above [`PAR_ELEMENTS`].
+fn split_pairs(out: &mut [f32], x: &[f32], f: fn(&mut [f32], &[f32])) {
     use rayon::prelude::*;
-    if g.len() < PAR_ELEMENTS || rayon::current_num_threads() < 2 {
-        return mish_grad_serial(g, x);
+    if out.len() < PAR_ELEMENTS || rayon::current_num_threads() < 2 {
+        return f(out, x);
     }
-    let chunk = g.len().div_ceil(rayon::current_num_threads());
-    g.par_chunks_mut(chunk)
+    let chunk = out.len().div_ceil(rayon::current_num_threads());
+    out.par_chunks_mut(chunk)
         .zip(x.par_chunks(chunk))
-        .for_each(|(g, x)| mish_grad_serial(g, x));
+        .for_each(|(o, x)| f(o, x));
 }
 
 /// e^x for f32 without libm calls (Cephes `expf`: round-to-nearest range reduction by ln 2,
