@@ -519,11 +519,7 @@ fn neural_ratio_mse(
         batch: 256,
         lr,
         norm_weight: 1.0,
-        zeta_lr_scale: if estimator == warden::algo::copo::dualdice::neural::Estimator::GradientDice {
-            0.1
-        } else {
-            1.0
-        },
+        zeta_lr_scale: estimator.default_zeta_lr_scale(),
         seed,
     };
     let zeta = estimate(&data, &initial, &query, &settings, &burn::tensor::Device::flex());

@@ -89,6 +89,14 @@ pub mod neural {
         NormalizedDice,
     }
 
+    impl Estimator {
+        /// ζ's learning rate relative to ν's when the config leaves it open: GradientDICE runs
+        /// two-timescale (0.1), which keeps it stable; the others use one rate.
+        pub fn default_zeta_lr_scale(self) -> f64 {
+            if self == Self::GradientDice { 0.1 } else { 1.0 }
+        }
+    }
+
     #[derive(Debug, Clone, Copy)]
     pub struct Settings {
         pub estimator: Estimator,

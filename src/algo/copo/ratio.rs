@@ -164,9 +164,7 @@ pub(super) fn train(
         batch: c.batch_size,
         lr: c.lr,
         norm_weight: c.norm_weight,
-        zeta_lr_scale: c
-            .zeta_lr_scale
-            .unwrap_or(if estimator == Estimator::GradientDice { 0.1 } else { 1.0 }),
+        zeta_lr_scale: c.zeta_lr_scale.unwrap_or(estimator.default_zeta_lr_scale()),
         seed: derive(seed, 3),
     };
     let mut learner = Learner::new(settings, od + ad, &plain);
