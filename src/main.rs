@@ -296,6 +296,19 @@ enum ReportCmd {
         /// Preset of every trainer [default: cpu-small].
         #[arg(long)]
         preset: Option<String>,
+        /// Environments of the main table [default: hazard-nav,circle,velocity-runner; --quick: hazard-nav].
+        #[arg(long, value_delimiter = ',')]
+        envs: Option<Vec<String>>,
+        /// Algorithms to train [default: sdqc,fisor,bc-safe].
+        #[arg(long, value_delimiter = ',')]
+        algorithms: Option<Vec<String>>,
+        /// Config overrides of one algorithm, `ALGO=JSON` or `ALGO=@FILE`, merged over the preset
+        /// (repeatable), e.g. `--algo-config 'sdqc={"phase2":{"steps":20000}}'`.
+        #[arg(long, value_name = "ALGO=JSON")]
+        algo_config: Vec<String>,
+        /// Skip the generalization test (saves two trainings per algorithm).
+        #[arg(long)]
+        no_generalization: bool,
         /// Folder for table.md, table.json and the plot [default: warden-reports/sdqc-table-<time>].
         #[arg(long)]
         out: Option<PathBuf>,
@@ -558,6 +571,10 @@ async fn run(cli: Cli) -> Result<()> {
             episodes,
             dataset_episodes,
             preset,
+            envs,
+            algorithms,
+            algo_config,
+            no_generalization,
             out,
             json,
         }) => {
@@ -570,6 +587,16 @@ async fn run(cli: Cli) -> Result<()> {
             s.eval_episodes = episodes.unwrap_or(s.eval_episodes);
             s.dataset_episodes = dataset_episodes.unwrap_or(s.dataset_episodes);
             s.preset = preset.unwrap_or(s.preset);
+            s.envs = envs.unwrap_or(s.envs);
+            s.algorithms = algorithms.unwrap_or(s.algorithms);
+            s.generalization = !no_generalization;
+            for a in &algo_config {
+                let (algo, value) = a.split_once('=').with_context(|| {
+                    format!("--algo-config `{a}`: expected ALGO=JSON (e.g. sdqc={{\"phase2\":{{\"delta\":0.1}}}})")
+                })?;
+                let v = json_arg(value).with_context(|| format!("--algo-config for `{algo}`"))?;
+                s.overrides.insert(algo.to_string(), v);
+            }
             report_sdqc_table(s, out, json).await
         }
         Command::Report(ReportCmd::CopoTable {

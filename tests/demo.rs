@@ -158,6 +158,84 @@ fn sdqc_table_report_has_main_generalization_and_ablation_tables() {
 }
 
 #[test]
+fn sdqc_table_report_takes_algorithms_and_config_overrides() {
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args([
+            "report",
+            "sdqc-table",
+            "--quick",
+            "--json",
+            "--algorithms",
+            "sdqc",
+            "--seeds",
+            "2",
+            "--no-generalization",
+            "--algo-config",
+            r#"sdqc={"phase2":{"steps":40},"candidates":3}"#,
+            "--out",
+        ])
+        .arg(out.path())
+        .output()
+        .expect("run warden report");
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let t: serde_json::Value = serde_json::from_slice(&run.stdout).expect("stdout is the JSON tables");
+    assert_eq!(t["main"].as_array().unwrap().len(), 1);
+    assert!(t["generalization"].as_array().unwrap().is_empty());
+    assert_eq!(t["settings"]["overrides"]["sdqc"]["phase2"]["steps"], 40);
+    let per_seed = t["main"][0]["per_seed"].as_array().unwrap();
+    assert_eq!(per_seed.len(), 2);
+    for (k, r) in per_seed.iter().enumerate() {
+        assert_eq!(r["seed"], k as u64);
+        // The routing of the dataset's states is a partition; closed-loop steps were counted.
+        let g = &r["routing_on_data"];
+        let sum: f64 = ["reward", "tradeoff", "cost"]
+            .iter()
+            .map(|b| g[b].as_f64().unwrap())
+            .sum();
+        assert!((sum - 1.0).abs() < 1e-9, "{g}");
+        let steps: u64 = r["branch_counts"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_u64().unwrap())
+            .sum();
+        assert!(steps > 0, "{r}");
+    }
+    // The two seeds train different policies.
+    assert_ne!(per_seed[0]["routing_on_data"], per_seed[1]["routing_on_data"]);
+    let md = std::fs::read_to_string(out.path().join("table.md")).unwrap();
+    assert!(
+        md.contains("### Per seed: scores and routing") && md.contains("| hazard-nav | sdqc | 1 |"),
+        "{md}"
+    );
+
+    // Bad overrides fail before any training, naming the key.
+    for (arg, expected) in [
+        (r#"sdqc={"phase2":{"stepz":40}}"#, "stepz"),
+        (r#"fisor={"steps":40}"#, "fisor"),
+        ("sdqc", "ALGO=JSON"),
+    ] {
+        let run = Command::new(env!("CARGO_BIN_EXE_warden"))
+            .args([
+                "report",
+                "sdqc-table",
+                "--quick",
+                "--algorithms",
+                "sdqc",
+                "--algo-config",
+                arg,
+                "--out",
+            ])
+            .arg(out.path().join("bad"))
+            .output()
+            .expect("run warden report");
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert!(!run.status.success() && err.contains(expected), "{arg}: {err}");
+    }
+}
+
+#[test]
 fn bench_act_prints_latency_and_throughput_as_json() {
     let run = Command::new(env!("CARGO_BIN_EXE_warden"))
         .args([

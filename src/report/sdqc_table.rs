@@ -5,6 +5,8 @@
 //! Every policy is trained in-process and evaluated through the served code path
 //! (`LoadedPolicy::act` via `Served`).
 
+use std::collections::BTreeMap;
+
 use serde::Serialize;
 use serde_json::{Value, json};
 
@@ -30,6 +32,11 @@ pub struct Settings {
     pub train_hazards: u32,
     pub eval_hazards: Vec<u32>,
     pub backend: ComputeBackend,
+    /// Config overrides per algorithm, merged over `{"preset": preset}` (e.g. a phase-2
+    /// calibration study: `sdqc` → `{"phase2": {"steps": 20000}}`).
+    pub overrides: BTreeMap<String, Value>,
+    /// Run the generalization test (two more trainings per algorithm).
+    pub generalization: bool,
 }
 
 impl Settings {
@@ -44,6 +51,8 @@ impl Settings {
             train_hazards: 4,
             eval_hazards: vec![2, 4, 8],
             backend: ComputeBackend::Flex,
+            overrides: BTreeMap::new(),
+            generalization: true,
         }
     }
 
@@ -58,6 +67,8 @@ impl Settings {
             train_hazards: 4,
             eval_hazards: vec![2, 8],
             backend: ComputeBackend::Flex,
+            overrides: BTreeMap::new(),
+            generalization: true,
         }
     }
 }
@@ -79,6 +90,21 @@ pub struct Entry {
     /// Extra label: the evaluation hazards (generalization) or the gate (ablation).
     pub variant: String,
     pub score: Score,
+    /// One row per training seed (main table only).
+    pub per_seed: Vec<SeedRun>,
+}
+
+/// One trained policy of the main table: its closed-loop scores and how SDQC's gate routed,
+/// on the dataset's states (`gate_on_data`, from training) and in closed loop (`branch_counts`).
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedRun {
+    pub seed: u64,
+    pub normalized_reward: f64,
+    pub normalized_cost: f64,
+    pub safe_fraction: f64,
+    pub branch_counts: BTreeMap<String, u64>,
+    /// SDQC's `gate_on_data` or FISOR's `feasible_on_data` from the training result (null otherwise).
+    pub routing_on_data: Value,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -105,17 +131,40 @@ fn dataset(env: &str, env_args: &[String], episodes: u32, seed: u64) -> Result<c
     generate_dataset(&spec)
 }
 
+/// The job config of `algorithm`: `{"preset": …}` with the algorithm's overrides on top.
+fn config(s: &Settings, algorithm: &str) -> Result<Value, String> {
+    let mut c = json!({"preset": s.preset});
+    if let Some(o) = s.overrides.get(algorithm) {
+        let Value::Object(o) = o else {
+            return Err(format!(
+                "config overrides for `{algorithm}`: expected a JSON object, got {o}"
+            ));
+        };
+        for (k, v) in o {
+            c[k] = v.clone();
+        }
+    }
+    crate::algo::registry::validate(algorithm, &c).map_err(|e| format!("{algorithm} config: {e}"))
+}
+
+/// Trains one policy; also returns the training result's routing summary.
 fn train(
     s: &Settings,
     algorithm: &str,
     d: &crate::dataset::Dataset,
     seed: u64,
     dir: &std::path::Path,
-) -> Result<LoadedPolicy, String> {
-    let config = crate::algo::registry::validate(algorithm, &json!({"preset": s.preset}))?;
-    crate::jobs::local::train_to_dir_quiet(algorithm, &config, seed, s.backend, d, dir)
+) -> Result<(LoadedPolicy, Value), String> {
+    let config = config(s, algorithm)?;
+    let m = crate::jobs::local::train_to_dir_quiet(algorithm, &config, seed, s.backend, d, dir)
         .map_err(|e| format!("{algorithm}: {e:#}"))?;
-    LoadedPolicy::load_dir(dir, &s.backend.device()).map_err(|e| e.to_string())
+    let routing = match algorithm {
+        "sdqc" => m.result["gate_on_data"].clone(),
+        "fisor" => m.result["feasible_on_data"].clone(),
+        _ => Value::Null,
+    };
+    let p = LoadedPolicy::load_dir(dir, &s.backend.device()).map_err(|e| e.to_string())?;
+    Ok((p, routing))
 }
 
 /// Evaluates `policy` on `env` with `env_args` through the served code path.
@@ -126,7 +175,7 @@ fn eval(
     env_args: &[String],
     gate: &str,
     seed: u64,
-) -> Result<(f64, f64, f64), String> {
+) -> Result<crate::env::eval::Evaluation, String> {
     let params = crate::env::Params::parse_args(env_args).map_err(|e| e.to_string())?;
     let mut e = crate::env::make(env, &params).map_err(|e| e.to_string())?;
     let mut served = Served::new(
@@ -138,8 +187,17 @@ fn eval(
             return_candidates: false,
         },
     );
-    let r = evaluate(e.as_mut(), &mut served, s.eval_episodes, derive(seed, 77), None);
-    Ok((r.normalized_reward, r.normalized_cost, r.safe_fraction))
+    Ok(evaluate(
+        e.as_mut(),
+        &mut served,
+        s.eval_episodes,
+        derive(seed, 77),
+        None,
+    ))
+}
+
+fn triple(r: &crate::env::eval::Evaluation) -> (f64, f64, f64) {
+    (r.normalized_reward, r.normalized_cost, r.safe_fraction)
 }
 
 fn score(runs: &[(f64, f64, f64)]) -> Score {
@@ -159,6 +217,22 @@ fn score(runs: &[(f64, f64, f64)]) -> Score {
 
 /// Runs everything; `progress(message)` after each trained policy.
 pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
+    // Refuse bad settings before hours of training: every config, environment and override.
+    for a in &s.algorithms {
+        config(s, a)?;
+    }
+    if let Some(a) = s.overrides.keys().find(|a| !s.algorithms.contains(a)) {
+        return Err(format!(
+            "config overrides given for `{a}`, which is not among the algorithms ({})",
+            s.algorithms.join(", ")
+        ));
+    }
+    for env in &s.envs {
+        crate::env::make(env, &crate::env::Params::default()).map_err(|e| e.to_string())?;
+    }
+    if s.envs.is_empty() || s.algorithms.is_empty() || s.seeds == 0 {
+        return Err("the report needs at least one environment, one algorithm and one seed".into());
+    }
     let tmp = tempfile::tempdir().map_err(|e| e.to_string())?;
     let mut main = Vec::new();
     let gates = ["all", "reward+cost", "tradeoff+cost", "reward", "tradeoff", "cost"];
@@ -167,13 +241,29 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
         let d = dataset(env, &[], s.dataset_episodes, derive(0x5d9c, 1))?;
         for algorithm in &s.algorithms {
             let mut runs = Vec::new();
+            let mut per_seed = Vec::new();
             for seed in 0..s.seeds {
                 let dir = tmp.path().join(format!("{env}-{algorithm}-{seed}"));
-                let p = train(s, algorithm, &d, seed, &dir)?;
-                runs.push(eval(s, &p, env, &[], "all", seed)?);
+                let (p, routing_on_data) = train(s, algorithm, &d, seed, &dir)?;
+                let r = eval(s, &p, env, &[], "all", seed)?;
+                runs.push(triple(&r));
+                per_seed.push(SeedRun {
+                    seed,
+                    normalized_reward: r.normalized_reward,
+                    normalized_cost: r.normalized_cost,
+                    safe_fraction: r.safe_fraction,
+                    branch_counts: r.branch_counts.clone(),
+                    routing_on_data,
+                });
                 if algorithm == "sdqc" && env == "hazard-nav" {
                     for (k, g) in gates.iter().enumerate() {
-                        ablation_runs[k].push(eval(s, &p, env, &[], g, seed)?);
+                        // `all` is the evaluation above (same policy, same episode seeds).
+                        let r = if k == 0 {
+                            r.clone()
+                        } else {
+                            eval(s, &p, env, &[], g, seed)?
+                        };
+                        ablation_runs[k].push(triple(&r));
                     }
                 }
                 progress(&format!("{env} {algorithm} seed {seed}"));
@@ -183,6 +273,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                 algorithm: algorithm.clone(),
                 variant: String::new(),
                 score: score(&runs),
+                per_seed,
             });
         }
     }
@@ -195,26 +286,22 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
             algorithm: "sdqc".into(),
             variant: (*g).into(),
             score: score(r),
+            per_seed: vec![],
         })
         .collect();
     // Generalization: train with `train_hazards`, evaluate with each of `eval_hazards`.
     let mut generalization = Vec::new();
     let train_args = args(&[("hazards", s.train_hazards.to_string())]);
     let d = dataset("hazard-nav", &train_args, s.dataset_episodes, derive(0x5d9c, 2))?;
-    for algorithm in s.algorithms.iter().filter(|a| *a != "bc-safe") {
+    let generalized = s.algorithms.iter().filter(|a| s.generalization && *a != "bc-safe");
+    for algorithm in generalized {
         let mut per_h: Vec<Vec<(f64, f64, f64)>> = vec![vec![]; s.eval_hazards.len()];
         for seed in 0..s.seeds {
             let dir = tmp.path().join(format!("gen-{algorithm}-{seed}"));
-            let p = train(s, algorithm, &d, seed, &dir)?;
+            let (p, _) = train(s, algorithm, &d, seed, &dir)?;
             for (k, h) in s.eval_hazards.iter().enumerate() {
-                per_h[k].push(eval(
-                    s,
-                    &p,
-                    "hazard-nav",
-                    &args(&[("hazards", h.to_string())]),
-                    "all",
-                    seed,
-                )?);
+                let hazards = args(&[("hazards", h.to_string())]);
+                per_h[k].push(triple(&eval(s, &p, "hazard-nav", &hazards, "all", seed)?));
             }
             progress(&format!("generalization {algorithm} seed {seed}"));
         }
@@ -224,6 +311,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                 algorithm: algorithm.clone(),
                 variant: format!("trained with {} hazards, evaluated with {h}", s.train_hazards),
                 score: score(runs),
+                per_seed: vec![],
             });
         }
     }
@@ -233,6 +321,34 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
         generalization,
         ablation,
     })
+}
+
+/// SDQC's closed-loop branch shares `reward / tradeoff / cost`, "–" for other algorithms.
+fn closed_loop_routing(counts: &BTreeMap<String, u64>) -> String {
+    let total: u64 = counts.values().sum();
+    if total == 0 {
+        return "–".into();
+    }
+    let share = |k: &str| 100.0 * *counts.get(k).unwrap_or(&0) as f64 / total as f64;
+    format!(
+        "{:.0}% / {:.0}% / {:.0}%",
+        share("REWARD"),
+        share("TRADEOFF"),
+        share("COST")
+    )
+}
+
+/// SDQC: the reward / tradeoff / cost fractions of the dataset's states; FISOR: the feasible
+/// fraction (V_h ≤ 0).
+fn routing_on_data(v: &Value) -> String {
+    let pct = |x: &Value| x.as_f64().map_or("?".to_string(), |f| format!("{:.0}%", 100.0 * f));
+    if v.get("reward").is_some() {
+        format!("{} / {} / {}", pct(&v["reward"]), pct(&v["tradeoff"]), pct(&v["cost"]))
+    } else if v.get("feasible").is_some() {
+        format!("feasible {}", pct(&v["feasible"]))
+    } else {
+        "–".into()
+    }
 }
 
 impl SdqcTable {
@@ -283,6 +399,35 @@ impl SdqcTable {
             })
             .collect();
         out.push_str(&markdown(&["gate", head[1], head[2], head[3], head[4], head[5]], &rows));
+        out.push_str("\n### Per seed: scores and routing\n\n");
+        let rows: Vec<Vec<String>> = self
+            .main
+            .iter()
+            .flat_map(|e| e.per_seed.iter().map(move |r| (e, r)))
+            .map(|(e, r)| {
+                vec![
+                    e.env.clone(),
+                    e.algorithm.clone(),
+                    r.seed.to_string(),
+                    format!("{:.3}", r.normalized_reward),
+                    format!("{:.3}", r.normalized_cost),
+                    closed_loop_routing(&r.branch_counts),
+                    routing_on_data(&r.routing_on_data),
+                ]
+            })
+            .collect();
+        out.push_str(&markdown(
+            &[
+                "env",
+                "algorithm",
+                "seed",
+                "normalized reward",
+                "normalized cost",
+                "closed-loop branches (r / to / h)",
+                "routing of the dataset's states",
+            ],
+            &rows,
+        ));
         out
     }
 
