@@ -595,7 +595,9 @@ async fn run(cli: Cli) -> Result<()> {
                     format!("--algo-config `{a}`: expected ALGO=JSON (e.g. sdqc={{\"phase2\":{{\"delta\":0.1}}}})")
                 })?;
                 let v = json_arg(value).with_context(|| format!("--algo-config for `{algo}`"))?;
-                s.overrides.insert(algo.to_string(), v);
+                if s.overrides.insert(algo.to_string(), v).is_some() {
+                    anyhow::bail!("--algo-config given twice for `{algo}`: put all its overrides in one JSON object");
+                }
             }
             report_sdqc_table(s, out, json).await
         }

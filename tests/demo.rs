@@ -45,12 +45,7 @@ fn quick_demo_runs_end_to_end_and_writes_its_report() {
     }
     // SDQC reports which branch it took on every step; the others report none.
     let sdqc = rows.iter().find(|r| r["algorithm"] == "sdqc").unwrap();
-    let steps: u64 = sdqc["branch_counts"]
-        .as_object()
-        .unwrap()
-        .values()
-        .map(|v| v.as_u64().unwrap())
-        .sum();
+    let steps = total_steps(&sdqc["branch_counts"]);
     assert_eq!(steps, 3 * 300, "one branch per step of 3 hazard-nav episodes");
     assert!(
         rows.iter()
@@ -157,6 +152,11 @@ fn sdqc_table_report_has_main_generalization_and_ablation_tables() {
     assert!(png.starts_with(b"\x89PNG") && png.len() > 5_000);
 }
 
+/// The steps of SDQC's `branch_counts` ({"REWARD": n, …}), summed over branches.
+fn total_steps(counts: &serde_json::Value) -> u64 {
+    counts.as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum()
+}
+
 #[test]
 fn sdqc_table_report_takes_algorithms_and_config_overrides() {
     let out = tempfile::tempdir().unwrap();
@@ -194,12 +194,7 @@ fn sdqc_table_report_takes_algorithms_and_config_overrides() {
             .map(|b| g[b].as_f64().unwrap())
             .sum();
         assert!((sum - 1.0).abs() < 1e-9, "{g}");
-        let steps: u64 = r["branch_counts"]
-            .as_object()
-            .unwrap()
-            .values()
-            .map(|v| v.as_u64().unwrap())
-            .sum();
+        let steps = total_steps(&r["branch_counts"]);
         assert!(steps > 0, "{r}");
     }
     // The two seeds train different policies.
@@ -232,7 +227,21 @@ fn sdqc_table_report_takes_algorithms_and_config_overrides() {
             .expect("run warden report");
         let err = String::from_utf8_lossy(&run.stderr);
         assert!(!run.status.success() && err.contains(expected), "{arg}: {err}");
-    }
+    } // One algorithm's overrides go in one object: a second flag for it is refused, not dropped.
+    let run = Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args(["report", "sdqc-table", "--quick", "--algorithms", "sdqc"])
+        .args([
+            "--algo-config",
+            r#"sdqc={"tau":0.01}"#,
+            "--algo-config",
+            r#"sdqc={"gamma":0.9}"#,
+        ])
+        .arg("--out")
+        .arg(out.path().join("twice"))
+        .output()
+        .expect("run warden report");
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success() && err.contains("given twice for `sdqc`"), "{err}");
 }
 
 #[test]

@@ -12,6 +12,7 @@ use serde_json::{Value, json};
 
 use super::table::{markdown, mean_std_spread};
 use crate::algo::ComputeBackend;
+use crate::algo::sdqc::gate::Branch;
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
 use crate::env::eval::evaluate;
@@ -105,6 +106,12 @@ pub struct SeedRun {
     pub branch_counts: BTreeMap<String, u64>,
     /// SDQC's `gate_on_data` or FISOR's `feasible_on_data` from the training result (null otherwise).
     pub routing_on_data: Value,
+}
+
+impl SeedRun {
+    fn triple(&self) -> (f64, f64, f64) {
+        (self.normalized_reward, self.normalized_cost, self.safe_fraction)
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -218,6 +225,9 @@ fn score(runs: &[(f64, f64, f64)]) -> Score {
 /// Runs everything; `progress(message)` after each trained policy.
 pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
     // Refuse bad settings before hours of training: every config, environment and override.
+    if s.envs.is_empty() || s.algorithms.is_empty() || s.seeds == 0 {
+        return Err("the report needs at least one environment, one algorithm and one seed".into());
+    }
     for a in &s.algorithms {
         config(s, a)?;
     }
@@ -230,9 +240,6 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
     for env in &s.envs {
         crate::env::make(env, &crate::env::Params::default()).map_err(|e| e.to_string())?;
     }
-    if s.envs.is_empty() || s.algorithms.is_empty() || s.seeds == 0 {
-        return Err("the report needs at least one environment, one algorithm and one seed".into());
-    }
     let tmp = tempfile::tempdir().map_err(|e| e.to_string())?;
     let mut main = Vec::new();
     let gates = ["all", "reward+cost", "tradeoff+cost", "reward", "tradeoff", "cost"];
@@ -240,13 +247,11 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
     for env in &s.envs {
         let d = dataset(env, &[], s.dataset_episodes, derive(0x5d9c, 1))?;
         for algorithm in &s.algorithms {
-            let mut runs = Vec::new();
             let mut per_seed = Vec::new();
             for seed in 0..s.seeds {
                 let dir = tmp.path().join(format!("{env}-{algorithm}-{seed}"));
                 let (p, routing_on_data) = train(s, algorithm, &d, seed, &dir)?;
                 let r = eval(s, &p, env, &[], "all", seed)?;
-                runs.push(triple(&r));
                 per_seed.push(SeedRun {
                     seed,
                     normalized_reward: r.normalized_reward,
@@ -272,7 +277,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                 env: env.clone(),
                 algorithm: algorithm.clone(),
                 variant: String::new(),
-                score: score(&runs),
+                score: score(&per_seed.iter().map(SeedRun::triple).collect::<Vec<_>>()),
                 per_seed,
             });
         }
@@ -329,12 +334,12 @@ fn closed_loop_routing(counts: &BTreeMap<String, u64>) -> String {
     if total == 0 {
         return "–".into();
     }
-    let share = |k: &str| 100.0 * *counts.get(k).unwrap_or(&0) as f64 / total as f64;
+    let share = |b: Branch| 100.0 * *counts.get(b.as_str()).unwrap_or(&0) as f64 / total as f64;
     format!(
         "{:.0}% / {:.0}% / {:.0}%",
-        share("REWARD"),
-        share("TRADEOFF"),
-        share("COST")
+        share(Branch::Reward),
+        share(Branch::Tradeoff),
+        share(Branch::Cost)
     )
 }
 
