@@ -150,12 +150,16 @@ fn defaults(p: Preset) -> Value {
             50_000,
         ),
     };
+    // δ: the paper's default (Table 3) for `paper` and the tests' `tiny`; notes §5.2's 0.1 for
+    // cpu-small (Table 4's Bullet value, 16-dimensional MLP encoders) — at δ = 1 the cost stack's
+    // contrastive term held V_h^low above 0 on nearly every hazard-nav state (README, "Reports").
+    let delta = if matches!(p, Preset::CpuSmall) { 0.1 } else { 1.0 };
     json!({
         "gamma": 0.99, "tau": 0.005, "expectile": 0.9, "cost_scale": 25.0, "normalize_rewards": true,
         "phase1": {"steps": s1, "batch": b1, "lr": 3e-4, "net": n1, "solver_steps": solver, "behaviour_actions": 8, "chunk": 256},
         "phase2": {"steps": s2, "batch": b2, "lr": 3e-4,
                    "encoder": {"kind": "mlp", "hidden": enc_h, "z_dim": z, "heads": 2, "head_dim": 16, "dropout": 0.1, "fourier_std": 1.0},
-                   "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": 1.0},
+                   "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta},
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
                    "state_masks": false},
@@ -218,9 +222,58 @@ impl SdqcConfig {
                 return Err(format!("`{k}`: {v} must be a positive number"));
             }
         }
-        if c.phase2.delta.is_nan() || c.phase2.delta < 0.0 {
-            return Err(format!("`phase2.delta`: {} must be >= 0", c.phase2.delta));
+        // ι = 0 is a legitimate ablation (plain behaviour cloning); a negative ι would invert the
+        // advantage weighting, a non-positive clip would zero every weight.
+        for (k, v) in [
+            ("phase2.delta", c.phase2.delta),
+            ("phase3.iota_r", c.phase3.iota_r),
+            ("phase3.iota_to", c.phase3.iota_to),
+            ("phase3.iota_h", c.phase3.iota_h),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(format!("`{k}`: {v} must be a finite number >= 0"));
+            }
+        }
+        for (k, v) in [
+            ("phase3.reward_weight_clip", c.phase3.reward_weight_clip),
+            ("phase3.cost_weight_clip", c.phase3.cost_weight_clip),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("`{k}`: {v} must be a positive number"));
+            }
         }
         Ok((c, echo))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::SdqcConfig;
+    use serde_json::json;
+
+    fn refusal(v: serde_json::Value) -> String {
+        SdqcConfig::parse(&v).err().unwrap_or_default()
+    }
+
+    #[test]
+    fn contrastive_weight_follows_the_preset() {
+        for (preset, delta) in [("tiny", 1.0), ("cpu-small", 0.1), ("paper", 1.0)] {
+            let parsed = SdqcConfig::parse(&json!({"preset": preset}));
+            assert_eq!(parsed.map(|(c, _)| c.phase2.delta), Ok(delta), "{preset}");
+        }
+    }
+
+    #[test]
+    fn weight_parameters_are_range_checked() {
+        assert!(SdqcConfig::parse(&json!({"preset": "tiny", "phase3": {"iota_r": 0.0}})).is_ok());
+        let e = refusal(json!({"preset": "tiny", "phase3": {"iota_h": -1.0}}));
+        assert!(e.contains("`phase3.iota_h`: -1 must be a finite number >= 0"), "{e}");
+        let e = refusal(json!({"preset": "tiny", "phase3": {"cost_weight_clip": 0.0}}));
+        assert!(
+            e.contains("`phase3.cost_weight_clip`: 0 must be a positive number"),
+            "{e}"
+        );
+        let e = refusal(json!({"preset": "tiny", "phase2": {"delta": -0.5}}));
+        assert!(e.contains("`phase2.delta`: -0.5 must be a finite number >= 0"), "{e}");
     }
 }
