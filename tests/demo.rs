@@ -227,7 +227,8 @@ fn sdqc_table_report_takes_algorithms_and_config_overrides() {
             .expect("run warden report");
         let err = String::from_utf8_lossy(&run.stderr);
         assert!(!run.status.success() && err.contains(expected), "{arg}: {err}");
-    } // One algorithm's overrides go in one object: a second flag for it is refused, not dropped.
+    }
+    // One algorithm's overrides go in one object: a second flag for it is refused, not dropped.
     let run = Command::new(env!("CARGO_BIN_EXE_warden"))
         .args(["report", "sdqc-table", "--quick", "--algorithms", "sdqc"])
         .args([

@@ -217,13 +217,16 @@ impl SdqcConfig {
             ("phase2.lr", c.phase2.lr),
             ("phase3.lr", c.phase3.lr),
             ("cost_scale", c.cost_scale),
+            // A non-positive clip would zero every phase-3 weight.
+            ("phase3.reward_weight_clip", c.phase3.reward_weight_clip),
+            ("phase3.cost_weight_clip", c.phase3.cost_weight_clip),
         ] {
             if !(v > 0.0 && v.is_finite()) {
                 return Err(format!("`{k}`: {v} must be a positive number"));
             }
         }
         // ι = 0 is a legitimate ablation (plain behaviour cloning); a negative ι would invert the
-        // advantage weighting, a non-positive clip would zero every weight.
+        // advantage weighting.
         for (k, v) in [
             ("phase2.delta", c.phase2.delta),
             ("phase3.iota_r", c.phase3.iota_r),
@@ -232,14 +235,6 @@ impl SdqcConfig {
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(format!("`{k}`: {v} must be a finite number >= 0"));
-            }
-        }
-        for (k, v) in [
-            ("phase3.reward_weight_clip", c.phase3.reward_weight_clip),
-            ("phase3.cost_weight_clip", c.phase3.cost_weight_clip),
-        ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be a positive number"));
             }
         }
         Ok((c, echo))
