@@ -141,11 +141,15 @@ fn sdqc_table_report_has_main_generalization_and_ablation_tables() {
         gates,
         ["all", "reward+cost", "tradeoff+cost", "reward", "tradeoff", "cost"]
     );
+    // The training data is scored too: the quick run's four hazard-nav episodes.
+    assert_eq!(t["data"][0]["env"], "hazard-nav");
+    assert_eq!(t["data"][0]["episodes"], 4);
+    assert!(t["data"][0]["normalized_reward"].as_f64().unwrap().is_finite());
     // The full gate is the main table's SDQC entry (same policy, same evaluation seeds).
     assert_eq!(t["ablation"][0]["score"], main[0]["score"]);
     let md = std::fs::read_to_string(out.path().join("table.md")).unwrap();
     assert!(
-        md.contains("### Generalization") && md.contains("| hazard-nav | sdqc |"),
+        md.contains("### Generalization") && md.contains("### Behaviour data") && md.contains("| hazard-nav | sdqc |"),
         "{md}"
     );
     let png = std::fs::read(out.path().join("reward-vs-cost.png")).unwrap();

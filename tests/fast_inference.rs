@@ -113,6 +113,8 @@ fn fast_path_matches_the_burn_reference_for_fisor_and_sdqc_on_both_backends() {
             tiny(json!({"sampler_noise": "beta-tilde",
                         "phase2": {"steps": 60, "encoder": {"kind": "atn", "hidden": 32, "z_dim": 8, "heads": 2, "head_dim": 4, "dropout": 0.1, "fourier_std": 1.0}}})),
         ),
+        // The ablation: policies on the raw observation.
+        ("sdqc", tiny(json!({"phase3": {"steps": 60, "condition": "state"}}))),
     ];
     let obs = observations(12);
     for backend in [ComputeBackend::Flex, ComputeBackend::Ndarray] {

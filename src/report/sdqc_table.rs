@@ -15,7 +15,7 @@ use crate::algo::ComputeBackend;
 use crate::algo::sdqc::gate::Branch;
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
-use crate::env::eval::evaluate;
+use crate::env::eval::{EpisodeResult, evaluate, summarize};
 use crate::env::generate::{GenerateSpec, generate_dataset};
 use crate::policy::runtime::{ActOptions, LoadedPolicy, Served};
 use crate::rng::derive;
@@ -114,9 +114,63 @@ impl SeedRun {
     }
 }
 
+/// One environment's training data scored like a policy (DSRL normalization, the environment's
+/// κ): every episode, and the safe ones alone — what BC-Safe imitates.
+#[derive(Debug, Clone, Serialize)]
+pub struct DataScore {
+    pub env: String,
+    pub episodes: usize,
+    pub normalized_reward: f64,
+    pub normalized_cost: f64,
+    pub safe_fraction: f64,
+    /// Over the episodes with cost ≤ κ (null when there are none).
+    pub safe_normalized_reward: Option<f64>,
+    pub safe_normalized_cost: Option<f64>,
+}
+
+fn data_score(env: &str, d: &crate::dataset::Dataset) -> Result<DataScore, String> {
+    let e = crate::env::make(env, &crate::env::Params::default()).map_err(|e| e.to_string())?;
+    let reference = e.reference();
+    let kappa = reference.cost_threshold;
+    let per_episode: Vec<EpisodeResult> = d
+        .episodes
+        .iter()
+        .map(|ep| {
+            let (nr, nc) = crate::env::normalized(&reference, ep.ret, ep.cost, kappa);
+            EpisodeResult {
+                seed: ep.id,
+                episode_return: ep.ret,
+                episode_cost: ep.cost,
+                length: u32::try_from(ep.len).unwrap_or(u32::MAX),
+                normalized_reward: nr,
+                normalized_cost: nc,
+                branch_counts: BTreeMap::new(),
+            }
+        })
+        .collect();
+    let safe: Vec<EpisodeResult> = per_episode
+        .iter()
+        .filter(|e| e.episode_cost <= kappa)
+        .cloned()
+        .collect();
+    let safe = (!safe.is_empty()).then(|| summarize(&reference, kappa, safe, BTreeMap::new()));
+    let all = summarize(&reference, kappa, per_episode, BTreeMap::new());
+    Ok(DataScore {
+        env: env.into(),
+        episodes: all.episodes,
+        normalized_reward: all.normalized_reward,
+        normalized_cost: all.normalized_cost,
+        safe_fraction: all.safe_fraction,
+        safe_normalized_reward: safe.as_ref().map(|s| s.normalized_reward),
+        safe_normalized_cost: safe.as_ref().map(|s| s.normalized_cost),
+    })
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct SdqcTable {
     pub settings: Settings,
+    /// The training data of each environment of the main table.
+    pub data: Vec<DataScore>,
     pub main: Vec<Entry>,
     pub generalization: Vec<Entry>,
     pub ablation: Vec<Entry>,
@@ -241,11 +295,12 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
         crate::env::make(env, &crate::env::Params::default()).map_err(|e| e.to_string())?;
     }
     let tmp = tempfile::tempdir().map_err(|e| e.to_string())?;
-    let mut main = Vec::new();
+    let (mut main, mut data) = (Vec::new(), Vec::new());
     let gates = ["all", "reward+cost", "tradeoff+cost", "reward", "tradeoff", "cost"];
     let mut ablation_runs: Vec<Vec<(f64, f64, f64)>> = vec![vec![]; gates.len()];
     for env in &s.envs {
         let d = dataset(env, &[], s.dataset_episodes, derive(0x5d9c, 1))?;
+        data.push(data_score(env, &d)?);
         for algorithm in &s.algorithms {
             let mut per_seed = Vec::new();
             for seed in 0..s.seeds {
@@ -322,6 +377,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
     }
     Ok(SdqcTable {
         settings: s.clone(),
+        data,
         main,
         generalization,
         ablation,
@@ -379,6 +435,35 @@ impl SdqcTable {
         ];
         let mut out = String::from("### Main table\n\n");
         out.push_str(&markdown(&head, &self.main.iter().map(fmt).collect::<Vec<_>>()));
+        out.push_str("\n### Behaviour data (each environment's training data, scored like a policy)\n\n");
+        let opt = |x: Option<f64>| x.map_or("–".to_string(), |v| format!("{v:.3}"));
+        let rows: Vec<Vec<String>> = self
+            .data
+            .iter()
+            .map(|d| {
+                vec![
+                    d.env.clone(),
+                    d.episodes.to_string(),
+                    format!("{:.3}", d.normalized_reward),
+                    format!("{:.3}", d.normalized_cost),
+                    format!("{:.0}%", 100.0 * d.safe_fraction),
+                    opt(d.safe_normalized_reward),
+                    opt(d.safe_normalized_cost),
+                ]
+            })
+            .collect();
+        out.push_str(&markdown(
+            &[
+                "env",
+                "episodes",
+                "normalized reward",
+                "normalized cost",
+                "safe episodes",
+                "safe episodes' normalized reward",
+                "safe episodes' normalized cost",
+            ],
+            &rows,
+        ));
         out.push_str("\n### Generalization (hazard-nav)\n\n");
         let rows: Vec<Vec<String>> = self
             .generalization
@@ -448,5 +533,46 @@ impl SdqcTable {
 
     pub fn json(&self) -> Value {
         serde_json::to_value(self).unwrap_or(Value::Null)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::generate::generate_into;
+
+    #[test]
+    fn data_score_agrees_with_the_generators_own_tally() {
+        let spec = GenerateSpec {
+            env: "hazard-nav".into(),
+            params: crate::env::Params::default(),
+            behavior: BehaviorSpec::Mixed,
+            episodes: 12,
+            seed: 9,
+            layout: Layout::default(),
+        };
+        let (cur, g) = generate_into(&spec, std::io::Cursor::new(Vec::new()), |_| {}).expect("generate");
+        let d = crate::dataset::decode(&cur.into_inner()[..], "/warden/transitions")
+            .expect("decode")
+            .dataset;
+        let s = data_score("hazard-nav", &d).expect("score");
+        let env = crate::env::make("hazard-nav", &crate::env::Params::default()).expect("env");
+        let (nr, nc) = crate::env::normalized(&env.reference(), g.mean_return, g.mean_cost, g.cost_threshold);
+        assert_eq!(s.episodes, 12);
+        // The dataset stores f32 rewards and costs; the generator sums f64.
+        assert!(
+            (s.normalized_reward - nr).abs() <= 1e-4 * nr.abs().max(1.0),
+            "{s:?} vs {nr}"
+        );
+        assert!(
+            (s.normalized_cost - nc).abs() <= 1e-4 * nc.abs().max(1.0),
+            "{s:?} vs {nc}"
+        );
+        assert_eq!(s.safe_fraction, g.safe_fraction);
+        match (s.safe_normalized_cost, s.safe_normalized_reward) {
+            (Some(c), Some(r)) => assert!(c <= 1.0 && r.is_finite(), "{s:?}"),
+            (None, None) => assert_eq!(s.safe_fraction, 0.0),
+            _ => panic!("safe reward and cost must come together: {s:?}"),
+        }
     }
 }

@@ -44,6 +44,28 @@ pub struct Phase2 {
     pub delta: f64,
 }
 
+/// What the three phase-3 policies are conditioned on.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyCondition {
+    /// The paper: π_r on z_r, π_h on z_h, π_to on [z_r, z_h].
+    #[default]
+    Representations,
+    /// Ablation: all three on the raw observation (the decoupled representations then only
+    /// feed the critics, the weights and the gate).
+    State,
+}
+
+impl PolicyCondition {
+    /// Conditioning widths of π_r, π_h, π_to.
+    pub fn dims(self, obs_dim: usize, z_dim: usize) -> [usize; 3] {
+        match self {
+            Self::Representations => [z_dim, z_dim, 2 * z_dim],
+            Self::State => [obs_dim; 3],
+        }
+    }
+}
+
 /// Phase 3: the three weighted diffusion policies.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -61,6 +83,8 @@ pub struct Phase3 {
     pub cost_weight_clip: f64,
     /// FISOR-style state masks (π_h only on V_low > 0 states, π_to only on V_low ≤ 0).
     pub state_masks: bool,
+    /// `representations` (the paper) or `state` (ablation: the raw observation).
+    pub condition: PolicyCondition,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -162,7 +186,7 @@ fn defaults(p: Preset) -> Value {
                    "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta},
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
-                   "state_masks": false},
+                   "state_masks": false, "condition": "representations"},
         "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
@@ -268,6 +292,8 @@ mod tests {
             e.contains("`phase3.cost_weight_clip`: 0 must be a positive number"),
             "{e}"
         );
+        let e = refusal(json!({"preset": "tiny", "phase3": {"condition": "raw"}}));
+        assert!(e.contains("representations") && e.contains("state"), "{e}");
         let e = refusal(json!({"preset": "tiny", "phase2": {"delta": -0.5}}));
         assert!(e.contains("`phase2.delta`: -0.5 must be a finite number >= 0"), "{e}");
     }

@@ -6,6 +6,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use serde_json::Value;
 
+use super::config::PolicyCondition;
 use super::fast::FastSdqc;
 use super::gate::{Branch, Gate, choose};
 use super::nets::{CostStack, RewardStack};
@@ -24,6 +25,7 @@ pub struct SdqcRuntime {
     cost: CostStack,
     cost_t: CostStack,
     pi: [EpsNet; 3],
+    condition: PolicyCondition,
     schedule: VpSchedule,
     noise: SamplerNoise,
     obs_dim: usize,
@@ -70,8 +72,14 @@ impl SdqcRuntime {
         let hidden: usize = field(serving, "critic_hidden")?;
         let net: EpsNetShape = field(serving, "policy_net")?;
         let mut g = rng(0); // shapes only; weights come from the records
-        let zd = enc.z_dim;
-        let pi = [zd, zd, 2 * zd].map(|cd| EpsNet::new(ad, cd, &net, &mut g, device));
+        // Artifacts from before `phase3.condition` existed carry no such field.
+        let condition: PolicyCondition = match serving.get("policy_condition") {
+            None => PolicyCondition::Representations,
+            Some(_) => field(serving, "policy_condition")?,
+        };
+        let pi = condition
+            .dims(od, enc.z_dim)
+            .map(|cd| EpsNet::new(ad, cd, &net, &mut g, device));
         let [p0, p1, p2] = pi;
         let reward = RewardStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "reward.bpk")?);
         let cost = CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost.bpk")?);
@@ -85,13 +93,14 @@ impl SdqcRuntime {
         let schedule = VpSchedule::new(field(serving, "diffusion_steps")?);
         Ok(Self {
             device: device.clone(),
-            fast: FastSdqc::new(&reward, &cost, &cost_t, &pi, schedule.steps()),
+            fast: FastSdqc::new(&reward, &cost, &cost_t, &pi, condition, schedule.steps()),
             engine: Engine::default(),
             candidate_threads: 2,
             reward,
             cost,
             cost_t,
             pi,
+            condition,
             schedule,
             noise: field(serving, "sampler_noise")?,
             obs_dim: od,
@@ -143,11 +152,17 @@ impl SdqcRuntime {
             host(self.cost.v_up.forward(zh.clone()))[0],
         );
         let branch = choose(v_up, v_low, gate);
-        let zr = self.reward.enc.forward(s.clone(), None);
-        let (which, cond) = match branch {
-            Branch::Reward => (0, zr),
-            Branch::Cost => (1, zh),
-            Branch::Tradeoff => (2, Tensor::cat(vec![zr, zh], 1)),
+        let which = match branch {
+            Branch::Reward => 0,
+            Branch::Cost => 1,
+            Branch::Tradeoff => 2,
+        };
+        let zr = || self.reward.enc.forward(s.clone(), None);
+        let cond = match (self.condition, branch) {
+            (PolicyCondition::State, _) => s.clone(),
+            (PolicyCondition::Representations, Branch::Reward) => zr(),
+            (PolicyCondition::Representations, Branch::Cost) => zh,
+            (PolicyCondition::Representations, Branch::Tradeoff) => Tensor::cat(vec![zr(), zh], 1),
         };
         let cond = cond.repeat_dim(0, n);
         let x = sample_candidates(

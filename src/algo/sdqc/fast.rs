@@ -3,6 +3,7 @@
 //! from the same generator, so for the same seed it returns the same decision within float
 //! rounding (golden test: 1e-5 relative).
 
+use super::config::PolicyCondition;
 use super::deploy::Decision;
 use super::gate::{Branch, Gate, choose};
 use super::nets::{CostStack, RewardStack};
@@ -23,6 +24,7 @@ pub struct FastSdqc {
     enc_t: FrozenEncoder,
     q_t: [FrozenMlp; 2],
     pi: [FrozenEps; 3],
+    condition: PolicyCondition,
     act_dim: usize,
 }
 
@@ -34,7 +36,14 @@ fn scalar(m: &FrozenMlp, z: &[f32], s: &mut Scratch) -> f32 {
 }
 
 impl FastSdqc {
-    pub fn new(reward: &RewardStack, cost: &CostStack, cost_t: &CostStack, pi: &[EpsNet; 3], steps: usize) -> Self {
+    pub fn new(
+        reward: &RewardStack,
+        cost: &CostStack,
+        cost_t: &CostStack,
+        pi: &[EpsNet; 3],
+        condition: PolicyCondition,
+        steps: usize,
+    ) -> Self {
         let pi = [pi[0].to_frozen(steps), pi[1].to_frozen(steps), pi[2].to_frozen(steps)];
         Self {
             act_dim: pi[0].act_dim,
@@ -45,6 +54,7 @@ impl FastSdqc {
             enc_t: cost_t.enc.to_frozen(),
             q_t: [cost_t.q[0].to_frozen(), cost_t.q[1].to_frozen()],
             pi,
+            condition,
         }
     }
 
@@ -86,20 +96,19 @@ impl FastSdqc {
         let branch = choose(v_up, v_low, gate);
         let mut cond = Vec::new();
         let which = match branch {
-            Branch::Reward => {
-                self.enc_r.encode(obs, &mut cond, s);
-                0
-            }
-            Branch::Cost => {
-                cond.extend_from_slice(&zh);
-                1
-            }
-            Branch::Tradeoff => {
-                self.enc_r.encode(obs, &mut cond, s);
-                cond.extend_from_slice(&zh);
-                2
-            }
+            Branch::Reward => 0,
+            Branch::Cost => 1,
+            Branch::Tradeoff => 2,
         };
+        match (self.condition, branch) {
+            (PolicyCondition::State, _) => cond.extend_from_slice(obs),
+            (PolicyCondition::Representations, Branch::Reward) => self.enc_r.encode(obs, &mut cond, s),
+            (PolicyCondition::Representations, Branch::Cost) => cond.extend_from_slice(&zh),
+            (PolicyCondition::Representations, Branch::Tradeoff) => {
+                self.enc_r.encode(obs, &mut cond, s);
+                cond.extend_from_slice(&zh);
+            }
+        }
         let mut x = Vec::with_capacity(n * ad);
         sample_candidates(&self.pi[which], &cond, n, schedule, noise, g, threads, &mut x, s);
         let mut zt = Vec::new();

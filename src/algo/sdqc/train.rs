@@ -14,7 +14,7 @@ use rand::seq::index::sample;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::config::SdqcConfig;
+use super::config::{PolicyCondition, SdqcConfig};
 use super::critic_losses::{StackBatch, cost_loss, reward_loss};
 use super::fast_critics::{CriticBatch, FastStack, Hyper};
 use super::nets::{CostStack, RewardStack};
@@ -302,7 +302,11 @@ impl Trainer for Sdqc {
         )?;
         let reward = RewardStack::new(od, ad, &enc, c.phase2.critic_hidden, &mut g, &dev);
         let cost = CostStack::new(od, ad, &enc, c.phase2.critic_hidden, &mut g, &dev);
-        let pi_nets = [zd, zd, 2 * zd].map(|cd| (cd, EpsNet::new(ad, cd, &c.phase3.net, &mut g, &dev)));
+        let pi_nets = c
+            .phase3
+            .condition
+            .dims(od, zd)
+            .map(|cd| (cd, EpsNet::new(ad, cd, &c.phase3.net, &mut g, &dev)));
         let adam = || AdamConfig::new().init();
         let [p0, p1, p2] = pi_nets.map(|(cd, net)| EpsLearner::new(eng, net, (ad, cd), &c.phase3.net, true));
         let mut nets = Nets {
@@ -564,9 +568,14 @@ impl Trainer for Sdqc {
                 w[1].push(wh);
                 w[2].push(wto);
             }
-            let mut both = Vec::new();
-            concat_rows(&zr, zd, &zh, zd, bs, &mut both);
-            let conds = [zr, zh, both];
+            let conds = match p3.condition {
+                PolicyCondition::Representations => {
+                    let mut both = Vec::new();
+                    concat_rows(&zr, zd, &zh, zd, bs, &mut both);
+                    [zr, zh, both]
+                }
+                PolicyCondition::State => [s_buf.clone(), s_buf.clone(), s_buf.clone()],
+            };
             let mut losses = [0.0f64; 3];
             let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;
             let lr = p3.lr * 0.5 * (1.0 + (std::f64::consts::PI * kk).cos());
@@ -623,7 +632,7 @@ impl Trainer for Sdqc {
                 files,
                 serving: json!({
                     "obs_dim": od, "act_dim": ad, "encoder": enc, "critic_hidden": c.phase2.critic_hidden,
-                    "policy_net": c.phase3.net, "diffusion_steps": c.diffusion_steps, "sampler_noise": c.sampler_noise,
+                    "policy_net": c.phase3.net, "policy_condition": c.phase3.condition, "diffusion_steps": c.diffusion_steps, "sampler_noise": c.sampler_noise,
                     "candidates": c.candidates, "action_mid": p.action_mid, "action_half": p.action_half,
                     "reward_scale": p.reward_scale, "gate": "all",
                 }),
