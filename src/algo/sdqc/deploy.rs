@@ -152,11 +152,7 @@ impl SdqcRuntime {
             host(self.cost.v_up.forward(zh.clone()))[0],
         );
         let branch = choose(v_up, v_low, gate);
-        let which = match branch {
-            Branch::Reward => 0,
-            Branch::Cost => 1,
-            Branch::Tradeoff => 2,
-        };
+        let which = branch.policy();
         let zr = || self.reward.enc.forward(s.clone(), None);
         let cond = match (self.condition, branch) {
             (PolicyCondition::State, _) => s.clone(),

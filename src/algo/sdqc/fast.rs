@@ -95,11 +95,7 @@ impl FastSdqc {
         let (v_low, v_up) = (scalar(&self.v_low, &zh, s), scalar(&self.v_up, &zh, s));
         let branch = choose(v_up, v_low, gate);
         let mut cond = Vec::new();
-        let which = match branch {
-            Branch::Reward => 0,
-            Branch::Cost => 1,
-            Branch::Tradeoff => 2,
-        };
+        let which = branch.policy();
         match (self.condition, branch) {
             (PolicyCondition::State, _) => cond.extend_from_slice(obs),
             (PolicyCondition::Representations, Branch::Reward) => self.enc_r.encode(obs, &mut cond, s),

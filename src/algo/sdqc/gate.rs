@@ -22,6 +22,15 @@ impl Branch {
             Branch::Cost => "COST",
         }
     }
+
+    /// The branch's policy in the trainer's and the runtime's order [π_r, π_h, π_to].
+    pub fn policy(self) -> usize {
+        match self {
+            Branch::Reward => 0,
+            Branch::Cost => 1,
+            Branch::Tradeoff => 2,
+        }
+    }
 }
 
 /// The policy sets of the ablation: `all` (r + to + h, default), `reward+cost`, `tradeoff+cost`,

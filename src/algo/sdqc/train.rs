@@ -568,13 +568,13 @@ impl Trainer for Sdqc {
                 w[1].push(wh);
                 w[2].push(wto);
             }
-            let conds = match p3.condition {
+            let mut both = Vec::new();
+            let conds: [&[f32]; 3] = match p3.condition {
                 PolicyCondition::Representations => {
-                    let mut both = Vec::new();
                     concat_rows(&zr, zd, &zh, zd, bs, &mut both);
-                    [zr, zh, both]
+                    [&zr, &zh, &both]
                 }
-                PolicyCondition::State => [s_buf.clone(), s_buf.clone(), s_buf.clone()],
+                PolicyCondition::State => [&s_buf; 3],
             };
             let mut losses = [0.0f64; 3];
             let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;
