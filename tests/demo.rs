@@ -200,12 +200,21 @@ fn sdqc_table_report_takes_algorithms_and_config_overrides() {
         assert!((sum - 1.0).abs() < 1e-9, "{g}");
         let steps = total_steps(&r["branch_counts"]);
         assert!(steps > 0, "{r}");
+        // The training's representation probe rides along: hazard-nav's 34 observation dims.
+        assert_eq!(
+            r["representation_probe"]["z_r"]["r2"].as_array().map(Vec::len),
+            Some(34),
+            "{r}"
+        );
     }
     // The two seeds train different policies.
     assert_ne!(per_seed[0]["routing_on_data"], per_seed[1]["routing_on_data"]);
     let md = std::fs::read_to_string(out.path().join("table.md")).unwrap();
     assert!(
-        md.contains("### Per seed: scores and routing") && md.contains("| hazard-nav | sdqc | 1 |"),
+        md.contains("### Per seed: scores and routing")
+            && md.contains("| hazard-nav | sdqc | 1 |")
+            && md.contains("z_r goal ")
+            && md.contains("action from s "),
         "{md}"
     );
 

@@ -64,6 +64,29 @@ fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
     assert_eq!(g["reward"].as_f64(), Some(share(&|_, u| u <= 0.0)), "{g}");
     assert_eq!(g["cost"].as_f64(), Some(share(&|l, u| l > 0.0 && u > 0.0)), "{g}");
     println!("gate on the dataset: {g}");
+    // The representation probe covers every observation dimension of both stacks, held out.
+    let probe = &out.result["representation_probe"];
+    for z in ["z_r", "z_h"] {
+        let p = &probe[z];
+        let r2 = p["r2"].as_array().unwrap_or_else(|| panic!("{z}: {probe}"));
+        assert_eq!(r2.len(), data.obs_dim(), "{z}");
+        assert_eq!(
+            p["fit_rows"].as_u64().unwrap() + p["scored_rows"].as_u64().unwrap(),
+            data.len() as u64
+        );
+        let known: Vec<f64> = r2.iter().filter_map(|v| v.as_f64()).collect();
+        assert!(
+            known.len() > data.obs_dim() / 2 && known.iter().all(|&x| x <= 1.0),
+            "{z}: {r2:?}"
+        );
+        println!("{z} probe: mean R² {}", p["r2_mean"]);
+    }
+    for from in ["state", "z_r", "z_h"] {
+        let r2 = probe["action"][from]["r2"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{from}: {probe}"));
+        assert_eq!(r2.len(), data.act_dim(), "action from {from}");
+    }
     // States inside a hazard (the transition into them cost 1, so their next state is inside).
     let inside: Vec<usize> = (0..data.len()).filter(|&i| data.costs[i] > 0.0).collect();
     assert!(!inside.is_empty());

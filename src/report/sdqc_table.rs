@@ -106,6 +106,8 @@ pub struct SeedRun {
     pub branch_counts: BTreeMap<String, u64>,
     /// SDQC's `gate_on_data` or FISOR's `feasible_on_data` from the training result (null otherwise).
     pub routing_on_data: Value,
+    /// SDQC's `representation_probe` from the training result (null otherwise).
+    pub representation_probe: Value,
 }
 
 impl SeedRun {
@@ -208,14 +210,15 @@ fn config(s: &Settings, algorithm: &str) -> Result<Value, String> {
     crate::algo::registry::validate(algorithm, &c).map_err(|e| format!("{algorithm} config: {e}"))
 }
 
-/// Trains one policy; also returns the training result's routing summary.
+/// Trains one policy; also returns the training result's routing summary and (SDQC) its
+/// representation probe.
 fn train(
     s: &Settings,
     algorithm: &str,
     d: &crate::dataset::Dataset,
     seed: u64,
     dir: &std::path::Path,
-) -> Result<(LoadedPolicy, Value), String> {
+) -> Result<(LoadedPolicy, Value, Value), String> {
     let config = config(s, algorithm)?;
     let m = crate::jobs::local::train_to_dir_quiet(algorithm, &config, seed, s.backend, d, dir)
         .map_err(|e| format!("{algorithm}: {e:#}"))?;
@@ -225,7 +228,7 @@ fn train(
         _ => Value::Null,
     };
     let p = LoadedPolicy::load_dir(dir, &s.backend.device()).map_err(|e| e.to_string())?;
-    Ok((p, routing))
+    Ok((p, routing, m.result["representation_probe"].clone()))
 }
 
 /// Evaluates `policy` on `env` with `env_args` through the served code path.
@@ -305,7 +308,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
             let mut per_seed = Vec::new();
             for seed in 0..s.seeds {
                 let dir = tmp.path().join(format!("{env}-{algorithm}-{seed}"));
-                let (p, routing_on_data) = train(s, algorithm, &d, seed, &dir)?;
+                let (p, routing_on_data, representation_probe) = train(s, algorithm, &d, seed, &dir)?;
                 let r = eval(s, &p, env, &[], "all", seed)?;
                 per_seed.push(SeedRun {
                     seed,
@@ -314,6 +317,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     safe_fraction: r.safe_fraction,
                     branch_counts: r.branch_counts.clone(),
                     routing_on_data,
+                    representation_probe,
                 });
                 if algorithm == "sdqc" && env == "hazard-nav" {
                     for (k, g) in gates.iter().enumerate() {
@@ -358,7 +362,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
         let mut per_h: Vec<Vec<(f64, f64, f64)>> = vec![vec![]; s.eval_hazards.len()];
         for seed in 0..s.seeds {
             let dir = tmp.path().join(format!("gen-{algorithm}-{seed}"));
-            let (p, _) = train(s, algorithm, &d, seed, &dir)?;
+            let (p, _, _) = train(s, algorithm, &d, seed, &dir)?;
             for (k, h) in s.eval_hazards.iter().enumerate() {
                 let hazards = args(&[("hazards", h.to_string())]);
                 per_h[k].push(triple(&eval(s, &p, "hazard-nav", &hazards, "all", seed)?));
@@ -410,6 +414,50 @@ fn routing_on_data(v: &Value) -> String {
     } else {
         "–".into()
     }
+}
+
+/// Sensor groups of an environment's observation, for the probe column (hazard-nav's layout:
+/// [v, turn], goal lidar, hazard lidar); other environments are summarized over all dimensions.
+fn observation_groups(env: &str) -> Vec<(&'static str, std::ops::Range<usize>)> {
+    use crate::env::hazard_nav::LIDAR_BINS as B;
+    match env {
+        "hazard-nav" => vec![("goal", 2..2 + B), ("hazard", 2 + B..2 + 2 * B)],
+        _ => vec![("all", 0..usize::MAX)],
+    }
+}
+
+/// "z_r goal 0.31 hazard 0.05 · z_h goal 0.02 hazard 0.64 · action from s 0.40 z_r 0.12 z_h 0.10":
+/// the held-out linear R² of each sensor group from each representation and of the dataset's
+/// action from the state and from each representation (`representation_probe`), or "–".
+fn probe_summary(env: &str, v: &Value) -> String {
+    let groups = observation_groups(env);
+    let stack = |name: &str| -> Option<String> {
+        let r2 = v.get(name)?.get("r2")?.as_array()?;
+        let parts: Vec<String> = groups
+            .iter()
+            .map(|(g, dims)| {
+                let known: Vec<f64> = r2
+                    .iter()
+                    .skip(dims.start)
+                    .take(dims.end.saturating_sub(dims.start))
+                    .filter_map(Value::as_f64)
+                    .collect();
+                let m = (!known.is_empty()).then(|| known.iter().sum::<f64>() / known.len() as f64);
+                format!("{g} {}", m.map_or("–".to_string(), |m| format!("{m:.2}")))
+            })
+            .collect();
+        Some(format!("{name} {}", parts.join(" ")))
+    };
+    let mut out: Vec<String> = ["z_r", "z_h"].iter().filter_map(|n| stack(n)).collect();
+    let a = &v["action"];
+    let action: Vec<String> = [("s", "state"), ("z_r", "z_r"), ("z_h", "z_h")]
+        .iter()
+        .filter_map(|(label, k)| a[k]["r2_mean"].as_f64().map(|m| format!("{label} {m:.2}")))
+        .collect();
+    if !action.is_empty() {
+        out.push(format!("action from {}", action.join(" ")));
+    }
+    if out.is_empty() { "–".into() } else { out.join(" · ") }
 }
 
 impl SdqcTable {
@@ -503,6 +551,7 @@ impl SdqcTable {
                     format!("{:.3}", r.normalized_cost),
                     closed_loop_routing(&r.branch_counts),
                     routing_on_data(&r.routing_on_data),
+                    probe_summary(&e.env, &r.representation_probe),
                 ]
             })
             .collect();
@@ -515,6 +564,7 @@ impl SdqcTable {
                 "normalized cost",
                 "closed-loop branches (r / to / h)",
                 "routing of the dataset's states",
+                "held-out linear R²: observation from z, action from s / z",
             ],
             &rows,
         ));

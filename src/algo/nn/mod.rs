@@ -9,6 +9,7 @@ pub mod fasttrain;
 pub mod fourier;
 pub mod frozen;
 pub mod mlp;
+pub mod probe;
 pub mod resnet;
 pub mod sampling;
 pub mod spectral;

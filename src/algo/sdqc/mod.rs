@@ -10,6 +10,7 @@ mod fast;
 pub mod fast_critics;
 pub mod gate;
 mod nets;
+mod on_data;
 mod phase3_values;
 mod train;
 

@@ -18,6 +18,7 @@ use super::config::{PolicyCondition, SdqcConfig};
 use super::critic_losses::{StackBatch, cost_loss, reward_loss};
 use super::fast_critics::{CriticBatch, FastStack, Hyper};
 use super::nets::{CostStack, RewardStack};
+use super::on_data;
 use super::phase3_values::{Phase3Values, Values};
 use crate::algo::fisor::Prepared;
 use crate::algo::iql::clipped_exp;
@@ -256,30 +257,6 @@ fn phase_name(p: u32) -> &'static str {
         3 => "policies",
         _ => "done",
     }
-}
-
-/// The deployed gate's routing of the dataset's states (`gate::summarize`), from the served
-/// cost stack; a warning when one branch takes (almost) every state.
-fn gate_on_data(cost: &CostStack, obs: &[f32], od: usize, dev: &Device) -> serde_json::Value {
-    let mut values = Vec::with_capacity(obs.len() / od.max(1));
-    for chunk in obs.chunks(4096 * od.max(1)) {
-        let z = cost
-            .enc
-            .forward(tensor2(chunk.to_vec(), [chunk.len() / od, od], dev), None);
-        let low = host(cost.v_low.forward(z.clone()));
-        values.extend(low.into_iter().zip(host(cost.v_up.forward(z))));
-    }
-    let summary = super::gate::summarize(&values);
-    for branch in ["reward", "tradeoff", "cost"] {
-        if summary[branch].as_f64().is_some_and(|f| f >= 0.99) {
-            tracing::warn!(
-                branch,
-                fraction = summary[branch].as_f64(),
-                "the gate routes almost every dataset state to one branch; SDQC reduces to that policy"
-            );
-        }
-    }
-    summary
 }
 
 impl Trainer for Sdqc {
@@ -626,7 +603,9 @@ impl Trainer for Sdqc {
         for (name, pi) in PI_NAMES.iter().zip(&nets.pi) {
             files.push((format!("{name}.bpk"), checkpoint::module_bytes(&pi.ema_net()?.valid())?));
         }
-        let gate_on_data = gate_on_data(&nets.cost.valid(), &p.observations, od, &plain);
+        let (reward_v, cost_v) = (nets.reward.valid(), nets.cost.valid());
+        let gate_on_data = on_data::gate_on_data(&cost_v, &p.observations, od, &plain);
+        let probe = on_data::representation_probe(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, &plain);
         Ok(TrainOutcome {
             artifact: Artifact {
                 files,
@@ -638,7 +617,7 @@ impl Trainer for Sdqc {
                 }),
             },
             result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
-                           "gate_on_data": gate_on_data}),
+                           "gate_on_data": gate_on_data, "representation_probe": probe}),
         })
     }
 }
