@@ -299,7 +299,8 @@ enum ReportCmd {
         /// Environments of the main table [default: hazard-nav,circle,velocity-runner; --quick: hazard-nav].
         #[arg(long, value_delimiter = ',')]
         envs: Option<Vec<String>>,
-        /// Algorithms to train [default: sdqc,fisor,bc-safe].
+        /// Algorithms to train: any of sdqc, fisor, bc-safe, bc-all, copo, bplc (continuous COPO / BPLC
+        /// take the dataset's cost threshold as their budget) [default: sdqc,fisor,bc-safe].
         #[arg(long, value_delimiter = ',')]
         algorithms: Option<Vec<String>>,
         /// Config overrides of one algorithm, `ALGO=JSON` or `ALGO=@FILE`, merged over the preset
