@@ -60,6 +60,16 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     let ub = result_f(&r, "cost_upper_bound");
     assert!(ub > est && ub < est + 0.1, "upper bound {ub} vs estimate {est}");
     assert_eq!(result_f(&r, "confidence"), 0.95);
+    // Where d* puts its mass: on the data side exact figures (200-step episodes: mean progress
+    // 199 / 400; each episode's cost rate averages to the data's cost), d*'s inside [0, 1].
+    let (prog, rate) = (&r["episode_progress"], &r["episode_cost_rate"]);
+    assert!((result_f(prog, "data") - 199.0 / 400.0).abs() < 1e-6, "{prog}");
+    assert!(
+        (result_f(rate, "data") - data_cost).abs() < 1e-6,
+        "{rate} vs {data_cost}"
+    );
+    assert!((0.0..1.0).contains(&result_f(prog, "d_star")), "{prog}");
+    assert!((0.0..=1.0).contains(&result_f(rate, "d_star")), "{rate}");
     assert!(
         (result_f(&r, "critic_sigma") - 1.0).abs() < 0.05,
         "g stays 1-Lipschitz: {r}"

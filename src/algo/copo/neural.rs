@@ -172,6 +172,12 @@ pub(super) struct Prepared {
     pub half: Vec<f32>,
     /// w_R(s, a) per transition (Algorithm 1 stage B); None = w_R ≡ 1.
     pub w_r: Option<Vec<f32>>,
+    /// Each transition's position in its episode, (step − first) / length ∈ [0, 1): where in the
+    /// episodes d* puts its mass (a reweighting of states no action change can realize shows here).
+    pub progress: Vec<f32>,
+    /// The cost per step of each transition's episode: whether d* lowers its cost by reweighting
+    /// whole episodes (which a Markov policy realizes only if states reveal the episode's style).
+    pub episode_cost_rate: Vec<f32>,
 }
 
 pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
@@ -216,6 +222,20 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
         mid,
         half,
         w_r: None,
+        progress: (0..d.len())
+            .map(|i| {
+                d.episodes
+                    .get(d.episode_index[i] as usize)
+                    .map_or(0.0, |e| i.saturating_sub(e.first) as f32 / e.len.max(1) as f32)
+            })
+            .collect(),
+        episode_cost_rate: (0..d.len())
+            .map(|i| {
+                d.episodes
+                    .get(d.episode_index[i] as usize)
+                    .map_or(0.0, |e| (e.cost / e.len.max(1) as f64) as f32)
+            })
+            .collect(),
     };
     for i in 0..d.len() {
         p.enc.encode(d.observation(i), &mut p.s);
@@ -616,7 +636,7 @@ pub(super) fn train(
     let plain = ctx.device();
     let (actor, critic, scalars) = (nets.actor.valid(), nets.critic.valid(), nets.scalars.valid());
     let mut eg = rng(seed ^ 0xc0_90);
-    let (mut wsum, mut wc, mut n) = (0.0f64, 0.0f64, 0usize);
+    let (mut wsum, mut wc, mut wp, mut we, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize);
     let (mut ws, mut cs) = (Vec::with_capacity(p.c.len()), Vec::with_capacity(p.c.len()));
     let chunk = 4096;
     let total = p.c.len();
@@ -651,6 +671,8 @@ pub(super) fn train(
             let w = density(o, *y, p.w_r.as_ref().map(|w| w[i + k]));
             wsum += w;
             wc += w * f64::from(*c);
+            wp += w * f64::from(p.progress[i + k]);
+            we += w * f64::from(p.episode_cost_rate[i + k]);
             ws.push(w);
             cs.push(f64::from(*c));
         }
@@ -658,6 +680,7 @@ pub(super) fn train(
         i += m;
     }
     let cost_estimate = wc / wsum.max(1e-12);
+    let data_progress = p.progress.iter().map(|x| f64::from(*x)).sum::<f64>() / total.max(1) as f64;
     let bound = super::bound::weighted_cost_upper_bound(&ws, &cs, o.confidence);
     let data_cost = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / total.max(1) as f64;
     let weights = actor.into_record().into_bytes().map_err(compute)?;
@@ -692,6 +715,8 @@ pub(super) fn train(
             "confidence": bound.confidence,
             "mass": wsum / n.max(1) as f64,
             "data_cost": data_cost,
+            "episode_progress": {"data": data_progress, "d_star": wp / wsum.max(1e-12)},
+            "episode_cost_rate": {"data": data_cost, "d_star": we / wsum.max(1e-12)},
             "reward_optimal_data": p.w_r.is_none(),
             "transitions": total,
         }),
