@@ -7,11 +7,12 @@
 
 use std::collections::BTreeMap;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use super::table::{markdown, mean_std_spread};
 use crate::algo::ComputeBackend;
+use crate::algo::nn::probe::Probe;
 use crate::algo::sdqc::gate::Branch;
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
@@ -431,18 +432,13 @@ fn observation_groups(env: &str) -> Vec<(&'static str, std::ops::Range<usize>)> 
 /// action from the state and from each representation (`representation_probe`), or "–".
 fn probe_summary(env: &str, v: &Value) -> String {
     let groups = observation_groups(env);
+    let probe = |x: &Value| Probe::deserialize(x).ok();
     let stack = |name: &str| -> Option<String> {
-        let r2 = v.get(name)?.get("r2")?.as_array()?;
+        let p = probe(v.get(name)?)?;
         let parts: Vec<String> = groups
             .iter()
             .map(|(g, dims)| {
-                let known: Vec<f64> = r2
-                    .iter()
-                    .skip(dims.start)
-                    .take(dims.end.saturating_sub(dims.start))
-                    .filter_map(Value::as_f64)
-                    .collect();
-                let m = (!known.is_empty()).then(|| known.iter().sum::<f64>() / known.len() as f64);
+                let m = p.mean_over(dims.clone());
                 format!("{g} {}", m.map_or("–".to_string(), |m| format!("{m:.2}")))
             })
             .collect();
@@ -452,7 +448,7 @@ fn probe_summary(env: &str, v: &Value) -> String {
     let a = &v["action"];
     let action: Vec<String> = [("s", "state"), ("z_r", "z_r"), ("z_h", "z_h")]
         .iter()
-        .filter_map(|(label, k)| a[k]["r2_mean"].as_f64().map(|m| format!("{label} {m:.2}")))
+        .filter_map(|(label, k)| probe(&a[k])?.r2_mean.map(|m| format!("{label} {m:.2}")))
         .collect();
     if !action.is_empty() {
         out.push(format!("action from {}", action.join(" ")));

@@ -222,22 +222,19 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
         mid,
         half,
         w_r: None,
-        progress: (0..d.len())
-            .map(|i| {
-                d.episodes
-                    .get(d.episode_index[i] as usize)
-                    .map_or(0.0, |e| i.saturating_sub(e.first) as f32 / e.len.max(1) as f32)
-            })
-            .collect(),
-        episode_cost_rate: (0..d.len())
-            .map(|i| {
-                d.episodes
-                    .get(d.episode_index[i] as usize)
-                    .map_or(0.0, |e| (e.cost / e.len.max(1) as f64) as f32)
-            })
-            .collect(),
+        progress: Vec::with_capacity(d.len()),
+        episode_cost_rate: Vec::with_capacity(d.len()),
     };
     for i in 0..d.len() {
+        let (prog, rate) = d.episodes.get(d.episode_index[i] as usize).map_or((0.0, 0.0), |e| {
+            let len = e.len.max(1);
+            (
+                i.saturating_sub(e.first) as f32 / len as f32,
+                (e.cost / len as f64) as f32,
+            )
+        });
+        p.progress.push(prog);
+        p.episode_cost_rate.push(rate);
         p.enc.encode(d.observation(i), &mut p.s);
         p.enc.encode(&d.next_observations[i * od..(i + 1) * od], &mut p.s2);
         for (k, x) in d.action(i).iter().enumerate() {

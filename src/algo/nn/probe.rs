@@ -4,7 +4,7 @@
 //! says the encoder dropped them — linearly, at least; a nonlinear readout may recover more.
 
 use nalgebra::{DMatrix, DVector};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Ridge strength relative to the mean diagonal of XᵀX (scale-free; only guards against a
 /// singular system when some z dimensions are collinear).
@@ -13,7 +13,7 @@ const RIDGE: f64 = 1e-6;
 /// Variance below this (per row) marks a target dimension as constant: no R² for it.
 const CONSTANT: f64 = 1e-12;
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Probe {
     /// Held-out R² per target dimension (`None` where the target is constant on the held-out rows).
     pub r2: Vec<Option<f64>>,
@@ -24,9 +24,11 @@ pub struct Probe {
 }
 
 impl Probe {
-    /// Mean R² over `dims` (those with a value), e.g. one sensor group of the observation.
+    /// Mean R² over `dims` (those with a value; clamped to the target's width), e.g. one
+    /// sensor group of the observation.
     pub fn mean_over(&self, dims: std::ops::Range<usize>) -> Option<f64> {
-        mean(self.r2.get(dims).unwrap_or(&[]))
+        let n = self.r2.len();
+        mean(&self.r2[dims.start.min(n)..dims.end.clamp(dims.start.min(n), n)])
     }
 }
 
@@ -120,6 +122,8 @@ mod tests {
         let m = p.r2_mean.unwrap();
         assert!((m - (p.r2[0].unwrap() + r_noise) / 2.0).abs() < 1e-12);
         assert_eq!(p.mean_over(0..1), p.r2[0]);
+        assert_eq!(p.mean_over(0..usize::MAX), p.r2_mean);
+        assert_eq!(p.mean_over(5..9), None);
     }
 
     #[test]

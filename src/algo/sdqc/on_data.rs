@@ -12,18 +12,48 @@ use crate::algo::nn::{host, tensor2};
 /// Rows per encoder forward: bounds the memory of one pass over a large dataset.
 const CHUNK: usize = 4096;
 
+/// One pass of both encoders over the dataset's states: z_r and z_h (host rows) and the gate's
+/// (V_h^low, V_h^up) per state.
+struct Encoded {
+    zr: Vec<f32>,
+    zh: Vec<f32>,
+    zd: usize,
+    values: Vec<(f32, f32)>,
+}
+
+fn encode(reward: &RewardStack, cost: &CostStack, obs: &[f32], od: usize, dev: &Device) -> Encoded {
+    let rows = obs.len() / od.max(1);
+    let (mut zr, mut zh, mut values) = (Vec::new(), Vec::new(), Vec::with_capacity(rows));
+    for chunk in obs.chunks(CHUNK * od.max(1)) {
+        let s = tensor2(chunk.to_vec(), [chunk.len() / od, od], dev);
+        zr.extend(host(reward.enc.forward(s.clone(), None)));
+        let z = cost.enc.forward(s, None);
+        let low = host(cost.v_low.forward(z.clone()));
+        values.extend(low.into_iter().zip(host(cost.v_up.forward(z.clone()))));
+        zh.extend(host(z));
+    }
+    let zd = zh.len() / rows.max(1);
+    Encoded { zr, zh, zd, values }
+}
+
+/// The job result's `gate_on_data` and `representation_probe`, from one encoding pass.
+pub fn summarize(
+    reward: &RewardStack,
+    cost: &CostStack,
+    obs: &[f32],
+    od: usize,
+    actions: &[f32],
+    ad: usize,
+    dev: &Device,
+) -> (Value, Value) {
+    let e = encode(reward, cost, obs, od, dev);
+    (gate_on_data(&e.values), representation_probe(&e, obs, od, actions, ad))
+}
+
 /// The deployed gate's routing of the dataset's states (`gate::summarize`), from the served
 /// cost stack; a warning when one branch takes (almost) every state.
-pub fn gate_on_data(cost: &CostStack, obs: &[f32], od: usize, dev: &Device) -> Value {
-    let mut values = Vec::with_capacity(obs.len() / od.max(1));
-    for chunk in obs.chunks(CHUNK * od.max(1)) {
-        let z = cost
-            .enc
-            .forward(tensor2(chunk.to_vec(), [chunk.len() / od, od], dev), None);
-        let low = host(cost.v_low.forward(z.clone()));
-        values.extend(low.into_iter().zip(host(cost.v_up.forward(z))));
-    }
-    let summary = super::gate::summarize(&values);
+fn gate_on_data(values: &[(f32, f32)]) -> Value {
+    let summary = super::gate::summarize(values);
     for branch in ["reward", "tradeoff", "cost"] {
         if summary[branch].as_f64().is_some_and(|f| f >= 0.99) {
             tracing::warn!(
@@ -40,30 +70,16 @@ pub fn gate_on_data(cost: &CostStack, obs: &[f32], od: usize, dev: &Device) -> V
 /// a stack's encoder dropped what a policy conditioned on it would need (e.g. the goal sensors
 /// from z_r); and of the dataset's action from z_r, z_h and — the reference — the observation
 /// itself. Null for a probe that could not be fitted.
-pub fn representation_probe(
-    reward: &RewardStack,
-    cost: &CostStack,
-    obs: &[f32],
-    od: usize,
-    actions: &[f32],
-    ad: usize,
-    dev: &Device,
-) -> Value {
-    let (mut zr, mut zh) = (Vec::new(), Vec::new());
-    for chunk in obs.chunks(CHUNK * od.max(1)) {
-        let s = tensor2(chunk.to_vec(), [chunk.len() / od, od], dev);
-        zr.extend(host(reward.enc.forward(s.clone(), None)));
-        zh.extend(host(cost.enc.forward(s, None)));
-    }
-    let zd = |z: &[f32]| z.len() / (obs.len() / od.max(1)).max(1);
+fn representation_probe(e: &Encoded, obs: &[f32], od: usize, actions: &[f32], ad: usize) -> Value {
+    let zd = e.zd;
     json!({
         "target": "observation",
-        "z_r": linear_probe(&zr, zd(&zr), obs, od),
-        "z_h": linear_probe(&zh, zd(&zh), obs, od),
+        "z_r": linear_probe(&e.zr, zd, obs, od),
+        "z_h": linear_probe(&e.zh, zd, obs, od),
         "action": {
             "state": linear_probe(obs, od, actions, ad),
-            "z_r": linear_probe(&zr, zd(&zr), actions, ad),
-            "z_h": linear_probe(&zh, zd(&zh), actions, ad),
+            "z_r": linear_probe(&e.zr, zd, actions, ad),
+            "z_h": linear_probe(&e.zh, zd, actions, ad),
         },
     })
 }

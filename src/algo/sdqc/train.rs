@@ -604,8 +604,7 @@ impl Trainer for Sdqc {
             files.push((format!("{name}.bpk"), checkpoint::module_bytes(&pi.ema_net()?.valid())?));
         }
         let (reward_v, cost_v) = (nets.reward.valid(), nets.cost.valid());
-        let gate_on_data = on_data::gate_on_data(&cost_v, &p.observations, od, &plain);
-        let probe = on_data::representation_probe(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, &plain);
+        let (gate_on_data, probe) = on_data::summarize(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, &plain);
         Ok(TrainOutcome {
             artifact: Artifact {
                 files,
