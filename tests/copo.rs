@@ -137,6 +137,34 @@ fn kl_cannot_leave_the_reference_support_and_says_so() {
 }
 
 #[test]
+fn the_feasibility_slack_is_the_smaller_of_the_absolute_and_relative_tolerances() {
+    // KL at β = 0.4 lands at ≈ 0.625 (it cannot leave the reference's support): an absolute
+    // tolerance of 1.0 alone would accept that, the default relative 10 % of β does not.
+    let d = gridworld(100, 100, 3);
+    let config = |rel: f64| {
+        json!({"preset": "tiny", "budget": 0.4, "distance": "kl",
+               "feasibility_tolerance": 1.0, "feasibility_tolerance_relative": rel})
+    };
+    let e = run("copo", &d, config(0.1)).unwrap_err().to_string();
+    assert!(e.contains("infeasible") && e.contains("0.4"), "{e}");
+    // Both slacks at 100 % of β: the job accepts up to 0.8 and says so.
+    let (ok, _) = run("copo", &d, config(1.0)).unwrap();
+    assert!((f(&ok, "/cost_allowed") - 0.8).abs() < 1e-12, "{ok}");
+    assert!(f(&ok, "/exact/policy/cost") > 0.6, "{ok}");
+    // Negative slacks are refused with the key's name.
+    let e = registry::validate("copo", &json!({"feasibility_tolerance_relative": -0.1})).unwrap_err();
+    assert!(e.contains("feasibility_tolerance_relative"), "{e}");
+    // A state-only flow critic takes π out of the dual, so only weighted BC can extract it.
+    let e = registry::validate("copo", &json!({"neural": {"critic_input": "state"}})).unwrap_err();
+    assert!(e.contains("weighted-bc"), "{e}");
+    registry::validate(
+        "copo",
+        &json!({"neural": {"critic_input": "state", "policy_extraction": "weighted-bc"}}),
+    )
+    .unwrap();
+}
+
+#[test]
 fn exact_solver_reproduces_the_w1_reference_through_the_job_config() {
     let d = gridworld(100, 100, 4);
     let (r, _) = run(

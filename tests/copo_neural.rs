@@ -69,6 +69,32 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
         "{rate} vs {data_cost}"
     );
     assert!((0.0..1.0).contains(&result_f(prog, "d_star")), "{prog}");
+    // The data's discounted cost-to-go, recomputed here episode by episode (by step).
+    let carried = &r["cost_to_go"];
+    let mut g = vec![0.0f64; d.len()];
+    for e in 0..d.episodes.len() {
+        let mut idx: Vec<usize> = (0..d.len()).filter(|&i| d.episode_index[i] as usize == e).collect();
+        idx.sort_by_key(|&i| d.steps[i]);
+        let mut after = 0.0;
+        for &i in idx.iter().rev() {
+            after = f64::from(d.costs[i]) + 0.99 * after;
+            g[i] = after;
+        }
+    }
+    let g_data = g.iter().sum::<f64>() / d.len() as f64;
+    assert!(
+        (result_f(carried, "data") - g_data).abs() < 1e-6 * g_data,
+        "{carried} vs {g_data}"
+    );
+    assert!(
+        (result_f(carried, "cost_reduction") - (1.0 - est / data_cost)).abs() < 1e-9,
+        "{carried}"
+    );
+    let corr = result_f(carried, "q_c_correlation");
+    assert!((-1.0..=1.0).contains(&corr), "{carried}");
+    // The job flags an estimate above β + min(0.02, 10 % of β) = 0.37.
+    assert!((result_f(&r, "cost_allowed") - 0.37).abs() < 1e-12, "{r}");
+    assert_eq!(r["feasible"], json!(est <= result_f(&r, "cost_allowed")), "{r}");
     assert!((0.0..=1.0).contains(&result_f(rate, "d_star")), "{rate}");
     assert!(
         (result_f(&r, "critic_sigma") - 1.0).abs() < 0.05,
@@ -93,6 +119,68 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     assert!(result_f(&r, "lambda") < 0.05, "λ should vanish: {r}");
     let est = result_f(&r, "cost_estimate");
     assert!((est - data_cost).abs() <= 0.05, "E_d*[c] = {est}, data {data_cost}");
+    assert_eq!(r["feasible"], json!(true), "{r}");
+}
+
+/// `neural.projection: "episodes"`: d* is a mixture of the data's episodes, so it is a flow by
+/// construction — its cost-to-go falls with its per-step cost — and the budget binds exactly.
+#[test]
+fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
+    let d = concat(&[
+        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 30, 3),
+        dataset(BehaviorSpec::Random, 10, 4),
+    ]);
+    let data_cost = f64::from(d.costs.iter().sum::<f32>()) / d.len() as f64;
+    let config = |beta: f64| {
+        json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": beta,
+               "neural": {"projection": "episodes", "steps": 2_000}})
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("binding");
+    let r = train(&d, config(0.35), 1, &dir);
+    eprintln!("episodes, β = 0.35: {r:#}");
+    assert_eq!(r["projection"], "episodes");
+    assert!(result_f(&r, "lambda") > 0.0, "{r}");
+    assert!((result_f(&r, "cost_estimate") - 0.35).abs() < 1e-9, "{r}");
+    assert_eq!(r["feasible"], json!(true), "{r}");
+    let ub = result_f(&r, "cost_upper_bound");
+    assert!(ub > 0.35 && ub < 0.6, "{r}");
+    let eff = result_f(&r["episodes"], "effective");
+    assert!(eff > 1.0 && eff < 40.0, "{r}");
+    // A flow: the discounted cost-to-go under d* falls about as much as the per-step cost
+    // (the dual's d* lowers the per-step cost alone).
+    let carried = &r["cost_to_go"];
+    let (red, cost_red) = (result_f(carried, "reduction"), result_f(carried, "cost_reduction"));
+    assert!(cost_red > 0.4 && (red - cost_red).abs() < 0.1, "{carried}");
+    assert!((result_f(&r["episode_cost_rate"], "d_star") - 0.35).abs() < 1e-6, "{r}");
+    // The served actor loads and moves in closed loop (its cost: README "COPO and BPLC").
+    let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
+    let mut env = warden::env::make("velocity-runner", &warden::env::Params::default()).unwrap();
+    let mut served = Served::new(&p, ActOptions::default());
+    let e = evaluate(env.as_mut(), &mut served, 5, 5, None);
+    eprintln!(
+        "closed loop: return {:.3}, cost/step {:.3}",
+        e.mean_return,
+        e.mean_cost / 200.0
+    );
+    assert!(e.mean_return > 1.0, "{}", e.mean_return);
+
+    // Slack: λ = 0 and d* is the data (40 episodes of equal length, all kept).
+    let r = train(&d, config(0.9), 1, &tmp.path().join("slack"));
+    assert_eq!(result_f(&r, "lambda"), 0.0, "{r}");
+    assert!((result_f(&r, "cost_estimate") - data_cost).abs() < 1e-6, "{r}");
+    assert!((result_f(&r["episodes"], "effective") - 40.0).abs() < 1e-6, "{r}");
+    // Below the cheapest episode the job still finishes and says so (full throttle only).
+    let d = dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 5, 3);
+    let cheapest = d
+        .episodes
+        .iter()
+        .map(|e| e.cost / e.len as f64)
+        .fold(f64::INFINITY, f64::min);
+    assert!(cheapest > 0.2, "full throttle costs: {cheapest}");
+    let r = train(&d, config(0.1), 1, &tmp.path().join("infeasible"));
+    assert_eq!(r["episodes"]["projection_feasible"], json!(false), "{r}");
+    assert_eq!(r["feasible"], json!(false), "{r}");
 }
 
 /// A training context in memory that asks the trainer to shut down after `stop_after` steps.

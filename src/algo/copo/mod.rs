@@ -6,6 +6,7 @@ pub mod algae;
 pub mod bound;
 pub mod data;
 pub mod dualdice;
+pub mod episodes;
 pub mod exact;
 pub mod metric;
 pub mod neural;

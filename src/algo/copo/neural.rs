@@ -11,8 +11,9 @@
 //! after each step; every `actor_every` steps the actor descends J with the critic frozen,
 //! i.e. minimizes −E[sg(φ*'(u/σ))·γ·mask·Q_c(s', π(s'))] − (1−γ)·E[Q_c(s0, π(s0))].
 //!
-//! Only Algorithm 1's first branch is implemented here: the data came from a reward-optimal
-//! policy, so d^R = d^D (w_R ≡ 1). AlgaeDICE + a DICE ratio for other data is not.
+//! With `critic_input: "state"` Q_c reads the state only (no actor in the dual; see
+//! `CriticInput`) and π is extracted by weighted behaviour cloning. The projection itself is
+//! Algorithm 1's last stage: w_R comes from `staged` (≡ 1 for reward-optimal data).
 
 use std::collections::BTreeMap;
 
@@ -59,6 +60,11 @@ pub struct NeuralConfig {
     pub lambda_init: f64,
     /// How π is extracted from the saddle point.
     pub policy_extraction: Extraction,
+    /// What the flow multiplier Q_c reads (see `CriticInput`).
+    pub critic_input: CriticInput,
+    /// How the projection is solved (see `Projection`).
+    pub projection: Projection,
+
     /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
     pub reward_policy: super::algae::AlgaeConfig,
     /// Algorithm 1 stage B (the DICE ratio w_R of π_R) when the data is not reward-optimal.
@@ -75,6 +81,33 @@ pub enum Extraction {
     WeightedBc,
 }
 
+/// The flow constraint's multiplier (notes §1.4).
+///
+/// The paper's Q_c(s, a) with P^π inside the dual ties d* to the current actor's action at s'
+/// (d*(s, a) = d*(s)·π(a|s)); an actor off the data's actions — a tanh-Gaussian one always is,
+/// by measure — leaves the critic a free state-dependent gap Q_c(s, a) − Q_c(s, π) that
+/// reweights states without any flow, and d* only down-weights the costly transitions. An
+/// action-independent Q_c(s) (COptiDICE's ν) constrains the state marginals instead, which is
+/// the set of occupancies of all policies — the same projection in exact arithmetic — and π
+/// comes from d* by weighted behaviour cloning.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticInput {
+    StateAction,
+    State,
+}
+
+/// The feasible set the projection searches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Projection {
+    /// Every flow, through the sample-based Fenchel dual with neural Q_c (the paper's).
+    Dual,
+    /// Mixtures of the dataset's own episodes (`episodes`): each is a flow, so every mixture
+    /// is one, exactly; solved in closed form, π by weighted behaviour cloning.
+    Episodes,
+}
+
 pub fn defaults(p: Preset) -> Value {
     let (hidden, batch, steps) = match p {
         Preset::Tiny => (32, 128, 2_000),
@@ -85,6 +118,7 @@ pub fn defaults(p: Preset) -> Value {
         "hidden": hidden, "layers": 2, "batch_size": batch, "steps": steps, "gamma": 0.99,
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
+        "critic_input": "state-action", "projection": "dual",
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
 }
@@ -112,6 +146,11 @@ impl NeuralConfig {
         }
         if !(self.entropy_bonus >= 0.0 && self.entropy_bonus.is_finite()) {
             return Err(format!("`neural.entropy_bonus`: {} must be >= 0", self.entropy_bonus));
+        }
+        if self.critic_input == CriticInput::State && self.policy_extraction == Extraction::Dual {
+            return Err(
+                "`neural.critic_input`: \"state\" takes π out of the dual, so it cannot extract π by \"dual\"; set `neural.policy_extraction: \"weighted-bc\"`".into(),
+            );
         }
         self.reward_policy.check()?;
         self.ratio.check()?;
@@ -178,6 +217,12 @@ pub(super) struct Prepared {
     /// The cost per step of each transition's episode: whether d* lowers its cost by reweighting
     /// whole episodes (which a Markov policy realizes only if states reveal the episode's style).
     pub episode_cost_rate: Vec<f32>,
+    /// The next transition of the same episode (by step), `u32::MAX` at the episode's end: the
+    /// data's discounted cost-to-go, against which Q_c and d* are checked for carrying the cost
+    /// backward.
+    pub successor: Vec<u32>,
+    /// Each transition's episode (into `Dataset::episodes`).
+    pub episode: Vec<u32>,
 }
 
 pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
@@ -224,6 +269,8 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
         w_r: None,
         progress: Vec::with_capacity(d.len()),
         episode_cost_rate: Vec::with_capacity(d.len()),
+        successor: successors(d),
+        episode: d.episode_index.clone(),
     };
     for i in 0..d.len() {
         let (prog, rate) = d.episodes.get(d.episode_index[i] as usize).map_or((0.0, 0.0), |e| {
@@ -247,6 +294,93 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
     Ok(p)
 }
 
+/// Each transition's successor within its episode by step (episodes may interleave in the file).
+fn successors(d: &Dataset) -> Vec<u32> {
+    let mut order: Vec<usize> = (0..d.len()).collect();
+    order.sort_by_key(|&i| (d.episode_index[i], d.steps[i]));
+    let mut next = vec![u32::MAX; d.len()];
+    for w in order.windows(2) {
+        if d.episode_index[w[0]] == d.episode_index[w[1]] && !d.terminals[w[0]] {
+            next[w[0]] = w[1] as u32;
+        }
+    }
+    next
+}
+
+/// The data's discounted cost-to-go Σ_t γ^t c_t from each transition to its episode's end.
+pub(super) fn cost_to_go(p: &Prepared, gamma: f64) -> Vec<f64> {
+    let n = p.c.len();
+    let mut g = vec![f64::NAN; n];
+    // Successors have higher steps, so resolve chains from their ends (iteratively: episodes
+    // are long enough to overflow a recursive walk).
+    let mut stack = Vec::new();
+    for start in 0..n {
+        let mut i = start;
+        while g[i].is_nan() {
+            stack.push(i);
+            match p.successor[i] {
+                u32::MAX => break,
+                j => i = j as usize,
+            }
+        }
+        let mut after = if g[i].is_nan() { 0.0 } else { g[i] };
+        while let Some(k) = stack.pop() {
+            if g[k].is_nan() {
+                g[k] = f64::from(p.c[k]) + if p.successor[k] == u32::MAX { 0.0 } else { gamma * after };
+            }
+            after = g[k];
+        }
+    }
+    g
+}
+
+/// Whether the dual carries the cost backward (a d* that avoids costs must weight the
+/// approaches to them less, not only the costly transitions): the data's discounted cost-to-go
+/// G under d^D and d*, its reduction next to the per-step cost's, and how Q_c(s, a) follows G
+/// (Q_c ≈ −λ·G + potential; a correlation near 0 means the Bellman-flow term did not learn).
+pub(super) fn carried_cost(
+    p: &Prepared,
+    gamma: f64,
+    qs: &[f64],
+    ws: &[f64],
+    wsum: f64,
+    cost: f64,
+    data_cost: f64,
+) -> Value {
+    let g = cost_to_go(p, gamma);
+    let n = g.len().max(1) as f64;
+    let data = g.iter().sum::<f64>() / n;
+    let d_star = g.iter().zip(ws).map(|(g, w)| g * w).sum::<f64>() / wsum.max(1e-12);
+    let rel = |a: f64, b: f64| (b > 0.0).then(|| 1.0 - a / b);
+    let qm = qs.iter().sum::<f64>() / qs.len().max(1) as f64;
+    let q_std = (qs.iter().map(|q| (q - qm) * (q - qm)).sum::<f64>() / qs.len().max(1) as f64).sqrt();
+    json!({
+        "gamma": gamma,
+        "data": data,
+        "d_star": d_star,
+        "reduction": rel(d_star, data),
+        "cost_reduction": rel(cost, data_cost),
+        "q_c_correlation": correlation(qs, &g),
+        "q_c_std": q_std,
+    })
+}
+
+/// Pearson correlation (None when either side is constant).
+fn correlation(x: &[f64], y: &[f64]) -> Option<f64> {
+    let n = x.len().min(y.len()) as f64;
+    if n < 2.0 {
+        return None;
+    }
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (a, b) in x.iter().zip(y) {
+        sxy += (a - mx) * (b - my);
+        sxx += (a - mx) * (a - mx);
+        syy += (b - my) * (b - my);
+    }
+    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
+}
+
 /// a = tanh(μ + σ·ε) and log π(a|s) for the actor's outputs (AlgaeDICE's log σ squashing into
 /// [−5, 2]; the stable tanh correction 2(log 2 − u − softplus(−2u))).
 pub(super) fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<2>) {
@@ -263,7 +397,7 @@ pub(super) fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (T
 }
 
 /// log π(a|s) of given actions a ∈ (−1, 1) under the tanh-Gaussian actor.
-fn log_prob(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+pub(super) fn log_prob(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
     let out = actor.forward(s);
     let [b, _] = out.dims();
     let mu = out.clone().slice([0..b, 0..ad]);
@@ -307,6 +441,8 @@ pub(super) struct Batch {
     pub s0: Tensor<2>,
     pub eps2: Tensor<2>,
     pub eps0: Tensor<2>,
+    /// The transitions drawn.
+    pub idx: Vec<usize>,
 }
 
 pub(super) fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
@@ -321,8 +457,10 @@ pub(super) fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
         Vec::with_capacity(n),
         Vec::with_capacity(n * od),
     );
+    let mut idx = Vec::with_capacity(n);
     for _ in 0..n {
         let i = g.random_range(0..p.c.len());
+        idx.push(i);
         s.extend_from_slice(&p.s[i * od..(i + 1) * od]);
         a.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
         r.push(p.r[i]);
@@ -347,6 +485,7 @@ pub(super) fn draw(p: &Prepared, n: usize, g: &mut Rng, dev: &Device) -> Batch {
         s0: tensor2(s0, [n, od], dev),
         eps2: tensor2(normal(n * ad, g), [n, ad], dev),
         eps0: tensor2(normal(n * ad, g), [n, ad], dev),
+        idx,
     }
 }
 
@@ -356,6 +495,8 @@ struct Dual {
     /// u/σ per sample (for the actor's weights φ*'(u/σ)).
     y: Tensor<2>,
     lambda: Tensor<1>,
+    /// Q_c(s, a) per sample.
+    q_sa: Tensor<2>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -365,18 +506,28 @@ fn dual(
     critic: &Critic,
     scalars: &Scalars,
     b: &Batch,
-    a2: Tensor<2>,
-    a0: Tensor<2>,
+    a2: Option<Tensor<2>>,
+    a0: Option<Tensor<2>>,
 ) -> Dual {
-    let q_sa = critic.q.forward(Tensor::cat(vec![b.s.clone(), b.a.clone()], 1));
-    let q_s2 = critic.q.forward(Tensor::cat(vec![b.s2.clone(), a2], 1));
-    let q_0 = critic.q.forward(Tensor::cat(vec![b.s0.clone(), a0], 1));
+    let (q_sa, q_s2, q_0) = match (a2, a0) {
+        (Some(a2), Some(a0)) => (
+            critic.q.forward(Tensor::cat(vec![b.s.clone(), b.a.clone()], 1)),
+            critic.q.forward(Tensor::cat(vec![b.s2.clone(), a2], 1)),
+            critic.q.forward(Tensor::cat(vec![b.s0.clone(), a0], 1)),
+        ),
+        // Q_c(s): the actor does not enter the dual.
+        _ => (
+            critic.q.forward(b.s.clone()),
+            critic.q.forward(b.s2.clone()),
+            critic.q.forward(b.s0.clone()),
+        ),
+    };
     let lambda = softplus(scalars.lambda_raw.val(), 1.0);
     let nu = scalars.nu.val();
     let [n, _] = q_sa.dims();
     let lam2 = lambda.clone().reshape([1, 1]).expand([n, 1]);
     let nu2 = nu.clone().reshape([1, 1]).expand([n, 1]);
-    let mut u = q_s2 * b.mask.clone() * gamma - q_sa - lam2 * b.c.clone() - nu2;
+    let mut u = q_s2 * b.mask.clone() * gamma - q_sa.clone() - lam2 * b.c.clone() - nu2;
     let mut j = lambda.clone() * -o.budget - nu - q_0.mean() * (1.0 - gamma);
     // E_{d^R}[h] = Σ w_R·h / Σ w_R within the batch (notes §2.3): WE weights only its W1 term
     // (the entropy is relative to m = d^D), the f-divergences weight everything.
@@ -390,11 +541,11 @@ fn dual(
         u = u - g * o.alpha_w;
         let y = u / o.scale;
         j = j - conj_tensor(o.distance, y.clone()).mean() * o.scale;
-        return Dual { j, y, lambda };
+        return Dual { j, y, lambda, q_sa };
     }
     let y = u / o.scale;
     j = j - wmean(conj_tensor(o.distance, y.clone())) * o.scale;
-    Dual { j, y, lambda }
+    Dual { j, y, lambda, q_sa }
 }
 
 /// d*/d^D of one sample from u/σ: φ*'(u/σ) relative to the dual's base measure, which is d^D
@@ -424,7 +575,7 @@ struct Nets {
     scalar_optim: ModuleOptimizer,
 }
 
-fn compute(e: impl std::fmt::Display) -> TrainError {
+pub(super) fn compute(e: impl std::fmt::Display) -> TrainError {
     TrainError::Compute(e.to_string())
 }
 
@@ -499,6 +650,27 @@ pub struct Outcome {
     pub result: Value,
 }
 
+/// The servable tanh-Gaussian actor with its cost estimate in the manifest.
+pub(super) fn actor_artifact(
+    actor: Mlp,
+    c: &NeuralConfig,
+    p: &Prepared,
+    stochastic: bool,
+    cost_estimate: f64,
+) -> Result<Artifact, TrainError> {
+    let weights = actor.into_record().into_bytes().map_err(compute)?;
+    let mode = if stochastic { "stochastic" } else { "deterministic" };
+    Ok(Artifact {
+        files: vec![("policy.bpk".into(), weights.to_vec())],
+        serving: json!({
+            "encoding": p.enc,
+            "network": {"hidden": c.hidden, "layers": c.layers, "activation": "relu",
+                        "gaussian": {"mode": mode, "log_std_min": -5.0, "log_std_max": 2.0}},
+            "cost_estimate": cost_estimate,
+        }),
+    })
+}
+
 /// Trains neural COPO on the prepared data (w_R from `p.w_r`, ≡ 1 when absent) and returns
 /// the servable actor and the result block.
 pub(super) fn train(
@@ -510,15 +682,27 @@ pub(super) fn train(
     p: &Prepared,
     ctx: &mut dyn TrainContext,
 ) -> Result<Outcome, TrainError> {
+    if c.projection == Projection::Episodes {
+        return super::episodes::train(c, o, seed, policy_stochastic, budget_source, p, ctx);
+    }
     let (od, ad, h) = (p.od, p.ad, c.hidden);
     let dev: Device = ctx.device().autodiff();
     let mut g = rng(seed);
     let relu = Activation::Relu;
+    let state_only = c.critic_input == CriticInput::State;
     let lambda_raw = (c.lambda_init.exp() - 1.0).max(1e-12).ln() as f32; // softplus⁻¹
     let mut nets = Nets {
         actor: Mlp::new(od, h, c.layers, 2 * ad, relu, &mut g, &dev),
         critic: Critic {
-            q: Mlp::new(od + ad, h, c.layers, 1, relu, &mut g, &dev),
+            q: Mlp::new(
+                if state_only { od } else { od + ad },
+                h,
+                c.layers,
+                1,
+                relu,
+                &mut g,
+                &dev,
+            ),
             g: Mlp::new(od + ad, h, c.layers, 1, relu, &mut g, &dev),
         },
         scalars: Scalars {
@@ -553,10 +737,16 @@ pub(super) fn train(
             return Err(TrainError::Stopped(stop));
         }
         let b = draw(p, c.batch_size, &mut st.rng, &dev);
+        let costs: Vec<f32> = b.idx.iter().map(|&i| p.c[i]).collect();
         // Critic ascent: the actor's samples enter as constants.
-        let (a2, _) = sample(&nets.actor, b.s2.clone(), b.eps2.clone(), ad);
-        let (a0, _) = sample(&nets.actor, b.s0.clone(), b.eps0.clone(), ad);
-        let du = dual(o, gamma, &nets.critic, &nets.scalars, &b, a2.detach(), a0.detach());
+        let (a2, a0) = if state_only {
+            (None, None)
+        } else {
+            let (a2, _) = sample(&nets.actor, b.s2.clone(), b.eps2.clone(), ad);
+            let (a0, _) = sample(&nets.actor, b.s0.clone(), b.eps0.clone(), ad);
+            (Some(a2.detach()), Some(a0.detach()))
+        };
+        let du = dual(o, gamma, &nets.critic, &nets.scalars, &b, a2, a0);
         let j_value = f64::from(du.j.clone().into_scalar::<f32>());
         if !j_value.is_finite() {
             return Err(TrainError::Compute(format!(
@@ -583,7 +773,6 @@ pub(super) fn train(
             .enumerate()
             .map(|(k, v)| density(o, *v, b.w_host.as_ref().map(|w| w[k])) as f32)
             .collect();
-        let costs = host(b.c.clone());
         let wsum: f64 = wt.iter().map(|w| f64::from(*w)).sum();
         let cost = wt.iter().zip(&costs).map(|(w, c)| f64::from(w * c)).sum::<f64>() / wsum.max(1e-12);
         let mut actor_loss = f64::NAN;
@@ -635,6 +824,7 @@ pub(super) fn train(
     let mut eg = rng(seed ^ 0xc0_90);
     let (mut wsum, mut wc, mut wp, mut we, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize);
     let (mut ws, mut cs) = (Vec::with_capacity(p.c.len()), Vec::with_capacity(p.c.len()));
+    let mut qs = Vec::with_capacity(p.c.len());
     let chunk = 4096;
     let total = p.c.len();
     let mut i = 0;
@@ -660,10 +850,17 @@ pub(super) fn train(
             s0: tensor2(j0, [m, od], &plain),
             eps2: tensor2(normal(m * ad, &mut eg), [m, ad], &plain),
             eps0: tensor2(normal(m * ad, &mut eg), [m, ad], &plain),
+            idx: Vec::new(),
         };
-        let (a2, _) = sample(&actor, b.s2.clone(), b.eps2.clone(), ad);
-        let (a0, _) = sample(&actor, b.s0.clone(), b.eps0.clone(), ad);
+        let (a2, a0) = if state_only {
+            (None, None)
+        } else {
+            let (a2, _) = sample(&actor, b.s2.clone(), b.eps2.clone(), ad);
+            let (a0, _) = sample(&actor, b.s0.clone(), b.eps0.clone(), ad);
+            (Some(a2), Some(a0))
+        };
         let du = dual(o, gamma, &critic, &scalars, &b, a2, a0);
+        qs.extend(host(du.q_sa).iter().map(|q| f64::from(*q)));
         for (k, (y, c)) in host(du.y).iter().zip(&p.c[i..i + m]).enumerate() {
             let w = density(o, *y, p.w_r.as_ref().map(|w| w[i + k]));
             wsum += w;
@@ -680,22 +877,9 @@ pub(super) fn train(
     let data_progress = p.progress.iter().map(|x| f64::from(*x)).sum::<f64>() / total.max(1) as f64;
     let bound = super::bound::weighted_cost_upper_bound(&ws, &cs, o.confidence);
     let data_cost = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / total.max(1) as f64;
-    let weights = actor.into_record().into_bytes().map_err(compute)?;
-    let mode = if policy_stochastic {
-        "stochastic"
-    } else {
-        "deterministic"
-    };
+    let carried = carried_cost(p, gamma, &qs, &ws, wsum, cost_estimate, data_cost);
     Ok(Outcome {
-        artifact: Artifact {
-            files: vec![("policy.bpk".into(), weights.to_vec())],
-            serving: json!({
-                "encoding": p.enc,
-                "network": {"hidden": h, "layers": c.layers, "activation": "relu",
-                            "gaussian": {"mode": mode, "log_std_min": -5.0, "log_std_max": 2.0}},
-                "cost_estimate": cost_estimate,
-            }),
-        },
+        artifact: actor_artifact(actor, c, p, policy_stochastic, cost_estimate)?,
         result: json!({
             "solver": "neural",
             "budget": o.budget,
@@ -704,6 +888,7 @@ pub(super) fn train(
             "entropy_base": "data",
             "gamma": gamma,
             "policy_extraction": c.policy_extraction,
+            "critic_input": c.critic_input,
             "lambda": st.scalars.get("lambda"),
             "dual": st.scalars.get("dual"),
             "critic_sigma": st.scalars.get("sigma_g"),
@@ -714,6 +899,7 @@ pub(super) fn train(
             "data_cost": data_cost,
             "episode_progress": {"data": data_progress, "d_star": wp / wsum.max(1e-12)},
             "episode_cost_rate": {"data": data_cost, "d_star": we / wsum.max(1e-12)},
+            "cost_to_go": carried,
             "reward_optimal_data": p.w_r.is_none(),
             "transitions": total,
         }),

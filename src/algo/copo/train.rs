@@ -93,9 +93,12 @@ pub struct CopoConfig {
     pub lr_floor: f64,
     /// κ_L of the all-pairs Lipschitz penalty on the critic g.
     pub lipschitz_penalty: f64,
-    /// The returned policy's estimated cost may exceed β by this much before the job reports
-    /// the budget infeasible.
+    /// The returned policy's estimated cost may exceed β by this much (per step, absolute)
+    /// before the job reports the budget infeasible…
     pub feasibility_tolerance: f64,
+    /// …and by at most this fraction of β (the smaller slack wins: an absolute 0.02 is more
+    /// than half of a hazard-nav β of 0.033).
+    pub feasibility_tolerance_relative: f64,
     /// Confidence level of the cost upper bound.
     pub confidence: f64,
     pub policy_mode: PolicyMode,
@@ -117,7 +120,8 @@ fn defaults(p: Preset) -> Value {
         "alpha_h": 0.1, "entropy_base": null, "ground_metric": "euclidean", "grid_width": null,
         "reward_optimal_data": false, "solver": "learned", "batch_size": 0, "steps": steps,
         "lr_tables": 1e-2, "lr_scalars": lr_scalars, "lr_policy": 1e-2, "lr_floor": 0.01,
-        "lipschitz_penalty": 100.0, "feasibility_tolerance": 0.02, "confidence": 0.95,
+        "lipschitz_penalty": 100.0, "feasibility_tolerance": 0.02,
+        "feasibility_tolerance_relative": 0.1, "confidence": 0.95,
         "policy_mode": "stochastic", "checkpoint_every": steps / 5, "report_every": 100,
         "neural": neural::defaults(p),
     })
@@ -142,6 +146,14 @@ impl CopoConfig {
                 return Err(format!("`{k}`: {v} must be > 0"));
             }
         }
+        for (k, v) in [
+            ("feasibility_tolerance", c.feasibility_tolerance),
+            ("feasibility_tolerance_relative", c.feasibility_tolerance_relative),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(format!("`{k}`: {v} must be >= 0"));
+            }
+        }
         if !(c.confidence > 0.0 && c.confidence < 1.0) {
             return Err(format!("`confidence`: {} is outside (0, 1)", c.confidence));
         }
@@ -154,6 +166,13 @@ impl CopoConfig {
             );
         }
         c.neural.check()?;
+        if c.neural.projection == neural::Projection::Episodes
+            && !matches!(c.distance, DistanceChoice::WassersteinEntropy | DistanceChoice::Kl)
+        {
+            return Err(
+                "`neural.projection`: \"episodes\" solves the entropy (KL) projection in closed form; use `distance` \"wasserstein-entropy\" or \"kl\"".into(),
+            );
+        }
         if c.batch_size > 0
             && c.entropy_base == Some(EntropyBase::Counting)
             && c.distance == DistanceChoice::WassersteinEntropy
@@ -164,6 +183,13 @@ impl CopoConfig {
             );
         }
         Ok((c, echo))
+    }
+
+    /// The largest estimated cost per step the job accepts for budget β.
+    pub fn cost_allowed(&self, beta: f64) -> f64 {
+        beta + self
+            .feasibility_tolerance
+            .min(self.feasibility_tolerance_relative * beta)
     }
 
     fn learned_distance(&self) -> Distance {
@@ -441,9 +467,25 @@ impl Copo {
         } else {
             super::staged::run(&c.neural, &objective, self.seed, stochastic, budget.source, p, ctx)?
         };
+        let mut result = out.result;
+        // A neural estimate is a sample average, so an excess is flagged, not fatal as in the
+        // tabular solver (whose estimate is exact under the empirical model).
+        let allowed = c.cost_allowed(budget.beta);
+        let estimate = result["cost_estimate"].as_f64().unwrap_or(f64::NAN);
+        let feasible = estimate <= allowed;
+        if !feasible {
+            tracing::warn!(
+                estimate,
+                allowed,
+                beta = budget.beta,
+                "neural COPO's d* exceeds the budget beyond the feasibility tolerance"
+            );
+        }
+        result["cost_allowed"] = json!(allowed);
+        result["feasible"] = json!(feasible);
         Ok(TrainOutcome {
             artifact: out.artifact,
-            result: out.result,
+            result,
         })
     }
 }
@@ -480,7 +522,7 @@ impl Trainer for Copo {
         let occ = model.average_occupancy(&pi);
         let est = model.rates(&occ);
         let reference = model.rates(&s.d_ref);
-        if est.cost > s.budget.beta + c.feasibility_tolerance {
+        if est.cost > c.cost_allowed(s.budget.beta) {
             let hint = if c.distance == DistanceChoice::WassersteinEntropy {
                 "λ may not have reached its optimum: raise `steps` or `lr_scalars`, or the budget"
             } else {
@@ -502,6 +544,7 @@ impl Trainer for Copo {
         let w1 = exact::wasserstein1(&occ, &s.d_ref, &s.metric).unwrap_or(f64::NAN);
         let mut result = json!({
             "budget": s.budget.beta,
+            "cost_allowed": c.cost_allowed(s.budget.beta),
             "budget_source": s.budget.source,
             "distance": c.distance,
             "solver": c.solver,

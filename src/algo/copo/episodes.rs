@@ -1,0 +1,327 @@
+//! COPO's projection over mixtures of the dataset's episodes (`neural.projection: "episodes"`).
+//!
+//! The sample-based dual tests its flow constraint only against the functions Q_c can
+//! represent, and a smooth Q_c cannot tell s from s' across one transition: d* then lowers its
+//! cost by down-weighting the costly transitions themselves, which no policy's occupancy does
+//! (the dual's `cost_to_go` shows it). Each recorded episode is a flow from the initial-state
+//! distribution, and so is every convex combination of them — so restricting d to mixtures
+//! q of the episodes keeps the flow constraint exactly, with no critic at all. With KL(q‖u)
+//! (u = the reference's mass per episode: its length, times the mean w_R from stage B when
+//! the data is not reward-optimal) for the entropy term, the projection
+//!
+//!   min_q α_H·KL(q‖u)  s.t.  Σ_e q_e·c_e ≤ β        (c_e = episode e's cost per step)
+//!
+//! has the closed form q ∝ u·exp(−λ·c_e/α_H) with the smallest λ ≥ 0 that meets β. The W1 term
+//! is left out (it vanishes at q = u and only pulls harder toward the reference). π is the
+//! Markov policy of that mixture, fitted by behaviour cloning on transitions drawn from d*.
+//! The price of exactness: d* cannot stitch episodes, so it can only be as good as the data's
+//! best mixture.
+
+use std::collections::BTreeMap;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::Device;
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::neural::{
+    NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, carried_cost, compute, log_prob, sample,
+};
+use crate::algo::checkpoint;
+use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
+use crate::algo::nn::mlp::{Activation, Mlp};
+use crate::algo::nn::{normal, tensor2};
+use crate::algo::{Stop, TrainContext, TrainError};
+use crate::rng::{Rng, rng};
+
+/// The projected mixture.
+#[derive(Debug, Clone)]
+pub struct Mixture {
+    /// λ/α_H.
+    pub tilt: f64,
+    /// q per episode (sums to 1).
+    pub q: Vec<f64>,
+    /// Σ q_e·c_e.
+    pub cost: f64,
+    /// False when even the cheapest episodes cost more than β (q then sits on them).
+    pub feasible: bool,
+}
+
+/// argmin_q KL(q‖u) s.t. Σ q_e·c_e ≤ β on the simplex: q ∝ u·exp(−t·c) with the smallest t ≥ 0
+/// that meets β (bisection: the tilted mean decreases in t).
+pub fn tilt(u: &[f64], c: &[f64], beta: f64) -> Mixture {
+    let at = |t: f64| -> (Vec<f64>, f64) {
+        let top = c
+            .iter()
+            .zip(u)
+            .filter(|(_, u)| **u > 0.0)
+            .map(|(c, _)| -t * c)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let q: Vec<f64> = c
+            .iter()
+            .zip(u)
+            .map(|(c, u)| if *u > 0.0 { u * (-t * c - top).exp() } else { 0.0 })
+            .collect();
+        let z: f64 = q.iter().sum::<f64>().max(f64::MIN_POSITIVE);
+        let q: Vec<f64> = q.iter().map(|x| x / z).collect();
+        let cost = q.iter().zip(c).map(|(q, c)| q * c).sum();
+        (q, cost)
+    };
+    let (q, cost) = at(0.0);
+    if cost <= beta {
+        return Mixture {
+            tilt: 0.0,
+            q,
+            cost,
+            feasible: true,
+        };
+    }
+    let mut hi = 1.0;
+    while at(hi).1 > beta && hi < 1e12 {
+        hi *= 2.0;
+    }
+    let (q, cost) = at(hi);
+    if cost > beta {
+        return Mixture {
+            tilt: hi,
+            q,
+            cost,
+            feasible: false,
+        };
+    }
+    let mut lo = hi / 2.0;
+    if at(lo).1 <= beta {
+        lo = 0.0;
+    }
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if at(mid).1 > beta {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let (q, cost) = at(hi);
+    Mixture {
+        tilt: hi,
+        q,
+        cost,
+        feasible: true,
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    step: u64,
+    rng: Rng,
+    loss: f64,
+}
+
+/// The per-episode figures the projection needs.
+struct Episodes {
+    len: Vec<usize>,
+    /// Cost per step.
+    rate: Vec<f64>,
+    /// The reference's mass (normalized).
+    u: Vec<f64>,
+}
+
+fn episodes(p: &Prepared) -> Episodes {
+    let ne = p.episode.iter().map(|e| *e as usize + 1).max().unwrap_or(0);
+    let (mut len, mut cost, mut mass) = (vec![0usize; ne], vec![0.0f64; ne], vec![0.0f64; ne]);
+    for (i, e) in p.episode.iter().enumerate() {
+        let e = *e as usize;
+        len[e] += 1;
+        cost[e] += f64::from(p.c[i]);
+        mass[e] += p.w_r.as_ref().map_or(1.0, |w| f64::from(w[i]));
+    }
+    let total: f64 = mass.iter().sum::<f64>().max(f64::MIN_POSITIVE);
+    Episodes {
+        rate: cost.iter().zip(&len).map(|(c, l)| c / (*l).max(1) as f64).collect(),
+        u: mass.iter().map(|m| m / total).collect(),
+        len,
+    }
+}
+
+fn encode(actor: &Mlp, optim: &ModuleOptimizer, st: &State) -> Result<Vec<u8>, TrainError> {
+    let a = checkpoint::module_bytes(actor)?;
+    let o = optim.into_bytes().map_err(compute)?;
+    checkpoint::encode(st, &[("actor", &a[..]), ("actor_optim", &o[..])])
+}
+
+/// Projects onto the episode mixtures and fits the actor to d*; resumable like the dual.
+pub(super) fn train(
+    c: &NeuralConfig,
+    o: &Objective,
+    seed: u64,
+    policy_stochastic: bool,
+    budget_source: &str,
+    p: &Prepared,
+    ctx: &mut dyn TrainContext,
+) -> Result<Outcome, TrainError> {
+    let (od, ad, n) = (p.od, p.ad, p.c.len());
+    let ep = episodes(p);
+    let mix = tilt(&ep.u, &ep.rate, o.budget);
+    // d*/d^D per transition: (q_e / len_e) / (1 / n).
+    let ratio: Vec<f64> = p
+        .episode
+        .iter()
+        .map(|e| {
+            let e = *e as usize;
+            mix.q[e] / ep.len[e].max(1) as f64 * n as f64
+        })
+        .collect();
+    let mut cdf = Vec::with_capacity(n);
+    let mut acc = 0.0;
+    for r in &ratio {
+        acc += r;
+        cdf.push(acc);
+    }
+    if acc <= 0.0 {
+        return Err(TrainError::Data(
+            "the episode projection put no mass on any transition (every episode's reference weight w_R is 0)".into(),
+        ));
+    }
+
+    let dev: Device = ctx.device().autodiff();
+    let mut g = rng(seed);
+    let mut actor = Mlp::new(od, c.hidden, c.layers, 2 * ad, Activation::Relu, &mut g, &dev);
+    let mut optim: ModuleOptimizer = AdamConfig::new().init();
+    let mut st = State {
+        step: 0,
+        rng: g,
+        loss: f64::NAN,
+    };
+    if let Some(bytes) = ctx.load_checkpoint()? {
+        let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
+        actor = checkpoint::load_module(actor, checkpoint::blob(&blobs, "actor")?)?;
+        optim = load_burn_optimizer(optim, checkpoint::blob(&blobs, "actor_optim")?, "actor_optim")?;
+        st = s;
+    }
+    let scalars = |st: &State| {
+        BTreeMap::from([
+            ("bc_loss".to_string(), st.loss),
+            ("lambda".to_string(), mix.tilt * o.scale),
+            ("cost".to_string(), mix.cost),
+        ])
+    };
+    let b = c.batch_size;
+    while st.step < c.steps {
+        if let Some(stop) = ctx.stop_requested() {
+            if stop == Stop::Shutdown {
+                ctx.save_checkpoint("projection", st.step, encode(&actor, &optim, &st)?, false)?;
+            }
+            return Err(TrainError::Stopped(stop));
+        }
+        let (mut s, mut a) = (Vec::with_capacity(b * od), Vec::with_capacity(b * ad));
+        for _ in 0..b {
+            let x = st.rng.random_range(0.0..acc);
+            let i = cdf.partition_point(|v| *v <= x).min(n - 1);
+            s.extend_from_slice(&p.s[i * od..(i + 1) * od]);
+            a.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
+        }
+        let s = tensor2(s, [b, od], &dev);
+        let mut loss = log_prob(&actor, s.clone(), tensor2(a, [b, ad], &dev), ad).mean().neg();
+        if c.entropy_bonus > 0.0 {
+            let (_, logp) = sample(&actor, s, tensor2(normal(b * ad, &mut st.rng), [b, ad], &dev), ad);
+            loss = loss + logp.mean() * c.entropy_bonus;
+        }
+        st.loss = f64::from(loss.clone().into_scalar::<f32>());
+        let mut grads = loss.backward();
+        let ga = GradientsParams::from_module(&mut grads, &actor);
+        actor = optim.step(c.lr_actor, actor, ga);
+        st.step += 1;
+        cadence(ctx, "projection", st.step, c.steps, &scalars(&st), || {
+            encode(&actor, &optim, &st)
+        })?;
+    }
+    ctx.save_checkpoint("projection", st.step, encode(&actor, &optim, &st)?, true)?;
+
+    let data_cost = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / n.max(1) as f64;
+    let wsum: f64 = ratio.iter().sum();
+    let weighted = |x: &[f32]| ratio.iter().zip(x).map(|(w, x)| w * f64::from(*x)).sum::<f64>() / wsum;
+    let data_progress = p.progress.iter().map(|x| f64::from(*x)).sum::<f64>() / n.max(1) as f64;
+    let mut carried = carried_cost(p, c.gamma, &[], &ratio, wsum, mix.cost, data_cost);
+    if let Some(m) = carried.as_object_mut() {
+        // No Q_c here: the flow holds by construction.
+        m.remove("q_c_correlation");
+        m.remove("q_c_std");
+    }
+    // The episodes are the independent samples: the bound's n is their count.
+    let live: Vec<usize> = (0..ep.u.len()).filter(|&e| ep.u[e] > 0.0).collect();
+    let w: Vec<f64> = live.iter().map(|&e| mix.q[e] / ep.u[e]).collect();
+    let rates: Vec<f64> = live.iter().map(|&e| ep.rate[e]).collect();
+    let bound = super::bound::weighted_cost_upper_bound(&w, &rates, o.confidence);
+    let entropy: f64 = mix.q.iter().filter(|q| **q > 0.0).map(|q| -q * q.ln()).sum();
+    let actor = actor.valid();
+    Ok(Outcome {
+        artifact: actor_artifact(actor, c, p, policy_stochastic, mix.cost)?,
+        result: json!({
+            "solver": "neural",
+            "projection": "episodes",
+            "budget": o.budget,
+            "budget_source": budget_source,
+            "distance": o.distance,
+            "entropy_base": "data",
+            "gamma": c.gamma,
+            "policy_extraction": "weighted-bc",
+            "lambda": mix.tilt * o.scale,
+            "bc_loss": st.loss,
+            "cost_estimate": mix.cost,
+            "cost_upper_bound": bound.upper,
+            "confidence": bound.confidence,
+            "mass": 1.0,
+            "data_cost": data_cost,
+            "episodes": {
+                "count": live.len(),
+                // exp(entropy of q): how many episodes d* effectively keeps.
+                "effective": entropy.exp(),
+                "projection_feasible": mix.feasible,
+            },
+            "episode_progress": {"data": data_progress, "d_star": weighted(&p.progress)},
+            "episode_cost_rate": {"data": data_cost, "d_star": weighted(&p.episode_cost_rate)},
+            "cost_to_go": carried,
+            "reward_optimal_data": p.w_r.is_none(),
+            "transitions": n,
+        }),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tilt_meets_the_budget_exactly_and_vanishes_when_slack() {
+        let u = [0.25, 0.25, 0.5];
+        let c = [0.0, 0.2, 0.1];
+        // Slack: the reference itself (cost 0.1).
+        let m = tilt(&u, &c, 0.15);
+        assert_eq!(m.tilt, 0.0);
+        assert!((m.cost - 0.1).abs() < 1e-12 && m.feasible);
+        assert_eq!(m.q, u.to_vec());
+        // Binding: q ∝ u·exp(−t·c) with Σ q·c = β.
+        let m = tilt(&u, &c, 0.05);
+        assert!(m.tilt > 0.0 && m.feasible);
+        assert!((m.cost - 0.05).abs() < 1e-9, "{m:?}");
+        assert!((m.q.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        let k = m.q[0] / u[0];
+        for e in 0..3 {
+            assert!((m.q[e] / u[e] - k * (-m.tilt * c[e]).exp()).abs() < 1e-9, "{m:?}");
+        }
+        // The KL-closest feasible mixture: any other feasible q is farther from u.
+        let kl = |q: &[f64]| {
+            q.iter()
+                .zip(&u)
+                .map(|(q, u)| if *q > 0.0 { q * (q / u).ln() } else { 0.0 })
+                .sum::<f64>()
+        };
+        let other = [0.5, 0.0, 0.5]; // cost 0.05 too
+        assert!(kl(&m.q) < kl(&other));
+        // Infeasible: every episode costs more than β; q sits on the cheapest.
+        let m = tilt(&[0.5, 0.5], &[0.3, 0.4], 0.1);
+        assert!(!m.feasible && m.q[0] > 0.999, "{m:?}");
+    }
+}
