@@ -240,25 +240,32 @@ fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
         dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 4, 3),
         dataset(BehaviorSpec::Random, 2, 4),
     ]);
-    let config = warden::algo::registry::validate(
-        "copo",
-        &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35, "neural": {"steps": 300}}),
-    )
-    .unwrap();
-    let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
-    let fresh = Ctx::new;
-    let mut whole = fresh(None, None);
-    let straight = trainer().run(&d, &mut whole).unwrap().result;
-    let mut first = fresh(Some(137), None);
-    let stopped = trainer().run(&d, &mut first);
-    assert!(
-        matches!(stopped, Err(warden::algo::TrainError::Stopped(_))),
-        "the first run must stop"
-    );
-    let checkpoint = first.saved.expect("a shutdown saves a checkpoint");
-    let mut second = fresh(None, Some(checkpoint));
-    let resumed = trainer().run(&d, &mut second).unwrap().result;
-    assert_eq!(resumed, straight, "a resumed run reproduces the uninterrupted one");
+    // The dual and the episode projection (whose result carries the actor's last loss).
+    for projection in ["dual", "episodes"] {
+        let config = warden::algo::registry::validate(
+            "copo",
+            &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35,
+                    "neural": {"steps": 300, "projection": projection}}),
+        )
+        .unwrap();
+        let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
+        let fresh = Ctx::new;
+        let mut whole = fresh(None, None);
+        let straight = trainer().run(&d, &mut whole).unwrap().result;
+        let mut first = fresh(Some(137), None);
+        let stopped = trainer().run(&d, &mut first);
+        assert!(
+            matches!(stopped, Err(warden::algo::TrainError::Stopped(_))),
+            "{projection}: the first run must stop"
+        );
+        let checkpoint = first.saved.expect("a shutdown saves a checkpoint");
+        let mut second = fresh(None, Some(checkpoint));
+        let resumed = trainer().run(&d, &mut second).unwrap().result;
+        assert_eq!(
+            resumed, straight,
+            "{projection}: a resumed run reproduces the uninterrupted one"
+        );
+    }
 }
 
 /// `warden report copo-neural` at CI size: every seed trains, serves and is evaluated; the
