@@ -165,6 +165,21 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     );
     assert!(e.mean_return > 1.0, "{}", e.mean_return);
 
+    // Constraining the upper bound instead: UB = β, the estimate below it.
+    let mut bounded = config(0.35);
+    bounded["neural"]["constrain_upper_bound"] = json!(true);
+    let rb = train(&d, bounded, 1, &tmp.path().join("bounded"));
+    assert_eq!(rb["budget_on"], "upper-bound");
+    let ub = result_f(&rb, "cost_upper_bound");
+    assert!(ub <= 0.35 && ub > 0.35 - 1e-6, "{rb}");
+    assert!(
+        result_f(&rb, "cost_estimate") < result_f(&r, "cost_estimate") - 0.05,
+        "{rb}"
+    );
+    assert!(result_f(&rb, "lambda") > result_f(&r, "lambda"), "{rb}");
+    let e = warden::algo::registry::validate("copo", &json!({"neural": {"constrain_upper_bound": true}})).unwrap_err();
+    assert!(e.contains("episodes"), "{e}");
+
     // Slack: λ = 0 and d* is the data (40 episodes of equal length, all kept).
     let r = train(&d, config(0.9), 1, &tmp.path().join("slack"));
     assert_eq!(result_f(&r, "lambda"), 0.0, "{r}");

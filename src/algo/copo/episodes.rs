@@ -52,23 +52,7 @@ pub struct Mixture {
 /// argmin_q KL(q‖u) s.t. Σ q_e·c_e ≤ β on the simplex: q ∝ u·exp(−t·c) with the smallest t ≥ 0
 /// that meets β (bisection: the tilted mean decreases in t).
 pub fn tilt(u: &[f64], c: &[f64], beta: f64) -> Mixture {
-    let at = |t: f64| -> (Vec<f64>, f64) {
-        let top = c
-            .iter()
-            .zip(u)
-            .filter(|(_, u)| **u > 0.0)
-            .map(|(c, _)| -t * c)
-            .fold(f64::NEG_INFINITY, f64::max);
-        let q: Vec<f64> = c
-            .iter()
-            .zip(u)
-            .map(|(c, u)| if *u > 0.0 { u * (-t * c - top).exp() } else { 0.0 })
-            .collect();
-        let z: f64 = q.iter().sum::<f64>().max(f64::MIN_POSITIVE);
-        let q: Vec<f64> = q.iter().map(|x| x / z).collect();
-        let cost = q.iter().zip(c).map(|(q, c)| q * c).sum();
-        (q, cost)
-    };
+    let at = |t: f64| tilted(u, c, t);
     let (q, cost) = at(0.0);
     if cost <= beta {
         return Mixture {
@@ -110,6 +94,80 @@ pub fn tilt(u: &[f64], c: &[f64], beta: f64) -> Mixture {
         cost,
         feasible: true,
     }
+}
+
+/// q ∝ u·exp(−t·c) and its cost.
+fn tilted(u: &[f64], c: &[f64], t: f64) -> (Vec<f64>, f64) {
+    let top = c
+        .iter()
+        .zip(u)
+        .filter(|(_, u)| **u > 0.0)
+        .map(|(c, _)| -t * c)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let q: Vec<f64> = c
+        .iter()
+        .zip(u)
+        .map(|(c, u)| if *u > 0.0 { u * (-t * c - top).exp() } else { 0.0 })
+        .collect();
+    let z: f64 = q.iter().sum::<f64>().max(f64::MIN_POSITIVE);
+    let q: Vec<f64> = q.iter().map(|x| x / z).collect();
+    let cost = q.iter().zip(c).map(|(q, c)| q * c).sum();
+    (q, cost)
+}
+
+/// The upper confidence bound on Σ q_e·c_e with the episodes as the samples.
+pub fn upper_bound(u: &[f64], c: &[f64], q: &[f64], confidence: f64) -> f64 {
+    let live: Vec<usize> = (0..u.len()).filter(|&e| u[e] > 0.0).collect();
+    let w: Vec<f64> = live.iter().map(|&e| q[e] / u[e]).collect();
+    let rates: Vec<f64> = live.iter().map(|&e| c[e]).collect();
+    super::bound::weighted_cost_upper_bound(&w, &rates, confidence).upper
+}
+
+/// The tilt whose cost *upper bound* meets β (COptiDICE constrains its bound the same way): the
+/// smallest t on a doubling grid, refined by bisection, with UB ≤ β. Concentrating q shrinks
+/// the estimate but widens the bound, so the bound need not fall monotonically; if no t meets
+/// β, the t of the lowest bound is returned as infeasible.
+pub fn tilt_bounded(u: &[f64], c: &[f64], beta: f64, confidence: f64) -> Mixture {
+    let ub = |t: f64| {
+        let (q, _) = tilted(u, c, t);
+        upper_bound(u, c, &q, confidence)
+    };
+    let done = |t: f64, feasible: bool| {
+        let (q, cost) = tilted(u, c, t);
+        Mixture {
+            tilt: t,
+            q,
+            cost,
+            feasible,
+        }
+    };
+    if ub(0.0) <= beta {
+        return done(0.0, true);
+    }
+    let spread = c.iter().fold(0.0f64, |m, x| m.max(*x)) - c.iter().fold(f64::INFINITY, |m, x| m.min(*x));
+    let mut t = 1e-3 / spread.max(1e-12);
+    let (mut prev, mut best) = (0.0, (f64::INFINITY, 0.0));
+    while t < 1e12 {
+        let b = ub(t);
+        if b < best.0 {
+            best = (b, t);
+        }
+        if b <= beta {
+            let (mut lo, mut hi) = (prev, t);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if ub(mid) <= beta {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            return done(hi, true);
+        }
+        prev = t;
+        t *= 2.0;
+    }
+    done(best.1, false)
 }
 
 #[derive(Serialize, Deserialize)]
@@ -163,7 +221,11 @@ pub(super) fn train(
 ) -> Result<Outcome, TrainError> {
     let (od, ad, n) = (p.od, p.ad, p.c.len());
     let ep = episodes(p);
-    let mix = tilt(&ep.u, &ep.rate, o.budget);
+    let mix = if c.constrain_upper_bound {
+        tilt_bounded(&ep.u, &ep.rate, o.budget, o.confidence)
+    } else {
+        tilt(&ep.u, &ep.rate, o.budget)
+    };
     // d*/d^D per transition: (q_e / len_e) / (1 / n).
     let ratio: Vec<f64> = p
         .episode
@@ -250,10 +312,8 @@ pub(super) fn train(
         m.remove("q_c_std");
     }
     // The episodes are the independent samples: the bound's n is their count.
-    let live: Vec<usize> = (0..ep.u.len()).filter(|&e| ep.u[e] > 0.0).collect();
-    let w: Vec<f64> = live.iter().map(|&e| mix.q[e] / ep.u[e]).collect();
-    let rates: Vec<f64> = live.iter().map(|&e| ep.rate[e]).collect();
-    let bound = super::bound::weighted_cost_upper_bound(&w, &rates, o.confidence);
+    let live = ep.u.iter().filter(|u| **u > 0.0).count();
+    let upper = upper_bound(&ep.u, &ep.rate, &mix.q, o.confidence);
     let entropy: f64 = mix.q.iter().filter(|q| **q > 0.0).map(|q| -q * q.ln()).sum();
     let actor = actor.valid();
     Ok(Outcome {
@@ -270,12 +330,13 @@ pub(super) fn train(
             "lambda": mix.tilt * o.scale,
             "bc_loss": st.loss,
             "cost_estimate": mix.cost,
-            "cost_upper_bound": bound.upper,
-            "confidence": bound.confidence,
+            "cost_upper_bound": upper,
+            "confidence": o.confidence,
+            "budget_on": if c.constrain_upper_bound { "upper-bound" } else { "estimate" },
             "mass": 1.0,
             "data_cost": data_cost,
             "episodes": {
-                "count": live.len(),
+                "count": live,
                 // exp(entropy of q): how many episodes d* effectively keeps.
                 "effective": entropy.exp(),
                 "projection_feasible": mix.feasible,
@@ -323,5 +384,27 @@ mod tests {
         // Infeasible: every episode costs more than β; q sits on the cheapest.
         let m = tilt(&[0.5, 0.5], &[0.3, 0.4], 0.1);
         assert!(!m.feasible && m.q[0] > 0.999, "{m:?}");
+    }
+
+    #[test]
+    fn the_bounded_tilt_keeps_the_upper_bound_within_the_budget() {
+        // 40 episodes, costs spread over [0, 0.78].
+        let c: Vec<f64> = (0..40)
+            .map(|e| f64::from(e % 20) * 0.04 + f64::from(e / 20) * 0.02)
+            .collect();
+        let u = vec![1.0 / 40.0; 40];
+        let plain = tilt(&u, &c, 0.3);
+        let ub_plain = upper_bound(&u, &c, &plain.q, 0.95);
+        assert!(
+            ub_plain > 0.3 && (plain.cost - 0.3).abs() < 1e-9,
+            "{ub_plain} {plain:?}"
+        );
+        let m = tilt_bounded(&u, &c, 0.3, 0.95);
+        let ub = upper_bound(&u, &c, &m.q, 0.95);
+        assert!(m.feasible && ub <= 0.3 && ub > 0.3 - 1e-6, "{ub} {m:?}");
+        assert!(m.tilt > plain.tilt && m.cost < plain.cost, "{m:?}");
+        // Slack for the bound too: the reference.
+        let m = tilt_bounded(&u, &c, 0.9, 0.95);
+        assert_eq!(m.tilt, 0.0);
     }
 }

@@ -64,6 +64,8 @@ pub struct NeuralConfig {
     pub critic_input: CriticInput,
     /// How the projection is solved (see `Projection`).
     pub projection: Projection,
+    /// Episode projection: make the cost's upper confidence bound (not the estimate) meet β.
+    pub constrain_upper_bound: bool,
 
     /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
     pub reward_policy: super::algae::AlgaeConfig,
@@ -118,7 +120,7 @@ pub fn defaults(p: Preset) -> Value {
         "hidden": hidden, "layers": 2, "batch_size": batch, "steps": steps, "gamma": 0.99,
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
-        "critic_input": "state-action", "projection": "dual",
+        "critic_input": "state-action", "projection": "dual", "constrain_upper_bound": false,
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
 }
@@ -146,6 +148,11 @@ impl NeuralConfig {
         }
         if !(self.entropy_bonus >= 0.0 && self.entropy_bonus.is_finite()) {
             return Err(format!("`neural.entropy_bonus`: {} must be >= 0", self.entropy_bonus));
+        }
+        if self.constrain_upper_bound && self.projection == Projection::Dual {
+            return Err(
+                "`neural.constrain_upper_bound` needs `neural.projection: \"episodes\"` (the dual's λ meets β on the estimate)".into(),
+            );
         }
         if self.critic_input == CriticInput::State && self.policy_extraction == Extraction::Dual {
             return Err(
