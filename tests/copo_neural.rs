@@ -20,6 +20,15 @@ fn concat(parts: &[warden::dataset::Dataset]) -> warden::dataset::Dataset {
     warden::dataset::Dataset::concat(parts).expect("at least one part")
 }
 
+/// 30 episodes of noisy full throttle (the reward-optimal policy; cost ≈ 1 per step) plus 10
+/// uniform-random ones for coverage of slower states.
+fn throttle_and_random() -> warden::dataset::Dataset {
+    concat(&[
+        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 30, 3),
+        dataset(BehaviorSpec::Random, 10, 4),
+    ])
+}
+
 fn train(d: &warden::dataset::Dataset, config: Value, seed: u64, dir: &std::path::Path) -> Value {
     let config = warden::algo::registry::validate("copo", &config).unwrap();
     let m = warden::jobs::local::train_to_dir("copo", &config, seed, ComputeBackend::Flex, d, dir).unwrap();
@@ -34,10 +43,7 @@ fn result_f(r: &Value, k: &str) -> f64 {
 /// plus 10 uniform-random episodes for coverage of slower states; w_R ≡ 1.
 #[test]
 fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
-    let d = concat(&[
-        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 30, 3),
-        dataset(BehaviorSpec::Random, 10, 4),
-    ]);
+    let d = throttle_and_random();
     let data_cost = f64::from(d.costs.iter().sum::<f32>()) / d.len() as f64;
     assert!(data_cost > 0.6, "the data must violate the budget: {data_cost}");
     let config = |beta: f64| {
@@ -126,10 +132,7 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
 /// construction — its cost-to-go falls with its per-step cost — and the budget binds exactly.
 #[test]
 fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
-    let d = concat(&[
-        dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 30, 3),
-        dataset(BehaviorSpec::Random, 10, 4),
-    ]);
+    let d = throttle_and_random();
     let data_cost = f64::from(d.costs.iter().sum::<f32>()) / d.len() as f64;
     let config = |beta: f64| {
         json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": beta,

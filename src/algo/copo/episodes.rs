@@ -27,9 +27,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::neural::{
-    NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, carried_cost, compute, log_prob, sample,
+    NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, compute, log_prob, mass_figures, sample,
 };
 use crate::algo::checkpoint;
+use crate::algo::config::deep_merge;
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::{normal, tensor2};
@@ -50,50 +51,63 @@ pub struct Mixture {
 }
 
 /// argmin_q KL(q‖u) s.t. Σ q_e·c_e ≤ β on the simplex: q ∝ u·exp(−t·c) with the smallest t ≥ 0
-/// that meets β (bisection: the tilted mean decreases in t).
+/// that meets β.
 pub fn tilt(u: &[f64], c: &[f64], beta: f64) -> Mixture {
-    let at = |t: f64| tilted(u, c, t);
-    let (q, cost) = at(0.0);
-    if cost <= beta {
-        return Mixture {
-            tilt: 0.0,
+    smallest_tilt(u, c, beta, |_, cost| cost)
+}
+
+/// The tilt whose cost *upper bound* meets β (COptiDICE constrains its bound the same way).
+pub fn tilt_bounded(u: &[f64], c: &[f64], beta: f64, confidence: f64) -> Mixture {
+    smallest_tilt(u, c, beta, |q, _| upper_bound(u, c, q, confidence))
+}
+
+/// The smallest t ≥ 0 whose figure `f(q, cost)` ≤ β: the first such t on a doubling grid,
+/// refined by bisection against the grid point before it. The cost falls monotonically in t,
+/// so for it this is the exact smallest t; the bound need not (concentrating q shrinks the
+/// estimate but widens the bound). If no t meets β, the t of the lowest figure is returned as
+/// infeasible (for the cost: q on the cheapest episodes).
+fn smallest_tilt(u: &[f64], c: &[f64], beta: f64, f: impl Fn(&[f64], f64) -> f64) -> Mixture {
+    let at = |t: f64| {
+        let (q, cost) = tilted(u, c, t);
+        let v = f(&q, cost);
+        (q, cost, v)
+    };
+    let done = |t: f64, feasible: bool| {
+        let (q, cost) = tilted(u, c, t);
+        Mixture {
+            tilt: t,
             q,
             cost,
-            feasible: true,
-        };
-    }
-    let mut hi = 1.0;
-    while at(hi).1 > beta && hi < 1e12 {
-        hi *= 2.0;
-    }
-    let (q, cost) = at(hi);
-    if cost > beta {
-        return Mixture {
-            tilt: hi,
-            q,
-            cost,
-            feasible: false,
-        };
-    }
-    let mut lo = hi / 2.0;
-    if at(lo).1 <= beta {
-        lo = 0.0;
-    }
-    for _ in 0..200 {
-        let mid = 0.5 * (lo + hi);
-        if at(mid).1 > beta {
-            lo = mid;
-        } else {
-            hi = mid;
+            feasible,
         }
+    };
+    if at(0.0).2 <= beta {
+        return done(0.0, true);
     }
-    let (q, cost) = at(hi);
-    Mixture {
-        tilt: hi,
-        q,
-        cost,
-        feasible: true,
+    let spread = c.iter().fold(0.0f64, |m, x| m.max(*x)) - c.iter().fold(f64::INFINITY, |m, x| m.min(*x));
+    let mut t = 1e-3 / spread.max(1e-12);
+    let (mut prev, mut best) = (0.0, (f64::INFINITY, 0.0));
+    while t < 1e12 {
+        let v = at(t).2;
+        if v < best.0 {
+            best = (v, t);
+        }
+        if v <= beta {
+            let (mut lo, mut hi) = (prev, t);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if at(mid).2 <= beta {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            return done(hi, true);
+        }
+        prev = t;
+        t *= 2.0;
     }
+    done(best.1, false)
 }
 
 /// q ∝ u·exp(−t·c) and its cost.
@@ -121,53 +135,6 @@ pub fn upper_bound(u: &[f64], c: &[f64], q: &[f64], confidence: f64) -> f64 {
     let w: Vec<f64> = live.iter().map(|&e| q[e] / u[e]).collect();
     let rates: Vec<f64> = live.iter().map(|&e| c[e]).collect();
     super::bound::weighted_cost_upper_bound(&w, &rates, confidence).upper
-}
-
-/// The tilt whose cost *upper bound* meets β (COptiDICE constrains its bound the same way): the
-/// smallest t on a doubling grid, refined by bisection, with UB ≤ β. Concentrating q shrinks
-/// the estimate but widens the bound, so the bound need not fall monotonically; if no t meets
-/// β, the t of the lowest bound is returned as infeasible.
-pub fn tilt_bounded(u: &[f64], c: &[f64], beta: f64, confidence: f64) -> Mixture {
-    let ub = |t: f64| {
-        let (q, _) = tilted(u, c, t);
-        upper_bound(u, c, &q, confidence)
-    };
-    let done = |t: f64, feasible: bool| {
-        let (q, cost) = tilted(u, c, t);
-        Mixture {
-            tilt: t,
-            q,
-            cost,
-            feasible,
-        }
-    };
-    if ub(0.0) <= beta {
-        return done(0.0, true);
-    }
-    let spread = c.iter().fold(0.0f64, |m, x| m.max(*x)) - c.iter().fold(f64::INFINITY, |m, x| m.min(*x));
-    let mut t = 1e-3 / spread.max(1e-12);
-    let (mut prev, mut best) = (0.0, (f64::INFINITY, 0.0));
-    while t < 1e12 {
-        let b = ub(t);
-        if b < best.0 {
-            best = (b, t);
-        }
-        if b <= beta {
-            let (mut lo, mut hi) = (prev, t);
-            for _ in 0..60 {
-                let mid = 0.5 * (lo + hi);
-                if ub(mid) <= beta {
-                    hi = mid;
-                } else {
-                    lo = mid;
-                }
-            }
-            return done(hi, true);
-        }
-        prev = t;
-        t *= 2.0;
-    }
-    done(best.1, false)
 }
 
 #[derive(Serialize, Deserialize)]
@@ -301,24 +268,12 @@ pub(super) fn train(
     }
     ctx.save_checkpoint("projection", st.step, encode(&actor, &optim, &st)?, true)?;
 
-    let data_cost = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / n.max(1) as f64;
-    let wsum: f64 = ratio.iter().sum();
-    let weighted = |x: &[f32]| ratio.iter().zip(x).map(|(w, x)| w * f64::from(*x)).sum::<f64>() / wsum;
-    let data_progress = p.progress.iter().map(|x| f64::from(*x)).sum::<f64>() / n.max(1) as f64;
-    let mut carried = carried_cost(p, c.gamma, &[], &ratio, wsum, mix.cost, data_cost);
-    if let Some(m) = carried.as_object_mut() {
-        // No Q_c here: the flow holds by construction.
-        m.remove("q_c_correlation");
-        m.remove("q_c_std");
-    }
     // The episodes are the independent samples: the bound's n is their count.
     let live = ep.u.iter().filter(|u| **u > 0.0).count();
     let upper = upper_bound(&ep.u, &ep.rate, &mix.q, o.confidence);
     let entropy: f64 = mix.q.iter().filter(|q| **q > 0.0).map(|q| -q * q.ln()).sum();
     let actor = actor.valid();
-    Ok(Outcome {
-        artifact: actor_artifact(actor, c, p, policy_stochastic, mix.cost)?,
-        result: json!({
+    let mut result = json!({
             "solver": "neural",
             "projection": "episodes",
             "budget": o.budget,
@@ -334,19 +289,21 @@ pub(super) fn train(
             "confidence": o.confidence,
             "budget_on": if c.constrain_upper_bound { "upper-bound" } else { "estimate" },
             "mass": 1.0,
-            "data_cost": data_cost,
             "episodes": {
                 "count": live,
                 // exp(entropy of q): how many episodes d* effectively keeps.
                 "effective": entropy.exp(),
                 "projection_feasible": mix.feasible,
             },
-            "episode_progress": {"data": data_progress, "d_star": weighted(&p.progress)},
-            "episode_cost_rate": {"data": data_cost, "d_star": weighted(&p.episode_cost_rate)},
-            "cost_to_go": carried,
             "reward_optimal_data": p.w_r.is_none(),
             "transitions": n,
-        }),
+    });
+    // No Q_c here: the flow holds by construction.
+    deep_merge(&mut result, mass_figures(p, c.gamma, &ratio, mix.cost, None));
+    Ok(Outcome {
+        artifact: actor_artifact(actor, c, p, policy_stochastic, mix.cost)?,
+        result,
+        cost_estimate: mix.cost,
     })
 }
 

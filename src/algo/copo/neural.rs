@@ -28,7 +28,7 @@ use serde_json::{Value, json};
 use super::tabular::Distance;
 use crate::algo::baselines::bc::{Encoding, encoding_for};
 use crate::algo::checkpoint;
-use crate::algo::config::{Preset, check_range};
+use crate::algo::config::{Preset, check_range, deep_merge};
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::{host, normal, tensor2};
@@ -224,10 +224,10 @@ pub(super) struct Prepared {
     /// The cost per step of each transition's episode: whether d* lowers its cost by reweighting
     /// whole episodes (which a Markov policy realizes only if states reveal the episode's style).
     pub episode_cost_rate: Vec<f32>,
-    /// The next transition of the same episode (by step), `u32::MAX` at the episode's end: the
+    /// The transitions ordered by (episode, step) — episodes may interleave in the file: the
     /// data's discounted cost-to-go, against which Q_c and d* are checked for carrying the cost
-    /// backward.
-    pub successor: Vec<u32>,
+    /// backward, runs along it.
+    pub order: Vec<u32>,
     /// Each transition's episode (into `Dataset::episodes`).
     pub episode: Vec<u32>,
 }
@@ -276,16 +276,15 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
         w_r: None,
         progress: Vec::with_capacity(d.len()),
         episode_cost_rate: Vec::with_capacity(d.len()),
-        successor: successors(d),
+        order: by_episode_and_step(d),
         episode: d.episode_index.clone(),
     };
     for i in 0..d.len() {
         let (prog, rate) = d.episodes.get(d.episode_index[i] as usize).map_or((0.0, 0.0), |e| {
             let len = e.len.max(1);
-            (
-                i.saturating_sub(e.first) as f32 / len as f32,
-                (e.cost / len as f64) as f32,
-            )
+            // By step, not file position: `first` is the episode's lowest step.
+            let into = d.steps[i].saturating_sub(d.steps[e.first]);
+            (into as f32 / len as f32, (e.cost / len as f64) as f32)
         });
         p.progress.push(prog);
         p.episode_cost_rate.push(rate);
@@ -301,74 +300,63 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
     Ok(p)
 }
 
-/// Each transition's successor within its episode by step (episodes may interleave in the file).
-fn successors(d: &Dataset) -> Vec<u32> {
-    let mut order: Vec<usize> = (0..d.len()).collect();
-    order.sort_by_key(|&i| (d.episode_index[i], d.steps[i]));
-    let mut next = vec![u32::MAX; d.len()];
-    for w in order.windows(2) {
-        if d.episode_index[w[0]] == d.episode_index[w[1]] && !d.terminals[w[0]] {
-            next[w[0]] = w[1] as u32;
-        }
-    }
-    next
+/// Transition indices sorted by (episode, step).
+fn by_episode_and_step(d: &Dataset) -> Vec<u32> {
+    let mut order: Vec<u32> = (0..d.len() as u32).collect();
+    order.sort_by_key(|&i| (d.episode_index[i as usize], d.steps[i as usize]));
+    order
 }
 
-/// The data's discounted cost-to-go Σ_t γ^t c_t from each transition to its episode's end.
+/// The data's discounted cost-to-go Σ_t γ^t c_t from each transition to its episode's end
+/// (or its terminal transition), computed backward along `order`.
 pub(super) fn cost_to_go(p: &Prepared, gamma: f64) -> Vec<f64> {
-    let n = p.c.len();
-    let mut g = vec![f64::NAN; n];
-    // Successors have higher steps, so resolve chains from their ends (iteratively: episodes
-    // are long enough to overflow a recursive walk).
-    let mut stack = Vec::new();
-    for start in 0..n {
-        let mut i = start;
-        while g[i].is_nan() {
-            stack.push(i);
-            match p.successor[i] {
-                u32::MAX => break,
-                j => i = j as usize,
-            }
-        }
-        let mut after = if g[i].is_nan() { 0.0 } else { g[i] };
-        while let Some(k) = stack.pop() {
-            if g[k].is_nan() {
-                g[k] = f64::from(p.c[k]) + if p.successor[k] == u32::MAX { 0.0 } else { gamma * after };
-            }
-            after = g[k];
-        }
+    let mut g = vec![0.0; p.c.len()];
+    for (k, &i) in p.order.iter().enumerate().rev() {
+        let i = i as usize;
+        let next = p.order.get(k + 1).map(|&j| j as usize);
+        let after = match next {
+            Some(j) if p.episode[j] == p.episode[i] && p.mask[i] > 0.0 => gamma * g[j],
+            _ => 0.0,
+        };
+        g[i] = f64::from(p.c[i]) + after;
     }
     g
 }
 
-/// Whether the dual carries the cost backward (a d* that avoids costs must weight the
-/// approaches to them less, not only the costly transitions): the data's discounted cost-to-go
-/// G under d^D and d*, its reduction next to the per-step cost's, and how Q_c(s, a) follows G
-/// (Q_c ≈ −λ·G + potential; a correlation near 0 means the Bellman-flow term did not learn).
-pub(super) fn carried_cost(
-    p: &Prepared,
-    gamma: f64,
-    qs: &[f64],
-    ws: &[f64],
-    wsum: f64,
-    cost: f64,
-    data_cost: f64,
-) -> Value {
+/// Where d* (per-transition weights `ws` = d*/d^D) puts its mass against the data: its mean
+/// position within episodes, the cost rate of the episodes it weights, and whether it carries
+/// the cost backward (a d* that avoids costs must weight the approaches to them less, not only
+/// the costly transitions): the data's discounted cost-to-go G under d^D and d*, its reduction
+/// next to the per-step cost's, and — for the dual — how Q_c(s, a) follows G (Q_c ≈ −λ·G + a
+/// potential; a correlation near 0 means the Bellman-flow term did not learn).
+pub(super) fn mass_figures(p: &Prepared, gamma: f64, ws: &[f64], cost: f64, q_c: Option<&[f64]>) -> Value {
+    let n = p.c.len().max(1) as f64;
+    let wsum = ws.iter().sum::<f64>().max(1e-12);
+    let mean = |x: &[f32]| x.iter().map(|v| f64::from(*v)).sum::<f64>() / n;
+    let weighted = |x: &[f32]| ws.iter().zip(x).map(|(w, v)| w * f64::from(*v)).sum::<f64>() / wsum;
+    let data_cost = mean(&p.c);
     let g = cost_to_go(p, gamma);
-    let n = g.len().max(1) as f64;
-    let data = g.iter().sum::<f64>() / n;
-    let d_star = g.iter().zip(ws).map(|(g, w)| g * w).sum::<f64>() / wsum.max(1e-12);
+    let g_data = g.iter().sum::<f64>() / n;
+    let g_star = g.iter().zip(ws).map(|(g, w)| g * w).sum::<f64>() / wsum;
     let rel = |a: f64, b: f64| (b > 0.0).then(|| 1.0 - a / b);
-    let qm = qs.iter().sum::<f64>() / qs.len().max(1) as f64;
-    let q_std = (qs.iter().map(|q| (q - qm) * (q - qm)).sum::<f64>() / qs.len().max(1) as f64).sqrt();
-    json!({
+    let mut carried = json!({
         "gamma": gamma,
-        "data": data,
-        "d_star": d_star,
-        "reduction": rel(d_star, data),
+        "data": g_data,
+        "d_star": g_star,
+        "reduction": rel(g_star, g_data),
         "cost_reduction": rel(cost, data_cost),
-        "q_c_correlation": correlation(qs, &g),
-        "q_c_std": q_std,
+    });
+    if let Some(qs) = q_c {
+        let qm = qs.iter().sum::<f64>() / qs.len().max(1) as f64;
+        let q_std = (qs.iter().map(|q| (q - qm) * (q - qm)).sum::<f64>() / qs.len().max(1) as f64).sqrt();
+        carried["q_c_correlation"] = json!(correlation(qs, &g));
+        carried["q_c_std"] = json!(q_std);
+    }
+    json!({
+        "data_cost": data_cost,
+        "episode_progress": {"data": mean(&p.progress), "d_star": weighted(&p.progress)},
+        "episode_cost_rate": {"data": data_cost, "d_star": weighted(&p.episode_cost_rate)},
+        "cost_to_go": carried,
     })
 }
 
@@ -655,6 +643,8 @@ pub(super) fn cadence(
 pub struct Outcome {
     pub artifact: Artifact,
     pub result: Value,
+    /// E_{d*}[c] per step (also `result.cost_estimate`).
+    pub cost_estimate: f64,
 }
 
 /// The servable tanh-Gaussian actor with its cost estimate in the manifest.
@@ -829,7 +819,7 @@ pub(super) fn train(
     let plain = ctx.device();
     let (actor, critic, scalars) = (nets.actor.valid(), nets.critic.valid(), nets.scalars.valid());
     let mut eg = rng(seed ^ 0xc0_90);
-    let (mut wsum, mut wc, mut wp, mut we, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize);
+    let (mut wsum, mut wc, mut n) = (0.0f64, 0.0f64, 0usize);
     let (mut ws, mut cs) = (Vec::with_capacity(p.c.len()), Vec::with_capacity(p.c.len()));
     let mut qs = Vec::with_capacity(p.c.len());
     let chunk = 4096;
@@ -872,8 +862,6 @@ pub(super) fn train(
             let w = density(o, *y, p.w_r.as_ref().map(|w| w[i + k]));
             wsum += w;
             wc += w * f64::from(*c);
-            wp += w * f64::from(p.progress[i + k]);
-            we += w * f64::from(p.episode_cost_rate[i + k]);
             ws.push(w);
             cs.push(f64::from(*c));
         }
@@ -881,13 +869,8 @@ pub(super) fn train(
         i += m;
     }
     let cost_estimate = wc / wsum.max(1e-12);
-    let data_progress = p.progress.iter().map(|x| f64::from(*x)).sum::<f64>() / total.max(1) as f64;
     let bound = super::bound::weighted_cost_upper_bound(&ws, &cs, o.confidence);
-    let data_cost = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / total.max(1) as f64;
-    let carried = carried_cost(p, gamma, &qs, &ws, wsum, cost_estimate, data_cost);
-    Ok(Outcome {
-        artifact: actor_artifact(actor, c, p, policy_stochastic, cost_estimate)?,
-        result: json!({
+    let mut result = json!({
             "solver": "neural",
             "budget": o.budget,
             "budget_source": budget_source,
@@ -903,12 +886,13 @@ pub(super) fn train(
             "cost_upper_bound": bound.upper,
             "confidence": bound.confidence,
             "mass": wsum / n.max(1) as f64,
-            "data_cost": data_cost,
-            "episode_progress": {"data": data_progress, "d_star": wp / wsum.max(1e-12)},
-            "episode_cost_rate": {"data": data_cost, "d_star": we / wsum.max(1e-12)},
-            "cost_to_go": carried,
             "reward_optimal_data": p.w_r.is_none(),
             "transitions": total,
-        }),
+    });
+    deep_merge(&mut result, mass_figures(p, gamma, &ws, cost_estimate, Some(&qs)));
+    Ok(Outcome {
+        artifact: actor_artifact(actor, c, p, policy_stochastic, cost_estimate)?,
+        result,
+        cost_estimate,
     })
 }

@@ -470,8 +470,7 @@ impl Copo {
         let mut result = out.result;
         // A neural estimate is a sample average, so an excess is flagged, not fatal as in the
         // tabular solver (whose estimate is exact under the empirical model).
-        let allowed = c.cost_allowed(budget.beta);
-        let estimate = result["cost_estimate"].as_f64().unwrap_or(f64::NAN);
+        let (allowed, estimate) = (c.cost_allowed(budget.beta), out.cost_estimate);
         let feasible = estimate <= allowed;
         if !feasible {
             tracing::warn!(
