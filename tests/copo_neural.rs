@@ -201,6 +201,65 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     assert_eq!(r["feasible"], json!(false), "{r}");
 }
 
+/// The throttle data's full-throttle actions sit on the box bound (clipped after the noise): a
+/// clipped-Gaussian actor fits them as censored mass and serves them on the bound, which a
+/// tanh-Gaussian actor never reaches.
+#[test]
+fn the_clipped_gaussian_actor_serves_the_bound_the_data_is_clipped_to() {
+    let d = throttle_and_random();
+    let high = match &d.action_space {
+        warden::dataset::Space::Box { high, .. } => high[0] as f32,
+        other => panic!("box actions expected, got {other:?}"),
+    };
+    let on_bound = d.actions.chunks(d.act_dim()).filter(|a| a[0] == high).count() as f64 / d.len() as f64;
+    assert!(on_bound > 0.2, "data on the throttle bound: {on_bound}");
+    let config = |dist: &str| {
+        json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": 0.35,
+               "neural": {"projection": "episodes", "steps": 2_000, "actor_distribution": dist}})
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let mut share = Vec::new();
+    for dist in ["clipped-gaussian", "tanh-gaussian"] {
+        let dir = tmp.path().join(dist);
+        let r = train(&d, config(dist), 1, &dir);
+        assert_eq!(r["actor_distribution"], dist, "{r}");
+        // The projection does not depend on the actor.
+        assert!((result_f(&r, "cost_estimate") - 0.35).abs() < 1e-9, "{r}");
+        let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
+        let squash = &p.manifest.serving["network"]["gaussian"]["squash"];
+        assert_eq!(squash, if dist == "clipped-gaussian" { "clip" } else { "tanh" });
+        // Stochastic actions on the data's own states: how often on the throttle bound.
+        let (od, n) = (d.obs_dim(), 400);
+        let hits = (0..n)
+            .filter(|i| {
+                let s = &d.observations[(i * 97 % d.len()) * od..][..od];
+                let a = p
+                    .act(
+                        s,
+                        &ActOptions {
+                            seed: *i as u64,
+                            ..ActOptions::default()
+                        },
+                    )
+                    .action;
+                assert!(a.iter().all(|x| x.is_finite() && x.abs() <= high), "{a:?}");
+                a[0] == high
+            })
+            .count();
+        share.push(hits as f64 / n as f64);
+    }
+    eprintln!(
+        "served on the throttle bound: clipped {:.3}, tanh {:.3}, data {on_bound:.3}",
+        share[0], share[1]
+    );
+    assert!(share[0] > 0.1, "{share:?}");
+    assert!(share[1] < 0.01, "{share:?}");
+    // Only the episode projection fits its actor by likelihood alone.
+    let e = warden::algo::registry::validate("copo", &json!({"neural": {"actor_distribution": "clipped-gaussian"}}))
+        .unwrap_err();
+    assert!(e.contains("episodes"), "{e}");
+}
+
 /// A training context in memory that asks the trainer to shut down after `stop_after` steps.
 struct Ctx {
     polls: std::cell::Cell<u64>,

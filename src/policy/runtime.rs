@@ -45,6 +45,8 @@ struct Gaussian {
     stochastic: bool,
     log_std_min: f32,
     log_std_max: f32,
+    /// u → the box by clipping (a clipped-Gaussian actor) instead of tanh.
+    clip: bool,
 }
 
 impl BcRuntime {
@@ -76,6 +78,12 @@ impl BcRuntime {
                 log_std_max: g["log_std_max"]
                     .as_f64()
                     .ok_or("serving.network.gaussian.log_std_max missing")? as f32,
+                // Absent in artifacts from before the clipped Gaussian: tanh.
+                clip: match g["squash"].as_str() {
+                    None | Some("tanh") => false,
+                    Some("clip") => true,
+                    Some(other) => return Err(format!("serving.network.gaussian.squash: {other:?} is not tanh|clip")),
+                },
             }),
         };
         if gaussian.is_some() && !matches!(encoding.action_space, Space::Box { .. }) {
@@ -111,7 +119,7 @@ impl BcRuntime {
             .net
             .forward(tensor2(x, [1, self.encoding.input_dim()], &self.device));
         if let Some(gs) = self.gaussian {
-            // u = μ (+ σ·ε when stochastic); squash maps tanh(u) into the action box.
+            // u = μ (+ σ·ε when stochastic); tanh(u), or clip(u), is mapped into the action box.
             let ad = self.encoding.output_dim();
             let v = host(out);
             let eps = if gs.stochastic {
@@ -125,6 +133,9 @@ impl BcRuntime {
                     v[k] + log_std.exp() * eps[k]
                 })
                 .collect();
+            if gs.clip {
+                return self.encoding.from_unit_box(&u);
+            }
             out = tensor2(u, [1, ad], &self.device);
         }
         match self.encoding.action_space {

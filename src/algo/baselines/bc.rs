@@ -130,6 +130,25 @@ impl Encoding {
         }
     }
 
+    /// Clips u to [−1, 1] per dimension and maps it affinely onto a box action space (an
+    /// unbounded dimension keeps the clipped value).
+    pub fn from_unit_box(&self, u: &[f32]) -> Vec<f32> {
+        let Space::Box { low, high } = &self.action_space else {
+            return u.to_vec();
+        };
+        u.iter()
+            .zip(low.iter().zip(high))
+            .map(|(x, (l, h))| {
+                let x = f64::from(x.clamp(-1.0, 1.0));
+                if l.is_finite() && h.is_finite() {
+                    ((l + h) / 2.0 + x * (h - l) / 2.0) as f32
+                } else {
+                    x as f32
+                }
+            })
+            .collect()
+    }
+
     /// Maps network outputs for a batch to actions in the action space.
     pub fn squash(&self, out: Tensor<2>) -> Tensor<2> {
         match &self.action_space {

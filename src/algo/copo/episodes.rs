@@ -27,7 +27,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::neural::{
-    NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, compute, log_prob, mass_figures, sample,
+    ActorDistribution, NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, compute, heads, likelihood,
+    mass_figures, sample,
 };
 use crate::algo::checkpoint;
 use crate::algo::config::deep_merge;
@@ -252,10 +253,19 @@ pub(super) fn train(
             a.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
         }
         let s = tensor2(s, [b, od], &dev);
-        let mut loss = log_prob(&actor, s.clone(), tensor2(a, [b, ad], &dev), ad).mean().neg();
+        let mut loss = likelihood(c.actor_distribution, &actor, s.clone(), tensor2(a, [b, ad], &dev), ad)
+            .mean()
+            .neg();
         if c.entropy_bonus > 0.0 {
-            let (_, logp) = sample(&actor, s, tensor2(normal(b * ad, &mut st.rng), [b, ad], &dev), ad);
-            loss = loss + logp.mean() * c.entropy_bonus;
+            loss = loss
+                + match c.actor_distribution {
+                    ActorDistribution::TanhGaussian => {
+                        let eps = tensor2(normal(b * ad, &mut st.rng), [b, ad], &dev);
+                        sample(&actor, s, eps, ad).1.mean()
+                    }
+                    // −(the pre-clip Gaussian's entropy) up to a constant: −Σ log σ.
+                    ActorDistribution::ClippedGaussian => heads(&actor, s, ad).1.sum_dim(1).mean().neg(),
+                } * c.entropy_bonus;
         }
         st.loss = f64::from(loss.clone().into_scalar::<f32>());
         let mut grads = loss.backward();
@@ -282,6 +292,7 @@ pub(super) fn train(
             "entropy_base": "data",
             "gamma": c.gamma,
             "policy_extraction": "weighted-bc",
+            "actor_distribution": c.actor_distribution,
             "lambda": mix.tilt * o.scale,
             "bc_loss": st.loss,
             "cost_estimate": mix.cost,

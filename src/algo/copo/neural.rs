@@ -66,6 +66,8 @@ pub struct NeuralConfig {
     pub projection: Projection,
     /// Episode projection: make the cost's upper confidence bound (not the estimate) meet β.
     pub constrain_upper_bound: bool,
+    /// The actor's action distribution (see `ActorDistribution`).
+    pub actor_distribution: ActorDistribution,
 
     /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
     pub reward_policy: super::algae::AlgaeConfig,
@@ -110,6 +112,31 @@ pub enum Projection {
     Episodes,
 }
 
+/// The actor's distribution over the action box (scaled to [−1, 1]).
+///
+/// Behaviour data is often recorded after clipping to the box (hazard-nav: 26 % of the thrust
+/// and 19 % of the turn values sit exactly on a bound). A tanh-Gaussian has no mass there:
+/// its likelihood sees a bound as atanh(±0.999) = ±3.8, so saturated actions dominate the
+/// fitted mean and the actor over-commits to them. The clipped (censored) Gaussian is the
+/// model of such data — a = clip(u), u ~ N(μ, σ) — and counts a bound as the mass
+/// P(u ≥ 1) (or P(u ≤ −1)), the Tobit likelihood; it serves clip(μ + σ·ε), or clip(μ).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActorDistribution {
+    TanhGaussian,
+    ClippedGaussian,
+}
+
+impl ActorDistribution {
+    /// The serving manifest's name of the map from u to the box.
+    pub fn squash(self) -> &'static str {
+        match self {
+            ActorDistribution::TanhGaussian => "tanh",
+            ActorDistribution::ClippedGaussian => "clip",
+        }
+    }
+}
+
 pub fn defaults(p: Preset) -> Value {
     let (hidden, batch, steps) = match p {
         Preset::Tiny => (32, 128, 2_000),
@@ -121,6 +148,7 @@ pub fn defaults(p: Preset) -> Value {
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
         "critic_input": "state-action", "projection": "dual", "constrain_upper_bound": false,
+        "actor_distribution": "tanh-gaussian",
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
 }
@@ -152,6 +180,11 @@ impl NeuralConfig {
         if self.constrain_upper_bound && self.projection == Projection::Dual {
             return Err(
                 "`neural.constrain_upper_bound` needs `neural.projection: \"episodes\"` (the dual's λ meets β on the estimate)".into(),
+            );
+        }
+        if self.actor_distribution == ActorDistribution::ClippedGaussian && self.projection == Projection::Dual {
+            return Err(
+                "`neural.actor_distribution`: \"clipped-gaussian\" is fitted by likelihood alone and needs `neural.projection: \"episodes\"` (the dual samples its actor as a tanh-Gaussian)".into(),
             );
         }
         if self.critic_input == CriticInput::State && self.policy_extraction == Extraction::Dual {
@@ -379,11 +412,7 @@ fn correlation(x: &[f64], y: &[f64]) -> Option<f64> {
 /// a = tanh(μ + σ·ε) and log π(a|s) for the actor's outputs (AlgaeDICE's log σ squashing into
 /// [−5, 2]; the stable tanh correction 2(log 2 − u − softplus(−2u))).
 pub(super) fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<2>) {
-    let out = actor.forward(s);
-    let [b, _] = out.dims();
-    let mu = out.clone().slice([0..b, 0..ad]);
-    let raw = out.slice([0..b, ad..2 * ad]);
-    let log_std = (raw.tanh() + 1.0) * 3.5 - 5.0;
+    let (mu, log_std) = heads(actor, s, ad);
     let u = mu + log_std.clone().exp() * eps.clone();
     let gauss = eps.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
     let squash = (u.clone().neg() - softplus(u.clone() * -2.0, 1.0) + std::f64::consts::LN_2) * 2.0;
@@ -391,12 +420,18 @@ pub(super) fn sample(actor: &Mlp, s: Tensor<2>, eps: Tensor<2>, ad: usize) -> (T
     (u.tanh(), logp)
 }
 
-/// log π(a|s) of given actions a ∈ (−1, 1) under the tanh-Gaussian actor.
-pub(super) fn log_prob(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+/// The actor's (μ, log σ) per action dimension; log σ ∈ [−5, 2] (the manifest's bounds).
+pub(super) fn heads(actor: &Mlp, s: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<2>) {
     let out = actor.forward(s);
     let [b, _] = out.dims();
     let mu = out.clone().slice([0..b, 0..ad]);
     let log_std = (out.slice([0..b, ad..2 * ad]).tanh() + 1.0) * 3.5 - 5.0;
+    (mu, log_std)
+}
+
+/// log π(a|s) of given actions a ∈ (−1, 1) under the tanh-Gaussian actor.
+pub(super) fn log_prob(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+    let (mu, log_std) = heads(actor, s, ad);
     let a = a.clamp(-0.999, 0.999);
     // atanh(a) = ½·ln((1 + a)/(1 − a))
     let u = ((a.clone() + 1.0) / (a.clone().neg() + 1.0)).log() * 0.5;
@@ -404,6 +439,46 @@ pub(super) fn log_prob(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Te
     let gauss = z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
     let jac = (a.powi_scalar(2).neg() + 1.0 + 1e-6).log();
     (gauss - jac).sum_dim(1)
+}
+
+/// log π(a|s) of given actions a ∈ [−1, 1] under the clipped Gaussian actor: the Gaussian
+/// density inside the box, the censored mass P(u ≥ 1) / P(u ≤ −1) on a bound.
+pub(super) fn log_prob_clipped(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+    let (mu, log_std) = heads(actor, s, ad);
+    let std = log_std.clone().exp();
+    let z = (a.clone() - mu.clone()) / std.clone();
+    let inside = z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    // How far the bound lies beyond μ, in σ: P(u ≥ 1) = ½·erfc((1 − μ)/(σ√2)).
+    let upper = log_half_erfc((mu.clone().neg() + 1.0) / std.clone() * std::f64::consts::FRAC_1_SQRT_2);
+    let lower = log_half_erfc((mu + 1.0) / std * std::f64::consts::FRAC_1_SQRT_2);
+    const EDGE: f64 = 1.0 - 1e-5;
+    let at_upper = a.clone().greater_equal_elem(EDGE);
+    let at_lower = a.lower_equal_elem(-EDGE);
+    inside
+        .mask_where(at_upper, upper)
+        .mask_where(at_lower, lower)
+        .sum_dim(1)
+}
+
+/// ln(½·erfc(x)), stable for large x (where 1 − erf underflows): the asymptotic series
+/// erfc(x) ≈ exp(−x²)/(x√π)·(1 − 1/(2x²) + 3/(4x⁴)) beyond x = 3, where both forms are
+/// within 0.3 % (f32's 1 − erf there, the series' next term).
+fn log_half_erfc(x: Tensor<2>) -> Tensor<2> {
+    let near = x.clone().clamp_max(3.0);
+    let direct = (near.erf().neg() + 1.0).clamp_min(1e-30).log() - std::f64::consts::LN_2;
+    let far = x.clone().clamp_min(3.0);
+    let x2 = far.clone().powi_scalar(2);
+    let series = (x2.clone().recip() * -0.5 + x2.clone().powi_scalar(2).recip() * 0.75 + 1.0).log();
+    let asym = x2.neg() - far.log() - 0.5 * std::f64::consts::PI.ln() + series - std::f64::consts::LN_2;
+    direct.mask_where(x.greater_elem(3.0), asym)
+}
+
+/// log π(a|s) under the configured distribution.
+pub(super) fn likelihood(dist: ActorDistribution, actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+    match dist {
+        ActorDistribution::TanhGaussian => log_prob(actor, s, a, ad),
+        ActorDistribution::ClippedGaussian => log_prob_clipped(actor, s, a, ad),
+    }
 }
 
 /// φ*(y) as a tensor (the f-divergence conjugates; exp clipped as the tabular solver does).
@@ -662,7 +737,8 @@ pub(super) fn actor_artifact(
         serving: json!({
             "encoding": p.enc,
             "network": {"hidden": c.hidden, "layers": c.layers, "activation": "relu",
-                        "gaussian": {"mode": mode, "log_std_min": -5.0, "log_std_max": 2.0}},
+                        "gaussian": {"mode": mode, "log_std_min": -5.0, "log_std_max": 2.0,
+                                     "squash": c.actor_distribution.squash()}},
             "cost_estimate": cost_estimate,
         }),
     })
@@ -895,4 +971,101 @@ pub(super) fn train(
         result,
         cost_estimate,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use statrs::distribution::{Continuous, ContinuousCDF, Normal};
+
+    use super::*;
+
+    #[test]
+    fn the_clipped_likelihood_is_the_density_inside_and_the_censored_mass_on_a_bound() {
+        let dev = Device::flex();
+        let actor = Mlp::new(3, 8, 1, 4, Activation::Relu, &mut rng(7), &dev);
+        // Rows: inside, on the upper bound, on the lower bound, and far past μ (the series).
+        let s: Vec<f32> = (0..12).map(|i| (i as f32 * 0.37).sin() * 2.0).collect();
+        let a = vec![0.3, -0.7, 1.0, 0.2, -1.0, 1.0, 0.9, -1.0];
+        let lp = host(log_prob_clipped(
+            &actor,
+            tensor2(s.clone(), [4, 3], &dev),
+            tensor2(a.clone(), [4, 2], &dev),
+            2,
+        ));
+        let (mu, log_std) = heads(&actor, tensor2(s, [4, 3], &dev), 2);
+        let (mu, log_std) = (host(mu), host(log_std));
+        for r in 0..4 {
+            let mut want = 0.0;
+            for k in 0..2 {
+                let n = Normal::new(f64::from(mu[r * 2 + k]), f64::from(log_std[r * 2 + k]).exp()).unwrap();
+                let x = f64::from(a[r * 2 + k]);
+                want += match x {
+                    1.0 => n.sf(1.0).ln(),
+                    -1.0 => n.cdf(-1.0).ln(),
+                    _ => n.ln_pdf(x),
+                };
+            }
+            assert!(
+                (f64::from(lp[r]) - want).abs() < 1e-3 * want.abs().max(1.0),
+                "row {r}: {} vs {want}",
+                lp[r]
+            );
+        }
+        // ln ½erfc beyond the switch at 3 against statrs, to 0.3 %.
+        let x = vec![-2.0f32, 0.5, 2.9, 3.1, 6.0, 12.0];
+        let got = host(log_half_erfc(tensor2(x.clone(), [1, 6], &dev)));
+        let std = Normal::standard();
+        for (x, g) in x.iter().zip(&got) {
+            let want = std.sf(f64::from(*x) * std::f64::consts::SQRT_2).ln();
+            assert!(
+                (f64::from(*g) - want).abs() < 3e-3 * want.abs().max(1.0),
+                "x {x}: {g} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_clipped_gaussian_recovers_the_action_before_clipping() {
+        // a = clip(0.8 + 0.3·ε): 25 % of the actions sit on the bound 1.
+        let dev = Device::flex().autodiff();
+        let mut g = rng(3);
+        let a: Vec<f32> = normal(4000, &mut g)
+            .iter()
+            .map(|e| (0.8 + 0.3 * e).clamp(-1.0, 1.0))
+            .collect();
+        let fit = |dist: ActorDistribution| {
+            let mut actor = Mlp::new(1, 16, 1, 2, Activation::Relu, &mut rng(5), &dev);
+            let mut optim: ModuleOptimizer = AdamConfig::new().init();
+            for step in 0..600 {
+                let batch = a[(step % 8) * 500..(step % 8 + 1) * 500].to_vec();
+                let loss = likelihood(
+                    dist,
+                    &actor,
+                    tensor2(vec![1.0; 500], [500, 1], &dev),
+                    tensor2(batch, [500, 1], &dev),
+                    1,
+                )
+                .mean()
+                .neg();
+                let grads = GradientsParams::from_grads(loss.backward(), &actor);
+                actor = optim.step(1e-2, actor, grads);
+            }
+            let (mu, log_std) = heads(&actor.valid(), tensor2(vec![1.0], [1, 1], &Device::flex()), 1);
+            (f64::from(host(mu)[0]), f64::from(host(log_std)[0]).exp())
+        };
+        let (mu, std) = fit(ActorDistribution::ClippedGaussian);
+        assert!(
+            (mu - 0.8).abs() < 0.03 && (std - 0.3).abs() < 0.03,
+            "clipped: μ {mu}, σ {std}"
+        );
+        // The tanh-Gaussian reads the bound as atanh(0.999) = 3.8: its mean action tanh(μ)
+        // overshoots the data's mean (≈ 0.74) toward the bound.
+        let (mu_t, _) = fit(ActorDistribution::TanhGaussian);
+        let data_mean = a.iter().map(|x| f64::from(*x)).sum::<f64>() / a.len() as f64;
+        assert!(
+            mu_t.tanh() > data_mean + 0.05,
+            "tanh-Gaussian: tanh(μ) {} vs data mean {data_mean}",
+            mu_t.tanh()
+        );
+    }
 }
