@@ -130,47 +130,47 @@ impl Encoding {
         }
     }
 
-    /// Clips u to [−1, 1] per dimension and maps it affinely onto a box action space (an
-    /// unbounded dimension keeps the clipped value).
-    pub fn from_unit_box(&self, u: &[f32]) -> Vec<f32> {
+    /// (mid, half-width) per dimension of a box action space, (0, 1) where a bound is
+    /// infinite: the affine map from [−1, 1] onto the box. None for discrete actions.
+    fn unit_box(&self) -> Option<(Vec<f32>, Vec<f32>)> {
         let Space::Box { low, high } = &self.action_space else {
+            return None;
+        };
+        Some(
+            low.iter()
+                .zip(high)
+                .map(|(l, h)| {
+                    if l.is_finite() && h.is_finite() {
+                        (((l + h) / 2.0) as f32, ((h - l) / 2.0) as f32)
+                    } else {
+                        (0.0, 1.0)
+                    }
+                })
+                .unzip(),
+        )
+    }
+
+    /// Clips u to [−1, 1] per dimension and maps it onto a box action space.
+    pub fn from_unit_box(&self, u: &[f32]) -> Vec<f32> {
+        let Some((mid, half)) = self.unit_box() else {
             return u.to_vec();
         };
         u.iter()
-            .zip(low.iter().zip(high))
-            .map(|(x, (l, h))| {
-                let x = f64::from(x.clamp(-1.0, 1.0));
-                if l.is_finite() && h.is_finite() {
-                    ((l + h) / 2.0 + x * (h - l) / 2.0) as f32
-                } else {
-                    x as f32
-                }
-            })
+            .zip(mid.iter().zip(&half))
+            .map(|(x, (m, h))| m + x.clamp(-1.0, 1.0) * h)
             .collect()
     }
 
     /// Maps network outputs for a batch to actions in the action space.
     pub fn squash(&self, out: Tensor<2>) -> Tensor<2> {
-        match &self.action_space {
-            Space::Box { low, high } => {
-                let n = low.len();
-                let dev = out.device();
-                let (mid, half): (Vec<f32>, Vec<f32>) = low
-                    .iter()
-                    .zip(high)
-                    .map(|(l, h)| {
-                        if l.is_finite() && h.is_finite() {
-                            (((l + h) / 2.0) as f32, ((h - l) / 2.0) as f32)
-                        } else {
-                            (0.0, 1.0)
-                        }
-                    })
-                    .unzip();
+        match self.unit_box() {
+            Some((mid, half)) => {
+                let (n, dev) = (mid.len(), out.device());
                 let mid = Tensor::<2>::from_data(TensorData::new(mid, [1, n]), &dev);
                 let half = Tensor::<2>::from_data(TensorData::new(half, [1, n]), &dev);
                 out.tanh() * half + mid
             }
-            Space::Discrete { .. } => out,
+            None => out,
         }
     }
 }

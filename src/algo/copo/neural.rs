@@ -983,7 +983,7 @@ mod tests {
     fn the_clipped_likelihood_is_the_density_inside_and_the_censored_mass_on_a_bound() {
         let dev = Device::flex();
         let actor = Mlp::new(3, 8, 1, 4, Activation::Relu, &mut rng(7), &dev);
-        // Rows: inside, on the upper bound, on the lower bound, and far past μ (the series).
+        // Rows: both inside, upper + inside, lower + upper, inside + lower.
         let s: Vec<f32> = (0..12).map(|i| (i as f32 * 0.37).sin() * 2.0).collect();
         let a = vec![0.3, -0.7, 1.0, 0.2, -1.0, 1.0, 0.9, -1.0];
         let lp = host(log_prob_clipped(
