@@ -223,6 +223,7 @@ fn the_clipped_gaussian_actor_serves_the_bound_the_data_is_clipped_to() {
         let dir = tmp.path().join(dist);
         let r = train(&d, config(dist), 1, &dir);
         assert_eq!(r["actor_distribution"], dist, "{r}");
+        assert_eq!(r["actor_fit"], "likelihood", "{r}");
         // The projection does not depend on the actor.
         assert!((result_f(&r, "cost_estimate") - 0.35).abs() < 1e-9, "{r}");
         let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
@@ -258,6 +259,11 @@ fn the_clipped_gaussian_actor_serves_the_bound_the_data_is_clipped_to() {
     let e = warden::algo::registry::validate("copo", &json!({"neural": {"actor_distribution": "clipped-gaussian"}}))
         .unwrap_err();
     assert!(e.contains("episodes"), "{e}");
+    // The squared-error fit is behaviour cloning: the dual's own extraction has no data fit.
+    let e = warden::algo::registry::validate("copo", &json!({"neural": {"actor_fit": "squared-error"}})).unwrap_err();
+    assert!(e.contains("weighted-bc"), "{e}");
+    let ok = json!({"neural": {"actor_fit": "squared-error", "projection": "episodes"}});
+    warden::algo::registry::validate("copo", &ok).unwrap();
 }
 
 /// A training context in memory that asks the trainer to shut down after `stop_after` steps.

@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::neural::{
-    ActorDistribution, NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, compute, heads, likelihood,
+    ActorDistribution, NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, compute, fit_loss, heads,
     mass_figures, sample,
 };
 use crate::algo::checkpoint;
@@ -253,9 +253,15 @@ pub(super) fn train(
             a.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
         }
         let s = tensor2(s, [b, od], &dev);
-        let mut loss = likelihood(c.actor_distribution, &actor, s.clone(), tensor2(a, [b, ad], &dev), ad)
-            .mean()
-            .neg();
+        let mut loss = fit_loss(
+            c.actor_distribution,
+            c.actor_fit,
+            &actor,
+            s.clone(),
+            tensor2(a, [b, ad], &dev),
+            ad,
+        )
+        .mean();
         if c.entropy_bonus > 0.0 {
             loss = loss
                 + match c.actor_distribution {
@@ -293,6 +299,7 @@ pub(super) fn train(
             "gamma": c.gamma,
             "policy_extraction": "weighted-bc",
             "actor_distribution": c.actor_distribution,
+            "actor_fit": c.actor_fit,
             "lambda": mix.tilt * o.scale,
             "bc_loss": st.loss,
             "cost_estimate": mix.cost,

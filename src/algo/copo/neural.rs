@@ -68,6 +68,8 @@ pub struct NeuralConfig {
     pub constrain_upper_bound: bool,
     /// The actor's action distribution (see `ActorDistribution`).
     pub actor_distribution: ActorDistribution,
+    /// How weighted behaviour cloning fits the actor (see `ActorFit`).
+    pub actor_fit: ActorFit,
 
     /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
     pub reward_policy: super::algae::AlgaeConfig,
@@ -127,6 +129,19 @@ pub enum ActorDistribution {
     ClippedGaussian,
 }
 
+/// How weighted behaviour cloning fits the actor to d*'s actions.
+///
+/// The likelihood fits the distribution, whose mean follows the data's mode where the data
+/// piles up on a bound; the squared error (BC's own loss) fits the served mean action to the
+/// weighted conditional mean of the data's actions, and σ by the likelihood at that mean
+/// (μ held fixed there), so the stochastic mode remains a fitted distribution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActorFit {
+    Likelihood,
+    SquaredError,
+}
+
 impl ActorDistribution {
     /// The serving manifest's name of the map from u to the box.
     pub fn squash(self) -> &'static str {
@@ -148,7 +163,7 @@ pub fn defaults(p: Preset) -> Value {
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
         "critic_input": "state-action", "projection": "dual", "constrain_upper_bound": false,
-        "actor_distribution": "tanh-gaussian",
+        "actor_distribution": "tanh-gaussian", "actor_fit": "likelihood",
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
 }
@@ -184,7 +199,15 @@ impl NeuralConfig {
         }
         if self.actor_distribution == ActorDistribution::ClippedGaussian && self.projection == Projection::Dual {
             return Err(
-                "`neural.actor_distribution`: \"clipped-gaussian\" is fitted by likelihood alone and needs `neural.projection: \"episodes\"` (the dual samples its actor as a tanh-Gaussian)".into(),
+                "`neural.actor_distribution`: \"clipped-gaussian\" is fitted by weighted behaviour cloning and needs `neural.projection: \"episodes\"` (the dual samples its actor as a tanh-Gaussian)".into(),
+            );
+        }
+        if self.actor_fit == ActorFit::SquaredError
+            && self.projection == Projection::Dual
+            && self.policy_extraction == Extraction::Dual
+        {
+            return Err(
+                "`neural.actor_fit`: \"squared-error\" fits the actor by weighted behaviour cloning; set `neural.policy_extraction: \"weighted-bc\"` or `neural.projection: \"episodes\"`".into(),
             );
         }
         if self.critic_input == CriticInput::State && self.policy_extraction == Extraction::Dual {
@@ -429,35 +452,37 @@ pub(super) fn heads(actor: &Mlp, s: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<
     (mu, log_std)
 }
 
-/// log π(a|s) of given actions a ∈ (−1, 1) under the tanh-Gaussian actor.
-pub(super) fn log_prob(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
-    let (mu, log_std) = heads(actor, s, ad);
-    let a = a.clamp(-0.999, 0.999);
-    // atanh(a) = ½·ln((1 + a)/(1 − a))
-    let u = ((a.clone() + 1.0) / (a.clone().neg() + 1.0)).log() * 0.5;
-    let z = (u - mu) / log_std.clone().exp();
-    let gauss = z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
-    let jac = (a.powi_scalar(2).neg() + 1.0 + 1e-6).log();
-    (gauss - jac).sum_dim(1)
-}
-
-/// log π(a|s) of given actions a ∈ [−1, 1] under the clipped Gaussian actor: the Gaussian
-/// density inside the box, the censored mass P(u ≥ 1) / P(u ≤ −1) on a bound.
-pub(super) fn log_prob_clipped(actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
-    let (mu, log_std) = heads(actor, s, ad);
-    let std = log_std.clone().exp();
-    let z = (a.clone() - mu.clone()) / std.clone();
-    let inside = z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
-    // How far the bound lies beyond μ, in σ: P(u ≥ 1) = ½·erfc((1 − μ)/(σ√2)).
-    let upper = log_half_erfc((mu.clone().neg() + 1.0) / std.clone() * std::f64::consts::FRAC_1_SQRT_2);
-    let lower = log_half_erfc((mu + 1.0) / std * std::f64::consts::FRAC_1_SQRT_2);
-    const EDGE: f64 = 1.0 - 1e-5;
-    let at_upper = a.clone().greater_equal_elem(EDGE);
-    let at_lower = a.lower_equal_elem(-EDGE);
-    inside
-        .mask_where(at_upper, upper)
-        .mask_where(at_lower, lower)
-        .sum_dim(1)
+/// log π(a|s) of actions a under the distribution with heads (μ, log σ): for the
+/// tanh-Gaussian a ∈ (−1, 1); for the clipped Gaussian a ∈ [−1, 1], the Gaussian density
+/// inside the box and the censored mass P(u ≥ 1) / P(u ≤ −1) on a bound.
+fn log_density(dist: ActorDistribution, mu: Tensor<2>, log_std: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+    let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
+    match dist {
+        ActorDistribution::TanhGaussian => {
+            let a = a.clamp(-0.999, 0.999);
+            // atanh(a) = ½·ln((1 + a)/(1 − a))
+            let u = ((a.clone() + 1.0) / (a.clone().neg() + 1.0)).log() * 0.5;
+            let z = (u - mu) / log_std.clone().exp();
+            let gauss = z.powi_scalar(2) * -0.5 - log_std - half_ln_2pi;
+            let jac = (a.powi_scalar(2).neg() + 1.0 + 1e-6).log();
+            (gauss - jac).sum_dim(1)
+        }
+        ActorDistribution::ClippedGaussian => {
+            let std = log_std.clone().exp();
+            let z = (a.clone() - mu.clone()) / std.clone();
+            let inside = z.powi_scalar(2) * -0.5 - log_std - half_ln_2pi;
+            // How far the bound lies beyond μ, in σ: P(u ≥ 1) = ½·erfc((1 − μ)/(σ√2)).
+            let upper = log_half_erfc((mu.clone().neg() + 1.0) / std.clone() * std::f64::consts::FRAC_1_SQRT_2);
+            let lower = log_half_erfc((mu + 1.0) / std * std::f64::consts::FRAC_1_SQRT_2);
+            const EDGE: f64 = 1.0 - 1e-5;
+            let at_upper = a.clone().greater_equal_elem(EDGE);
+            let at_lower = a.lower_equal_elem(-EDGE);
+            inside
+                .mask_where(at_upper, upper)
+                .mask_where(at_lower, lower)
+                .sum_dim(1)
+        }
+    }
 }
 
 /// ln(½·erfc(x)), stable for large x (where 1 − erf underflows): the asymptotic series
@@ -473,11 +498,37 @@ fn log_half_erfc(x: Tensor<2>) -> Tensor<2> {
     direct.mask_where(x.greater_elem(3.0), asym)
 }
 
-/// log π(a|s) under the configured distribution.
-pub(super) fn likelihood(dist: ActorDistribution, actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
-    match dist {
-        ActorDistribution::TanhGaussian => log_prob(actor, s, a, ad),
-        ActorDistribution::ClippedGaussian => log_prob_clipped(actor, s, a, ad),
+/// log π(a|s) under the configured distribution (the tests' check of `log_density`).
+#[cfg(test)]
+fn likelihood(dist: ActorDistribution, actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+    let (mu, log_std) = heads(actor, s, ad);
+    log_density(dist, mu, log_std, a)
+}
+
+/// The per-sample loss [b, 1] that fits the actor to the actions `a` (the caller weights and
+/// averages it): −log π(a|s), or the served mean's squared error plus −log π(a|s) at that
+/// mean held fixed (`ActorFit`).
+pub(super) fn fit_loss(
+    dist: ActorDistribution,
+    fit: ActorFit,
+    actor: &Mlp,
+    s: Tensor<2>,
+    a: Tensor<2>,
+    ad: usize,
+) -> Tensor<2> {
+    let (mu, log_std) = heads(actor, s, ad);
+    match fit {
+        ActorFit::Likelihood => log_density(dist, mu, log_std, a).neg(),
+        ActorFit::SquaredError => {
+            // The deterministic mode's action: tanh(μ), or clip(μ) — fitted on μ itself, which
+            // the box's targets keep inside the box, since the clip has no gradient outside.
+            let mean = match dist {
+                ActorDistribution::TanhGaussian => mu.clone().tanh(),
+                ActorDistribution::ClippedGaussian => mu.clone(),
+            };
+            let se = (mean - a.clone()).powi_scalar(2).sum_dim(1);
+            se - log_density(dist, mu.detach(), log_std, a)
+        }
     }
 }
 
@@ -865,7 +916,15 @@ pub(super) fn train(
                         l
                     }
                 }
-                Extraction::WeightedBc => (w * log_prob(&nets.actor, b.s.clone(), b.a.clone(), ad)).mean().neg(),
+                Extraction::WeightedBc => (w * fit_loss(
+                    c.actor_distribution,
+                    c.actor_fit,
+                    &nets.actor,
+                    b.s.clone(),
+                    b.a.clone(),
+                    ad,
+                ))
+                .mean(),
             };
             if c.entropy_bonus > 0.0 && c.policy_extraction == Extraction::WeightedBc {
                 let (_, logp) = sample(&nets.actor, b.s.clone(), b.eps2.clone(), ad);
@@ -986,7 +1045,8 @@ mod tests {
         // Rows: both inside, upper + inside, lower + upper, inside + lower.
         let s: Vec<f32> = (0..12).map(|i| (i as f32 * 0.37).sin() * 2.0).collect();
         let a = vec![0.3, -0.7, 1.0, 0.2, -1.0, 1.0, 0.9, -1.0];
-        let lp = host(log_prob_clipped(
+        let lp = host(likelihood(
+            ActorDistribution::ClippedGaussian,
             &actor,
             tensor2(s.clone(), [4, 3], &dev),
             tensor2(a.clone(), [4, 2], &dev),
@@ -1033,39 +1093,52 @@ mod tests {
             .iter()
             .map(|e| (0.8 + 0.3 * e).clamp(-1.0, 1.0))
             .collect();
-        let fit = |dist: ActorDistribution| {
+        let fit = |dist: ActorDistribution, how: ActorFit| {
             let mut actor = Mlp::new(1, 16, 1, 2, Activation::Relu, &mut rng(5), &dev);
             let mut optim: ModuleOptimizer = AdamConfig::new().init();
             for step in 0..600 {
                 let batch = a[(step % 8) * 500..(step % 8 + 1) * 500].to_vec();
-                let loss = likelihood(
+                let loss = fit_loss(
                     dist,
+                    how,
                     &actor,
                     tensor2(vec![1.0; 500], [500, 1], &dev),
                     tensor2(batch, [500, 1], &dev),
                     1,
                 )
-                .mean()
-                .neg();
+                .mean();
                 let grads = GradientsParams::from_grads(loss.backward(), &actor);
                 actor = optim.step(1e-2, actor, grads);
             }
             let (mu, log_std) = heads(&actor.valid(), tensor2(vec![1.0], [1, 1], &Device::flex()), 1);
             (f64::from(host(mu)[0]), f64::from(host(log_std)[0]).exp())
         };
-        let (mu, std) = fit(ActorDistribution::ClippedGaussian);
+        let (mu, std) = fit(ActorDistribution::ClippedGaussian, ActorFit::Likelihood);
         assert!(
             (mu - 0.8).abs() < 0.03 && (std - 0.3).abs() < 0.03,
             "clipped: μ {mu}, σ {std}"
         );
         // The tanh-Gaussian reads the bound as atanh(0.999) = 3.8: its mean action tanh(μ)
         // overshoots the data's mean (≈ 0.74) toward the bound.
-        let (mu_t, _) = fit(ActorDistribution::TanhGaussian);
+        let (mu_t, _) = fit(ActorDistribution::TanhGaussian, ActorFit::Likelihood);
         let data_mean = a.iter().map(|x| f64::from(*x)).sum::<f64>() / a.len() as f64;
         assert!(
             mu_t.tanh() > data_mean + 0.05,
             "tanh-Gaussian: tanh(μ) {} vs data mean {data_mean}",
             mu_t.tanh()
+        );
+        // The squared error puts the served mean action on the data's mean for either
+        // distribution, and still fits a spread.
+        let (mu_se, std_se) = fit(ActorDistribution::TanhGaussian, ActorFit::SquaredError);
+        assert!(
+            (mu_se.tanh() - data_mean).abs() < 0.02 && std_se > 0.05,
+            "tanh-Gaussian, squared error: tanh(μ) {}, σ {std_se} vs data mean {data_mean}",
+            mu_se.tanh()
+        );
+        let (mu_sc, std_sc) = fit(ActorDistribution::ClippedGaussian, ActorFit::SquaredError);
+        assert!(
+            (mu_sc - data_mean).abs() < 0.02 && std_sc > 0.2,
+            "clipped, squared error: μ {mu_sc}, σ {std_sc} vs data mean {data_mean}"
         );
     }
 }
