@@ -183,6 +183,23 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     let e = warden::algo::registry::validate("copo", &json!({"neural": {"constrain_upper_bound": true}})).unwrap_err();
     assert!(e.contains("episodes"), "{e}");
 
+    // χ² instead of KL meets the budget exactly too. On this data the two give nearly the same
+    // mixture — two cost clusters (throttle ≈ 0.96, random ≈ 0.03 per step) leave one
+    // two-level mixture at each β — and every episode keeps some mass; the cut of the costliest
+    // episodes that sets χ² apart is the unit test `the_chi2_projection_cuts…`.
+    assert_eq!(result_f(&r["episodes"], "kept"), 40.0, "{r}");
+    let mut chi2 = config(0.12);
+    chi2["distance"] = json!("chi2");
+    let rc = train(&d, chi2, 1, &tmp.path().join("chi2"));
+    assert_eq!(rc["distance"], "chi2");
+    assert!((result_f(&rc, "cost_estimate") - 0.12).abs() < 1e-9, "{rc}");
+    assert!(result_f(&rc, "lambda") > 0.0 && rc["feasible"] == json!(true), "{rc}");
+    let eff = result_f(&rc["episodes"], "effective");
+    assert!(
+        eff > 10.0 && eff < 20.0 && eff <= result_f(&rc["episodes"], "kept"),
+        "{rc}"
+    );
+
     // Slack: λ = 0 and d* is the data (40 episodes of equal length, all kept).
     let r = train(&d, config(0.9), 1, &tmp.path().join("slack"));
     assert_eq!(result_f(&r, "lambda"), 0.0, "{r}");

@@ -12,7 +12,10 @@
 //!   min_q α_H·KL(q‖u)  s.t.  Σ_e q_e·c_e ≤ β        (c_e = episode e's cost per step)
 //!
 //! has the closed form q ∝ u·exp(−λ·c_e/α_H) with the smallest λ ≥ 0 that meets β. The W1 term
-//! is left out (it vanishes at q = u and only pulls harder toward the reference). π is the
+//! is left out (it vanishes at q = u and only pulls harder toward the reference). The
+//! f-divergences χ² and soft-χ² (`distance`) replace KL(q‖u) by Σ_e u_e·f(q_e/u_e), whose
+//! minimizer is q_e = u_e·φ*′(ν − λ·c_e/α) with ν normalizing q: for χ², u_e·max(0, 1 + ν − t·c_e)
+//! — episodes above a cost level get no mass at all, where KL's tilt only thins them. π is the
 //! Markov policy of that mixture, fitted by behaviour cloning on transitions drawn from d*.
 //! The price of exactness: d* cannot stitch episodes, so it can only be as good as the data's
 //! best mixture.
@@ -30,6 +33,7 @@ use super::neural::{
     ActorDistribution, NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, compute, fit_loss, heads,
     mass_figures, sample,
 };
+use super::tabular::Distance;
 use crate::algo::checkpoint;
 use crate::algo::config::deep_merge;
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
@@ -51,15 +55,15 @@ pub struct Mixture {
     pub feasible: bool,
 }
 
-/// argmin_q KL(q‖u) s.t. Σ q_e·c_e ≤ β on the simplex: q ∝ u·exp(−t·c) with the smallest t ≥ 0
-/// that meets β.
-pub fn tilt(u: &[f64], c: &[f64], beta: f64) -> Mixture {
-    smallest_tilt(u, c, beta, |_, cost| cost)
+/// argmin_q D(q‖u) s.t. Σ q_e·c_e ≤ β on the simplex (`tilted` for the form of q) with the
+/// smallest tilt t ≥ 0 that meets β.
+pub fn tilt(d: Distance, u: &[f64], c: &[f64], beta: f64) -> Mixture {
+    smallest_tilt(d, u, c, beta, |_, cost| cost)
 }
 
 /// The tilt whose cost *upper bound* meets β (COptiDICE constrains its bound the same way).
-pub fn tilt_bounded(u: &[f64], c: &[f64], beta: f64, confidence: f64) -> Mixture {
-    smallest_tilt(u, c, beta, |q, _| upper_bound(u, c, q, confidence))
+pub fn tilt_bounded(d: Distance, u: &[f64], c: &[f64], beta: f64, confidence: f64) -> Mixture {
+    smallest_tilt(d, u, c, beta, |q, _| upper_bound(u, c, q, confidence))
 }
 
 /// The smallest t ≥ 0 whose figure `f(q, cost)` ≤ β: the first such t on a doubling grid,
@@ -67,14 +71,14 @@ pub fn tilt_bounded(u: &[f64], c: &[f64], beta: f64, confidence: f64) -> Mixture
 /// so for it this is the exact smallest t; the bound need not (concentrating q shrinks the
 /// estimate but widens the bound). If no t meets β, the t of the lowest figure is returned as
 /// infeasible (for the cost: q on the cheapest episodes).
-fn smallest_tilt(u: &[f64], c: &[f64], beta: f64, f: impl Fn(&[f64], f64) -> f64) -> Mixture {
+fn smallest_tilt(d: Distance, u: &[f64], c: &[f64], beta: f64, f: impl Fn(&[f64], f64) -> f64) -> Mixture {
     let at = |t: f64| {
-        let (q, cost) = tilted(u, c, t);
+        let (q, cost) = tilted(d, u, c, t);
         let v = f(&q, cost);
         (q, cost, v)
     };
     let done = |t: f64, feasible: bool| {
-        let (q, cost) = tilted(u, c, t);
+        let (q, cost) = tilted(d, u, c, t);
         Mixture {
             tilt: t,
             q,
@@ -111,23 +115,54 @@ fn smallest_tilt(u: &[f64], c: &[f64], beta: f64, f: impl Fn(&[f64], f64) -> f64
     done(best.1, false)
 }
 
-/// q ∝ u·exp(−t·c) and its cost.
-fn tilted(u: &[f64], c: &[f64], t: f64) -> (Vec<f64>, f64) {
-    let top = c
-        .iter()
-        .zip(u)
-        .filter(|(_, u)| **u > 0.0)
-        .map(|(c, _)| -t * c)
-        .fold(f64::NEG_INFINITY, f64::max);
-    let q: Vec<f64> = c
-        .iter()
-        .zip(u)
-        .map(|(c, u)| if *u > 0.0 { u * (-t * c - top).exp() } else { 0.0 })
-        .collect();
+/// The minimizer of D(q‖u) + t·Σ q_e·c_e on the simplex, and its cost: q ∝ u·exp(−t·c) for
+/// KL (and WE, whose entropy term it is), q_e = u_e·φ*′(ν − t·c_e) for the χ² family.
+fn tilted(d: Distance, u: &[f64], c: &[f64], t: f64) -> (Vec<f64>, f64) {
+    let q = match d {
+        Distance::WassersteinEntropy | Distance::Kl => {
+            let top = c
+                .iter()
+                .zip(u)
+                .filter(|(_, u)| **u > 0.0)
+                .map(|(c, _)| -t * c)
+                .fold(f64::NEG_INFINITY, f64::max);
+            c.iter()
+                .zip(u)
+                .map(|(c, u)| if *u > 0.0 { u * (-t * c - top).exp() } else { 0.0 })
+                .collect()
+        }
+        Distance::Chi2 | Distance::SoftChi2 => f_tilted(d, u, c, t),
+    };
     let z: f64 = q.iter().sum::<f64>().max(f64::MIN_POSITIVE);
     let q: Vec<f64> = q.iter().map(|x| x / z).collect();
     let cost = q.iter().zip(c).map(|(q, c)| q * c).sum();
     (q, cost)
+}
+
+/// q_e = u_e·φ*′(ν − t·c_e) with ν found by bisection so that Σ q = 1 (φ*′ is nondecreasing,
+/// φ*′(0) = 1: at ν = t·max c every ratio is ≥ 1, at ν = t·min c − 60 none exceeds e^−60).
+fn f_tilted(d: Distance, u: &[f64], c: &[f64], t: f64) -> Vec<f64> {
+    let at = |nu: f64| -> Vec<f64> {
+        c.iter()
+            .zip(u)
+            .map(|(c, u)| if *u > 0.0 { u * d.conj(nu - t * c).1 } else { 0.0 })
+            .collect()
+    };
+    let live = || c.iter().zip(u).filter(|(_, u)| **u > 0.0).map(|(c, _)| *c);
+    let (lo_c, hi_c) = live().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+    if t == 0.0 || !lo_c.is_finite() {
+        return at(0.0);
+    }
+    let (mut lo, mut hi) = (t * lo_c - 60.0, t * hi_c);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if at(mid).iter().sum::<f64>() < 1.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    at(hi)
 }
 
 /// The upper confidence bound on Σ q_e·c_e with the episodes as the samples.
@@ -190,9 +225,9 @@ pub(super) fn train(
     let (od, ad, n) = (p.od, p.ad, p.c.len());
     let ep = episodes(p);
     let mix = if c.constrain_upper_bound {
-        tilt_bounded(&ep.u, &ep.rate, o.budget, o.confidence)
+        tilt_bounded(o.distance, &ep.u, &ep.rate, o.budget, o.confidence)
     } else {
-        tilt(&ep.u, &ep.rate, o.budget)
+        tilt(o.distance, &ep.u, &ep.rate, o.budget)
     };
     // d*/d^D per transition: (q_e / len_e) / (1 / n).
     let ratio: Vec<f64> = p
@@ -311,6 +346,8 @@ pub(super) fn train(
                 "count": live,
                 // exp(entropy of q): how many episodes d* effectively keeps.
                 "effective": entropy.exp(),
+                // Episodes with any mass (χ² drops the costliest outright; KL only thins them).
+                "kept": mix.q.iter().filter(|q| **q > 0.0).count(),
                 "projection_feasible": mix.feasible,
             },
             "reward_optimal_data": p.w_r.is_none(),
@@ -334,12 +371,12 @@ mod tests {
         let u = [0.25, 0.25, 0.5];
         let c = [0.0, 0.2, 0.1];
         // Slack: the reference itself (cost 0.1).
-        let m = tilt(&u, &c, 0.15);
+        let m = tilt(Distance::Kl, &u, &c, 0.15);
         assert_eq!(m.tilt, 0.0);
         assert!((m.cost - 0.1).abs() < 1e-12 && m.feasible);
         assert_eq!(m.q, u.to_vec());
         // Binding: q ∝ u·exp(−t·c) with Σ q·c = β.
-        let m = tilt(&u, &c, 0.05);
+        let m = tilt(Distance::Kl, &u, &c, 0.05);
         assert!(m.tilt > 0.0 && m.feasible);
         assert!((m.cost - 0.05).abs() < 1e-9, "{m:?}");
         assert!((m.q.iter().sum::<f64>() - 1.0).abs() < 1e-12);
@@ -357,7 +394,7 @@ mod tests {
         let other = [0.5, 0.0, 0.5]; // cost 0.05 too
         assert!(kl(&m.q) < kl(&other));
         // Infeasible: every episode costs more than β; q sits on the cheapest.
-        let m = tilt(&[0.5, 0.5], &[0.3, 0.4], 0.1);
+        let m = tilt(Distance::Kl, &[0.5, 0.5], &[0.3, 0.4], 0.1);
         assert!(!m.feasible && m.q[0] > 0.999, "{m:?}");
     }
 
@@ -368,18 +405,62 @@ mod tests {
             .map(|e| f64::from(e % 20) * 0.04 + f64::from(e / 20) * 0.02)
             .collect();
         let u = vec![1.0 / 40.0; 40];
-        let plain = tilt(&u, &c, 0.3);
+        let plain = tilt(Distance::Kl, &u, &c, 0.3);
         let ub_plain = upper_bound(&u, &c, &plain.q, 0.95);
         assert!(
             ub_plain > 0.3 && (plain.cost - 0.3).abs() < 1e-9,
             "{ub_plain} {plain:?}"
         );
-        let m = tilt_bounded(&u, &c, 0.3, 0.95);
+        let m = tilt_bounded(Distance::Kl, &u, &c, 0.3, 0.95);
         let ub = upper_bound(&u, &c, &m.q, 0.95);
         assert!(m.feasible && ub <= 0.3 && ub > 0.3 - 1e-6, "{ub} {m:?}");
         assert!(m.tilt > plain.tilt && m.cost < plain.cost, "{m:?}");
         // Slack for the bound too: the reference.
-        let m = tilt_bounded(&u, &c, 0.9, 0.95);
+        let m = tilt_bounded(Distance::Kl, &u, &c, 0.9, 0.95);
         assert_eq!(m.tilt, 0.0);
+    }
+
+    #[test]
+    fn the_chi2_projection_cuts_the_costly_episodes_and_is_the_closest_feasible_mixture() {
+        // 0 … 0.9, mean 0.45; at β = 0.2 the untruncated linear q/u would go negative at the top.
+        let c: Vec<f64> = (0..10).map(|e| f64::from(e) * 0.1).collect();
+        let u = vec![0.1; 10];
+        let chi2 = |q: &[f64]| {
+            q.iter()
+                .zip(&u)
+                .map(|(q, u)| u * 0.5 * (q / u - 1.0).powi(2))
+                .sum::<f64>()
+        };
+        let m = tilt(Distance::Chi2, &u, &c, 0.2);
+        assert!(m.feasible && m.tilt > 0.0 && (m.cost - 0.2).abs() < 1e-9, "{m:?}");
+        assert!((m.q.iter().sum::<f64>() - 1.0).abs() < 1e-12, "{m:?}");
+        // q/u = max(0, 1 + ν − t·c): linear in c where positive, exactly 0 for the costliest.
+        let r: Vec<f64> = m.q.iter().zip(&u).map(|(q, u)| q / u).collect();
+        assert!(r[9] == 0.0 && r[0] > r[1], "{r:?}");
+        for e in 1..10 {
+            if r[e] > 0.0 {
+                assert!((r[e - 1] - r[e] - m.tilt * 0.1).abs() < 1e-9, "{r:?}");
+            }
+        }
+        // Every feasible move along the simplex that keeps the cost (δ ⟂ 1, δ ⟂ c) is farther.
+        // δ = ±ε·(e_0 − 2·e_k + e_{2k}) keeps Σ q and Σ q·c (c is linear in e).
+        for (k, eps) in (1..5).flat_map(|k| [(k, 0.004), (k, -0.004)]) {
+            let mut q = m.q.clone();
+            q[0] += eps;
+            q[k] -= 2.0 * eps;
+            q[2 * k] += eps;
+            if q.iter().all(|x| *x >= 0.0) {
+                assert!(chi2(&q) > chi2(&m.q), "k {k}, ε {eps}");
+            }
+        }
+        // KL keeps every episode, thinned; soft-χ² too (its φ*′ is exp below 0).
+        let kl = tilt(Distance::Kl, &u, &c, 0.2);
+        assert!(kl.q[9] > 0.0 && (kl.cost - 0.2).abs() < 1e-9, "{kl:?}");
+        let soft = tilt(Distance::SoftChi2, &u, &c, 0.2);
+        assert!(soft.q[9] > 0.0 && (soft.cost - 0.2).abs() < 1e-9, "{soft:?}");
+        // Slack: the reference.
+        let m = tilt(Distance::Chi2, &u, &c, 0.5);
+        assert_eq!(m.tilt, 0.0);
+        assert!(m.q.iter().all(|q| (q - 0.1).abs() < 1e-12), "{m:?}");
     }
 }

@@ -166,13 +166,6 @@ impl CopoConfig {
             );
         }
         c.neural.check()?;
-        if c.neural.projection == neural::Projection::Episodes
-            && !matches!(c.distance, DistanceChoice::WassersteinEntropy | DistanceChoice::Kl)
-        {
-            return Err(
-                "`neural.projection`: \"episodes\" solves the entropy (KL) projection in closed form; use `distance` \"wasserstein-entropy\" or \"kl\"".into(),
-            );
-        }
         if c.batch_size > 0
             && c.entropy_base == Some(EntropyBase::Counting)
             && c.distance == DistanceChoice::WassersteinEntropy
