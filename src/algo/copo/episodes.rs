@@ -14,8 +14,9 @@
 //! has the closed form q ∝ u·exp(−λ·c_e/α_H) with the smallest λ ≥ 0 that meets β. The W1 term
 //! is left out (it vanishes at q = u and only pulls harder toward the reference). The
 //! f-divergences χ² and soft-χ² (`distance`) replace KL(q‖u) by Σ_e u_e·f(q_e/u_e), whose
-//! minimizer is q_e = u_e·φ*′(ν − λ·c_e/α) with ν normalizing q: for χ², u_e·max(0, 1 + ν − t·c_e)
-//! — episodes above a cost level get no mass at all, where KL's tilt only thins them. π is the
+//! minimizer is q_e = u_e·φ*′(ν − t·c_e) (t = λ/α_H) with ν normalizing q: for χ²,
+//! u_e·max(0, 1 + ν − t·c_e) — episodes above a cost level get no mass at all, where KL's tilt
+//! only thins them. π is the
 //! Markov policy of that mixture, fitted by behaviour cloning on transitions drawn from d*.
 //! The price of exactness: d* cannot stitch episodes, so it can only be as good as the data's
 //! best mixture.
