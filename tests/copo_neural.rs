@@ -184,9 +184,9 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     assert!(e.contains("episodes"), "{e}");
 
     // χ² instead of KL meets the budget exactly too. On this data the two give nearly the same
-    // mixture — two cost clusters (throttle ≈ 0.96, random ≈ 0.03 per step) leave one
-    // two-level mixture at each β — and every episode keeps some mass; the cut of the costliest
-    // episodes that sets χ² apart is the unit test `the_chi2_projection_cuts…`.
+    // mixture — two cost clusters (full throttle, random) leave about one two-level mixture at
+    // each β — and every episode keeps some mass; the cut of the costliest episodes that sets
+    // χ² apart is the unit test `the_chi2_projection_cuts…`.
     assert_eq!(result_f(&r["episodes"], "kept"), 40.0, "{r}");
     let mut chi2 = config(0.12);
     chi2["distance"] = json!("chi2");

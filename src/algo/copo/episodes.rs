@@ -16,8 +16,8 @@
 //! f-divergences χ² and soft-χ² (`distance`) replace KL(q‖u) by Σ_e u_e·f(q_e/u_e), whose
 //! minimizer is q_e = u_e·φ*′(ν − t·c_e) (t = λ/α_H) with ν normalizing q: for χ²,
 //! u_e·max(0, 1 + ν − t·c_e) — episodes above a cost level get no mass at all, where KL's tilt
-//! only thins them. π is the
-//! Markov policy of that mixture, fitted by behaviour cloning on transitions drawn from d*.
+//! only thins them. π is the Markov policy of that mixture, fitted by behaviour cloning on
+//! transitions drawn from d*.
 //! The price of exactness: d* cannot stitch episodes, so it can only be as good as the data's
 //! best mixture.
 
@@ -143,21 +143,26 @@ fn tilted(d: Distance, u: &[f64], c: &[f64], t: f64) -> (Vec<f64>, f64) {
 /// q_e = u_e·φ*′(ν − t·c_e) with ν found by bisection so that Σ q = 1 (φ*′ is nondecreasing,
 /// φ*′(0) = 1: at ν = t·max c every ratio is ≥ 1, at ν = t·min c − 60 none exceeds e^−60).
 fn f_tilted(d: Distance, u: &[f64], c: &[f64], t: f64) -> Vec<f64> {
-    let at = |nu: f64| -> Vec<f64> {
+    let q = |nu: f64| {
         c.iter()
             .zip(u)
-            .map(|(c, u)| if *u > 0.0 { u * d.conj(nu - t * c).1 } else { 0.0 })
-            .collect()
+            .map(move |(c, u)| if *u > 0.0 { u * d.conj(nu - t * c).1 } else { 0.0 })
     };
-    let live = || c.iter().zip(u).filter(|(_, u)| **u > 0.0).map(|(c, _)| *c);
-    let (lo_c, hi_c) = live().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+    let at = |nu: f64| -> Vec<f64> { q(nu).collect() };
+    let (lo_c, hi_c) = c
+        .iter()
+        .zip(u)
+        .filter(|(_, u)| **u > 0.0)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| {
+            (a.min(*x), b.max(*x))
+        });
     if t == 0.0 || !lo_c.is_finite() {
         return at(0.0);
     }
     let (mut lo, mut hi) = (t * lo_c - 60.0, t * hi_c);
     for _ in 0..200 {
         let mid = 0.5 * (lo + hi);
-        if at(mid).iter().sum::<f64>() < 1.0 {
+        if q(mid).sum::<f64>() < 1.0 {
             lo = mid;
         } else {
             hi = mid;
