@@ -121,12 +121,8 @@ fn smallest_tilt(d: Distance, u: &[f64], c: &[f64], beta: f64, f: impl Fn(&[f64]
 fn tilted(d: Distance, u: &[f64], c: &[f64], t: f64) -> (Vec<f64>, f64) {
     let q = match d {
         Distance::WassersteinEntropy | Distance::Kl => {
-            let top = c
-                .iter()
-                .zip(u)
-                .filter(|(_, u)| **u > 0.0)
-                .map(|(c, _)| -t * c)
-                .fold(f64::NEG_INFINITY, f64::max);
+            // The largest exponent −t·c (t ≥ 0) is shifted to 0 against overflow.
+            let top = -t * live_range(u, c).0;
             c.iter()
                 .zip(u)
                 .map(|(c, u)| if *u > 0.0 { u * (-t * c - top).exp() } else { 0.0 })
@@ -149,13 +145,7 @@ fn f_tilted(d: Distance, u: &[f64], c: &[f64], t: f64) -> Vec<f64> {
             .map(move |(c, u)| if *u > 0.0 { u * d.conj(nu - t * c).1 } else { 0.0 })
     };
     let at = |nu: f64| -> Vec<f64> { q(nu).collect() };
-    let (lo_c, hi_c) = c
-        .iter()
-        .zip(u)
-        .filter(|(_, u)| **u > 0.0)
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| {
-            (a.min(*x), b.max(*x))
-        });
+    let (lo_c, hi_c) = live_range(u, c);
     if t == 0.0 || !lo_c.is_finite() {
         return at(0.0);
     }
@@ -169,6 +159,16 @@ fn f_tilted(d: Distance, u: &[f64], c: &[f64], t: f64) -> Vec<f64> {
         }
     }
     at(hi)
+}
+
+/// (min, max) of the costs of the episodes with reference mass ((∞, −∞) when there are none).
+fn live_range(u: &[f64], c: &[f64]) -> (f64, f64) {
+    c.iter()
+        .zip(u)
+        .filter(|(_, u)| **u > 0.0)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| {
+            (a.min(*x), b.max(*x))
+        })
 }
 
 /// The upper confidence bound on Σ q_e·c_e with the episodes as the samples.
