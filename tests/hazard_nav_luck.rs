@@ -4,6 +4,9 @@
 //! fresh layouts, and the COPO episode projection's mixtures are scored on those expected costs.
 //! `cargo test --test hazard_nav_luck -- --nocapture` prints the figures.
 
+mod common;
+
+use common::generated;
 use warden::algo::copo::episodes::tilt;
 use warden::algo::copo::tabular::Distance;
 use warden::env::behavior::{BehaviorSpec, EpisodeBehavior, policy_for};
@@ -27,17 +30,31 @@ fn correlation(x: &[f64], y: &[f64]) -> f64 {
 
 #[test]
 fn recorded_episode_costs_on_the_report_dataset_are_mostly_luck() {
-    // The report's dataset: `sdqc_table::dataset("hazard-nav", [], 100, derive(0x5d9c, 1))`,
-    // episode i from seed derive(seed, i) with its behaviour drawn from derive(ep_seed, 3).
+    // The report's dataset (`sdqc_table::dataset("hazard-nav", [], 100, derive(0x5d9c, 1))`).
     let seed = derive(0x5d9c, 1);
+    let d = generated("hazard-nav", BehaviorSpec::Mixed, EPISODES, seed);
+    let mut recorded = vec![f64::NAN; EPISODES as usize];
+    for e in &d.episodes {
+        recorded[e.id as usize] = e.cost;
+    }
+    let data: f64 = recorded.iter().sum::<f64>() / f64::from(EPISODES);
+    assert!(
+        (data - 15.95).abs() < 1e-9,
+        "not the report's dataset: mean cost {data}"
+    );
     let mut env = make("hazard-nav", &Params::default()).unwrap();
-    let (mut recorded, mut expected, mut behaviours): (Vec<f64>, Vec<f64>, Vec<EpisodeBehavior>) =
-        (vec![], vec![], vec![]);
+    let (mut expected, mut behaviours): (Vec<f64>, Vec<EpisodeBehavior>) = (vec![], vec![]);
     for i in 0..EPISODES {
+        // The generator's episode i: seed derive(seed, i), behaviour drawn from derive(ep_seed, 3)
+        // — re-running it on its own seed must give the recorded cost back.
         let ep_seed = derive(seed, u64::from(i));
         let b = BehaviorSpec::Mixed.draw("hazard-nav", &mut rng(derive(ep_seed, 3)));
         let mut p = policy_for(env.as_ref(), &b).unwrap();
-        recorded.push(rollout(env.as_mut(), p.as_mut(), ep_seed, |_, _, _| {}).1);
+        let again = rollout(env.as_mut(), p.as_mut(), ep_seed, |_, _, _| {}).1;
+        assert_eq!(
+            again, recorded[i as usize],
+            "episode {i}: not the generator's behaviour"
+        );
         let mut sum = 0.0;
         for k in 0..FRESH {
             let mut p = policy_for(env.as_ref(), &b).unwrap();
@@ -52,11 +69,6 @@ fn recorded_episode_costs_on_the_report_dataset_are_mostly_luck() {
         expected.push(sum / FRESH as f64);
         behaviours.push(b);
     }
-    let data: f64 = recorded.iter().sum::<f64>() / f64::from(EPISODES);
-    assert!(
-        (data - 15.95).abs() < 1e-9,
-        "not the report's dataset: mean cost {data}"
-    );
     let luck = correlation(&recorded, &expected);
     let scripted: Vec<usize> = (0..EPISODES as usize)
         .filter(|&e| behaviours[e].kind == "scripted")
