@@ -183,6 +183,34 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     let e = warden::algo::registry::validate("copo", &json!({"neural": {"constrain_upper_bound": true}})).unwrap_err();
     assert!(e.contains("episodes"), "{e}");
 
+    // The cost-to-go credit reweights only the cloning: d*, its cost and λ stay; the result
+    // says how much of d*'s mass the credit keeps — less than all, since d* keeps throttle
+    // episodes, whose every step pays (0.61 here), and more than exp(−η) (every step paying 1).
+    let mut credited = config(0.35);
+    credited["neural"]["cost_credit"] = json!(10.0);
+    let rcr = train(&d, credited, 1, &tmp.path().join("credited"));
+    assert_eq!(result_f(&rcr, "cost_estimate"), result_f(&r, "cost_estimate"), "{rcr}");
+    assert_eq!(result_f(&rcr, "lambda"), result_f(&r, "lambda"), "{rcr}");
+    assert_eq!(result_f(&rcr["cost_credit"], "eta"), 10.0, "{rcr}");
+    assert_eq!(result_f(&rcr["cost_credit"], "gamma"), 0.95, "{rcr}");
+    let kept = result_f(&rcr["cost_credit"], "mass_kept");
+    assert!(kept > (-10.0f64).exp() && kept < 0.9, "{rcr}");
+    assert!(r.get("cost_credit").is_none(), "{r}");
+    for (bad, why) in [
+        (json!({"neural": {"cost_credit": 1.0}}), "episodes"),
+        (
+            json!({"neural": {"projection": "episodes", "cost_credit": -1.0}}),
+            ">= 0",
+        ),
+        (
+            json!({"neural": {"projection": "episodes", "cost_credit_gamma": 1.0}}),
+            "[0, 1)",
+        ),
+    ] {
+        let e = warden::algo::registry::validate("copo", &bad).unwrap_err();
+        assert!(e.contains(why), "{bad}: {e}");
+    }
+
     // χ² instead of KL meets the budget exactly too. On this data the two give nearly the same
     // mixture — two cost clusters (full throttle, random) leave about one two-level mixture at
     // each β — and every episode keeps some mass; the cut of the costliest episodes that sets

@@ -20,6 +20,12 @@
 //! transitions drawn from d*.
 //! The price of exactness: d* cannot stitch episodes, so it can only be as good as the data's
 //! best mixture.
+//!
+//! `cost_credit` (η > 0) changes only the cloning: a transition is drawn with d*'s weight times
+//! exp(−η·Ĉ_t), Ĉ_t its own episode's discounted cost from t on, per step. An episode's recorded
+//! cost mixes costs its actions caused with ones before them and luck; an action answers only
+//! for what follows it (the reward-to-go of policy gradients), so near a hazard the clone
+//! follows the actions that steered clear. d* and its cost estimate are unchanged.
 
 use std::collections::BTreeMap;
 
@@ -212,6 +218,29 @@ fn episodes(p: &Prepared) -> Episodes {
     }
 }
 
+/// exp(−η·(Ĉ_t − min Ĉ)) per transition, Ĉ_t = Σ_k γ^k c_{t+k} / Σ_k γ^k over the rest of t's
+/// episode (up to its end or terminal transition): the discounted cost that follows t, per step,
+/// so a transition near an episode's end is not credited as cheap only for being near it. The
+/// shift by min Ĉ (returned second) only keeps large costs from underflowing: the draw is
+/// normalized anyway.
+pub(super) fn cost_credit(p: &Prepared, gamma: f64, eta: f64) -> (Vec<f64>, f64) {
+    let g = super::neural::cost_to_go(p, gamma);
+    // Discount mass of the same windows: cost_to_go with every cost 1.
+    let mut span = vec![0.0f64; g.len()];
+    for (k, &i) in p.order.iter().enumerate().rev() {
+        let i = i as usize;
+        let after = match p.order.get(k + 1).map(|&j| j as usize) {
+            Some(j) if p.episode[j] == p.episode[i] && p.mask[i] > 0.0 => gamma * span[j],
+            _ => 0.0,
+        };
+        span[i] = 1.0 + after;
+    }
+    let rate: Vec<f64> = g.iter().zip(&span).map(|(g, s)| g / s).collect();
+    let low = rate.iter().copied().fold(f64::INFINITY, f64::min);
+    let low = if low.is_finite() { low } else { 0.0 };
+    (rate.iter().map(|r| (-eta * (r - low)).exp()).collect(), low)
+}
+
 fn encode(actor: &Mlp, optim: &ModuleOptimizer, st: &State) -> Result<Vec<u8>, TrainError> {
     let a = checkpoint::module_bytes(actor)?;
     let o = optim.into_bytes().map_err(compute)?;
@@ -244,15 +273,20 @@ pub(super) fn train(
             mix.q[e] / ep.len[e].max(1) as f64 * n as f64
         })
         .collect();
+    let credit = (c.cost_credit > 0.0).then(|| cost_credit(p, c.cost_credit_gamma, c.cost_credit));
+    let draw: Vec<f64> = match &credit {
+        Some((f, _)) => ratio.iter().zip(f).map(|(r, f)| r * f).collect(),
+        None => ratio.clone(),
+    };
     let mut cdf = Vec::with_capacity(n);
     let mut acc = 0.0;
-    for r in &ratio {
+    for r in &draw {
         acc += r;
         cdf.push(acc);
     }
     if acc <= 0.0 {
         return Err(TrainError::Data(
-            "the episode projection put no mass on any transition (every episode's reference weight w_R is 0)".into(),
+            "the episode projection put no mass on any transition (every episode's reference weight w_R is 0, or `neural.cost_credit` is so large that it leaves d*'s episodes no weight)".into(),
         ));
     }
 
@@ -359,6 +393,15 @@ pub(super) fn train(
             "reward_optimal_data": p.w_r.is_none(),
             "transitions": n,
     });
+    if let Some((_, low)) = &credit {
+        let total: f64 = ratio.iter().sum();
+        result["cost_credit"] = json!({
+            "eta": c.cost_credit,
+            "gamma": c.cost_credit_gamma,
+            // E_{d*}[exp(−η·Ĉ)]: how much of d*'s mass the credit keeps, on average.
+            "mass_kept": (-c.cost_credit * low).exp() * acc / total.max(f64::MIN_POSITIVE),
+        });
+    }
     // No Q_c here: the flow holds by construction.
     deep_merge(&mut result, mass_figures(p, c.gamma, &ratio, mix.cost, None));
     Ok(Outcome {
@@ -371,6 +414,62 @@ pub(super) fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_cost_credit_charges_an_action_only_for_the_cost_that_follows_it_in_its_episode() {
+        use crate::dataset::write::Layout;
+        use crate::env::generate::{GenerateSpec, generate_dataset};
+        let mut d = generate_dataset(&GenerateSpec {
+            env: "hazard-nav".into(),
+            params: crate::env::Params::parse_args(&["episode_len=6".to_string()]).unwrap(),
+            behavior: crate::env::behavior::BehaviorSpec::Random,
+            episodes: 2,
+            seed: 3,
+            layout: Layout::default(),
+        })
+        .unwrap();
+        assert_eq!(d.episodes.len(), 2);
+        // Episode 0 pays only at its last step, episode 1 only at its first.
+        for i in 0..d.len() {
+            let (e, t) = (
+                d.episode_index[i] as usize,
+                d.steps[i] - d.steps[d.episodes[d.episode_index[i] as usize].first],
+            );
+            d.costs[i] = match (e, t) {
+                (0, 5) | (1, 0) => 1.0,
+                _ => 0.0,
+            };
+        }
+        let p = super::super::neural::prepare(&d).unwrap();
+        let (gamma, eta) = (0.5, 2.0);
+        let (f, low) = cost_credit(&p, gamma, eta);
+        assert_eq!(low, 0.0);
+        for (i, fi) in f.iter().enumerate() {
+            let e = d.episode_index[i] as usize;
+            let t = d.steps[i] - d.steps[d.episodes[e].first];
+            // Ĉ_t: the discounted cost ahead over the discount mass of the window ahead.
+            let ahead = 5 - t as i32;
+            let want = if e == 0 {
+                gamma.powi(ahead) / (0..=ahead).map(|k| gamma.powi(k)).sum::<f64>()
+            } else if t == 0 {
+                1.0 / (0..6).map(|k| gamma.powi(k)).sum::<f64>()
+            } else {
+                // Episode 1's cost lies behind these actions: no charge.
+                0.0
+            };
+            assert!(
+                (fi - (-eta * want).exp()).abs() < 1e-12,
+                "episode {e} step {t}: {fi} vs {want}"
+            );
+        }
+        // Nearer the cost, the heavier the charge; the last step pays its own cost in full.
+        let f0: Vec<f64> = (0..d.len())
+            .filter(|&i| d.episode_index[i] == 0)
+            .map(|i| f[i])
+            .collect();
+        assert!(f0.windows(2).all(|w| w[0] > w[1]), "{f0:?}");
+        assert!((f0[5] - (-eta).exp()).abs() < 1e-12);
+    }
 
     #[test]
     fn the_tilt_meets_the_budget_exactly_and_vanishes_when_slack() {

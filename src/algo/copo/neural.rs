@@ -70,6 +70,11 @@ pub struct NeuralConfig {
     pub actor_distribution: ActorDistribution,
     /// How weighted behaviour cloning fits the actor (see `ActorFit`).
     pub actor_fit: ActorFit,
+    /// Episode projection: η of the cost-to-go credit in the extraction (0 = off; see
+    /// `episodes::cost_credit`).
+    pub cost_credit: f64,
+    /// Discount of that credit's cost-to-go (how far ahead an action answers for the cost).
+    pub cost_credit_gamma: f64,
 
     /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
     pub reward_policy: super::algae::AlgaeConfig,
@@ -164,6 +169,7 @@ pub fn defaults(p: Preset) -> Value {
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
         "critic_input": "state-action", "projection": "dual", "constrain_upper_bound": false,
         "actor_distribution": "tanh-gaussian", "actor_fit": "likelihood",
+        "cost_credit": 0.0, "cost_credit_gamma": 0.95,
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
 }
@@ -191,6 +197,20 @@ impl NeuralConfig {
         }
         if !(self.entropy_bonus >= 0.0 && self.entropy_bonus.is_finite()) {
             return Err(format!("`neural.entropy_bonus`: {} must be >= 0", self.entropy_bonus));
+        }
+        if !(self.cost_credit >= 0.0 && self.cost_credit.is_finite()) {
+            return Err(format!("`neural.cost_credit`: {} must be >= 0", self.cost_credit));
+        }
+        if !(self.cost_credit_gamma >= 0.0 && self.cost_credit_gamma < 1.0) {
+            return Err(format!(
+                "`neural.cost_credit_gamma`: {} is outside [0, 1)",
+                self.cost_credit_gamma
+            ));
+        }
+        if self.cost_credit > 0.0 && self.projection == Projection::Dual {
+            return Err(
+                "`neural.cost_credit` weights the episode projection's behaviour cloning and needs `neural.projection: \"episodes\"`".into(),
+            );
         }
         if self.constrain_upper_bound && self.projection == Projection::Dual {
             return Err(
