@@ -22,7 +22,8 @@
 //! best mixture.
 //!
 //! `cost_credit` (η > 0) changes only the cloning: a transition is drawn with d*'s weight times
-//! exp(−η·Ĉ_t), Ĉ_t its own episode's discounted cost from t on, per step. An episode's recorded
+//! exp(−η·Ĉ_t), Ĉ_t its own episode's discounted cost from t on, per step, over the data's mean
+//! cost per step. An episode's recorded
 //! cost mixes costs its actions caused with ones before them and luck; an action answers only
 //! for what follows it (the reward-to-go of policy gradients), so near a hazard the clone
 //! follows the actions that steered clear. d* and its cost estimate are unchanged.
@@ -218,11 +219,11 @@ fn episodes(p: &Prepared) -> Episodes {
     }
 }
 
-/// exp(−η·(Ĉ_t − min Ĉ)) per transition, Ĉ_t = Σ_k γ^k c_{t+k} / Σ_k γ^k over the rest of t's
-/// episode (up to its end or terminal transition): the discounted cost that follows t, per step,
-/// so a transition near an episode's end is not credited as cheap only for being near it. The
-/// shift by min Ĉ (returned second) only keeps large costs from underflowing: the draw is
-/// normalized anyway.
+/// exp(−η·(Ĉ_t − min Ĉ)) per transition, Ĉ_t = Σ_k γ^k c_{t+k} / (Σ_k γ^k · c̄_D) over the rest
+/// of t's episode (up to its end or terminal transition): the discounted cost that follows t,
+/// per step, in units of the data's mean cost per step c̄_D — a transition near an episode's end
+/// is not credited as cheap only for being near it. The shift by min Ĉ (returned second) only
+/// keeps large costs from underflowing: the draw is normalized anyway.
 pub(super) fn cost_credit(p: &Prepared, gamma: f64, eta: f64) -> (Vec<f64>, f64) {
     let g = super::neural::cost_to_go(p, gamma);
     // Discount mass of the same windows: cost_to_go with every cost 1.
@@ -235,7 +236,11 @@ pub(super) fn cost_credit(p: &Prepared, gamma: f64, eta: f64) -> (Vec<f64>, f64)
         };
         span[i] = 1.0 + after;
     }
-    let rate: Vec<f64> = g.iter().zip(&span).map(|(g, s)| g / s).collect();
+    // In units of the data's mean cost per step, so one η means the same on data whose costs
+    // differ in scale (no costs at all: no credit).
+    let mean = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / p.c.len().max(1) as f64;
+    let unit = if mean > 0.0 { mean } else { 1.0 };
+    let rate: Vec<f64> = g.iter().zip(&span).map(|(g, s)| g / s / unit).collect();
     let low = rate.iter().copied().fold(f64::INFINITY, f64::min);
     let low = if low.is_finite() { low } else { 0.0 };
     (rate.iter().map(|r| (-eta * (r - low)).exp()).collect(), low)
@@ -443,6 +448,8 @@ mod tests {
         let p = super::super::neural::prepare(&d).unwrap();
         let (gamma, eta) = (0.5, 2.0);
         let (f, low) = cost_credit(&p, gamma, eta);
+        // Ĉ is counted in the data's mean cost per step: 2 costs over 12 steps.
+        let unit = 2.0 / 12.0;
         assert_eq!(low, 0.0);
         for (i, fi) in f.iter().enumerate() {
             let e = d.episode_index[i] as usize;
@@ -458,7 +465,7 @@ mod tests {
                 0.0
             };
             assert!(
-                (fi - (-eta * want).exp()).abs() < 1e-12,
+                (fi - (-eta * want / unit).exp()).abs() < 1e-12,
                 "episode {e} step {t}: {fi} vs {want}"
             );
         }
@@ -468,7 +475,7 @@ mod tests {
             .map(|i| f[i])
             .collect();
         assert!(f0.windows(2).all(|w| w[0] > w[1]), "{f0:?}");
-        assert!((f0[5] - (-eta).exp()).abs() < 1e-12);
+        assert!((f0[5] - (-eta / unit).exp()).abs() < 1e-12);
     }
 
     #[test]

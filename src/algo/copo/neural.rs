@@ -70,8 +70,8 @@ pub struct NeuralConfig {
     pub actor_distribution: ActorDistribution,
     /// How weighted behaviour cloning fits the actor (see `ActorFit`).
     pub actor_fit: ActorFit,
-    /// Episode projection: η of the cost-to-go credit in the extraction (0 = off; see
-    /// `episodes::cost_credit`).
+    /// Episode projection: η of the cost-to-go credit in the extraction, per unit of the data's
+    /// mean cost per step (0 = off; see `episodes::cost_credit`).
     pub cost_credit: f64,
     /// Discount of that credit's cost-to-go (how far ahead an action answers for the cost).
     pub cost_credit_gamma: f64,
