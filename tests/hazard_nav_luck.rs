@@ -8,6 +8,7 @@ mod common;
 
 use common::generated;
 use warden::algo::copo::episodes::tilt;
+use warden::algo::copo::neural::correlation;
 use warden::algo::copo::tabular::Distance;
 use warden::env::behavior::{BehaviorSpec, EpisodeBehavior, policy_for};
 use warden::env::eval::rollout;
@@ -18,15 +19,6 @@ const EPISODES: u32 = 100;
 const FRESH: u64 = 20;
 const LEN: f64 = 300.0;
 const KAPPA: f64 = 10.0;
-
-fn correlation(x: &[f64], y: &[f64]) -> f64 {
-    let n = x.len() as f64;
-    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
-    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
-    let sx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
-    let sy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
-    sxy / (sx * sy).sqrt()
-}
 
 #[test]
 fn recorded_episode_costs_on_the_report_dataset_are_mostly_luck() {
@@ -69,12 +61,12 @@ fn recorded_episode_costs_on_the_report_dataset_are_mostly_luck() {
         expected.push(sum / FRESH as f64);
         behaviours.push(b);
     }
-    let luck = correlation(&recorded, &expected);
+    let luck = correlation(&recorded, &expected).unwrap_or(f64::NAN);
     let scripted: Vec<usize> = (0..EPISODES as usize)
         .filter(|&e| behaviours[e].kind == "scripted")
         .collect();
     let risk: Vec<f64> = scripted.iter().map(|&e| behaviours[e].risk).collect();
-    let by_risk = correlation(&risk, &scripted.iter().map(|&e| expected[e]).collect::<Vec<_>>());
+    let by_risk = correlation(&risk, &scripted.iter().map(|&e| expected[e]).collect::<Vec<_>>()).unwrap_or(f64::NAN);
     eprintln!("corr(recorded, expected) {luck:.3}; scripted episodes: corr(risk, expected) {by_risk:.3}");
     // The behaviour knob does drive the expected cost; the recorded cost does not show it.
     assert!(by_risk > 0.5, "{by_risk}");

@@ -226,16 +226,8 @@ fn episodes(p: &Prepared) -> Episodes {
 /// keeps large costs from underflowing: the draw is normalized anyway.
 pub(super) fn cost_credit(p: &Prepared, gamma: f64, eta: f64) -> (Vec<f64>, f64) {
     let g = super::neural::cost_to_go(p, gamma);
-    // Discount mass of the same windows: cost_to_go with every cost 1.
-    let mut span = vec![0.0f64; g.len()];
-    for (k, &i) in p.order.iter().enumerate().rev() {
-        let i = i as usize;
-        let after = match p.order.get(k + 1).map(|&j| j as usize) {
-            Some(j) if p.episode[j] == p.episode[i] && p.mask[i] > 0.0 => gamma * span[j],
-            _ => 0.0,
-        };
-        span[i] = 1.0 + after;
-    }
+    // Discount mass of the same windows.
+    let span = super::neural::discounted_to_go(p, gamma, |_| 1.0);
     // In units of the data's mean cost per step, so one η means the same on data whose costs
     // differ in scale (no costs at all: no credit).
     let mean = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / p.c.len().max(1) as f64;
@@ -279,13 +271,12 @@ pub(super) fn train(
         })
         .collect();
     let credit = (c.cost_credit > 0.0).then(|| cost_credit(p, c.cost_credit_gamma, c.cost_credit));
-    let draw: Vec<f64> = match &credit {
-        Some((f, _)) => ratio.iter().zip(f).map(|(r, f)| r * f).collect(),
-        None => ratio.clone(),
-    };
+    let credited: Option<Vec<f64>> = credit
+        .as_ref()
+        .map(|(f, _)| ratio.iter().zip(f).map(|(r, f)| r * f).collect());
     let mut cdf = Vec::with_capacity(n);
     let mut acc = 0.0;
-    for r in &draw {
+    for r in credited.as_deref().unwrap_or(&ratio) {
         acc += r;
         cdf.push(acc);
     }

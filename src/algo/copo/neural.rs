@@ -384,8 +384,14 @@ fn by_episode_and_step(d: &Dataset) -> Vec<u32> {
 }
 
 /// The data's discounted cost-to-go Σ_t γ^t c_t from each transition to its episode's end
-/// (or its terminal transition), computed backward along `order`.
+/// (or its terminal transition).
 pub(super) fn cost_to_go(p: &Prepared, gamma: f64) -> Vec<f64> {
+    discounted_to_go(p, gamma, |i| f64::from(p.c[i]))
+}
+
+/// Σ_t γ^t x(t) from each transition to its episode's end (or its terminal transition),
+/// computed backward along `order`.
+pub(super) fn discounted_to_go(p: &Prepared, gamma: f64, x: impl Fn(usize) -> f64) -> Vec<f64> {
     let mut g = vec![0.0; p.c.len()];
     for (k, &i) in p.order.iter().enumerate().rev() {
         let i = i as usize;
@@ -394,7 +400,7 @@ pub(super) fn cost_to_go(p: &Prepared, gamma: f64) -> Vec<f64> {
             Some(j) if p.episode[j] == p.episode[i] && p.mask[i] > 0.0 => gamma * g[j],
             _ => 0.0,
         };
-        g[i] = f64::from(p.c[i]) + after;
+        g[i] = x(i) + after;
     }
     g
 }
@@ -437,7 +443,7 @@ pub(super) fn mass_figures(p: &Prepared, gamma: f64, ws: &[f64], cost: f64, q_c:
 }
 
 /// Pearson correlation (None when either side is constant).
-fn correlation(x: &[f64], y: &[f64]) -> Option<f64> {
+pub fn correlation(x: &[f64], y: &[f64]) -> Option<f64> {
     let n = x.len().min(y.len()) as f64;
     if n < 2.0 {
         return None;
