@@ -311,6 +311,95 @@ fn the_clipped_gaussian_actor_serves_the_bound_the_data_is_clipped_to() {
     warden::algo::registry::validate("copo", &ok).unwrap();
 }
 
+#[test]
+fn a_mixture_actor_serves_the_main_behaviour_where_one_gaussian_averages_two_opposite_ones() {
+    // Two opposite behaviours over the same states: 70 % of the transitions act at +0.6 of the
+    // box's half-width on every dimension, 30 % at −0.6 (a small spread each).
+    let mut d = throttle_and_random();
+    let ad = d.act_dim();
+    let (low, high) = match &d.action_space {
+        warden::dataset::Space::Box { low, high } => (low.clone(), high.clone()),
+        other => panic!("box actions expected, got {other:?}"),
+    };
+    let unit = |k: usize, x: f32| (f64::from(x) - (low[k] + high[k]) / 2.0) / ((high[k] - low[k]) / 2.0);
+    for (i, a) in d.actions.chunks_mut(ad).enumerate() {
+        let side = if i % 10 < 7 { 0.6 } else { -0.6 };
+        for (k, x) in a.iter_mut().enumerate() {
+            let u = side + 0.04 * (i as f64 * 1.7 + k as f64).sin();
+            *x = ((low[k] + high[k]) / 2.0 + u * (high[k] - low[k]) / 2.0) as f32;
+        }
+    }
+    // A slack budget: d* is the data's distribution, so the actor's fit alone decides.
+    let config = |components: usize, fit: &str, mode: &str| {
+        json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": 100.0, "policy_mode": mode,
+               "neural": {"projection": "episodes", "steps": 2_000, "actor_distribution": "clipped-gaussian",
+                          "actor_fit": fit, "actor_components": components}})
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let (od, n) = (d.obs_dim(), 300);
+    let state = |i: usize| d.observations[(i * 97 % d.len()) * od..][..od].to_vec();
+    // The served action's first dimension, in units of the box's half-width, on n data states.
+    let served = |name: &str, components: usize, fit: &str, mode: &str| -> Vec<f64> {
+        let dir = tmp.path().join(name);
+        let r = train(&d, config(components, fit, mode), 1, &dir);
+        assert_eq!(r["actor_components"], components, "{r}");
+        let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
+        assert_eq!(p.manifest.serving["network"]["gaussian"]["components"], components);
+        (0..n)
+            .map(|i| {
+                let o = ActOptions {
+                    seed: i as u64,
+                    ..ActOptions::default()
+                };
+                let a = p.act(&state(i), &o).action;
+                assert!(
+                    a.iter()
+                        .enumerate()
+                        .all(|(k, x)| x.is_finite() && unit(k, *x).abs() <= 1.0 + 1e-6),
+                    "{a:?}"
+                );
+                unit(0, a[0])
+            })
+            .collect()
+    };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let one = served("one", 1, "squared-error", "deterministic");
+    let mix = served("mixture", 3, "likelihood", "deterministic");
+    let sampled = served("mixture-stochastic", 3, "likelihood", "stochastic");
+    let near_main = mix.iter().filter(|u| (*u - 0.6).abs() < 0.15).count() as f64 / n as f64;
+    let below = sampled.iter().filter(|u| **u < 0.0).count() as f64 / n as f64;
+    eprintln!(
+        "served first action (half-widths): one Gaussian mean {:.3}; mixture deterministic mean {:.3}, near +0.6 {near_main:.3}; stochastic share below 0 {below:.3}",
+        mean(&one),
+        mean(&mix)
+    );
+    // One Gaussian's mean action lands between the behaviours (0.7·0.6 − 0.3·0.6 = 0.24) …
+    assert!((mean(&one) - 0.24).abs() < 0.1, "{}", mean(&one));
+    // … the mixture serves the main behaviour, and samples both in the data's proportion.
+    assert!(near_main > 0.9, "{near_main}, {mix:?}");
+    assert!((below - 0.3).abs() < 0.1, "{below}");
+
+    // A mixture is fitted by likelihood, by behaviour cloning only, without the entropy bonus.
+    for (neural, needs) in [
+        (json!({"actor_components": 2}), "episodes"),
+        (
+            json!({"actor_components": 2, "projection": "episodes", "actor_fit": "squared-error"}),
+            "likelihood",
+        ),
+        (
+            json!({"actor_components": 2, "projection": "episodes", "entropy_bonus": 0.1}),
+            "entropy_bonus",
+        ),
+        (
+            json!({"actor_components": 0, "projection": "episodes"}),
+            "actor_components",
+        ),
+    ] {
+        let e = warden::algo::registry::validate("copo", &json!({ "neural": neural })).unwrap_err();
+        assert!(e.contains(needs), "{neural}: {e}");
+    }
+}
+
 /// A training context in memory that asks the trainer to shut down after `stop_after` steps.
 struct Ctx {
     polls: std::cell::Cell<u64>,

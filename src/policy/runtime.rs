@@ -9,6 +9,7 @@ use serde_json::Value;
 
 use super::artifact::{self, Manifest};
 use crate::algo::baselines::bc::Encoding;
+use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, densest_component};
 use crate::algo::fisor::FisorRuntime;
 use crate::algo::nn::frozen::Engine;
 use crate::algo::nn::mlp::{Activation, Mlp};
@@ -30,9 +31,10 @@ pub enum PolicyError {
     Observation(String),
 }
 
-/// An MLP policy: behaviour cloning (deterministic), or a tanh-Gaussian actor (neural COPO)
-/// whose network emits [μ, raw log σ] and which is served as tanh(μ) (deterministic mode) or
-/// sampled with the call's seed (stochastic mode).
+/// An MLP policy: behaviour cloning (deterministic), or a Gaussian actor (neural COPO) whose
+/// network emits [μ, raw log σ] — or a mixture of K such components behind K logits — and which
+/// is served as tanh(μ) or clip(μ) (deterministic mode; a mixture's densest component's μ)
+/// or sampled with the call's seed (stochastic mode).
 pub struct BcRuntime {
     device: Device,
     net: Mlp,
@@ -47,6 +49,40 @@ struct Gaussian {
     log_std_max: f32,
     /// u → the box by clipping (a clipped-Gaussian actor) instead of tanh.
     clip: bool,
+    /// Mixture components (1 = one Gaussian; see `copo::neural::actor_outputs` for the layout).
+    components: usize,
+}
+
+impl Gaussian {
+    /// The (μ, raw log σ) the action is drawn from: the one Gaussian's, or a mixture's
+    /// component — in deterministic mode the one whose mean the mixture makes most likely (the
+    /// behaviour the data weights most at this state, where the mixture's mean would average
+    /// opposite ones), in stochastic mode one drawn by its probability.
+    fn component<'a>(&self, v: &'a [f32], ad: usize, g: &mut crate::rng::Rng) -> (&'a [f32], &'a [f32]) {
+        let k = self.components;
+        if k <= 1 {
+            return (&v[..ad], &v[ad..2 * ad]);
+        }
+        let pick = if self.stochastic {
+            use rand::RngExt;
+            let logits = &v[..k];
+            let top = logits.iter().fold(f32::NEG_INFINITY, |m, x| m.max(*x));
+            let p: Vec<f64> = logits.iter().map(|x| f64::from(x - top).exp()).collect();
+            let mut u = g.random::<f64>() * p.iter().sum::<f64>();
+            p.iter()
+                .position(|w| {
+                    u -= w;
+                    u < 0.0
+                })
+                .unwrap_or(k - 1)
+        } else {
+            densest_component(v, ad, k, self.log_std_min, self.log_std_max)
+        };
+        (
+            &v[k + pick * ad..k + (pick + 1) * ad],
+            &v[k + (k + pick) * ad..k + (k + pick + 1) * ad],
+        )
+    }
 }
 
 impl BcRuntime {
@@ -84,12 +120,25 @@ impl BcRuntime {
                     Some("clip") => true,
                     Some(other) => return Err(format!("serving.network.gaussian.squash: {other:?} is not tanh|clip")),
                 },
+                // Absent in artifacts from before mixture actors: one Gaussian.
+                components: match g["components"].as_u64() {
+                    None => 1,
+                    Some(k) if (1..=MAX_COMPONENTS as u64).contains(&k) => k as usize,
+                    Some(k) => {
+                        return Err(format!(
+                            "serving.network.gaussian.components: {k} is outside 1..={MAX_COMPONENTS}"
+                        ));
+                    }
+                },
             }),
         };
         if gaussian.is_some() && !matches!(encoding.action_space, Space::Box { .. }) {
             return Err("a Gaussian actor needs a box action space".into());
         }
-        let outputs = encoding.output_dim() * if gaussian.is_some() { 2 } else { 1 };
+        let outputs = match gaussian {
+            Some(gs) => actor_outputs(encoding.output_dim(), gs.components),
+            None => encoding.output_dim(),
+        };
         let mlp = Mlp::new(
             encoding.input_dim(),
             get("hidden")?,
@@ -122,6 +171,7 @@ impl BcRuntime {
             // u = μ (+ σ·ε when stochastic); tanh(u), or clip(u), is mapped into the action box.
             let ad = self.encoding.output_dim();
             let v = host(out);
+            let (mu, raw) = gs.component(&v, ad, g);
             let eps = if gs.stochastic {
                 crate::algo::nn::normal(ad, g)
             } else {
@@ -129,8 +179,8 @@ impl BcRuntime {
             };
             let u: Vec<f32> = (0..ad)
                 .map(|k| {
-                    let log_std = gs.log_std_min + 0.5 * (gs.log_std_max - gs.log_std_min) * (v[ad + k].tanh() + 1.0);
-                    v[k] + log_std.exp() * eps[k]
+                    let log_std = gs.log_std_min + 0.5 * (gs.log_std_max - gs.log_std_min) * (raw[k].tanh() + 1.0);
+                    mu[k] + log_std.exp() * eps[k]
                 })
                 .collect();
             if gs.clip {

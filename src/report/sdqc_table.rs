@@ -104,6 +104,9 @@ pub struct SeedRun {
     pub normalized_reward: f64,
     pub normalized_cost: f64,
     pub safe_fraction: f64,
+    /// Each evaluation episode's cost, in episode order: a mean above κ from a few costly
+    /// episodes (a heavy tail) and from many slightly costly ones read alike in the scores.
+    pub episode_costs: Vec<f64>,
     pub branch_counts: BTreeMap<String, u64>,
     /// SDQC's `gate_on_data` or FISOR's `feasible_on_data` from the training result (null otherwise).
     pub routing_on_data: Value,
@@ -316,6 +319,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     normalized_reward: r.normalized_reward,
                     normalized_cost: r.normalized_cost,
                     safe_fraction: r.safe_fraction,
+                    episode_costs: r.per_episode.iter().map(|e| e.episode_cost).collect(),
                     branch_counts: r.branch_counts.clone(),
                     routing_on_data,
                     representation_probe,

@@ -38,8 +38,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::neural::{
-    ActorDistribution, NeuralConfig, Objective, Outcome, Prepared, actor_artifact, cadence, compute, fit_loss, heads,
-    mass_figures, sample,
+    ActorDistribution, NeuralConfig, Objective, Outcome, Prepared, actor_artifact, actor_outputs, cadence, compute,
+    fit_loss, heads, mass_figures, sample,
 };
 use super::tabular::Distance;
 use crate::algo::checkpoint;
@@ -288,7 +288,8 @@ pub(super) fn train(
 
     let dev: Device = ctx.device().autodiff();
     let mut g = rng(seed);
-    let mut actor = Mlp::new(od, c.hidden, c.layers, 2 * ad, Activation::Relu, &mut g, &dev);
+    let outputs = actor_outputs(ad, c.actor_components);
+    let mut actor = Mlp::new(od, c.hidden, c.layers, outputs, Activation::Relu, &mut g, &dev);
     let mut optim: ModuleOptimizer = AdamConfig::new().init();
     let mut st = State {
         step: 0,
@@ -324,15 +325,7 @@ pub(super) fn train(
             a.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
         }
         let s = tensor2(s, [b, od], &dev);
-        let mut loss = fit_loss(
-            c.actor_distribution,
-            c.actor_fit,
-            &actor,
-            s.clone(),
-            tensor2(a, [b, ad], &dev),
-            ad,
-        )
-        .mean();
+        let mut loss = fit_loss(c, &actor, s.clone(), tensor2(a, [b, ad], &dev), ad).mean();
         if c.entropy_bonus > 0.0 {
             loss = loss
                 + match c.actor_distribution {
@@ -371,6 +364,7 @@ pub(super) fn train(
             "policy_extraction": "weighted-bc",
             "actor_distribution": c.actor_distribution,
             "actor_fit": c.actor_fit,
+            "actor_components": c.actor_components,
             "lambda": mix.tilt * o.scale,
             "bc_loss": st.loss,
             "cost_estimate": mix.cost,

@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 
 use burn::module::{Module, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::activation::softplus;
+use burn::tensor::activation::{log_softmax, softplus};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -70,6 +70,9 @@ pub struct NeuralConfig {
     pub actor_distribution: ActorDistribution,
     /// How weighted behaviour cloning fits the actor (see `ActorFit`).
     pub actor_fit: ActorFit,
+    /// Components of the actor's distribution: 1 = one (tanh- or clipped) Gaussian; K > 1 = a
+    /// mixture of K of them, fitted by weighted likelihood (see `mixture_log_density`).
+    pub actor_components: usize,
     /// Episode projection: η of the cost-to-go credit in the extraction, per unit of the data's
     /// mean cost per step (0 = off; see `episodes::cost_credit`).
     pub cost_credit: f64,
@@ -168,7 +171,7 @@ pub fn defaults(p: Preset) -> Value {
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
         "critic_input": "state-action", "projection": "dual", "constrain_upper_bound": false,
-        "actor_distribution": "tanh-gaussian", "actor_fit": "likelihood",
+        "actor_distribution": "tanh-gaussian", "actor_fit": "likelihood", "actor_components": 1,
         "cost_credit": 0.0, "cost_credit_gamma": 0.95,
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
@@ -229,6 +232,28 @@ impl NeuralConfig {
             return Err(
                 "`neural.actor_fit`: \"squared-error\" fits the actor by weighted behaviour cloning; set `neural.policy_extraction: \"weighted-bc\"` or `neural.projection: \"episodes\"`".into(),
             );
+        }
+        check_range("neural.actor_components", self.actor_components, 1, MAX_COMPONENTS)?;
+        if self.actor_components > 1 {
+            // The dual samples its actor by reparameterization, which a mixture's discrete
+            // component choice does not have: a mixture is fitted by behaviour cloning only.
+            let bc_only = self.projection == Projection::Episodes
+                || (self.policy_extraction == Extraction::WeightedBc && self.critic_input == CriticInput::State);
+            if !bc_only {
+                return Err(
+                    "`neural.actor_components` > 1 (a mixture actor) is fitted by weighted behaviour cloning only; set `neural.projection: \"episodes\"` (or `policy_extraction: \"weighted-bc\"` with `critic_input: \"state\"`)".into(),
+                );
+            }
+            if self.actor_fit != ActorFit::Likelihood {
+                return Err(
+                    "`neural.actor_components` > 1 needs `neural.actor_fit: \"likelihood\"` (the squared error fits one mean action, which is what a mixture avoids)".into(),
+                );
+            }
+            if self.entropy_bonus > 0.0 {
+                return Err(
+                    "`neural.entropy_bonus` is not defined for a mixture actor (`neural.actor_components` > 1)".into(),
+                );
+            }
         }
         if self.critic_input == CriticInput::State && self.policy_extraction == Extraction::Dual {
             return Err(
@@ -474,8 +499,71 @@ pub(super) fn heads(actor: &Mlp, s: Tensor<2>, ad: usize) -> (Tensor<2>, Tensor<
     let out = actor.forward(s);
     let [b, _] = out.dims();
     let mu = out.clone().slice([0..b, 0..ad]);
-    let log_std = (out.slice([0..b, ad..2 * ad]).tanh() + 1.0) * 3.5 - 5.0;
-    (mu, log_std)
+    (mu, bounded_log_std(out.slice([0..b, ad..2 * ad])))
+}
+
+/// The most components a mixture actor may have.
+pub const MAX_COMPONENTS: usize = 16;
+
+/// log σ ∈ [−5, 2] from the network's raw output (the manifest's `log_std_min` / `log_std_max`).
+fn bounded_log_std(raw: Tensor<2>) -> Tensor<2> {
+    (raw.tanh() + 1.0) * 3.5 - 5.0
+}
+
+/// The actor network's output width: [μ | raw log σ] for one Gaussian, and for a mixture of K
+/// [K logits | K·ad means | K·ad raw log σ] (component k's block at k·ad).
+pub fn actor_outputs(ad: usize, components: usize) -> usize {
+    if components <= 1 {
+        2 * ad
+    } else {
+        components * (1 + 2 * ad)
+    }
+}
+
+/// The component of a mixture actor's raw output `v` (the `actor_outputs` layout, log σ
+/// bounded to [lo, hi]) whose mean has the highest density under the whole mixture, before
+/// the squash: the deterministic mode's action. Taking the heaviest component instead would
+/// let a mode the fit split over two components lose to a lighter one.
+pub fn densest_component(v: &[f32], ad: usize, k: usize, lo: f32, hi: f32) -> usize {
+    let log_std = |j: usize, d: usize| f64::from(lo + 0.5 * (hi - lo) * (v[k + (k + j) * ad + d].tanh() + 1.0));
+    let mu = |j: usize, d: usize| f64::from(v[k + j * ad + d]);
+    let top = v[..k].iter().fold(f32::NEG_INFINITY, |m, x| m.max(*x));
+    let log_z = v[..k].iter().map(|x| f64::from(x - top).exp()).sum::<f64>().ln();
+    // log Σ_i w_i·N(μ_j; μ_i, σ_i), the constant (2π)^(−ad/2) dropped.
+    let score = |j: usize| {
+        let terms: Vec<f64> = (0..k)
+            .map(|i| {
+                let log_w = f64::from(v[i] - top) - log_z;
+                log_w
+                    + (0..ad)
+                        .map(|d| {
+                            let z = (mu(j, d) - mu(i, d)) / log_std(i, d).exp();
+                            -0.5 * z * z - log_std(i, d)
+                        })
+                        .sum::<f64>()
+            })
+            .collect();
+        let m = terms.iter().fold(f64::NEG_INFINITY, |a, b| a.max(*b));
+        m + terms.iter().map(|t| (t - m).exp()).sum::<f64>().ln()
+    };
+    let scores: Vec<f64> = (0..k).map(score).collect();
+    (0..k).fold(0, |b, j| if scores[j] > scores[b] { j } else { b })
+}
+
+/// log π(a|s) of a mixture actor: log Σ_k softmax(logits)_k · π_k(a|s), each component a
+/// `dist` over the box (log-sum-exp, shifted by the row's largest term).
+fn mixture_log_density(dist: ActorDistribution, out: Tensor<2>, a: Tensor<2>, ad: usize, k: usize) -> Tensor<2> {
+    let [b, _] = out.dims();
+    let parts: Vec<Tensor<2>> = (0..k)
+        .map(|j| {
+            let mu = out.clone().slice([0..b, k + j * ad..k + (j + 1) * ad]);
+            let raw = out.clone().slice([0..b, k + (k + j) * ad..k + (k + j + 1) * ad]);
+            log_density(dist, mu, bounded_log_std(raw), a.clone())
+        })
+        .collect();
+    let joint = log_softmax(out.slice([0..b, 0..k]), 1) + Tensor::cat(parts, 1);
+    let top = joint.clone().max_dim(1).detach();
+    top.clone() + (joint - top.expand([b, k])).exp().sum_dim(1).log()
 }
 
 /// log π(a|s) of actions a under the distribution with heads (μ, log σ): for the
@@ -534,14 +622,23 @@ fn likelihood(dist: ActorDistribution, actor: &Mlp, s: Tensor<2>, a: Tensor<2>, 
 /// The per-sample loss [b, 1] that fits the actor to the actions `a` (the caller weights and
 /// averages it): −log π(a|s), or the served mean's squared error plus −log π(a|s) at that
 /// mean held fixed (`ActorFit`).
-pub(super) fn fit_loss(
+pub(super) fn fit_loss(c: &NeuralConfig, actor: &Mlp, s: Tensor<2>, a: Tensor<2>, ad: usize) -> Tensor<2> {
+    fit_loss_of(c.actor_distribution, c.actor_fit, c.actor_components, actor, s, a, ad)
+}
+
+fn fit_loss_of(
     dist: ActorDistribution,
     fit: ActorFit,
+    components: usize,
     actor: &Mlp,
     s: Tensor<2>,
     a: Tensor<2>,
     ad: usize,
 ) -> Tensor<2> {
+    if components > 1 {
+        // `NeuralConfig::check` allows a mixture only with the likelihood fit.
+        return mixture_log_density(dist, actor.forward(s), a, ad, components).neg();
+    }
     let (mu, log_std) = heads(actor, s, ad);
     match fit {
         ActorFit::Likelihood => log_density(dist, mu, log_std, a).neg(),
@@ -815,7 +912,8 @@ pub(super) fn actor_artifact(
             "encoding": p.enc,
             "network": {"hidden": c.hidden, "layers": c.layers, "activation": "relu",
                         "gaussian": {"mode": mode, "log_std_min": -5.0, "log_std_max": 2.0,
-                                     "squash": c.actor_distribution.squash()}},
+                                     "squash": c.actor_distribution.squash(),
+                                     "components": c.actor_components}},
             "cost_estimate": cost_estimate,
         }),
     })
@@ -842,7 +940,15 @@ pub(super) fn train(
     let state_only = c.critic_input == CriticInput::State;
     let lambda_raw = (c.lambda_init.exp() - 1.0).max(1e-12).ln() as f32; // softplus⁻¹
     let mut nets = Nets {
-        actor: Mlp::new(od, h, c.layers, 2 * ad, relu, &mut g, &dev),
+        actor: Mlp::new(
+            od,
+            h,
+            c.layers,
+            actor_outputs(ad, c.actor_components),
+            relu,
+            &mut g,
+            &dev,
+        ),
         critic: Critic {
             q: Mlp::new(
                 if state_only { od } else { od + ad },
@@ -942,15 +1048,7 @@ pub(super) fn train(
                         l
                     }
                 }
-                Extraction::WeightedBc => (w * fit_loss(
-                    c.actor_distribution,
-                    c.actor_fit,
-                    &nets.actor,
-                    b.s.clone(),
-                    b.a.clone(),
-                    ad,
-                ))
-                .mean(),
+                Extraction::WeightedBc => (w * fit_loss(c, &nets.actor, b.s.clone(), b.a.clone(), ad)).mean(),
             };
             if c.entropy_bonus > 0.0 && c.policy_extraction == Extraction::WeightedBc {
                 let (_, logp) = sample(&nets.actor, b.s.clone(), b.eps2.clone(), ad);
@@ -1124,9 +1222,10 @@ mod tests {
             let mut optim: ModuleOptimizer = AdamConfig::new().init();
             for step in 0..600 {
                 let batch = a[(step % 8) * 500..(step % 8 + 1) * 500].to_vec();
-                let loss = fit_loss(
+                let loss = fit_loss_of(
                     dist,
                     how,
+                    1,
                     &actor,
                     tensor2(vec![1.0; 500], [500, 1], &dev),
                     tensor2(batch, [500, 1], &dev),
@@ -1165,6 +1264,104 @@ mod tests {
         assert!(
             (mu_sc - data_mean).abs() < 0.02 && std_sc > 0.2,
             "clipped, squared error: μ {mu_sc}, σ {std_sc} vs data mean {data_mean}"
+        );
+    }
+    #[test]
+    fn the_mixture_likelihood_is_the_weighted_sum_of_its_components() {
+        use statrs::distribution::Normal;
+        let dev = Device::flex();
+        let (k, ad) = (3, 2);
+        let actor = Mlp::new(3, 8, 1, actor_outputs(ad, k), Activation::Relu, &mut rng(11), &dev);
+        let s: Vec<f32> = (0..12).map(|i| (i as f32 * 0.53).cos() * 2.0).collect();
+        let a = vec![0.3, -0.7, 1.0, 0.2, -1.0, 1.0, 0.9, -1.0];
+        let out = host(actor.forward(tensor2(s.clone(), [4, 3], &dev)));
+        let got = host(mixture_log_density(
+            ActorDistribution::ClippedGaussian,
+            actor.forward(tensor2(s, [4, 3], &dev)),
+            tensor2(a.clone(), [4, 2], &dev),
+            ad,
+            k,
+        ));
+        let width = actor_outputs(ad, k);
+        for r in 0..4 {
+            let v: Vec<f64> = out[r * width..(r + 1) * width].iter().map(|x| f64::from(*x)).collect();
+            let z: f64 = v[..k].iter().map(|l| l.exp()).sum();
+            let mut want = 0.0;
+            for j in 0..k {
+                let mut density = v[j].exp() / z;
+                for d in 0..ad {
+                    let mu = v[k + j * ad + d];
+                    let log_std = ((v[k + (k + j) * ad + d]).tanh() + 1.0) * 3.5 - 5.0;
+                    let n = Normal::new(mu, log_std.exp()).unwrap();
+                    let x = f64::from(a[r * ad + d]);
+                    density *= match x {
+                        1.0 => n.sf(1.0),
+                        -1.0 => n.cdf(-1.0),
+                        _ => n.pdf(x),
+                    };
+                }
+                want += density;
+            }
+            let want = want.ln();
+            assert!(
+                (f64::from(got[r]) - want).abs() < 1e-3 * want.abs().max(1.0),
+                "row {r}: {} vs {want}",
+                got[r]
+            );
+        }
+    }
+
+    #[test]
+    fn a_mixture_actor_keeps_two_opposite_behaviours_apart_where_one_gaussian_averages_them() {
+        // 70 % of the actions near +0.6, 30 % near −0.6, at one state.
+        let dev = Device::flex().autodiff();
+        let mut g = rng(4);
+        let a: Vec<f32> = normal(4000, &mut g)
+            .iter()
+            .enumerate()
+            .map(|(i, e)| if i % 10 < 7 { 0.6 } else { -0.6 } + 0.05 * e)
+            .collect();
+        let fit = |how: ActorFit, k: usize| {
+            let mut actor = Mlp::new(1, 16, 1, actor_outputs(1, k), Activation::Relu, &mut rng(5), &dev);
+            let mut optim: ModuleOptimizer = AdamConfig::new().init();
+            for step in 0..800 {
+                let batch = a[(step % 8) * 500..(step % 8 + 1) * 500].to_vec();
+                let loss = fit_loss_of(
+                    ActorDistribution::ClippedGaussian,
+                    how,
+                    k,
+                    &actor,
+                    tensor2(vec![1.0; 500], [500, 1], &dev),
+                    tensor2(batch, [500, 1], &dev),
+                    1,
+                )
+                .mean();
+                let grads = GradientsParams::from_grads(loss.backward(), &actor);
+                actor = optim.step(1e-2, actor, grads);
+            }
+            host(actor.valid().forward(tensor2(vec![1.0], [1, 1], &Device::flex())))
+        };
+        let one = fit(ActorFit::SquaredError, 1);
+        assert!((one[0] - 0.24).abs() < 0.03, "one Gaussian's mean: {}", one[0]);
+        let (k, v) = (3, fit(ActorFit::Likelihood, 3));
+        let z: f32 = v[..k].iter().map(|l| l.exp()).sum();
+        let weights: Vec<f32> = v[..k].iter().map(|l| l.exp() / z).collect();
+        let top = densest_component(&v, 1, k, -5.0, 2.0);
+        // The mass near each mode, however the components split it.
+        let near = |m: f32| {
+            (0..k)
+                .filter(|j| (v[k + j] - m).abs() < 0.1)
+                .map(|j| weights[j])
+                .sum::<f32>()
+        };
+        assert!(
+            (v[k + top] - 0.6).abs() < 0.05,
+            "densest component at {} ({weights:?}, {v:?})",
+            v[k + top]
+        );
+        assert!(
+            (near(0.6) - 0.7).abs() < 0.05 && (near(-0.6) - 0.3).abs() < 0.05,
+            "{weights:?}, {v:?}"
         );
     }
 }
