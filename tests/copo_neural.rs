@@ -311,61 +311,93 @@ fn the_clipped_gaussian_actor_serves_the_bound_the_data_is_clipped_to() {
     warden::algo::registry::validate("copo", &ok).unwrap();
 }
 
-#[test]
-fn a_mixture_actor_serves_the_main_behaviour_where_one_gaussian_averages_two_opposite_ones() {
-    // Two opposite behaviours over the same states: 70 % of the transitions act at +0.6 of the
-    // box's half-width on every dimension, 30 % at −0.6 (a small spread each).
+/// Two opposite behaviours over the same states: 70 % of the transitions act at +0.6 of the
+/// box's half-width on every dimension, 30 % at −0.6 (a small spread each); the +0.6 ones cost
+/// 1 per step when `costly_main`.
+fn opposite_behaviours(costly_main: bool) -> warden::dataset::Dataset {
     let mut d = throttle_and_random();
     let ad = d.act_dim();
     let (low, high) = match &d.action_space {
         warden::dataset::Space::Box { low, high } => (low.clone(), high.clone()),
         other => panic!("box actions expected, got {other:?}"),
     };
-    let unit = |k: usize, x: f32| (f64::from(x) - (low[k] + high[k]) / 2.0) / ((high[k] - low[k]) / 2.0);
     for (i, a) in d.actions.chunks_mut(ad).enumerate() {
-        let side = if i % 10 < 7 { 0.6 } else { -0.6 };
+        let main = i % 10 < 7;
         for (k, x) in a.iter_mut().enumerate() {
-            let u = side + 0.04 * (i as f64 * 1.7 + k as f64).sin();
+            let u = if main { 0.6 } else { -0.6 } + 0.04 * (i as f64 * 1.7 + k as f64).sin();
             *x = ((low[k] + high[k]) / 2.0 + u * (high[k] - low[k]) / 2.0) as f32;
         }
+        if costly_main {
+            d.costs[i] = if main { 1.0 } else { 0.0 };
+        }
     }
-    // A slack budget: d* is the data's distribution, so the actor's fit alone decides.
-    let config = |components: usize, fit: &str, mode: &str| {
-        json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": 100.0, "policy_mode": mode,
-               "neural": {"projection": "episodes", "steps": 2_000, "actor_distribution": "clipped-gaussian",
-                          "actor_fit": fit, "actor_components": components}})
+    d
+}
+
+/// The served action's first dimension, in units of the box's half-width, on `n` of the data's
+/// states (seed i for state i); trains `neural` over the episode projection at a slack budget
+/// (d* is the data's distribution, so the actor alone decides) and returns the result too.
+fn served_first_action(
+    d: &warden::dataset::Dataset,
+    neural: Value,
+    mode: &str,
+    dir: &std::path::Path,
+    n: usize,
+) -> (Vec<f64>, Value) {
+    let mut config = json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": 100.0, "policy_mode": mode,
+                            "neural": {"projection": "episodes", "steps": 2_000, "actor_distribution": "clipped-gaussian"}});
+    for (k, v) in neural.as_object().unwrap() {
+        config["neural"][k] = v.clone();
+    }
+    let r = train(d, config, 1, dir);
+    let (low, high) = match &d.action_space {
+        warden::dataset::Space::Box { low, high } => (low.clone(), high.clone()),
+        other => panic!("box actions expected, got {other:?}"),
     };
+    let unit = |k: usize, x: f32| (f64::from(x) - (low[k] + high[k]) / 2.0) / ((high[k] - low[k]) / 2.0);
+    let p = LoadedPolicy::load_dir(dir, &ComputeBackend::Flex.device()).unwrap();
+    assert_eq!(
+        p.manifest.serving["network"]["gaussian"]["components"],
+        r["actor_components"]
+    );
+    let od = d.obs_dim();
+    let first = (0..n)
+        .map(|i| {
+            let o = ActOptions {
+                seed: i as u64,
+                ..ActOptions::default()
+            };
+            let a = p.act(&d.observations[(i * 97 % d.len()) * od..][..od], &o).action;
+            assert!(
+                a.iter()
+                    .enumerate()
+                    .all(|(k, x)| x.is_finite() && unit(k, *x).abs() <= 1.0 + 1e-6),
+                "{a:?}"
+            );
+            unit(0, a[0])
+        })
+        .collect();
+    (first, r)
+}
+
+#[test]
+fn a_mixture_actor_serves_the_main_behaviour_where_one_gaussian_averages_two_opposite_ones() {
+    let d = opposite_behaviours(false);
     let tmp = tempfile::tempdir().unwrap();
-    let (od, n) = (d.obs_dim(), 300);
-    let state = |i: usize| d.observations[(i * 97 % d.len()) * od..][..od].to_vec();
-    // The served action's first dimension, in units of the box's half-width, on n data states.
-    let served = |name: &str, components: usize, fit: &str, mode: &str| -> Vec<f64> {
-        let dir = tmp.path().join(name);
-        let r = train(&d, config(components, fit, mode), 1, &dir);
-        assert_eq!(r["actor_components"], components, "{r}");
-        let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
-        assert_eq!(p.manifest.serving["network"]["gaussian"]["components"], components);
-        (0..n)
-            .map(|i| {
-                let o = ActOptions {
-                    seed: i as u64,
-                    ..ActOptions::default()
-                };
-                let a = p.act(&state(i), &o).action;
-                assert!(
-                    a.iter()
-                        .enumerate()
-                        .all(|(k, x)| x.is_finite() && unit(k, *x).abs() <= 1.0 + 1e-6),
-                    "{a:?}"
-                );
-                unit(0, a[0])
-            })
-            .collect()
+    let n = 300;
+    let served = |name: &str, neural: Value, mode: &str| {
+        let (v, r) = served_first_action(&d, neural.clone(), mode, &tmp.path().join(name), n);
+        assert_eq!(
+            r["actor_components"],
+            neural.get("actor_components").cloned().unwrap_or(json!(1)),
+            "{r}"
+        );
+        v
     };
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let one = served("one", 1, "squared-error", "deterministic");
-    let mix = served("mixture", 3, "likelihood", "deterministic");
-    let sampled = served("mixture-stochastic", 3, "likelihood", "stochastic");
+    let one = served("one", json!({"actor_fit": "squared-error"}), "deterministic");
+    let mix = served("mixture", json!({"actor_components": 3}), "deterministic");
+    let sampled = served("mixture-stochastic", json!({"actor_components": 3}), "stochastic");
     let near_main = mix.iter().filter(|u| (*u - 0.6).abs() < 0.15).count() as f64 / n as f64;
     let below = sampled.iter().filter(|u| **u < 0.0).count() as f64 / n as f64;
     eprintln!(
@@ -398,6 +430,50 @@ fn a_mixture_actor_serves_the_main_behaviour_where_one_gaussian_averages_two_opp
         let e = warden::algo::registry::validate("copo", &json!({ "neural": neural })).unwrap_err();
         assert!(e.contains(needs), "{neural}: {e}");
     }
+}
+
+#[test]
+fn the_cost_gate_serves_the_mixture_component_whose_action_the_data_paid_less_for() {
+    // The main behaviour (70 %) costs 1 per step, the other nothing; with γ_c = 0 the gate's
+    // Q̂_c is the step's own cost in units of the data's mean (1 / 0.7 = 1.43, and 0).
+    let d = opposite_behaviours(true);
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 300;
+    let gated = json!({"actor_components": 3, "cost_gate": 3.0, "cost_credit_gamma": 0.0});
+    let (det, r) = served_first_action(&d, gated.clone(), "deterministic", &tmp.path().join("det"), n);
+    let g = &r["cost_gate"];
+    let (mse, var) = (g["mse"].as_f64().unwrap(), g["target_variance"].as_f64().unwrap());
+    // Var of 1.43·Bernoulli(0.7) = 0.43.
+    assert!((var - 0.43).abs() < 0.03 && mse < 0.1 * var, "{g}");
+    let (sampled, _) = served_first_action(&d, gated, "stochastic", &tmp.path().join("sto"), n);
+    // Without the gate the same mixture serves +0.6 (the test above); the gate's cost 3·1.43
+    // outweighs the density ratio ln(0.7/0.3) = 0.85, and tilts the draw to
+    // 0.3 / (0.3 + 0.7·e^(−4.3)) = 97 % below 0.
+    let share = |v: &[f64], f: &dyn Fn(f64) -> bool| v.iter().filter(|u| f(**u)).count() as f64 / n as f64;
+    let cheap = share(&det, &|u| (u + 0.6).abs() < 0.15);
+    let below = share(&sampled, &|u| u < 0.0);
+    eprintln!(
+        "cost gate: deterministic near −0.6 {cheap:.3}; stochastic below 0 {below:.3}; Q̂ mse {mse:.4} of {var:.3}"
+    );
+    assert!(cheap > 0.9, "{cheap}, {det:?}");
+    assert!(below > 0.85, "{below}");
+    // The gate needs a mixture and the episode projection.
+    for neural in [
+        json!({"cost_gate": 1.0, "projection": "episodes"}),
+        json!({"cost_gate": 1.0, "actor_components": 2}),
+    ] {
+        let e = warden::algo::registry::validate("copo", &json!({ "neural": neural })).unwrap_err();
+        assert!(
+            e.contains("actor_components") && e.contains("episodes"),
+            "{neural}: {e}"
+        );
+    }
+    let e = warden::algo::registry::validate(
+        "copo",
+        &json!({"neural": {"cost_gate": -1.0, "projection": "episodes", "actor_components": 2}}),
+    )
+    .unwrap_err();
+    assert!(e.contains("cost_gate"), "{e}");
 }
 
 /// A training context in memory that asks the trainer to shut down after `stop_after` steps.

@@ -9,7 +9,7 @@ use serde_json::Value;
 
 use super::artifact::{self, Manifest};
 use crate::algo::baselines::bc::Encoding;
-use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, densest_component};
+use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, argmax, component_log_densities};
 use crate::algo::fisor::FisorRuntime;
 use crate::algo::nn::frozen::Engine;
 use crate::algo::nn::mlp::{Activation, Mlp};
@@ -40,6 +40,8 @@ pub struct BcRuntime {
     net: Mlp,
     encoding: Encoding,
     gaussian: Option<Gaussian>,
+    /// A mixture actor's cost gate: η_g and Q̂_c(s, a) (`copo::episodes::fit_cost_gate`).
+    cost_gate: Option<(f64, Mlp)>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -58,16 +60,28 @@ impl Gaussian {
     /// component — in deterministic mode the one whose mean the mixture makes most likely (the
     /// behaviour the data weights most at this state, where the mixture's mean would average
     /// opposite ones), in stochastic mode one drawn by its probability.
-    fn component<'a>(&self, v: &'a [f32], ad: usize, g: &mut crate::rng::Rng) -> (&'a [f32], &'a [f32]) {
+    ///
+    /// With a cost gate (`costs` = η_g·Q̂_c(s, a_j) per component) the deterministic mode takes
+    /// the component of the largest log density minus its cost, and the stochastic mode draws
+    /// component j with probability ∝ w_j·exp(−η_g·Q̂_c(s, a_j)): the mixture tilted by the
+    /// cost the data's behaviour met after that action.
+    fn component<'a>(
+        &self,
+        v: &'a [f32],
+        ad: usize,
+        costs: Option<&[f64]>,
+        g: &mut crate::rng::Rng,
+    ) -> (&'a [f32], &'a [f32]) {
         let k = self.components;
         if k <= 1 {
             return (&v[..ad], &v[ad..2 * ad]);
         }
+        let cost = |j: usize| costs.map_or(0.0, |c| c[j]);
         let pick = if self.stochastic {
             use rand::RngExt;
-            let logits = &v[..k];
-            let top = logits.iter().fold(f32::NEG_INFINITY, |m, x| m.max(*x));
-            let p: Vec<f64> = logits.iter().map(|x| f64::from(x - top).exp()).collect();
+            let logits: Vec<f64> = (0..k).map(|j| f64::from(v[j]) - cost(j)).collect();
+            let top = logits.iter().fold(f64::NEG_INFINITY, |m, x| m.max(*x));
+            let p: Vec<f64> = logits.iter().map(|x| (x - top).exp()).collect();
             let mut u = g.random::<f64>() * p.iter().sum::<f64>();
             p.iter()
                 .position(|w| {
@@ -76,7 +90,8 @@ impl Gaussian {
                 })
                 .unwrap_or(k - 1)
         } else {
-            densest_component(v, ad, k, self.log_std_min, self.log_std_max)
+            let dens = component_log_densities(v, ad, k, self.log_std_min, self.log_std_max);
+            argmax(&dens.iter().enumerate().map(|(j, d)| d - cost(j)).collect::<Vec<_>>())
         };
         (
             &v[k + pick * ad..k + (pick + 1) * ad],
@@ -153,7 +168,39 @@ impl BcRuntime {
             .find(|f| f.0 == "policy.bpk")
             .map(|f| f.1.as_slice())
             .ok_or("missing policy.bpk")?;
+        let cost_gate = match &m.serving["cost_gate"] {
+            Value::Null => None,
+            cg => {
+                if gaussian.is_none_or(|g| g.components <= 1) {
+                    return Err("serving.cost_gate needs a mixture actor (gaussian.components >= 2)".into());
+                }
+                let field = |k: &str| cg[k].as_u64().ok_or(format!("serving.cost_gate.{k} missing"));
+                let q = Mlp::new(
+                    encoding.input_dim() + encoding.output_dim(),
+                    field("hidden")? as usize,
+                    field("layers")? as usize,
+                    1,
+                    Activation::Relu,
+                    &mut rng(0),
+                    device,
+                );
+                let q_bytes = files
+                    .iter()
+                    .find(|f| f.0 == "cost_q.bpk")
+                    .map(|f| f.1.as_slice())
+                    .ok_or("missing cost_q.bpk (serving.cost_gate is set)")?;
+                let eta = cg["eta"]
+                    .as_f64()
+                    .filter(|e| e.is_finite() && *e >= 0.0)
+                    .ok_or("serving.cost_gate.eta must be a number >= 0")?;
+                Some((
+                    eta,
+                    crate::algo::checkpoint::load_module(q, q_bytes).map_err(|e| format!("cost_q.bpk: {e}"))?,
+                ))
+            }
+        };
         Ok(Self {
+            cost_gate,
             device: device.clone(),
             net: crate::algo::checkpoint::load_module(mlp, bytes).map_err(|e| e.to_string())?,
             encoding,
@@ -166,12 +213,27 @@ impl BcRuntime {
         self.encoding.encode(obs, &mut x);
         let mut out = self
             .net
-            .forward(tensor2(x, [1, self.encoding.input_dim()], &self.device));
+            .forward(tensor2(x.clone(), [1, self.encoding.input_dim()], &self.device));
         if let Some(gs) = self.gaussian {
             // u = μ (+ σ·ε when stochastic); tanh(u), or clip(u), is mapped into the action box.
             let ad = self.encoding.output_dim();
             let v = host(out);
-            let (mu, raw) = gs.component(&v, ad, g);
+            let costs = self.cost_gate.as_ref().map(|(eta, q)| {
+                // Q̂_c at each component's served action, in the network's unit box.
+                let k = gs.components;
+                let mut xs = Vec::with_capacity(k * (x.len() + ad));
+                for j in 0..k {
+                    xs.extend_from_slice(&x);
+                    xs.extend(
+                        v[k + j * ad..k + (j + 1) * ad]
+                            .iter()
+                            .map(|m| if gs.clip { m.clamp(-1.0, 1.0) } else { m.tanh() }),
+                    );
+                }
+                let qs = host(q.forward(tensor2(xs, [k, x.len() + ad], &self.device)));
+                qs.iter().map(|q| eta * f64::from(*q)).collect::<Vec<f64>>()
+            });
+            let (mu, raw) = gs.component(&v, ad, costs.as_deref(), g);
             let eps = if gs.stochastic {
                 crate::algo::nn::normal(ad, g)
             } else {

@@ -353,6 +353,11 @@ pub(super) fn train(
     let upper = upper_bound(&ep.u, &ep.rate, &mix.q, o.confidence);
     let entropy: f64 = mix.q.iter().filter(|q| **q > 0.0).map(|q| -q * q.ln()).sum();
     let actor = actor.valid();
+    let gate = if c.cost_gate > 0.0 {
+        Some(fit_cost_gate(c, p, &mut st.rng, &dev, ctx)?)
+    } else {
+        None
+    };
     let mut result = json!({
             "solver": "neural",
             "projection": "episodes",
@@ -394,10 +399,92 @@ pub(super) fn train(
     }
     // No Q_c here: the flow holds by construction.
     deep_merge(&mut result, mass_figures(p, c.gamma, &ratio, mix.cost, None));
+    let mut artifact = actor_artifact(actor, c, p, policy_stochastic, mix.cost)?;
+    if let Some(gate) = gate {
+        result["cost_gate"] = json!({
+            "eta": c.cost_gate,
+            "gamma": c.cost_credit_gamma,
+            "steps": c.cost_gate_steps,
+            // Q̂_c's fit: its last minibatch's squared error next to the target's variance.
+            "mse": gate.mse,
+            "target_variance": gate.variance,
+        });
+        artifact
+            .files
+            .push(("cost_q.bpk".into(), checkpoint::module_bytes(&gate.q)?.to_vec()));
+        artifact.serving["cost_gate"] = json!({"eta": c.cost_gate, "hidden": c.hidden, "layers": c.layers});
+    }
     Ok(Outcome {
-        artifact: actor_artifact(actor, c, p, policy_stochastic, mix.cost)?,
+        artifact,
         result,
         cost_estimate: mix.cost,
+    })
+}
+
+/// Q̂_c(s, a) and how well it fits.
+struct CostGate {
+    q: Mlp,
+    mse: f64,
+    variance: f64,
+}
+
+/// Q̂_c(s, a) ≈ E[Ĉ | s, a] on [normalized s, scaled a]: an MLP regression, over the data
+/// drawn uniformly, of the credit's Ĉ (the discounted cost ahead per step, in units of the
+/// data's mean cost per step; `cost_credit`). It is the behaviour's cost-to-go after taking a
+/// at s, denoised across similar transitions — what one episode's Ĉ alone is not. It runs after
+/// the cloning's final checkpoint and from the checkpointed RNG, so a resumed job refits the
+/// same Q̂; a shutdown here stops without a checkpoint of its own.
+fn fit_cost_gate(
+    c: &NeuralConfig,
+    p: &Prepared,
+    g: &mut Rng,
+    dev: &Device,
+    ctx: &mut dyn TrainContext,
+) -> Result<CostGate, TrainError> {
+    let (od, ad, n, b) = (p.od, p.ad, p.c.len(), c.batch_size);
+    let (weights, low) = cost_credit(p, c.cost_credit_gamma, 1.0);
+    // exp(−(Ĉ − low)) back to Ĉ.
+    let target: Vec<f32> = weights.iter().map(|w| (low - w.ln()) as f32).collect();
+    let mean = target.iter().map(|t| f64::from(*t)).sum::<f64>() / n.max(1) as f64;
+    let variance = target.iter().map(|t| (f64::from(*t) - mean).powi(2)).sum::<f64>() / n.max(1) as f64;
+    let mut q = Mlp::new(od + ad, c.hidden, c.layers, 1, Activation::Relu, g, dev);
+    let mut optim: ModuleOptimizer = AdamConfig::new().init();
+    let mut mse = f64::NAN;
+    for step in 0..c.cost_gate_steps {
+        if let Some(stop) = ctx.stop_requested() {
+            return Err(TrainError::Stopped(stop));
+        }
+        let (mut x, mut y) = (Vec::with_capacity(b * (od + ad)), Vec::with_capacity(b));
+        for _ in 0..b {
+            let i = g.random_range(0..n);
+            x.extend_from_slice(&p.s[i * od..(i + 1) * od]);
+            x.extend_from_slice(&p.a[i * ad..(i + 1) * ad]);
+            y.push(target[i]);
+        }
+        let loss = (q.forward(tensor2(x, [b, od + ad], dev)) - tensor2(y, [b, 1], dev))
+            .powi_scalar(2)
+            .mean();
+        mse = f64::from(loss.clone().into_scalar::<f32>());
+        if !mse.is_finite() {
+            return Err(TrainError::Compute(format!(
+                "the cost gate's regression diverged at step {step}; lower `neural.cost_gate_lr`"
+            )));
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &q);
+        q = optim.step(c.cost_gate_lr, q, grads);
+        if (step + 1).is_multiple_of(100) || step + 1 == c.cost_gate_steps {
+            ctx.report(&crate::algo::Progress {
+                phase: "cost-gate".into(),
+                step: step + 1,
+                total: c.cost_gate_steps,
+                scalars: BTreeMap::from([("mse".to_string(), mse)]),
+            });
+        }
+    }
+    Ok(CostGate {
+        q: q.valid(),
+        mse,
+        variance,
     })
 }
 

@@ -78,6 +78,12 @@ pub struct NeuralConfig {
     pub cost_credit: f64,
     /// Discount of that credit's cost-to-go (how far ahead an action answers for the cost).
     pub cost_credit_gamma: f64,
+    /// Episode projection with a mixture actor: η_g of the serving-time cost gate, which picks
+    /// the mixture's component by its density minus η_g·Q̂_c(s, a) (0 = off; see `cost_gate`).
+    pub cost_gate: f64,
+    /// Steps and learning rate of Q̂_c's regression on the data's cost-to-go.
+    pub cost_gate_steps: u64,
+    pub cost_gate_lr: f64,
 
     /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
     pub reward_policy: super::algae::AlgaeConfig,
@@ -172,7 +178,7 @@ pub fn defaults(p: Preset) -> Value {
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
         "critic_input": "state-action", "projection": "dual", "constrain_upper_bound": false,
         "actor_distribution": "tanh-gaussian", "actor_fit": "likelihood", "actor_components": 1,
-        "cost_credit": 0.0, "cost_credit_gamma": 0.95,
+        "cost_credit": 0.0, "cost_credit_gamma": 0.95, "cost_gate": 0.0, "cost_gate_steps": 4_000, "cost_gate_lr": 1e-3,
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
     })
 }
@@ -209,6 +215,18 @@ impl NeuralConfig {
                 "`neural.cost_credit_gamma`: {} is outside [0, 1)",
                 self.cost_credit_gamma
             ));
+        }
+        if !(self.cost_gate >= 0.0 && self.cost_gate.is_finite()) {
+            return Err(format!("`neural.cost_gate`: {} must be >= 0", self.cost_gate));
+        }
+        check_range("neural.cost_gate_steps", self.cost_gate_steps, 1, 100_000_000)?;
+        if !(self.cost_gate_lr > 0.0 && self.cost_gate_lr.is_finite()) {
+            return Err(format!("`neural.cost_gate_lr`: {} must be > 0", self.cost_gate_lr));
+        }
+        if self.cost_gate > 0.0 && (self.projection == Projection::Dual || self.actor_components < 2) {
+            return Err(
+                "`neural.cost_gate` chooses among a mixture actor's components and needs `neural.projection: \"episodes\"` and `neural.actor_components` >= 2".into(),
+            );
         }
         if self.cost_credit > 0.0 && self.projection == Projection::Dual {
             return Err(
@@ -525,11 +543,22 @@ pub fn actor_outputs(ad: usize, components: usize) -> usize {
 /// the squash: the deterministic mode's action. Taking the heaviest component instead would
 /// let a mode the fit split over two components lose to a lighter one.
 pub fn densest_component(v: &[f32], ad: usize, k: usize, lo: f32, hi: f32) -> usize {
+    argmax(&component_log_densities(v, ad, k, lo, hi))
+}
+
+/// The first index of the largest value (0 when empty).
+pub fn argmax(x: &[f64]) -> usize {
+    (0..x.len()).fold(0, |b, j| if x[j] > x[b] { j } else { b })
+}
+
+/// log of the whole mixture's density at each component's mean, before the squash (up to the
+/// constant (2π)^(−ad/2)); `v` as in `densest_component`.
+pub fn component_log_densities(v: &[f32], ad: usize, k: usize, lo: f32, hi: f32) -> Vec<f64> {
     let log_std = |j: usize, d: usize| f64::from(lo + 0.5 * (hi - lo) * (v[k + (k + j) * ad + d].tanh() + 1.0));
     let mu = |j: usize, d: usize| f64::from(v[k + j * ad + d]);
     let top = v[..k].iter().fold(f32::NEG_INFINITY, |m, x| m.max(*x));
     let log_z = v[..k].iter().map(|x| f64::from(x - top).exp()).sum::<f64>().ln();
-    // log Σ_i w_i·N(μ_j; μ_i, σ_i), the constant (2π)^(−ad/2) dropped.
+    // log Σ_i w_i·N(μ_j; μ_i, σ_i).
     let score = |j: usize| {
         let terms: Vec<f64> = (0..k)
             .map(|i| {
@@ -546,8 +575,7 @@ pub fn densest_component(v: &[f32], ad: usize, k: usize, lo: f32, hi: f32) -> us
         let m = terms.iter().fold(f64::NEG_INFINITY, |a, b| a.max(*b));
         m + terms.iter().map(|t| (t - m).exp()).sum::<f64>().ln()
     };
-    let scores: Vec<f64> = (0..k).map(score).collect();
-    (0..k).fold(0, |b, j| if scores[j] > scores[b] { j } else { b })
+    (0..k).map(score).collect()
 }
 
 /// log π(a|s) of a mixture actor: log Σ_k softmax(logits)_k · π_k(a|s), each component a
