@@ -533,24 +533,36 @@ fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
         dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 4, 3),
         dataset(BehaviorSpec::Random, 2, 4),
     ]);
-    // The dual and the episode projection (whose result carries the actor's last loss).
-    for projection in ["dual", "episodes"] {
+    // The dual and the episode projection (whose result carries the actor's last loss); with a
+    // cost gate, stopped inside the cloning and inside the gate's fit (polls 300 on; its result
+    // carries Q̂_c's last loss).
+    let gated = json!({"steps": 300, "projection": "episodes", "actor_components": 2, "cost_gate": 1.0,
+                       "cost_gate_steps": 200});
+    for (projection, neural, stop_at) in [
+        ("dual", json!({"steps": 300, "projection": "dual"}), 137),
+        ("episodes", json!({"steps": 300, "projection": "episodes"}), 137),
+        ("episodes, gated", gated.clone(), 137),
+        ("episodes, gated, in the gate's fit", gated, 420),
+    ] {
         let config = warden::algo::registry::validate(
             "copo",
-            &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35,
-                    "neural": {"steps": 300, "projection": projection}}),
+            &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35, "neural": neural}),
         )
         .unwrap();
         let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
         let fresh = Ctx::new;
         let mut whole = fresh(None, None);
         let straight = trainer().run(&d, &mut whole).unwrap().result;
-        let mut first = fresh(Some(137), None);
+        let mut first = fresh(Some(stop_at), None);
         let stopped = trainer().run(&d, &mut first);
         assert!(
             matches!(stopped, Err(warden::algo::TrainError::Stopped(_))),
             "{projection}: the first run must stop"
         );
+        if stop_at > 300 {
+            // Stopped after the cloning's end: the gate's fit resumes from its final checkpoint.
+            assert_eq!(first.saved_at, Some(("projection".to_string(), 300)), "{projection}");
+        }
         let checkpoint = first.saved.expect("a shutdown saves a checkpoint");
         let mut second = fresh(None, Some(checkpoint));
         let resumed = trainer().run(&d, &mut second).unwrap().result;
