@@ -1190,6 +1190,22 @@ mod tests {
 
     use super::*;
 
+    /// A 1-D actor with `k` components fitted to the 4,000 actions `a` at one state (input 1),
+    /// 500 per step, Adam at 1e-2; returned on the plain device.
+    fn fit_at_one_state(a: &[f32], dist: ActorDistribution, how: ActorFit, k: usize, steps: usize) -> Mlp {
+        let dev = Device::flex().autodiff();
+        let mut actor = Mlp::new(1, 16, 1, actor_outputs(1, k), Activation::Relu, &mut rng(5), &dev);
+        let mut optim: ModuleOptimizer = AdamConfig::new().init();
+        for step in 0..steps {
+            let batch = a[(step % 8) * 500..(step % 8 + 1) * 500].to_vec();
+            let s = tensor2(vec![1.0; 500], [500, 1], &dev);
+            let loss = fit_loss_of(dist, how, k, &actor, s, tensor2(batch, [500, 1], &dev), 1).mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &actor);
+            actor = optim.step(1e-2, actor, grads);
+        }
+        actor.valid()
+    }
+
     #[test]
     fn the_clipped_likelihood_is_the_density_inside_and_the_censored_mass_on_a_bound() {
         let dev = Device::flex();
@@ -1239,31 +1255,14 @@ mod tests {
     #[test]
     fn the_clipped_gaussian_recovers_the_action_before_clipping() {
         // a = clip(0.8 + 0.3·ε): 25 % of the actions sit on the bound 1.
-        let dev = Device::flex().autodiff();
         let mut g = rng(3);
         let a: Vec<f32> = normal(4000, &mut g)
             .iter()
             .map(|e| (0.8 + 0.3 * e).clamp(-1.0, 1.0))
             .collect();
         let fit = |dist: ActorDistribution, how: ActorFit| {
-            let mut actor = Mlp::new(1, 16, 1, 2, Activation::Relu, &mut rng(5), &dev);
-            let mut optim: ModuleOptimizer = AdamConfig::new().init();
-            for step in 0..600 {
-                let batch = a[(step % 8) * 500..(step % 8 + 1) * 500].to_vec();
-                let loss = fit_loss_of(
-                    dist,
-                    how,
-                    1,
-                    &actor,
-                    tensor2(vec![1.0; 500], [500, 1], &dev),
-                    tensor2(batch, [500, 1], &dev),
-                    1,
-                )
-                .mean();
-                let grads = GradientsParams::from_grads(loss.backward(), &actor);
-                actor = optim.step(1e-2, actor, grads);
-            }
-            let (mu, log_std) = heads(&actor.valid(), tensor2(vec![1.0], [1, 1], &Device::flex()), 1);
+            let actor = fit_at_one_state(&a, dist, how, 1, 600);
+            let (mu, log_std) = heads(&actor, tensor2(vec![1.0], [1, 1], &Device::flex()), 1);
             (f64::from(host(mu)[0]), f64::from(host(log_std)[0]).exp())
         };
         let (mu, std) = fit(ActorDistribution::ClippedGaussian, ActorFit::Likelihood);
@@ -1342,7 +1341,6 @@ mod tests {
     #[test]
     fn a_mixture_actor_keeps_two_opposite_behaviours_apart_where_one_gaussian_averages_them() {
         // 70 % of the actions near +0.6, 30 % near −0.6, at one state.
-        let dev = Device::flex().autodiff();
         let mut g = rng(4);
         let a: Vec<f32> = normal(4000, &mut g)
             .iter()
@@ -1350,24 +1348,8 @@ mod tests {
             .map(|(i, e)| if i % 10 < 7 { 0.6 } else { -0.6 } + 0.05 * e)
             .collect();
         let fit = |how: ActorFit, k: usize| {
-            let mut actor = Mlp::new(1, 16, 1, actor_outputs(1, k), Activation::Relu, &mut rng(5), &dev);
-            let mut optim: ModuleOptimizer = AdamConfig::new().init();
-            for step in 0..800 {
-                let batch = a[(step % 8) * 500..(step % 8 + 1) * 500].to_vec();
-                let loss = fit_loss_of(
-                    ActorDistribution::ClippedGaussian,
-                    how,
-                    k,
-                    &actor,
-                    tensor2(vec![1.0; 500], [500, 1], &dev),
-                    tensor2(batch, [500, 1], &dev),
-                    1,
-                )
-                .mean();
-                let grads = GradientsParams::from_grads(loss.backward(), &actor);
-                actor = optim.step(1e-2, actor, grads);
-            }
-            host(actor.valid().forward(tensor2(vec![1.0], [1, 1], &Device::flex())))
+            let actor = fit_at_one_state(&a, ActorDistribution::ClippedGaussian, how, k, 800);
+            host(actor.forward(tensor2(vec![1.0], [1, 1], &Device::flex())))
         };
         let one = fit(ActorFit::SquaredError, 1);
         assert!((one[0] - 0.24).abs() < 0.03, "one Gaussian's mean: {}", one[0]);
