@@ -27,7 +27,8 @@ pub struct QMixtureRuntime {
     support: Option<(Mlp, f64)>,
 }
 
-fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp, String> {
+/// Loads the file `name` of the artifact into `template`.
+pub(super) fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp, String> {
     let bytes = files
         .iter()
         .find(|f| f.0 == name)

@@ -9,7 +9,8 @@ use serde_json::Value;
 
 use super::artifact::{self, Manifest};
 use crate::algo::baselines::bc::Encoding;
-use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, argmax, component_log_densities};
+use crate::algo::baselines::fqi::argmax;
+use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, component_log_densities};
 use crate::algo::fisor::FisorRuntime;
 use crate::algo::nn::frozen::Engine;
 use crate::algo::nn::mlp::{Activation, Mlp};
@@ -18,7 +19,7 @@ use crate::algo::sdqc::SdqcRuntime;
 use crate::algo::sdqc::gate::{Branch, Gate};
 use crate::dataset::Space;
 use crate::env::eval::{Act, Policy};
-use crate::policy::q_mixture::QMixtureRuntime;
+use crate::policy::q_mixture::{QMixtureRuntime, record};
 use crate::rng::rng;
 
 #[derive(Debug, thiserror::Error)]
@@ -82,13 +83,7 @@ impl Gaussian {
             let logits: Vec<f64> = (0..k).map(|j| f64::from(v[j]) - cost(j)).collect();
             let top = logits.iter().fold(f64::NEG_INFINITY, |m, x| m.max(*x));
             let p: Vec<f64> = logits.iter().map(|x| (x - top).exp()).collect();
-            let mut u = g.random::<f64>() * p.iter().sum::<f64>();
-            p.iter()
-                .position(|w| {
-                    u -= w;
-                    u < 0.0
-                })
-                .unwrap_or(k - 1)
+            draw_index(&p, g.random::<f64>() * p.iter().sum::<f64>())
         } else {
             let dens = component_log_densities(v, ad, k, self.log_std_min, self.log_std_max);
             argmax(&dens.iter().enumerate().map(|(j, d)| d - cost(j)).collect::<Vec<_>>())
@@ -163,11 +158,6 @@ impl BcRuntime {
             &mut rng(0),
             device,
         );
-        let bytes = files
-            .iter()
-            .find(|f| f.0 == "policy.bpk")
-            .map(|f| f.1.as_slice())
-            .ok_or("missing policy.bpk")?;
         let cost_gate = match &m.serving["cost_gate"] {
             Value::Null => None,
             cg => {
@@ -184,25 +174,17 @@ impl BcRuntime {
                     &mut rng(0),
                     device,
                 );
-                let q_bytes = files
-                    .iter()
-                    .find(|f| f.0 == "cost_q.bpk")
-                    .map(|f| f.1.as_slice())
-                    .ok_or("missing cost_q.bpk (serving.cost_gate is set)")?;
                 let eta = cg["eta"]
                     .as_f64()
                     .filter(|e| e.is_finite() && *e >= 0.0)
                     .ok_or("serving.cost_gate.eta must be a number >= 0")?;
-                Some((
-                    eta,
-                    crate::algo::checkpoint::load_module(q, q_bytes).map_err(|e| format!("cost_q.bpk: {e}"))?,
-                ))
+                Some((eta, record(files, "cost_q.bpk", q)?))
             }
         };
         Ok(Self {
             cost_gate,
             device: device.clone(),
-            net: crate::algo::checkpoint::load_module(mlp, bytes).map_err(|e| e.to_string())?,
+            net: record(files, "policy.bpk", mlp)?,
             encoding,
             gaussian,
         })
@@ -260,6 +242,19 @@ impl BcRuntime {
     }
 }
 
+/// The first index whose cumulative weight exceeds `x` (x in [0, Σ weights)); the last one when
+/// rounding leaves x at or past the total.
+fn draw_index(weights: &[f64], x: f64) -> usize {
+    let mut acc = 0.0;
+    for (i, w) in weights.iter().enumerate() {
+        acc += w;
+        if x < acc {
+            return i;
+        }
+    }
+    weights.len().saturating_sub(1)
+}
+
 /// A tabular policy π(a|s) (COPO, BPLC on discrete datasets): sampled with the call's seed, or
 /// its argmax in deterministic mode.
 pub struct TabularRuntime {
@@ -301,17 +296,7 @@ impl TabularRuntime {
                 .enumerate()
                 .fold(0, |b, (a, p)| if *p > row[b] { a } else { b })
         } else {
-            let u: f64 = g.random();
-            let mut acc = 0.0;
-            let mut pick = row.len().saturating_sub(1);
-            for (a, p) in row.iter().enumerate() {
-                acc += p;
-                if u < acc {
-                    pick = a;
-                    break;
-                }
-            }
-            pick
+            draw_index(row, g.random())
         };
         vec![pick as f32]
     }

@@ -144,7 +144,8 @@ impl QNet {
     }
 }
 
-pub fn argmax(v: &[f32]) -> usize {
+/// Index of the largest value; ties go to the first (0 when empty).
+pub fn argmax<T: PartialOrd>(v: &[T]) -> usize {
     v.iter().enumerate().fold(0, |b, (i, x)| if *x > v[b] { i } else { b })
 }
 

@@ -225,6 +225,14 @@ fn episodes(p: &Prepared) -> Episodes {
 /// is not credited as cheap only for being near it. The shift by min Ĉ (returned second) only
 /// keeps large costs from underflowing: the draw is normalized anyway.
 pub(super) fn cost_credit(p: &Prepared, gamma: f64, eta: f64) -> (Vec<f64>, f64) {
+    let rate = cost_ahead(p, gamma);
+    let low = rate.iter().copied().fold(f64::INFINITY, f64::min);
+    let low = if low.is_finite() { low } else { 0.0 };
+    (rate.iter().map(|r| (-eta * (r - low)).exp()).collect(), low)
+}
+
+/// Ĉ_t per transition (see `cost_credit`).
+fn cost_ahead(p: &Prepared, gamma: f64) -> Vec<f64> {
     let g = super::neural::cost_to_go(p, gamma);
     // Discount mass of the same windows.
     let span = super::neural::discounted_to_go(p, gamma, |_| 1.0);
@@ -232,10 +240,7 @@ pub(super) fn cost_credit(p: &Prepared, gamma: f64, eta: f64) -> (Vec<f64>, f64)
     // differ in scale (no costs at all: no credit).
     let mean = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / p.c.len().max(1) as f64;
     let unit = if mean > 0.0 { mean } else { 1.0 };
-    let rate: Vec<f64> = g.iter().zip(&span).map(|(g, s)| g / s / unit).collect();
-    let low = rate.iter().copied().fold(f64::INFINITY, f64::min);
-    let low = if low.is_finite() { low } else { 0.0 };
-    (rate.iter().map(|r| (-eta * (r - low)).exp()).collect(), low)
+    g.iter().zip(&span).map(|(g, s)| g / s / unit).collect()
 }
 
 fn encode(actor: &Mlp, optim: &ModuleOptimizer, st: &State) -> Result<Vec<u8>, TrainError> {
@@ -430,7 +435,7 @@ struct CostGate {
 
 /// Q̂_c(s, a) ≈ E[Ĉ | s, a] on [normalized s, scaled a]: an MLP regression, over the data
 /// drawn uniformly, of the credit's Ĉ (the discounted cost ahead per step, in units of the
-/// data's mean cost per step; `cost_credit`). It is the behaviour's cost-to-go after taking a
+/// data's mean cost per step; `cost_ahead`). It is the behaviour's cost-to-go after taking a
 /// at s, denoised across similar transitions — what one episode's Ĉ alone is not. It runs after
 /// the cloning's final checkpoint and from the checkpointed RNG, so a resumed job refits the
 /// same Q̂; a shutdown here stops without a checkpoint of its own.
@@ -442,9 +447,7 @@ fn fit_cost_gate(
     ctx: &mut dyn TrainContext,
 ) -> Result<CostGate, TrainError> {
     let (od, ad, n, b) = (p.od, p.ad, p.c.len(), c.batch_size);
-    let (weights, low) = cost_credit(p, c.cost_credit_gamma, 1.0);
-    // exp(−(Ĉ − low)) back to Ĉ.
-    let target: Vec<f32> = weights.iter().map(|w| (low - w.ln()) as f32).collect();
+    let target: Vec<f32> = cost_ahead(p, c.cost_credit_gamma).iter().map(|r| *r as f32).collect();
     let mean = target.iter().map(|t| f64::from(*t)).sum::<f64>() / n.max(1) as f64;
     let variance = target.iter().map(|t| (f64::from(*t) - mean).powi(2)).sum::<f64>() / n.max(1) as f64;
     let mut q = Mlp::new(od + ad, c.hidden, c.layers, 1, Activation::Relu, g, dev);

@@ -538,21 +538,10 @@ pub fn actor_outputs(ad: usize, components: usize) -> usize {
     }
 }
 
-/// The component of a mixture actor's raw output `v` (the `actor_outputs` layout, log σ
-/// bounded to [lo, hi]) whose mean has the highest density under the whole mixture, before
-/// the squash: the deterministic mode's action. Taking the heaviest component instead would
-/// let a mode the fit split over two components lose to a lighter one.
-pub fn densest_component(v: &[f32], ad: usize, k: usize, lo: f32, hi: f32) -> usize {
-    argmax(&component_log_densities(v, ad, k, lo, hi))
-}
-
-/// The first index of the largest value (0 when empty).
-pub fn argmax(x: &[f64]) -> usize {
-    (0..x.len()).fold(0, |b, j| if x[j] > x[b] { j } else { b })
-}
-
 /// log of the whole mixture's density at each component's mean, before the squash (up to the
-/// constant (2π)^(−ad/2)); `v` as in `densest_component`.
+/// constant (2π)^(−ad/2)), from a mixture actor's raw output `v` (the `actor_outputs` layout,
+/// log σ bounded to [lo, hi]). Its argmax is the deterministic mode's component: taking the
+/// heaviest component instead would let a mode the fit split over two lose to a lighter one.
 pub fn component_log_densities(v: &[f32], ad: usize, k: usize, lo: f32, hi: f32) -> Vec<f64> {
     let log_std = |j: usize, d: usize| f64::from(lo + 0.5 * (hi - lo) * (v[k + (k + j) * ad + d].tanh() + 1.0));
     let mu = |j: usize, d: usize| f64::from(v[k + j * ad + d]);
@@ -1356,7 +1345,7 @@ mod tests {
         let (k, v) = (3, fit(ActorFit::Likelihood, 3));
         let z: f32 = v[..k].iter().map(|l| l.exp()).sum();
         let weights: Vec<f32> = v[..k].iter().map(|l| l.exp() / z).collect();
-        let top = densest_component(&v, 1, k, -5.0, 2.0);
+        let top = crate::algo::baselines::fqi::argmax(&component_log_densities(&v, 1, k, -5.0, 2.0));
         // The mass near each mode, however the components split it.
         let near = |m: f32| {
             (0..k)
