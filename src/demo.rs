@@ -462,13 +462,21 @@ pub async fn run(cfg: &Config, args: DemoArgs) -> Result<()> {
                     series.entry(k.clone()).or_default().push((*step, *v));
                 }
             }
-            let series: Vec<(String, Vec<(f64, f64)>)> = series.into_iter().filter(|s| s.1.len() > 1).collect();
-            if series.is_empty() {
-                continue;
+            // The critics' calibration figures (`cal_…`, shares and correlations in [−1, 1])
+            // get a chart of their own beside the losses.
+            let (cal, losses): (Vec<_>, Vec<_>) = series
+                .into_iter()
+                .filter(|s| s.1.len() > 1)
+                .partition(|s| s.0.starts_with("cal_"));
+            for (series, suffix, what) in [(losses, "", "value"), (cal, "-calibration", "share / correlation")] {
+                if series.is_empty() {
+                    continue;
+                }
+                let path = dir.join(format!("train-{}-{phase}{suffix}.png", p.algorithm));
+                let title = format!("{} — {phase}{}", p.algorithm, suffix.replace('-', " "));
+                plot::curves(&path, &title, "step", what, &series)?;
+                plots.push(path);
             }
-            let path = dir.join(format!("train-{}-{phase}.png", p.algorithm));
-            plot::curves(&path, &format!("{} — {phase}", p.algorithm), "step", "value", &series)?;
-            plots.push(path);
         }
     }
     let elapsed = started.elapsed();

@@ -16,9 +16,16 @@ pub fn safe_expectile_loss(u: Tensor<2>, tau: f64) -> Tensor<1> {
     (w * u.powi_scalar(2)).mean()
 }
 
-/// Safety Bellman target y = [(1 − γ)h + γ·max(h, V(s'))]·mask + h·(1 − mask).
+/// Safety Bellman target y = [(1 − γ)h + γ·max(h, V(s'))]·mask + h·(1 − mask): the one
+/// definition every HJ critic trains against (`hj_target_tensor` is the same on [B, 1] columns)
+/// and the behaviour's Monte-Carlo HJ return is recursed with (`calibration`).
 pub fn hj_target(h: f32, v_next: f32, mask: f32, gamma: f32) -> f32 {
     ((1.0 - gamma) * h + gamma * h.max(v_next)) * mask + h * (1.0 - mask)
+}
+
+/// [`hj_target`] on tensors, for the burn-engine critics.
+pub fn hj_target_tensor(h: Tensor<2>, v_next: Tensor<2>, mask: Tensor<2>, gamma: f64) -> Tensor<2> {
+    (h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * mask.clone() + h * (mask.neg() + 1.0)
 }
 
 /// h = 25 (cost_scale) for c > 0, −1 otherwise.
@@ -96,6 +103,22 @@ mod tests {
         assert!(hj_target(-1.0, -1.0, 1.0, gamma) == -1.0, "all-safe fixed point");
         assert_eq!(feasibility_signal(0.0, 25.0), -1.0);
         assert_eq!(feasibility_signal(0.3, 25.0), 25.0);
+    }
+
+    #[test]
+    fn hj_target_on_tensors_is_the_scalar_one() {
+        let dev = Device::flex();
+        let h = [25.0f32, -1.0, -1.0, 25.0, -1.0, -1.0];
+        let v = [3.0f32, -0.5, 4.0, -2.0, -3.0, 30.0];
+        let m = [1.0f32, 1.0, 0.0, 0.0, 1.0, 1.0];
+        let col = |x: &[f32]| Tensor::<2>::from_data(TensorData::new(x.to_vec(), [x.len(), 1]), &dev);
+        let y = hj_target_tensor(col(&h), col(&v), col(&m), 0.99);
+        let y = crate::algo::nn::host(y);
+        assert_eq!(y.len(), h.len());
+        for i in 0..h.len() {
+            let want = hj_target(h[i], v[i], m[i], 0.99);
+            assert!((y[i] - want).abs() < 1e-5, "row {i}: {} vs {want}", y[i]);
+        }
     }
 
     #[test]

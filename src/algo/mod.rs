@@ -5,6 +5,7 @@
 
 pub mod backend;
 pub mod baselines;
+pub mod calibration;
 pub mod checkpoint;
 pub mod config;
 pub mod copo;
@@ -13,6 +14,7 @@ pub mod iql;
 pub mod nn;
 pub mod registry;
 pub mod sdqc;
+pub mod stats;
 
 use std::collections::BTreeMap;
 

@@ -233,6 +233,14 @@ impl Dataset {
         }
     }
 
+    /// Transition indices sorted by (episode, step): episodes may interleave in the file, and
+    /// everything that runs backward along an episode (returns, cost-to-go) runs along this.
+    pub fn by_episode_and_step(&self) -> Vec<u32> {
+        let mut order: Vec<u32> = (0..self.len() as u32).collect();
+        order.sort_by_key(|&i| (self.episode_index[i as usize], self.steps[i as usize]));
+        order
+    }
+
     pub fn len(&self) -> usize {
         self.rewards.len()
     }

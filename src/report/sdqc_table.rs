@@ -112,6 +112,8 @@ pub struct SeedRun {
     pub routing_on_data: Value,
     /// SDQC's `representation_probe` from the training result (null otherwise).
     pub representation_probe: Value,
+    /// SDQC's and FISOR's `critic_calibration` from the training result (null otherwise).
+    pub critic_calibration: Value,
 }
 
 impl SeedRun {
@@ -214,25 +216,37 @@ fn config(s: &Settings, algorithm: &str) -> Result<Value, String> {
     crate::algo::registry::validate(algorithm, &c).map_err(|e| format!("{algorithm} config: {e}"))
 }
 
-/// Trains one policy; also returns the training result's routing summary and (SDQC) its
-/// representation probe.
+/// What a training result says about its critics: routing on the data, the representation
+/// probe (SDQC) and the critic calibration (SDQC, FISOR); null where the algorithm has none.
+struct Diagnostics {
+    routing_on_data: Value,
+    representation_probe: Value,
+    critic_calibration: Value,
+}
+
+/// Trains one policy; also returns the training result's diagnostics.
 fn train(
     s: &Settings,
     algorithm: &str,
     d: &crate::dataset::Dataset,
     seed: u64,
     dir: &std::path::Path,
-) -> Result<(LoadedPolicy, Value, Value), String> {
+) -> Result<(LoadedPolicy, Diagnostics), String> {
     let config = config(s, algorithm)?;
     let m = crate::jobs::local::train_to_dir_quiet(algorithm, &config, seed, s.backend, d, dir)
         .map_err(|e| format!("{algorithm}: {e:#}"))?;
-    let routing = match algorithm {
+    let routing_on_data = match algorithm {
         "sdqc" => m.result["gate_on_data"].clone(),
         "fisor" => m.result["feasible_on_data"].clone(),
         _ => Value::Null,
     };
     let p = LoadedPolicy::load_dir(dir, &s.backend.device()).map_err(|e| e.to_string())?;
-    Ok((p, routing, m.result["representation_probe"].clone()))
+    let diag = Diagnostics {
+        routing_on_data,
+        representation_probe: m.result["representation_probe"].clone(),
+        critic_calibration: m.result["critic_calibration"].clone(),
+    };
+    Ok((p, diag))
 }
 
 /// Evaluates `policy` on `env` with `env_args` through the served code path.
@@ -312,7 +326,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
             let mut per_seed = Vec::new();
             for seed in 0..s.seeds {
                 let dir = tmp.path().join(format!("{env}-{algorithm}-{seed}"));
-                let (p, routing_on_data, representation_probe) = train(s, algorithm, &d, seed, &dir)?;
+                let (p, diag) = train(s, algorithm, &d, seed, &dir)?;
                 let r = eval(s, &p, env, &[], "all", seed)?;
                 per_seed.push(SeedRun {
                     seed,
@@ -321,8 +335,9 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     safe_fraction: r.safe_fraction,
                     episode_costs: r.per_episode.iter().map(|e| e.episode_cost).collect(),
                     branch_counts: r.branch_counts.clone(),
-                    routing_on_data,
-                    representation_probe,
+                    routing_on_data: diag.routing_on_data,
+                    representation_probe: diag.representation_probe,
+                    critic_calibration: diag.critic_calibration,
                 });
                 if algorithm == "sdqc" && env == "hazard-nav" {
                     for (k, g) in gates.iter().enumerate() {
@@ -367,7 +382,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
         let mut per_h: Vec<Vec<(f64, f64, f64)>> = vec![vec![]; s.eval_hazards.len()];
         for seed in 0..s.seeds {
             let dir = tmp.path().join(format!("gen-{algorithm}-{seed}"));
-            let (p, _, _) = train(s, algorithm, &d, seed, &dir)?;
+            let (p, _) = train(s, algorithm, &d, seed, &dir)?;
             for (k, h) in s.eval_hazards.iter().enumerate() {
                 let hazards = args(&[("hazards", h.to_string())]);
                 per_h[k].push(triple(&eval(s, &p, "hazard-nav", &hazards, "all", seed)?));
@@ -419,6 +434,29 @@ fn routing_on_data(v: &Value) -> String {
     } else {
         "–".into()
     }
+}
+
+/// "beh 41% · V 12% (miss 71%) · ρ_h 0.62 · ρ_r 0.80": the behaviour-feasible share of the
+/// dataset's states, the share the feasibility critic calls feasible, the share of the
+/// behaviour-feasible ones it calls infeasible, and the rank correlations of the feasibility
+/// and reward value critics with the behaviour's returns (`critic_calibration`), or "–".
+fn calibration_summary(v: &Value) -> String {
+    let Ok(c) = crate::algo::calibration::Calibration::deserialize(v) else {
+        return "–".into();
+    };
+    let pct = |x: Option<f64>| x.map_or("?".to_string(), |f| format!("{:.0}%", 100.0 * f));
+    let num = |x: Option<f64>| x.map_or("?".to_string(), |f| format!("{f:.2}"));
+    let h = c.hj.critics.get(&c.feasibility_critic);
+    let r = c.reward.critics.get("v_r");
+    format!(
+        "beh {} · {} {} (miss {}) · ρ_h {} · ρ_r {}",
+        pct(c.hj.behaviour_feasible),
+        c.feasibility_critic,
+        pct(h.and_then(|h| h.feasible)),
+        pct(h.and_then(|h| h.infeasible_where_behaviour_feasible)),
+        num(h.and_then(|h| h.rank_correlation)),
+        num(r.and_then(|r| r.rank_correlation)),
+    )
 }
 
 /// Sensor groups of an environment's observation, for the probe column (hazard-nav's layout:
@@ -551,6 +589,7 @@ impl SdqcTable {
                     format!("{:.3}", r.normalized_cost),
                     closed_loop_routing(&r.branch_counts),
                     routing_on_data(&r.routing_on_data),
+                    calibration_summary(&r.critic_calibration),
                     probe_summary(&e.env, &r.representation_probe),
                 ]
             })
@@ -564,6 +603,7 @@ impl SdqcTable {
                 "normalized cost",
                 "closed-loop branches (r / to / h)",
                 "routing of the dataset's states",
+                "critic calibration (behaviour-feasible · critic-feasible (miss) · rank corr.)",
                 "held-out linear R²: observation from z, action from s / z",
             ],
             &rows,

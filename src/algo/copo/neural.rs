@@ -395,7 +395,7 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
         w_r: None,
         progress: Vec::with_capacity(d.len()),
         episode_cost_rate: Vec::with_capacity(d.len()),
-        order: by_episode_and_step(d),
+        order: d.by_episode_and_step(),
         episode: d.episode_index.clone(),
     };
     for i in 0..d.len() {
@@ -417,13 +417,6 @@ pub(super) fn prepare(d: &Dataset) -> Result<Prepared, TrainError> {
         p.initial.push(0);
     }
     Ok(p)
-}
-
-/// Transition indices sorted by (episode, step).
-fn by_episode_and_step(d: &Dataset) -> Vec<u32> {
-    let mut order: Vec<u32> = (0..d.len() as u32).collect();
-    order.sort_by_key(|&i| (d.episode_index[i as usize], d.steps[i as usize]));
-    order
 }
 
 /// The data's discounted cost-to-go Σ_t γ^t c_t from each transition to its episode's end
@@ -485,21 +478,7 @@ pub(super) fn mass_figures(p: &Prepared, gamma: f64, ws: &[f64], cost: f64, q_c:
     })
 }
 
-/// Pearson correlation (None when either side is constant).
-pub fn correlation(x: &[f64], y: &[f64]) -> Option<f64> {
-    let n = x.len().min(y.len()) as f64;
-    if n < 2.0 {
-        return None;
-    }
-    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
-    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
-    for (a, b) in x.iter().zip(y) {
-        sxy += (a - mx) * (b - my);
-        sxx += (a - mx) * (a - mx);
-        syy += (b - my) * (b - my);
-    }
-    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
-}
+pub use crate::algo::stats::correlation;
 
 /// a = tanh(μ + σ·ε) and log π(a|s) for the actor's outputs (AlgaeDICE's log σ squashing into
 /// [−5, 2]; the stable tanh correction 2(log 2 − u − softplus(−2u))).

@@ -10,6 +10,7 @@
 //! (frozen) critics.
 
 use super::nets::Critics;
+use crate::algo::iql::hj_target;
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::ema;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
@@ -148,10 +149,7 @@ impl FastCritics {
         let v_h2 = self.infer(VH, false, b.s2, rows);
         let y_r: Vec<f32> = (0..rows).map(|i| b.r[i] + b.mask[i] * v_r2[i] * gamma).collect();
         let y_h: Vec<f32> = (0..rows)
-            .map(|i| {
-                let (h, m) = (b.h[i], b.mask[i]);
-                ((1.0 - gamma) * h + gamma * v_h2[i].max(h)) * m + h * (1.0 - m)
-            })
+            .map(|i| hj_target(b.h[i], v_h2[i], b.mask[i], gamma))
             .collect();
         self.grad.iter_mut().for_each(|g| *g = 0.0);
         let inv = 1.0 / rows as f32;

@@ -3,7 +3,7 @@
 //! expectile value, and one diffusion policy trained by feasibility-guided weighted regression;
 //! deployment samples 16 candidates and returns the one with the lowest Q_h.
 //!
-//! Deviations, all documented in the README: one combined Adam step over the four critic
+//! Deviations, all documented in docs/algorithms/sdqc.md: one combined Adam step over the four critic
 //! heads (FISOR updates V before Q within an iteration, so its Q target uses the just-updated
 //! V); weights are initialised U(±1/√fan_in) instead of Xavier; actions are scaled affinely
 //! from the action box to [−1, 1] (DSRL data already lives there).

@@ -12,7 +12,8 @@ use serde_json::json;
 use super::config::FisorConfig;
 use super::fast_critics::{Batch as CriticBatch, FastCritics, Hyper};
 use super::nets::{Critics, Prepared};
-use crate::algo::iql::{expectile_loss, fisor_weight, safe_expectile_loss};
+use crate::algo::calibration::{self, BehaviourReturns, Calibration, CriticValues, CurvePoint};
+use crate::algo::iql::{expectile_loss, fisor_weight, hj_target_tensor, safe_expectile_loss};
 use crate::algo::nn::diffusion::VpSchedule;
 use crate::algo::nn::fasttrain::TrainEngine;
 use crate::algo::nn::fasttrain::adam::Adam;
@@ -36,6 +37,9 @@ struct State {
     actor_updates: u64,
     rng: Rng,
     scalars: BTreeMap<String, f64>,
+    /// The critics' calibration curve so far.
+    #[serde(default)]
+    curve: Vec<CurvePoint>,
 }
 
 fn compute(e: impl std::fmt::Display) -> TrainError {
@@ -61,6 +65,20 @@ impl Nets {
             None => Ok((self.critics.clone(), self.target.clone())),
             Some(f) => f.write(self.critics.clone(), self.target.clone()).map_err(compute),
         }
+    }
+
+    /// The current critics' calibration on dataset rows `rows`.
+    fn calibration(
+        &self,
+        p: &Prepared,
+        returns: &BehaviourReturns,
+        rows: &[usize],
+        gamma: f64,
+        dev: &Device,
+    ) -> Result<Calibration, TrainError> {
+        let (online, target) = self.critic_modules()?;
+        let values = critic_values(&online.valid(), &target.valid(), p, rows, dev);
+        Ok(calibration::calibrate(returns, rows, &values, "v_h", gamma))
     }
 
     fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
@@ -118,12 +136,35 @@ pub(super) fn critic_loss(
     let q_h_bar = to_ad(target.q_h_max(sa_p), dev);
     let l_vh = safe_expectile_loss(q_h_bar - critics.v_h.forward(s), c.cost_expectile);
     let v_next = to_ad(frozen.v_h.forward(s2_p), dev);
-    let y_h = (h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * mask.clone() + h * (mask.neg() + 1.0);
+    let y_h = hj_target_tensor(h, v_next, mask, gamma);
     let l_qh = (critics.q_h[0].forward(sa.clone()) - y_h.clone()).powi_scalar(2).mean()
         + (critics.q_h[1].forward(sa) - y_h).powi_scalar(2).mean();
     let (l_qr, l_qh) = (l_qr * 0.5, l_qh * 0.5);
     let parts = [&l_vr, &l_qr, &l_vh, &l_qh].map(|t| f64::from(t.clone().into_scalar::<f32>()));
     (l_vr + l_qr + l_vh + l_qh, parts)
+}
+
+/// The critics as served on dataset rows `rows`: V_h and V_r (online), Q_h (the target
+/// ensemble's max, what deployment ranks candidates by) and Q_r (its min).
+fn critic_values(online: &Critics, target: &Critics, p: &Prepared, rows: &[usize], dev: &Device) -> CriticValues {
+    let (od, ad) = (p.obs_dim, p.act_dim);
+    let (mut vh, mut qh, mut vr, mut qr) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut s, mut a) = (Vec::new(), Vec::new());
+    for chunk in rows.chunks(4096) {
+        let b = chunk.len();
+        Prepared::gather(&p.observations, od, chunk, &mut s);
+        Prepared::gather(&p.actions, ad, chunk, &mut a);
+        let st = tensor2(s.clone(), [b, od], dev);
+        let sa = Tensor::cat(vec![st.clone(), tensor2(a.clone(), [b, ad], dev)], 1);
+        vh.extend(host(online.v_h.forward(st.clone())));
+        qh.extend(host(target.q_h_max(sa.clone())));
+        vr.extend(host(online.v_r.forward(st)));
+        qr.extend(host(target.q_r_min(sa)));
+    }
+    CriticValues {
+        hj: vec![("v_h", vh), ("q_h", qh)],
+        reward: vec![("v_r", vr), ("q_r", qr)],
+    }
 }
 
 /// How the learned V_h splits the dataset's states: the fraction FISOR treats as feasible
@@ -178,6 +219,7 @@ impl Trainer for Fisor {
             actor_updates: 0,
             rng: g,
             scalars: BTreeMap::new(),
+            curve: Vec::new(),
         };
         if let Some(bytes) = ctx.load_checkpoint()? {
             let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
@@ -212,6 +254,8 @@ impl Trainer for Fisor {
             tau: c.tau,
         };
         let schedule = VpSchedule::new(c.diffusion_steps);
+        let returns = BehaviourReturns::new(d, &p.h, &p.rewards, &p.masks, c.gamma);
+        let cal_rows = calibration::curve_rows(n);
         let mut buf = Vec::new();
         // The fast critics' batch columns: s, s', a, r, h, mask (reused every step).
         let mut fast_buf: [Vec<f32>; 6] = Default::default();
@@ -315,6 +359,10 @@ impl Trainer for Fisor {
                 }
             };
             state.step += 1;
+            if calibration::is_curve_step(state.step, c.steps) {
+                let cal = nets.calibration(&p, &returns, &cal_rows, c.gamma, &plain)?;
+                state.curve.push(cal.point(state.step));
+            }
             if state.step.is_multiple_of(c.report_every) || state.step == c.steps {
                 state.scalars = BTreeMap::from([
                     ("actor_loss".to_string(), actor_loss),
@@ -323,6 +371,9 @@ impl Trainer for Fisor {
                     ("v_h_loss".to_string(), parts[2]),
                     ("q_h_loss".to_string(), parts[3]),
                 ]);
+                state
+                    .scalars
+                    .extend(state.curve.last().map(CurvePoint::scalars).unwrap_or_default());
                 ctx.report(&Progress {
                     phase: "train".into(),
                     step: state.step,
@@ -340,6 +391,11 @@ impl Trainer for Fisor {
         let critics = checkpoint::module_bytes(&target.valid())?;
         let values = checkpoint::module_bytes(&online.valid())?;
         let feasible_on_data = feasible_on_data(&online.valid().v_h, &p.observations, od, &ctx.device());
+        let all: Vec<usize> = (0..n).collect();
+        let on_data = critic_values(&online.valid(), &target.valid(), &p, &all, &plain);
+        let mut cal = calibration::calibrate(&returns, &all, &on_data, "v_h", c.gamma);
+        cal.curve = state.curve.clone();
+        cal.warn_if_uncalibrated("fisor");
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![
@@ -356,7 +412,7 @@ impl Trainer for Fisor {
                 }),
             },
             result: json!({"steps": state.step, "actor_updates": state.actor_updates, "final": state.scalars, "transitions": n,
-                           "feasible_on_data": feasible_on_data}),
+                           "feasible_on_data": feasible_on_data, "critic_calibration": cal}),
         })
     }
 }

@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor};
 use super::contrastive::{contrastive_loss, neighbourhood, q_grid_input};
 use super::fast_critics::Hyper;
 use super::nets::{CostStack, RewardStack};
-use crate::algo::iql::{expectile_loss, safe_expectile_loss};
+use crate::algo::iql::{expectile_loss, hj_target_tensor, safe_expectile_loss};
 use crate::algo::nn::{host, tensor2};
 
 /// One minibatch as tensors: `s`, `a`, `signal` (r or h), `mask` on the autodiff device; the
@@ -98,9 +98,7 @@ pub fn cost_loss(
     let l_low = safe_expectile_loss(qbar.clone() - online.v_low.forward(z.clone()), hp.expectile);
     let l_up = expectile_loss(qbar - online.v_up.forward(z.clone()), hp.expectile);
     let h = b.signal.clone();
-    let y_h = ((h.clone() * (1.0 - gamma) + v_next.max_pair(h.clone()) * gamma) * b.mask.clone()
-        + h * (b.mask.clone().neg() + 1.0))
-        .detach();
+    let y_h = hj_target_tensor(h, v_next, b.mask.clone(), gamma).detach();
     let za = Tensor::cat(vec![z.clone(), b.a.clone()], 1);
     let l_qh = ((online.q[0].forward(za.clone()) - y_h.clone()).powi_scalar(2).mean()
         + (online.q[1].forward(za) - y_h).powi_scalar(2).mean())

@@ -6,6 +6,7 @@
 
 use super::contrastive::{Neighbourhood, neighbourhood, q_grid_input};
 use super::nets::{CostStack, RewardStack};
+use crate::algo::iql::hj_target;
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
 use crate::algo::nn::fasttrain::mlp::{MlpLayout, MlpWork};
@@ -301,7 +302,7 @@ impl FastStack {
                 let (sig, mask, vn) = (b.signal[r], b.mask[r], self.w.v_next[r]);
                 match self.kind {
                     Kind::Reward => sig + mask * vn * g,
-                    Kind::Cost => (sig * (1.0 - g) + vn.max(sig) * g) * mask + sig * (1.0 - mask),
+                    Kind::Cost => hj_target(sig, vn, mask, g),
                 }
             })
             .collect();

@@ -2,10 +2,12 @@
 //! the gate's routing (`gate_on_data`) and how much of the observation each representation
 //! keeps (`representation_probe`).
 
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use serde_json::{Value, json};
 
 use super::nets::{CostStack, RewardStack};
+use crate::algo::calibration::CriticValues;
+use crate::algo::fisor::Prepared;
 use crate::algo::nn::probe::linear_probe;
 use crate::algo::nn::{host, tensor2};
 
@@ -82,4 +84,36 @@ fn representation_probe(e: &Encoded, obs: &[f32], od: usize, actions: &[f32], ad
             "z_h": linear_probe(&e.zh, zd, actions, ad),
         },
     })
+}
+
+/// Both stacks' critics on dataset rows `rows` (observation and dataset action of each), for
+/// `calibration`: V_h^low, V_h^up and Q_h (the served ensemble's max) on the HJ side, V_r and
+/// Q_r (min) on the reward side.
+pub fn critic_values(
+    reward: &RewardStack,
+    cost: &CostStack,
+    p: &Prepared,
+    rows: &[usize],
+    dev: &Device,
+) -> CriticValues {
+    let (od, ad) = (p.obs_dim, p.act_dim);
+    let (mut low, mut up, mut qh, mut vr, mut qr) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut s, mut a) = (Vec::new(), Vec::new());
+    for chunk in rows.chunks(CHUNK) {
+        let b = chunk.len();
+        Prepared::gather(&p.observations, od, chunk, &mut s);
+        Prepared::gather(&p.actions, ad, chunk, &mut a);
+        let (st, at) = (tensor2(s.clone(), [b, od], dev), tensor2(a.clone(), [b, ad], dev));
+        let zh = cost.enc.forward(st.clone(), None);
+        low.extend(host(cost.v_low.forward(zh.clone())));
+        up.extend(host(cost.v_up.forward(zh.clone())));
+        qh.extend(host(cost.q_agg(Tensor::cat(vec![zh, at.clone()], 1))));
+        let zr = reward.enc.forward(st, None);
+        vr.extend(host(reward.v.forward(zr.clone())));
+        qr.extend(host(reward.q_agg(Tensor::cat(vec![zr, at], 1))));
+    }
+    CriticValues {
+        hj: vec![("v_h_low", low), ("v_h_up", up), ("q_h", qh)],
+        reward: vec![("v_r", vr), ("q_r", qr)],
+    }
 }

@@ -21,6 +21,51 @@ pub struct Values {
     pub v_low: Vec<f32>,
 }
 
+/// Rows per evaluation chunk of [`Phase3Values::eval_all`]: bounds its scratch memory.
+const CHUNK: usize = 4096;
+
+impl Values {
+    fn empty() -> Self {
+        Self {
+            zr: Vec::new(),
+            zh: Vec::new(),
+            q_r: Vec::new(),
+            v_r: Vec::new(),
+            q_h: Vec::new(),
+            v_low: Vec::new(),
+        }
+    }
+
+    fn append(&mut self, v: Values) {
+        self.zr.extend(v.zr);
+        self.zh.extend(v.zh);
+        self.q_r.extend(v.q_r);
+        self.v_r.extend(v.v_r);
+        self.q_h.extend(v.q_h);
+        self.v_low.extend(v.v_low);
+    }
+
+    /// Rows `idx` of a table of values (one row per dataset transition).
+    pub fn gather(&self, idx: &[usize]) -> Values {
+        let rows = self.q_r.len().max(1);
+        let (wr, wh) = (self.zr.len() / rows, self.zh.len() / rows);
+        let rows_of = |x: &[f32], w: usize| {
+            idx.iter()
+                .flat_map(|&i| x[i * w..(i + 1) * w].iter().copied())
+                .collect()
+        };
+        let col = |x: &[f32]| idx.iter().map(|&i| x[i]).collect();
+        Values {
+            zr: rows_of(&self.zr, wr),
+            zh: rows_of(&self.zh, wh),
+            q_r: col(&self.q_r),
+            v_r: col(&self.v_r),
+            q_h: col(&self.q_h),
+            v_low: col(&self.v_low),
+        }
+    }
+}
+
 /// The frozen f32 copies of the fast engine.
 pub struct Frozen {
     enc_r: FrozenEncoder,
@@ -109,6 +154,18 @@ impl Phase3Values {
         }))
     }
 
+    /// The values of every row of `s` [rows × D] and `a` [rows × A], in chunks: the networks are
+    /// frozen for all of phase 3, so it evaluates them once and gathers each minibatch.
+    pub fn eval_all(&self, s: &[f32], a: &[f32], rows: usize) -> Values {
+        let (od, ad) = (s.len() / rows.max(1), a.len() / rows.max(1));
+        let mut all = Values::empty();
+        for start in (0..rows).step_by(CHUNK) {
+            let end = (start + CHUNK).min(rows);
+            all.append(self.eval(&s[start * od..end * od], &a[start * ad..end * ad], end - start));
+        }
+        all
+    }
+
     /// The values for observations `s` [rows × D] and actions `a` [rows × A].
     pub fn eval(&self, s: &[f32], a: &[f32], rows: usize) -> Values {
         match self {
@@ -195,6 +252,16 @@ mod tests {
             let s = normal(rows * od, &mut g);
             let a = normal(rows * ad, &mut g);
             let burn = Phase3Values::new(false, (&r, &c), (&rt, &ct), &dev).eval(&s, &a, rows);
+            // The table evaluated once and gathered gives each row's values.
+            let table = Phase3Values::new(true, (&r, &c), (&rt, &ct), &dev).eval_all(&s, &a, rows);
+            let picked = table.gather(&[3, 0, 3, 22]);
+            let direct = Phase3Values::new(true, (&r, &c), (&rt, &ct), &dev).eval(&s, &a, rows);
+            assert_eq!(
+                picked.q_h,
+                vec![direct.q_h[3], direct.q_h[0], direct.q_h[3], direct.q_h[22]]
+            );
+            assert_eq!(&picked.zr[..6], &direct.zr[18..24]);
+            assert_eq!(&picked.zh[6..12], &direct.zh[..6]);
             let fast = Phase3Values::new(true, (&r, &c), (&rt, &ct), &dev).eval(&s, &a, rows);
             for (name, x, y) in [
                 ("zr", &fast.zr, &burn.zr),

@@ -11,6 +11,7 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::RngExt;
 use rand::seq::index::sample;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
@@ -20,6 +21,7 @@ use super::fast_critics::{CriticBatch, FastStack, Hyper};
 use super::nets::{CostStack, RewardStack};
 use super::on_data;
 use super::phase3_values::{Phase3Values, Values};
+use crate::algo::calibration::{self, BehaviourReturns, Calibration, CurvePoint};
 use crate::algo::fisor::Prepared;
 use crate::algo::iql::clipped_exp;
 use crate::algo::nn::diffusion::{ContinuousVp, T_MAX, T_MIN, VpSchedule, dpm_solver};
@@ -49,6 +51,9 @@ struct State {
     global: u64,
     rng: Rng,
     scalars: BTreeMap<String, f64>,
+    /// The critics' calibration curve so far (phase 2).
+    #[serde(default)]
+    curve: Vec<CurvePoint>,
 }
 
 fn compute(e: impl std::fmt::Display) -> TrainError {
@@ -97,6 +102,20 @@ impl Nets {
                 Ok((r, rt, c, ct))
             }
         }
+    }
+
+    /// The current stacks' calibration on dataset rows `rows`.
+    fn calibration(
+        &self,
+        p: &Prepared,
+        returns: &BehaviourReturns,
+        rows: &[usize],
+        gamma: f64,
+        dev: &Device,
+    ) -> Result<Calibration, TrainError> {
+        let (reward, _, cost, _) = self.stacks()?;
+        let values = on_data::critic_values(&reward.valid(), &cost.valid(), p, rows, dev);
+        Ok(calibration::calibrate(returns, rows, &values, "v_h_low", gamma))
     }
 
     fn encode(&self, state: &State) -> Result<Vec<u8>, TrainError> {
@@ -250,6 +269,34 @@ impl Sdqc {
     }
 }
 
+/// One phase-3 policy's update: its learner and the draws of its minibatch.
+struct PolicyUpdate<'a> {
+    pi: &'a mut EpsLearner,
+    zeta: Vec<f32>,
+    noisy: Vec<f32>,
+    t: Vec<f32>,
+    masks: Option<&'a [Vec<f32>]>,
+    cond: &'a [f32],
+    w: &'a [f32],
+}
+
+impl PolicyUpdate<'_> {
+    fn run(self, lr: f64, tau: f64, dev: &Device) -> Result<f64, TrainError> {
+        let batch = EpsBatch {
+            rows: self.w.len(),
+            noisy: &self.noisy,
+            cond: self.cond,
+            t: &self.t,
+            target: &self.zeta,
+            weights: Some(self.w),
+            masks: self.masks,
+        };
+        let l = self.pi.step(lr, batch, dev)?;
+        self.pi.ema_update(tau);
+        Ok(l)
+    }
+}
+
 fn phase_name(p: u32) -> &'static str {
     match p {
         1 => "behaviour",
@@ -311,6 +358,7 @@ impl Trainer for Sdqc {
             global: 0,
             rng: g,
             scalars: BTreeMap::new(),
+            curve: Vec::new(),
         };
         if let Some(bytes) = ctx.load_checkpoint()? {
             let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
@@ -411,6 +459,8 @@ impl Trainer for Sdqc {
         // Phase 2: both stacks, one step each per iteration.
         let p2 = &c.phase2;
         let gamma = c.gamma;
+        let returns = BehaviourReturns::new(d, &p.h, &p.rewards, &p.masks, gamma);
+        let cal_rows = calibration::curve_rows(n);
         while state.phase == 2 && state.step < p2.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
             let g = &mut state.rng;
@@ -437,7 +487,7 @@ impl Trainer for Sdqc {
                 Prepared::gather(&nets.beh, k * ad, &idx, &mut beh_buf);
                 let col = |v: &[f32]| idx.iter().map(|&i| v[i]).collect::<Vec<f32>>();
                 let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
-                let mut cb = CriticBatch {
+                let cb = CriticBatch {
                     rows: bs,
                     s: s_h,
                     s2: s2_h,
@@ -447,9 +497,9 @@ impl Trainer for Sdqc {
                     beh: &beh_buf,
                     anchors: &anchors,
                 };
-                let pr = fr.step(&cb, &hp);
-                cb.signal = &h;
-                let pc = fc.step(&cb, &hp);
+                // The stacks share nothing but the batch: one update each, concurrently.
+                let cc = CriticBatch { signal: &h, ..cb };
+                let (pr, pc) = rayon::join(|| fr.step(&cb, &hp), || fc.step(&cc, &hp));
                 ([pr[0], pr[1], pr[2]], [pc[0], pc[1], pc[2], pc[3]])
             } else {
                 let b = batch(&p, &nets.beh, k, &idx, &dev, &plain);
@@ -476,7 +526,13 @@ impl Trainer for Sdqc {
                 nets.cost_t = ema::update(nets.cost_t, &nets.cost.valid(), c.tau);
                 (pr, pc)
             };
-            let sc = [
+            if calibration::is_curve_step(state.step + 1, p2.steps) {
+                let point = nets
+                    .calibration(&p, &returns, &cal_rows, gamma, &plain)?
+                    .point(state.step + 1);
+                state.curve.push(point);
+            }
+            let mut sc = vec![
                 ("v_r_loss", pr[0]),
                 ("q_r_loss", pr[1]),
                 ("contrastive_r", pr[2]),
@@ -485,6 +541,8 @@ impl Trainer for Sdqc {
                 ("q_h_loss", pc[2]),
                 ("contrastive_h", pc[3]),
             ];
+            let latest = state.curve.last().map(CurvePoint::scalars).unwrap_or_default();
+            sc.extend(latest.iter().map(|(k, v)| (k.as_str(), *v)));
             self.after_step(ctx, &nets, &mut state, p2.steps, &sc)?;
         }
         // From here on the stacks are read through the burn modules.
@@ -505,7 +563,8 @@ impl Trainer for Sdqc {
             (&nets.reward_t, &nets.cost_t),
             &plain,
         );
-        let mut pi_masks = HostMasks::default();
+        let table = values.eval_all(&p.observations, &p.actions, n);
+        let mut pi_masks: [HostMasks; 3] = Default::default();
         while state.phase == 3 && state.step < p3.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
             let g = &mut state.rng;
@@ -520,7 +579,7 @@ impl Trainer for Sdqc {
                 v_r,
                 q_h,
                 v_low,
-            } = values.eval(&s_buf, &a_buf, bs);
+            } = table.gather(&idx);
             let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
             let mut w = [Vec::with_capacity(bs), Vec::with_capacity(bs), Vec::with_capacity(bs)];
             for i in 0..bs {
@@ -553,28 +612,42 @@ impl Trainer for Sdqc {
                 }
                 PolicyCondition::State => [&s_buf; 3],
             };
-            let mut losses = [0.0f64; 3];
             let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;
             let lr = p3.lr * 0.5 * (1.0 + (std::f64::consts::PI * kk).cos());
-            for (pi_i, cond) in conds.iter().enumerate() {
+            // Every draw first, in the order of one policy after another; then the three
+            // updates, which share nothing but the batch, run concurrently.
+            let mut draws = Vec::with_capacity(3);
+            for masks in &mut pi_masks {
                 let zeta = normal(bs * ad, g);
                 let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..sched.steps())).collect();
                 let mut noisy = Vec::new();
                 sched.noise(&a_buf, &zeta, &j, ad, &mut noisy);
                 let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
-                let masks = pi_masks.draw(p3.net.blocks, bs, p3.net.hidden, p3.net.dropout, g);
-                let batch = EpsBatch {
-                    rows: bs,
-                    noisy: &noisy,
-                    cond,
-                    t: &t,
-                    target: &zeta,
-                    weights: Some(&w[pi_i]),
-                    masks,
-                };
-                losses[pi_i] = nets.pi[pi_i].step(lr, batch, &dev)?;
-                nets.pi[pi_i].ema_update(p3.actor_tau);
+                let m = masks.draw(p3.net.blocks, bs, p3.net.hidden, p3.net.dropout, g);
+                draws.push((zeta, noisy, t, m));
             }
+            let updates: Vec<PolicyUpdate<'_>> = nets
+                .pi
+                .iter_mut()
+                .zip(draws)
+                .zip(conds)
+                .zip(&w)
+                .map(|(((pi, (zeta, noisy, t, masks)), cond), w)| PolicyUpdate {
+                    pi,
+                    zeta,
+                    noisy,
+                    t,
+                    masks,
+                    cond,
+                    w,
+                })
+                .collect();
+            let run = |u: PolicyUpdate<'_>| u.run(lr, p3.actor_tau, &dev);
+            let losses: Vec<f64> = if eng == TrainEngine::Fast {
+                updates.into_par_iter().map(run).collect::<Result<_, _>>()?
+            } else {
+                updates.into_iter().map(run).collect::<Result<_, _>>()?
+            };
             let sc = [
                 ("pi_r_loss", losses[0]),
                 ("pi_h_loss", losses[1]),
@@ -605,6 +678,11 @@ impl Trainer for Sdqc {
         }
         let (reward_v, cost_v) = (nets.reward.valid(), nets.cost.valid());
         let (gate_on_data, probe) = on_data::summarize(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, &plain);
+        let all: Vec<usize> = (0..n).collect();
+        let values = on_data::critic_values(&reward_v, &cost_v, &p, &all, &plain);
+        let mut cal = calibration::calibrate(&returns, &all, &values, "v_h_low", gamma);
+        cal.curve = state.curve.clone();
+        cal.warn_if_uncalibrated("sdqc");
         Ok(TrainOutcome {
             artifact: Artifact {
                 files,
@@ -616,7 +694,7 @@ impl Trainer for Sdqc {
                 }),
             },
             result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
-                           "gate_on_data": gate_on_data, "representation_probe": probe}),
+                           "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal}),
         })
     }
 }
