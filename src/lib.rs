@@ -1,6 +1,6 @@
 //! Warden: safe offline reinforcement learning as a service.
 //!
-//! See `DESIGN.md` in the repository docs for the layout; the modules here follow it.
+//! The rooms and what each may import: `docs/architecture.md`.
 
 pub mod algo;
 pub mod auth;

@@ -156,7 +156,7 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     let (red, cost_red) = (result_f(carried, "reduction"), result_f(carried, "cost_reduction"));
     assert!(cost_red > 0.4 && (red - cost_red).abs() < 0.1, "{carried}");
     assert!((result_f(&r["episode_cost_rate"], "d_star") - 0.35).abs() < 1e-6, "{r}");
-    // The served actor loads and moves in closed loop (its cost: README "COPO and BPLC").
+    // The served actor loads and moves in closed loop (its cost: docs/algorithms/copo.md).
     let p = LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).unwrap();
     let mut env = warden::env::make("velocity-runner", &warden::env::Params::default()).unwrap();
     let mut served = Served::new(&p, ActOptions::default());

@@ -1,5 +1,5 @@
 //! On the report's hazard-nav dataset an episode's recorded cost says almost nothing about its
-//! behaviour's expected cost (README, "Why reweighting episodes by their recorded cost cannot
+//! behaviour's expected cost (docs/experiments/2026-12-copo-neural.md, "Why reweighting episodes by their recorded cost cannot
 //! keep κ on hazard-nav"): each episode's behaviour (as the generator draws it) is re-run on
 //! fresh layouts, and the COPO episode projection's mixtures are scored on those expected costs.
 //! `cargo test --test hazard_nav_luck -- --nocapture` prints the figures.

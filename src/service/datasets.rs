@@ -21,7 +21,7 @@ pub struct DatasetRecord {
     pub name: String,
     /// sha256 of the uploaded file.
     pub sha256: String,
-    /// Canonical hash of the decoded transitions (see README, "Content hash").
+    /// Canonical hash of the decoded transitions (docs/dataset-contract.md, "Idempotency").
     pub content_hash: String,
     pub size_bytes: u64,
     pub transitions: u64,
