@@ -258,7 +258,8 @@ impl Calibration {
             critic_feasible = c.and_then(|c| c.feasible),
             behaviour_feasible = self.hj.behaviour_feasible,
             "the safety critic is uncalibrated: it calls states infeasible from which the behaviour \
-             itself stayed feasible (see the result's critic_calibration; more critic steps usually fix it)"
+             itself stayed feasible (figures: the job result's critic_calibration; \
+             docs/algorithms/sdqc.md#critic-calibration)"
         );
     }
 }
