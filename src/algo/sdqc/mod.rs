@@ -1,5 +1,5 @@
 //! SDQC (Yang, Xu, Zhang 2025): state decoupling with Q-supervised contrastive
-//! representations, built on FISOR (`sdqc-fisor-notes.md` §3): three training phases and the
+//! representations, built on FISOR (docs/algorithms/sdqc.md): three training phases and the
 //! gated deployment function.
 
 mod config;
@@ -13,6 +13,7 @@ mod nets;
 mod on_data;
 mod phase3_values;
 mod train;
+mod weights;
 
 pub use config::SdqcConfig;
 pub use deploy::{Decision, SdqcRuntime};

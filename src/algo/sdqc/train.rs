@@ -21,9 +21,9 @@ use super::fast_critics::{CriticBatch, FastStack, Hyper};
 use super::nets::{CostStack, RewardStack};
 use super::on_data;
 use super::phase3_values::{Phase3Values, Values};
+use super::weights::{SampleValues, policy_weights};
 use crate::algo::calibration::{self, BehaviourReturns, Calibration, CurvePoint};
 use crate::algo::fisor::Prepared;
-use crate::algo::iql::clipped_exp;
 use crate::algo::nn::diffusion::{ContinuousVp, T_MAX, T_MIN, VpSchedule, dpm_solver};
 use crate::algo::nn::encoder::{EncoderKind, EncoderShape};
 use crate::algo::nn::fasttrain::TrainEngine;
@@ -580,29 +580,17 @@ impl Trainer for Sdqc {
                 q_h,
                 v_low,
             } = table.gather(&idx);
-            let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
             let mut w = [Vec::with_capacity(bs), Vec::with_capacity(bs), Vec::with_capacity(bs)];
             for i in 0..bs {
-                let (a_r, a_h) = (q_r[i] - v_r[i], q_h[i] - v_low[i]);
-                let (wr, mut wh, mut wto) = (
-                    clipped_exp(p3.iota_r as f32 * a_r, cr),
-                    clipped_exp(-(p3.iota_h as f32) * a_h, ch),
-                    if q_h[i] <= 0.0 {
-                        clipped_exp(p3.iota_to as f32 * a_r, cr)
-                    } else {
-                        0.0
-                    },
-                );
-                if p3.state_masks {
-                    if v_low[i] > 0.0 {
-                        wto = 0.0;
-                    } else {
-                        wh = 0.0;
-                    }
+                let sample = SampleValues {
+                    q_r: q_r[i],
+                    v_r: v_r[i],
+                    q_h: q_h[i],
+                    v_low: v_low[i],
+                };
+                for (col, wi) in w.iter_mut().zip(policy_weights(sample, p3)) {
+                    col.push(wi);
                 }
-                w[0].push(wr);
-                w[1].push(wh);
-                w[2].push(wto);
             }
             let mut both = Vec::new();
             let conds: [&[f32]; 3] = match p3.condition {

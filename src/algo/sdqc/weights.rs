@@ -1,0 +1,121 @@
+//! Phase 3's per-sample weights for the three diffusion policies, from the frozen phase-2 values
+//! of one (s, a): π_r imitates reward-advantageous actions everywhere, π_h actions that lower
+//! the cost value, and π_to reward-advantageous actions among the feasible ones only.
+
+use super::config::Phase3;
+use crate::algo::iql::clipped_exp;
+
+/// The frozen values one weight needs.
+#[derive(Debug, Clone, Copy)]
+pub struct SampleValues {
+    pub q_r: f32,
+    pub v_r: f32,
+    pub q_h: f32,
+    pub v_low: f32,
+}
+
+/// [w_r, w_h, w_to] for one sample.
+/// - w_r = exp(ι_r (Q_r − V_r)) ≤ reward clip;
+/// - w_h = exp(−ι_h (Q_h − V_h^low)) ≤ cost clip (an action below the state's low cost value
+///   weighs more);
+/// - w_to = exp(ι_to (Q_r − V_r)) ≤ reward clip where Q_h ≤ 0, else 0.
+///
+/// With `state_masks`, π_h trains only on infeasible states (V_h^low > 0) and π_to only on
+/// feasible ones.
+pub fn policy_weights(v: SampleValues, p3: &Phase3) -> [f32; 3] {
+    let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
+    let (a_r, a_h) = (v.q_r - v.v_r, v.q_h - v.v_low);
+    let wr = clipped_exp(p3.iota_r as f32 * a_r, cr);
+    let mut wh = clipped_exp(-(p3.iota_h as f32) * a_h, ch);
+    let mut wto = if v.q_h <= 0.0 {
+        clipped_exp(p3.iota_to as f32 * a_r, cr)
+    } else {
+        0.0
+    };
+    if p3.state_masks {
+        if v.v_low > 0.0 {
+            wto = 0.0;
+        } else {
+            wh = 0.0;
+        }
+    }
+    [wr, wh, wto]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::sdqc::SdqcConfig;
+    use serde_json::json;
+
+    fn p3(extra: serde_json::Value) -> Phase3 {
+        let mut cfg = json!({"preset": "cpu-small", "phase3": {"iota_r": 3.0, "iota_to": 2.0, "iota_h": 5.0,
+            "reward_weight_clip": 100.0, "cost_weight_clip": 150.0}});
+        if let (Some(p), Some(e)) = (cfg["phase3"].as_object_mut(), extra.as_object()) {
+            p.extend(e.clone());
+        }
+        match SdqcConfig::parse(&cfg) {
+            Ok((c, _)) => c.phase3,
+            Err(e) => panic!("config: {e}"),
+        }
+    }
+
+    fn sv(q_r: f32, v_r: f32, q_h: f32, v_low: f32) -> SampleValues {
+        SampleValues { q_r, v_r, q_h, v_low }
+    }
+
+    fn close(a: f32, b: f32) -> bool {
+        (a - b).abs() <= 1e-6 * b.abs().max(1.0)
+    }
+
+    #[test]
+    fn advantages_set_the_exponents() {
+        let p = p3(json!({}));
+        let [wr, wh, wto] = policy_weights(sv(1.2, 1.0, -0.5, -0.3), &p);
+        assert!(close(wr, (3.0f32 * 0.2).exp()), "w_r {wr}");
+        // Q_h below V_h^low: the action is safer than the state's low value, weight > 1.
+        assert!(close(wh, (5.0f32 * 0.2).exp()), "w_h {wh}");
+        assert!(close(wto, (2.0f32 * 0.2).exp()), "w_to {wto}");
+        // A worse action weighs less than 1 on both sides.
+        let [wr, wh, _] = policy_weights(sv(0.5, 1.0, 0.1, -0.3), &p);
+        assert!(wr < 1.0 && close(wr, (-1.5f32).exp()));
+        assert!(wh < 1.0 && close(wh, (-2.0f32).exp()));
+    }
+
+    #[test]
+    fn infeasible_actions_never_train_the_tradeoff_policy() {
+        let p = p3(json!({}));
+        let [wr, wh, wto] = policy_weights(sv(9.0, 0.0, 0.01, -1.0), &p);
+        assert_eq!(wto, 0.0, "Q_h > 0: π_to ignores the action however rewarding");
+        assert_eq!(wr, 100.0, "π_r still sees it, clipped");
+        assert!(wh > 0.0);
+        let [.., wto] = policy_weights(sv(9.0, 0.0, 0.0, -1.0), &p);
+        assert_eq!(wto, 100.0, "Q_h = 0 is feasible");
+    }
+
+    #[test]
+    fn clips_bound_every_weight() {
+        let p = p3(json!({}));
+        let [wr, wh, wto] = policy_weights(sv(1e6, -1e6, -1e6, 1e6), &p);
+        assert_eq!((wr, wh, wto), (100.0, 150.0, 100.0));
+        let [wr, wh, wto] = policy_weights(sv(-1e6, 1e6, -1e6, -1e7), &p);
+        assert_eq!((wr, wh, wto), (0.0, 0.0, 0.0));
+        for w in policy_weights(sv(f32::MAX, f32::MIN, f32::MIN, f32::MAX), &p) {
+            assert!(w.is_finite());
+        }
+    }
+
+    #[test]
+    fn state_masks_split_the_states() {
+        let p = p3(json!({"state_masks": true}));
+        let [_, wh, wto] = policy_weights(sv(1.0, 0.0, -0.5, 0.4), &p);
+        assert_eq!(wto, 0.0, "infeasible state: only π_h");
+        assert!(wh > 0.0);
+        let [_, wh, wto] = policy_weights(sv(1.0, 0.0, -0.5, -0.4), &p);
+        assert_eq!(wh, 0.0, "feasible state: no π_h");
+        assert!(wto > 0.0);
+        // Without masks π_h trains on the feasible state too.
+        let [_, wh, _] = policy_weights(sv(1.0, 0.0, -0.5, -0.4), &p3(json!({})));
+        assert!(wh > 0.0);
+    }
+}
