@@ -310,6 +310,14 @@ enum ReportCmd {
         /// Skip the generalization test (saves two trainings per algorithm).
         #[arg(long)]
         no_generalization: bool,
+        /// Seed base of the generated datasets; change it for a held-out run on fresh data
+        /// [default: 23964, the committed tables' data].
+        #[arg(long)]
+        data_seed: Option<u64>,
+        /// Seed base of the evaluation episodes; change it for held-out evaluation episodes
+        /// [default: 77].
+        #[arg(long)]
+        eval_seed: Option<u64>,
         /// Folder for table.md, table.json and the plot [default: warden-reports/sdqc-table-<time>].
         #[arg(long)]
         out: Option<PathBuf>,
@@ -576,6 +584,8 @@ async fn run(cli: Cli) -> Result<()> {
             algorithms,
             algo_config,
             no_generalization,
+            data_seed,
+            eval_seed,
             out,
             json,
         }) => {
@@ -591,6 +601,8 @@ async fn run(cli: Cli) -> Result<()> {
             s.envs = envs.unwrap_or(s.envs);
             s.algorithms = algorithms.unwrap_or(s.algorithms);
             s.generalization = !no_generalization;
+            s.data_seed = data_seed.unwrap_or(s.data_seed);
+            s.eval_seed = eval_seed.unwrap_or(s.eval_seed);
             for a in &algo_config {
                 let (algo, value) = a.split_once('=').with_context(|| {
                     format!("--algo-config `{a}`: expected ALGO=JSON (e.g. sdqc={{\"phase2\":{{\"delta\":0.1}}}})")

@@ -39,7 +39,16 @@ pub struct Settings {
     pub overrides: BTreeMap<String, Value>,
     /// Run the generalization test (two more trainings per algorithm).
     pub generalization: bool,
+    /// Base of the datasets' seeds (one dataset per environment, one for the generalization
+    /// test): a different value collects fresh data for a held-out run.
+    pub data_seed: u64,
+    /// Base of the evaluation episodes' seeds (derived per training seed).
+    pub eval_seed: u64,
 }
+
+/// The defaults behind the committed tables.
+pub const DEFAULT_DATA_SEED: u64 = 0x5d9c;
+pub const DEFAULT_EVAL_SEED: u64 = 77;
 
 impl Settings {
     pub fn default_run() -> Self {
@@ -55,6 +64,8 @@ impl Settings {
             backend: ComputeBackend::Flex,
             overrides: BTreeMap::new(),
             generalization: true,
+            data_seed: DEFAULT_DATA_SEED,
+            eval_seed: DEFAULT_EVAL_SEED,
         }
     }
 
@@ -71,6 +82,8 @@ impl Settings {
             backend: ComputeBackend::Flex,
             overrides: BTreeMap::new(),
             generalization: true,
+            data_seed: DEFAULT_DATA_SEED,
+            eval_seed: DEFAULT_EVAL_SEED,
         }
     }
 }
@@ -273,7 +286,7 @@ fn eval(
         e.as_mut(),
         &mut served,
         s.eval_episodes,
-        derive(seed, 77),
+        derive(seed, s.eval_seed),
         None,
     ))
 }
@@ -320,7 +333,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
     let gates = ["all", "reward+cost", "tradeoff+cost", "reward", "tradeoff", "cost"];
     let mut ablation_runs: Vec<Vec<(f64, f64, f64)>> = vec![vec![]; gates.len()];
     for env in &s.envs {
-        let d = dataset(env, &[], s.dataset_episodes, derive(0x5d9c, 1))?;
+        let d = dataset(env, &[], s.dataset_episodes, derive(s.data_seed, 1))?;
         data.push(data_score(env, &d)?);
         for algorithm in &s.algorithms {
             let mut per_seed = Vec::new();
@@ -376,7 +389,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
     // Generalization: train with `train_hazards`, evaluate with each of `eval_hazards`.
     let mut generalization = Vec::new();
     let train_args = args(&[("hazards", s.train_hazards.to_string())]);
-    let d = dataset("hazard-nav", &train_args, s.dataset_episodes, derive(0x5d9c, 2))?;
+    let d = dataset("hazard-nav", &train_args, s.dataset_episodes, derive(s.data_seed, 2))?;
     let generalized = s.algorithms.iter().filter(|a| s.generalization && *a != "bc-safe");
     for algorithm in generalized {
         let mut per_h: Vec<Vec<(f64, f64, f64)>> = vec![vec![]; s.eval_hazards.len()];
