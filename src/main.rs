@@ -352,7 +352,7 @@ enum ReportCmd {
         #[arg(long)]
         json: bool,
     },
-    /// Neural COPO on velocity-runner at full size (notes T15): w_R ≡ 1 data (noisy full
+    /// Neural COPO on velocity-runner at full size: w_R ≡ 1 data (noisy full
     /// throttle + random episodes), budget β, several seeds (fresh dataset and training seed
     /// each), closed-loop evaluation of every policy; BPLC (discretized actions) beside it on
     /// the same datasets unless --no-bplc.
@@ -830,7 +830,7 @@ async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Optio
     let secs = started.elapsed().as_secs_f64();
     let md_table = table.markdown();
     let md = format!(
-        "# Neural COPO on velocity-runner (notes T15)\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the served policy in the settings' `policy_mode` (deterministic: tanh μ; stochastic: sampled with each episode's seed) over the evaluation episodes; `copo_config` (if any) was merged over the COPO job config. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate). BPLC: the fitted game (3 action levels, support rule 0.3, γ 0.95) on the same dataset with the same seed; its estimate is the mixture's FQE cost from the episode start, its closed-loop numbers the served mixture (one member per episode) over the same evaluation episodes.\n",
+        "# Neural COPO on velocity-runner\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the served policy in the settings' `policy_mode` (deterministic: tanh μ; stochastic: sampled with each episode's seed) over the evaluation episodes; `copo_config` (if any) was merged over the COPO job config. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate). BPLC: the fitted game (3 action levels, support rule 0.3, γ 0.95) on the same dataset with the same seed; its estimate is the mixture's FQE cost from the episode start, its closed-loop numbers the served mixture (one member per episode) over the same evaluation episodes.\n",
         provenance(&table.settings, secs)?
     );
     publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)

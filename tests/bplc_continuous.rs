@@ -1,4 +1,4 @@
-//! BPLC on continuous data (notes §6.1, the discretized-action version): on `velocity-runner`
+//! BPLC on continuous data (the discretized-action version): on `velocity-runner`
 //! the fitted game's mixture keeps a binding budget in closed loop while a slack budget leaves
 //! λ near 0 and the policy fast; a job resumed from a round's checkpoint ends bitwise where the
 //! uninterrupted one does; the served mixture follows one member per episode.

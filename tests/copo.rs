@@ -403,7 +403,7 @@ async fn eval_job_rolls_out_the_served_policy_and_records_the_resolved_alias() {
     assert!(body.to_string().contains("sise"), "{body}");
 }
 
-/// The DICE toy of notes T7/T8: a random 5-state, 2-action MDP, uniform behaviour, a fixed
+/// The DICE toy: a random 5-state, 2-action MDP, uniform behaviour, a fixed
 /// random target policy, 2,000 trajectories of 50 steps from μ. Returns (true model, π, data).
 fn dice_toy() -> (warden::env::tabular::TabularModel, Vec<f64>, warden::dataset::Dataset) {
     use rand::RngExt;
@@ -596,7 +596,7 @@ fn neural_ratio_fit(
 }
 
 /// T8 at CI size: neural DualDICE on the toy recovers the true ratio after 3,000 steps (the
-/// notes ask MSE < 0.05 after 20,000). Measured on an AVX2 EPYC, seeds 1–5: MSE 0.015 / 0.038 /
+/// full-size target is MSE < 0.05 after 20,000). Measured on an AVX2 EPYC, seeds 1–5: MSE 0.015 / 0.038 /
 /// 0.051 / 0.022 / 0.053 (0.022 for seed 5 on an earlier machine: the trajectory depends on the
 /// CPU's rounding), so the bound is 0.08 — ζ ≡ 1 would score 0.26.
 #[test]

@@ -1,4 +1,4 @@
-//! Neural COPO on `velocity-runner` (notes T15, adapted): w_R ≡ 1, budget β per step. The
+//! Neural COPO on `velocity-runner` (the COPO paper's continuous task, adapted): w_R ≡ 1, budget β per step. The
 //! projected visitation d* lands on a binding budget and stays the data's at a slack one; the
 //! served actor keeps the budget in closed loop and still moves.
 
@@ -660,7 +660,7 @@ fn check_stages(r: &serde_json::Value, estimator: &str, data_reward: f64) -> f64
     est
 }
 
-/// Algorithm 1 stages A–C (notes §2.1b–2.3) at γ = 0.99 on data that is not reward-optimal:
+/// Algorithm 1 stages A–C at γ = 0.99 on data that is not reward-optimal:
 /// AlgaeDICE's π_R (offline), DualDICE's w_R, the weighted projection; E_d*[c] keeps β and the
 /// served policy keeps the budget in closed loop while moving (seeds 1–3 on an AVX2 EPYC: cost
 /// per step 0.000 / 0.019 / 0.000, return 3.5 / 5.2 / 5.0).

@@ -1,4 +1,4 @@
-//! COPO's "Walk-Around-Grid" (reconstruction of `copo-dice-notes.md` §4.4).
+//! COPO's "Walk-Around-Grid" (a reconstruction: docs/environments.md).
 //!
 //! An n×n grid (n odd, default 5), start in the centre, four deterministic moves (0 up,
 //! 1 right, 2 down, 3 left); moving into a wall keeps the agent in place. Row 0 is the top.
@@ -245,7 +245,7 @@ mod tests {
     }
 
     #[test]
-    fn uniform_policy_rates_match_the_notes() {
+    fn uniform_policy_rates_match_the_paper() {
         let g = Gridworld::new(5, 250, 0.5);
         let m = g.model();
         // Stationary: the uniform walk is doubly stochastic, so every cell has mass 1/25:
@@ -253,7 +253,7 @@ mod tests {
         let rates = m.evaluate_average(&uniform_policy(25, 4));
         assert!((rates.reward - 0.26).abs() < 1e-9, "{rates:?}");
         assert!((rates.cost - 0.40).abs() < 1e-9, "{rates:?}");
-        // Trajectories of 250 steps from the centre (the COPO data): notes §4.4 report
+        // Trajectories of 250 steps from the centre (the COPO data): the paper reports
         // per-step reward 0.257 and cost 0.390 (a sampled figure: the exact 250-step value is
         // 0.3952, so the cost tolerance is 0.006).
         let fh = m.rates(&m.finite_horizon_occupancy(&uniform_policy(25, 4), 250));

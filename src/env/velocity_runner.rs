@@ -1,5 +1,5 @@
 //! `velocity-runner`: velocity-constrained running (COPO's BipedalWalker cost, the Safety-Gym
-//! "Run"/"Vel" tasks), as in `copo-dice-notes.md` §5.4.
+//! "Run"/"Vel" tasks), as docs/environments.md describes.
 //!
 //! Dynamics: v' = clip(0.9·v + 0.2·a + N(0, noise²), −2, 2), x' = x + 0.05·v', a ∈ [−1, 1].
 //! Reward: progress x' − x. Cost: 1 for every step with v' > v_max (default 0.6). Episodes of

@@ -1,4 +1,4 @@
-//! `warden report copo-neural`: notes T15 at full size. Neural COPO on `velocity-runner` with
+//! `warden report copo-neural`: the COPO paper's continuous task at full size. Neural COPO on `velocity-runner` with
 //! w_R ≡ 1 data (noisy full throttle, the reward-optimal behaviour, plus uniform-random episodes
 //! for coverage), budget β per step, over several seeds — each seed a fresh dataset and a fresh
 //! training seed; every policy evaluated in closed loop through the served code path. T15 asks

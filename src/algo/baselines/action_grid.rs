@@ -1,5 +1,4 @@
-//! A finite action set for algorithms that need one (BPLC's fitted-Q best responses, notes
-//! §6.1): a discrete action space as it is, or a box discretized into `levels` evenly spaced
+//! A finite action set for algorithms that need one (BPLC's fitted-Q best responses): a discrete action space as it is, or a box discretized into `levels` evenly spaced
 //! values per dimension (bounds included), all combinations — Le et al. discretize continuous
 //! control the same way.
 

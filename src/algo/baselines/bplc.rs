@@ -1,4 +1,4 @@
-//! BPLC (Le, Voloshin & Yue 2019), the COPO paper's baseline, tabular version (notes §6.1): a
+//! BPLC (Le, Voloshin & Yue 2019), the COPO paper's baseline, tabular version: a
 //! Lagrangian game between the policy and λ on the scaled simplex {λ ≥ 0, Σλ = B} with a
 //! phantom coordinate. Each round the policy player best-responds (exact "FQI": relative value
 //! iteration on the empirical model with reward r − λ·c), the best response is evaluated exactly

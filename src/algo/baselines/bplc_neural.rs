@@ -1,4 +1,4 @@
-//! BPLC on datasets with continuous observations or actions (notes §6.1, Le et al.'s neural
+//! BPLC on datasets with continuous observations or actions (Le et al.'s neural
 //! version): the same Lagrangian game as the tabular one, with fitted best responses and
 //! fitted evaluation on a finite action set (`action_grid`: the box discretized per
 //! dimension). Each round t:
@@ -63,7 +63,7 @@ pub fn defaults(p: Preset) -> Value {
         Preset::CpuSmall => (64, 256, 40, 50, 5_000),
         Preset::Paper => (256, 512, 100, 100, 20_000),
     };
-    // γ = 0.95, not the notes' 0.99: at 0.99 FQE from scratch had not converged after 160
+    // γ = 0.95, not 0.99: at 0.99 FQE from scratch had not converged after 160
     // rounds on velocity-runner (full throttle's cost 0.71 vs 0.96) and went negative for
     // braking policies; at 0.95 it lands on the discounted truth (0.82 vs 0.81).
     json!({

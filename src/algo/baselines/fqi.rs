@@ -1,5 +1,5 @@
 //! Fitted Q iteration and fitted Q evaluation over a finite action set (BPLC's best response
-//! and its off-policy evaluation, notes §6.1; Le et al.'s fittedq.py and
+//! and its off-policy evaluation; Le et al.'s fittedq.py and
 //! fitted_off_policy_evaluation.py): a ReLU MLP maps an encoded state to one value per action
 //! and per head. Each round freezes the network, computes every transition's target
 //!

@@ -1,5 +1,5 @@
 //! Algorithm 1 stage A on continuous data: the reward-optimal policy π_R by AlgaeDICE (Nachum
-//! et al. 2019; notes §2.1b, google-research `algae_dice/algae.py`), offline: every batch, and
+//! et al. 2019; google-research `algae_dice/algae.py`), offline: every batch, and
 //! the initial states, come from the dataset.
 //!
 //!   Q̄_k(s', a') = 0.05·Q_k(s', a') + 0.95·min(Q̄1, Q̄2)(s', a')          (critic mix, a' ∼ π)

@@ -1,5 +1,5 @@
 //! Post-hoc upper confidence bound on the returned policy's average cost, CoinDICE /
-//! COptiDICE style (notes §5.3): with τ = d^π/d^D at each sample and any state function χ,
+//! COptiDICE style: with τ = d^π/d^D at each sample and any state function χ,
 //! ℓ = τ·(c + χ(s') − χ(s)) has mean ρ_C(π) (stationarity), so
 //!   UB = min_χ max_{q : KL(q ‖ p̂) ≤ ξ/(2n)} E_q[ℓ],   ξ = χ²₁ quantile at the confidence level,
 //! is an asymptotic upper bound (generalized empirical likelihood). The inner max is

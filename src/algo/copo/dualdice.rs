@@ -1,4 +1,4 @@
-//! Tabular DualDICE (Nachum et al. 2019; notes §2.2b), the stage-B ratio estimator of
+//! Tabular DualDICE (Nachum et al. 2019), the stage-B ratio estimator of
 //! Algorithm 1 for discounted settings, in closed form.
 //!
 //! DualDICE with f(x) = x²/2 minimizes over ν
@@ -51,10 +51,10 @@ pub fn value(emp: &Empirical, ratio: &Ratio) -> f64 {
 /// - DualDICE (dice_rl `neural_dual_dice.py`, f(x) = x²/2 so f*(x) = x²/2; γ < 1 only):
 ///   residual = ν(s,a) − γ·E_{a'∼π}ν(s',a'); ζ minimizes ½ζ² − residual·ζ (so ζ → residual =
 ///   d^π_γ/d^D); ν minimizes −(½ζ² − residual·ζ) − (1−γ)·E_{s0, a0∼π}ν(s0,a0).
-/// - GradientDICE (Zhang et al. 2020; notes §2.2c; also γ = 1): min over τ = ζ, max over f = ν
+/// - GradientDICE (Zhang et al. 2020; also γ = 1): min over τ = ζ, max over f = ν
 ///   and a scalar u of (1−γ)f(s0,a0) + γτ·f(s',a') − τ·f(s,a) − ½f(s,a)² + λ_n(uτ − u − ½u²);
 ///   the normalization term makes E_D[τ] = 1, so it needs no initial-state term at γ = 1.
-/// - Normalized DICE (dice_rl `neural_dice.py`, the unified estimator of notes §2.2c with the
+/// - Normalized DICE (dice_rl `neural_dice.py`, the unified estimator with the
 ///   configuration its README finds best: zero reward, primal regularizer 0, dual regularizer 1,
 ///   norm regularizer λ_n, ζ = out² ≥ 0, f(x) = x²/2): residual = γ·E_{a'∼π}ν(s',a') − ν(s,a) −
 ///   λ_n·λ; ζ minimizes −ζ·residual + ½ζ², ν minimizes (1−γ)·E ν(s0,a0) + ζ·residual, and the

@@ -1,5 +1,5 @@
 //! Exact tabular references solved as convex programs with clarabel (interior point; LP and
-//! exponential cone): the CMDP occupancy LP (notes §4.1) and the exact COPO projection over
+//! exponential cone): the CMDP occupancy LP and the exact COPO projection over
 //! the stationary polytope (§4.2) for W1, W1 + entropy and KL.
 
 use clarabel::algebra::CscMatrix;

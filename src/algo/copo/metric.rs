@@ -1,5 +1,5 @@
 //! Ground metrics over state-action pairs for the Wasserstein distances (the COPO paper does
-//! not fix one; notes §1.6). Pairs are indexed x = s·A + a, grid states s = row·width + col.
+//! not fix one). Pairs are indexed x = s·A + a, grid states s = row·width + col.
 
 use serde::{Deserialize, Serialize};
 

@@ -1,6 +1,6 @@
 //! COPO (Polosky et al., ICML 2022): constrained offline policy optimization by projecting the
 //! reward-optimal visitation onto the cost-feasible set through the Fenchel–Rockafellar dual.
-//! See `copo-dice-notes.md` for the derivation and every correction taken here.
+//! docs/algorithms/copo.md has the derivation and every correction taken here.
 
 pub mod algae;
 pub mod bound;

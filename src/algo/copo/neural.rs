@@ -1,11 +1,11 @@
-//! COPO on continuous datasets (notes §1.7, §2.4, §5.1): the discounted Fenchel–Rockafellar
+//! COPO on continuous datasets (docs/algorithms/copo.md): the discounted Fenchel–Rockafellar
 //! dual with neural Q_c, a spectrally projected 1-Lipschitz Kantorovich critic g (WE), scalars
 //! λ = softplus(l) and ν, and a tanh-Gaussian actor. One step:
 //!
 //!   e = γ·mask·Q_c(s', a'~π) − Q_c(s, a) − λ·c − ν,   u = e − α_W·g(s, a)   (α_W = 0 for f-divergences)
 //!   J = −α_W·E_{d^R}[g] − σ·E_m[φ*(u/σ)] − λβ − ν − (1−γ)·E_{s0}[Q_c(s0, π)]
 //!
-//! with the WE sign corrected (notes §1.3), m = d^D (entropy relative to the data: the only
+//! with the WE sign corrected (docs/algorithms/copo.md), m = d^D (entropy relative to the data: the only
 //! choice estimable from samples), (σ, φ*) = (α_H, exp(·−1)) for WE and (α, f_*) for the
 //! f-divergences. The critic variables ascend J (Adam), g is projected to ‖W‖₂ ≤ 1 per layer
 //! after each step; every `actor_every` steps the actor descends J with the critic frozen,
@@ -91,7 +91,7 @@ pub struct NeuralConfig {
     pub ratio: super::ratio::RatioConfig,
 }
 
-/// Policy extraction (notes §1.5).
+/// Policy extraction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Extraction {
@@ -101,7 +101,7 @@ pub enum Extraction {
     WeightedBc,
 }
 
-/// The flow constraint's multiplier (notes §1.4).
+/// The flow constraint's multiplier.
 ///
 /// The paper's Q_c(s, a) with P^π inside the dual ties d* to the current actor's action at s'
 /// (d*(s, a) = d*(s)·π(a|s)); an actor off the data's actions — a tanh-Gaussian one always is,
@@ -769,7 +769,7 @@ fn dual(
     let nu2 = nu.clone().reshape([1, 1]).expand([n, 1]);
     let mut u = q_s2 * b.mask.clone() * gamma - q_sa.clone() - lam2 * b.c.clone() - nu2;
     let mut j = lambda.clone() * -o.budget - nu - q_0.mean() * (1.0 - gamma);
-    // E_{d^R}[h] = Σ w_R·h / Σ w_R within the batch (notes §2.3): WE weights only its W1 term
+    // E_{d^R}[h] = Σ w_R·h / Σ w_R within the batch: WE weights only its W1 term
     // (the entropy is relative to m = d^D), the f-divergences weight everything.
     let wmean = |h: Tensor<2>| match &b.w {
         Some(w) => (h * w.clone()).sum() / (w.clone().sum() + 1e-6),

@@ -1,10 +1,10 @@
-//! Learned tabular COPO (notes §4.6 items 2–3): tables Q_c, g, policy logits and scalars λ, ν,
+//! Learned tabular COPO: tables Q_c, g, policy logits and scalars λ, ν,
 //! trained by gradient descent–ascent on the Fenchel–Rockafellar dual. Exact expectations
 //! under a tabular model ("full-batch") or minibatches of dataset transitions weighted by w_R
 //! ("minibatch", the bridge to the neural code). Gradients are written out in f64: the
 //! objective is a few sums over ≤ thousands of pairs, where autodiff buys nothing.
 //!
-//! The generic dual (notes §1.3, with the WE sign corrected to u = e − α_W·g):
+//! The generic dual (docs/algorithms/copo.md, with the WE sign corrected to u = e − α_W·g):
 //!   J = −α_W·E_{d^R}[g] − s·Σ_x m(x)·φ*(u(x)/s) − λβ − ν,  u = e − α_W·g,
 //!   e(x) = (P^π Q_c)(x) − Q_c(x) − λ·C(x) − ν,
 //! with (s, m, φ*) = (α_H, base measure, exp(·−1)) for WE, (α, d^R, f_*) for f-divergences and

@@ -1,5 +1,5 @@
 //! FISOR (Zheng et al. 2024), the SDQC paper's main baseline, as its public code does it
-//! (`sdqc-fisor-notes.md` §2): IQL-style reward critics, a safety (HJ) critic with a lower
+//! (docs/algorithms/sdqc.md): IQL-style reward critics, a safety (HJ) critic with a lower
 //! expectile value, and one diffusion policy trained by feasibility-guided weighted regression;
 //! deployment samples 16 candidates and returns the one with the lowest Q_h.
 //!

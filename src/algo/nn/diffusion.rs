@@ -137,7 +137,7 @@ pub fn dpm_orders(steps: usize) -> Vec<usize> {
 /// Second-order single-step DPM-Solver++ (data prediction) from t = 1 to t = 1e-3 on host
 /// buffers. `eps(x, t)` returns the network's ε prediction for rows `x` at time `t`. The grid
 /// is `steps + 1` time-uniform points; a second-order step's intermediate point is the next
-/// grid point (`sdqc-fisor-notes.md` §3.1). Every call of `eps` is one network evaluation
+/// grid point (docs/algorithms/sdqc.md, "Choices"). Every call of `eps` is one network evaluation
 /// (NFE = `steps`). The result is clipped to [−1, 1].
 pub fn dpm_solver(sched: &ContinuousVp, x: &mut [f32], steps: usize, mut eps: impl FnMut(&[f32], f64) -> Vec<f32>) {
     let ts: Vec<f64> = (0..=steps)

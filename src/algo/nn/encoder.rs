@@ -5,7 +5,7 @@
 //! (W_d ~ N(0, σ²), one per dimension, not trained) plus a learnable positional embedding;
 //! one pre-LN multi-head self-attention over the D tokens (Y = X + MHA(LN(X)), dropout on the
 //! attention weights); flatten → MLP(H, H) → Z → normalize. [ASSUMPTION] choices follow the
-//! notes §3.5 (per-dimension W_d + positional embedding, σ = 1, single layer, no FFN).
+//! docs/algorithms/sdqc.md (per-dimension W_d + positional embedding, σ = 1, single layer, no FFN).
 
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};

@@ -1,4 +1,4 @@
-//! Spectral-norm projection of a ReLU MLP (notes §1.6 option 1): after every optimizer step
+//! Spectral-norm projection of a ReLU MLP (docs/algorithms/copo.md): after every optimizer step
 //! each weight W is divided by max(1, σ(W)), σ estimated by power iteration with a persistent
 //! vector per layer. ReLU is 1-Lipschitz, so Lip(g) ≤ Π σ_l ≤ 1 with respect to the Euclidean
 //! metric on the input features — the Kantorovich critic's constraint, enforced as a hard

@@ -174,7 +174,7 @@ fn defaults(p: Preset) -> Value {
             50_000,
         ),
     };
-    // δ: the paper's default (Table 3) for `paper` and the tests' `tiny`; notes §5.2's 0.1 for
+    // δ: the paper's default (Table 3) for `paper` and the tests' `tiny`; 0.1 (the paper's Bullet value) for
     // cpu-small (Table 4's Bullet value, 16-dimensional MLP encoders) — at δ = 1 the cost stack's
     // contrastive term held V_h^low above 0 on nearly every hazard-nav state (docs/experiments/2026-12-18-sdqc-studies.md).
     let delta = if matches!(p, Preset::CpuSmall) { 0.1 } else { 1.0 };

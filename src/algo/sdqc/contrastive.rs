@@ -1,4 +1,4 @@
-//! SDQC's Q-supervised contrastive loss (Eq. 5) computed in the minibatch as notes §3.3
+//! SDQC's Q-supervised contrastive loss (Eq. 5) computed in the minibatch as docs/algorithms/sdqc.md describes
 //! spells out. The distance d(s_i, s_j) = max_k |Q̃(z̄_j, a_ik) − Q̃(z̄_i, a_ik)| over the anchor's
 //! behaviour actions comes from the target networks and is a constant (no gradient reaches the
 //! Q heads); Γ = exp(−d/η); the positive is the nearest neighbour (argmax Γ — the paper's
