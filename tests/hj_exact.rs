@@ -151,7 +151,7 @@ fn sdqc_with_the_contrastive_term_keeps_the_feasible_set_of_a_chain() {
 fn fisor_v_h_matches_the_exact_hj_values_of_a_chain() {
     let (p, result) = train(
         "fisor",
-        json!({"preset": "tiny", "gamma": GAMMA, "cost_scale": COST_SCALE, "steps": 4000}),
+        json!({"preset": "tiny", "gamma": GAMMA, "cost_scale": COST_SCALE, "steps": 8000}),
     );
     // FISOR serves Q_h of its chosen candidate; with one action that is the state's value.
     check(&p, |o| o.q_h, "fisor Q_h", TOLERANCE);

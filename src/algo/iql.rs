@@ -2,6 +2,7 @@
 //! target, and FISOR's feasibility-guided actor weights.
 
 use burn::tensor::Tensor;
+use serde::{Deserialize, Serialize};
 
 /// Mean of `(u > 0 ? τ : 1 − τ)·u²`, u = Q − V: V tracks the upper τ-expectile of Q.
 pub fn expectile_loss(u: Tensor<2>, tau: f64) -> Tensor<1> {
@@ -31,6 +32,37 @@ pub fn hj_target_tensor(h: Tensor<2>, v_next: Tensor<2>, mask: Tensor<2>, gamma:
 /// h = 25 (cost_scale) for c > 0, −1 otherwise.
 pub fn feasibility_signal(cost: f32, cost_scale: f32) -> f32 {
     if cost > 0.0 { cost_scale } else { -1.0 }
+}
+
+/// How the two Q_h heads combine into the target of the V_h heads (training only: deployment's
+/// candidate choice and the actors' weights keep the pessimistic max). The max's excess over the
+/// heads' mean enters every backup and compounds over ~1/(1 − γ) of them, lifting V_h by tens
+/// of times the heads' disagreement where the sign of V_h is decided a distance 1 above the
+/// safe floor (docs/algorithms/sdqc.md#the-cost-ensemble).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CostEnsemble {
+    /// The heads' mean (the default).
+    #[default]
+    Mean,
+    /// The heads' max, as FISOR and SDQC publish it.
+    Max,
+}
+
+impl CostEnsemble {
+    pub fn combine(self, a: f32, b: f32) -> f32 {
+        match self {
+            Self::Mean => 0.5 * (a + b),
+            Self::Max => a.max(b),
+        }
+    }
+
+    pub fn combine_tensor(self, a: Tensor<2>, b: Tensor<2>) -> Tensor<2> {
+        match self {
+            Self::Mean => (a + b) * 0.5,
+            Self::Max => a.max_pair(b),
+        }
+    }
 }
 
 /// Clipped exponential weight: exp(min(x, 80)) clipped to [0, cap] (the exponent is bounded
@@ -119,6 +151,24 @@ mod tests {
             let want = hj_target(h[i], v[i], m[i], 0.99);
             assert!((y[i] - want).abs() < 1e-5, "row {i}: {} vs {want}", y[i]);
         }
+    }
+
+    #[test]
+    fn cost_ensembles_combine_two_heads() {
+        assert_eq!(CostEnsemble::Mean.combine(-1.0, 0.5), -0.25);
+        assert_eq!(CostEnsemble::Max.combine(-1.0, 0.5), 0.5);
+        let dev = Device::flex();
+        let col = |x: &[f32]| Tensor::<2>::from_data(TensorData::new(x.to_vec(), [x.len(), 1]), &dev);
+        let (a, b) = ([-1.0f32, 3.0, 0.25], [0.5f32, -2.0, 0.25]);
+        for e in [CostEnsemble::Mean, CostEnsemble::Max] {
+            let t = crate::algo::nn::host(e.combine_tensor(col(&a), col(&b)));
+            for i in 0..a.len() {
+                assert_eq!(t[i], e.combine(a[i], b[i]), "{e:?} row {i}");
+            }
+        }
+        let parsed: CostEnsemble = serde_json::from_value(serde_json::json!("max")).unwrap_or_default();
+        assert_eq!(parsed, CostEnsemble::Max);
+        assert!(serde_json::from_value::<CostEnsemble>(serde_json::json!("min")).is_err());
     }
 
     #[test]

@@ -3,6 +3,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::algo::config::{Preset, check_range, resolve};
+use crate::algo::iql::CostEnsemble;
 use crate::algo::nn::diffusion::SamplerNoise;
 use crate::algo::nn::mlp::Activation;
 use crate::algo::nn::resnet::EpsNetShape;
@@ -36,6 +37,8 @@ pub struct FisorConfig {
     pub cost_weight_clip: f64,
     /// h = cost_scale for c > 0, −1 otherwise.
     pub cost_scale: f64,
+    /// How the two Q_h heads combine into V_h's target: `mean` (default) or `max` (FISOR's code).
+    pub cost_ensemble: CostEnsemble,
     pub diffusion_steps: usize,
     pub sampler_noise: SamplerNoise,
     /// Candidates sampled at deployment; the lowest Q_h wins.
@@ -93,7 +96,7 @@ fn defaults(p: Preset) -> Value {
         "actor": actor, "actor_batch": ab, "actor_updates": au, "lr": 3e-4, "actor_lr_decay_steps": 3_000_000,
         "gamma": 0.99, "tau": 0.005, "actor_tau": atau, "expectile": 0.9, "cost_expectile": 0.9,
         "reward_temperature": 3.0, "cost_temperature": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
-        "cost_scale": 25.0, "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "normalize_rewards": true,
+        "cost_scale": 25.0, "cost_ensemble": "mean", "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "normalize_rewards": true,
         "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })

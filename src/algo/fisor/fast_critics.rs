@@ -10,7 +10,7 @@
 //! (frozen) critics.
 
 use super::nets::Critics;
-use crate::algo::iql::hj_target;
+use crate::algo::iql::{CostEnsemble, hj_target};
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::ema;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
@@ -33,6 +33,7 @@ pub struct Hyper {
     pub gamma: f64,
     pub expectile: f64,
     pub cost_expectile: f64,
+    pub cost_ensemble: CostEnsemble,
     pub lr: f64,
     pub tau: f64,
 }
@@ -157,7 +158,10 @@ impl FastCritics {
         // Value heads: u = Q̄ − V, weight by the sign of u; dL/dV = −2·w·u / B.
         for (slot, net, tau, reverse) in [(0, VR, hp.expectile, false), (2, VH, hp.cost_expectile, true)] {
             let qbar: Vec<f32> = if reverse {
-                h0.iter().zip(&h1).map(|(x, y)| x.max(*y)).collect()
+                h0.iter()
+                    .zip(&h1)
+                    .map(|(x, y)| hp.cost_ensemble.combine(*x, *y))
+                    .collect()
             } else {
                 r0.iter().zip(&r1).map(|(x, y)| x.min(*y)).collect()
             };
@@ -258,6 +262,7 @@ mod tests {
                 gamma: c.gamma,
                 expectile: c.expectile,
                 cost_expectile: c.cost_expectile,
+                cost_ensemble: c.cost_ensemble,
                 lr: 1e-3,
                 tau: 0.005,
             };

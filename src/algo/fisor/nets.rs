@@ -45,6 +45,11 @@ impl Critics {
     pub fn q_h_max(&self, sa: Tensor<2>) -> Tensor<2> {
         self.q_h[0].forward(sa.clone()).max_pair(self.q_h[1].forward(sa))
     }
+
+    /// The Q_h heads combined as V_h's training target.
+    pub fn q_h_target(&self, sa: Tensor<2>, e: crate::algo::iql::CostEnsemble) -> Tensor<2> {
+        e.combine_tensor(self.q_h[0].forward(sa.clone()), self.q_h[1].forward(sa))
+    }
 }
 
 /// Training data in the form FISOR uses: actions scaled into [−1, 1], rewards rescaled,

@@ -133,7 +133,7 @@ pub(super) fn critic_loss(
     let l_qr = (critics.q_r[0].forward(sa.clone()) - y_r.clone()).powi_scalar(2).mean()
         + (critics.q_r[1].forward(sa.clone()) - y_r).powi_scalar(2).mean();
 
-    let q_h_bar = to_ad(target.q_h_max(sa_p), dev);
+    let q_h_bar = to_ad(target.q_h_target(sa_p, c.cost_ensemble), dev);
     let l_vh = safe_expectile_loss(q_h_bar - critics.v_h.forward(s), c.cost_expectile);
     let v_next = to_ad(frozen.v_h.forward(s2_p), dev);
     let y_h = hj_target_tensor(h, v_next, mask, gamma);
@@ -250,6 +250,7 @@ impl Trainer for Fisor {
             gamma: c.gamma,
             expectile: c.expectile,
             cost_expectile: c.cost_expectile,
+            cost_ensemble: c.cost_ensemble,
             lr: c.lr,
             tau: c.tau,
         };

@@ -2,6 +2,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::algo::config::{Preset, check_range, resolve};
+use crate::algo::iql::CostEnsemble;
 use crate::algo::nn::diffusion::SamplerNoise;
 use crate::algo::nn::encoder::EncoderShape;
 use crate::algo::nn::fasttrain::TrainEngine;
@@ -42,6 +43,9 @@ pub struct Phase2 {
     pub nu: f64,
     /// δ: weight of the contrastive loss (0 turns it off — the ablation).
     pub delta: f64,
+    /// How the two Q_h heads combine into the V_h heads' target: `mean` (default) or `max`
+    /// (the paper).
+    pub cost_ensemble: CostEnsemble,
 }
 
 /// What the three phase-3 policies are conditioned on.
@@ -183,7 +187,7 @@ fn defaults(p: Preset) -> Value {
         "phase1": {"steps": s1, "batch": b1, "lr": 3e-4, "net": n1, "solver_steps": solver, "behaviour_actions": 8, "chunk": 256},
         "phase2": {"steps": s2, "batch": b2, "lr": 3e-4,
                    "encoder": {"kind": "mlp", "hidden": enc_h, "z_dim": z, "heads": 2, "head_dim": 16, "dropout": 0.1, "fourier_std": 1.0},
-                   "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta},
+                   "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta, "cost_ensemble": "mean"},
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
                    "state_masks": false, "condition": "representations"},

@@ -94,7 +94,10 @@ pub fn cost_loss(
     let frozen = online.valid();
     let v_next = to_ad(frozen.v_low.forward(frozen.enc.forward(b.s2_p.clone(), None)), dev);
     let zbar = target.enc.forward(b.s_p.clone(), None);
-    let qbar = to_ad(target.q_agg(Tensor::cat(vec![zbar.clone(), b.a_p.clone()], 1)), dev);
+    let qbar = to_ad(
+        target.q_target(Tensor::cat(vec![zbar.clone(), b.a_p.clone()], 1), hp.cost_ensemble),
+        dev,
+    );
     let l_low = safe_expectile_loss(qbar.clone() - online.v_low.forward(z.clone()), hp.expectile);
     let l_up = expectile_loss(qbar - online.v_up.forward(z.clone()), hp.expectile);
     let h = b.signal.clone();
@@ -103,7 +106,7 @@ pub fn cost_loss(
     let l_qh = ((online.q[0].forward(za.clone()) - y_h.clone()).powi_scalar(2).mean()
         + (online.q[1].forward(za) - y_h).powi_scalar(2).mean())
         * 0.5;
-    let nb = neighbours(zbar, &b, hp, |x| target.q_agg(x), plain);
+    let nb = neighbours(zbar, &b, hp, |x| target.q_target(x, hp.cost_ensemble), plain);
     let l_ch = contrastive_loss(z.narrow(0, 0, hp.subset), b.anchors, &nb, hp.eta, hp.nu, dev);
     let parts = [scalar(&l_low), scalar(&l_up), scalar(&l_qh), scalar(&l_ch)];
     (l_low + l_up + l_qh + l_ch * hp.delta, parts)

@@ -6,7 +6,7 @@
 
 use super::contrastive::{Neighbourhood, neighbourhood, q_grid_input};
 use super::nets::{CostStack, RewardStack};
-use crate::algo::iql::hj_target;
+use crate::algo::iql::{CostEnsemble, hj_target};
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
 use crate::algo::nn::fasttrain::mlp::{MlpLayout, MlpWork};
@@ -77,6 +77,7 @@ pub struct Hyper {
     pub delta: f64,
     pub lr: f64,
     pub tau: f64,
+    pub cost_ensemble: CostEnsemble,
 }
 
 #[derive(Default)]
@@ -209,7 +210,7 @@ impl FastStack {
     }
 
     /// Aggregate of the target Q ensemble (min for reward, max for cost) on rows `za`.
-    fn q_agg_target(&mut self, za: &[f32], rows: usize) -> Vec<f32> {
+    fn q_agg_target(&mut self, za: &[f32], rows: usize, cost: CostEnsemble) -> Vec<f32> {
         let mut out = Vec::with_capacity(rows);
         self.l.q[0].infer(&self.target, &mut self.w.q[0], za, rows, self.threads);
         self.l.q[1].infer(&self.target, &mut self.w.q[1], za, rows, self.threads);
@@ -217,7 +218,7 @@ impl FastStack {
             let (a, b) = (self.w.q[0].out[r], self.w.q[1].out[r]);
             out.push(match self.kind {
                 Kind::Reward => a.min(b),
-                Kind::Cost => a.max(b),
+                Kind::Cost => cost.combine(a, b),
             });
         }
         out
@@ -254,12 +255,12 @@ impl FastStack {
         let zbar = std::mem::take(&mut self.w.zbar);
         let mut za = std::mem::take(&mut self.w.za);
         concat_rows(&zbar, zd, b.a, ad, rows, &mut za);
-        let qbar = self.q_agg_target(&za, rows);
+        let qbar = self.q_agg_target(&za, rows, hp.cost_ensemble);
         // Contrastive distances on the target grid.
         let (m, k) = (hp.subset, hp.k);
         let mut grid = std::mem::take(&mut self.w.grid);
         q_grid_input(&zbar, b.beh, b.anchors, m, k, zd, ad, &mut grid);
-        let qg = self.q_agg_target(&grid, b.anchors.len() * k * m);
+        let qg = self.q_agg_target(&grid, b.anchors.len() * k * m, hp.cost_ensemble);
         let nb = neighbourhood(&qg, b.anchors, k, m);
         self.w.grid = grid;
         self.w.zbar = zbar;
@@ -434,6 +435,7 @@ mod tests {
             delta: 0.7,
             lr: 1e-3,
             tau: 0.005,
+            cost_ensemble: CostEnsemble::Max,
         };
         let s = normal(rows * obs, &mut g);
         let s2 = normal(rows * obs, &mut g);
@@ -496,13 +498,16 @@ mod tests {
         let online = CostStack::new(obs, act, &enc, ch, &mut g, &dev);
         let target =
             crate::algo::nn::ema::update(online.valid(), &CostStack::new(obs, act, &enc, ch, &mut g, &plain), 0.3);
-        let (loss, parts) = cost_loss(&online, &target, batch(&h), &hp, &dev, &plain);
-        let grads = loss.backward();
-        let burn_grad = grads_of(&online, &grads);
-        let mut fast = FastStack::cost(&online, &target, dims).unwrap();
         cb.signal = &h;
-        let ours = fast.loss_and_grad(&cb, &hp);
-        check(fast.grad(), &burn_grad, &ours, &parts, "cost");
+        for e in [CostEnsemble::Max, CostEnsemble::Mean] {
+            let hp = Hyper { cost_ensemble: e, ..hp };
+            let (loss, parts) = cost_loss(&online, &target, batch(&h), &hp, &dev, &plain);
+            let grads = loss.backward();
+            let burn_grad = grads_of(&online, &grads);
+            let mut fast = FastStack::cost(&online, &target, dims).unwrap();
+            let ours = fast.loss_and_grad(&cb, &hp);
+            check(fast.grad(), &burn_grad, &ours, &parts, &format!("cost, {e:?}"));
+        }
         let _ = online.num_params();
     }
 }

@@ -3,6 +3,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
+use crate::algo::iql::CostEnsemble;
 use crate::algo::nn::encoder::{Encoder, EncoderShape};
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::rng::Rng;
@@ -58,5 +59,10 @@ impl CostStack {
     /// max_k Q_k([z, a]) (pessimistic for cost).
     pub fn q_agg(&self, za: Tensor<2>) -> Tensor<2> {
         self.q[0].forward(za.clone()).max_pair(self.q[1].forward(za))
+    }
+
+    /// The Q heads combined as the V heads' training target.
+    pub fn q_target(&self, za: Tensor<2>, e: CostEnsemble) -> Tensor<2> {
+        e.combine_tensor(self.q[0].forward(za.clone()), self.q[1].forward(za))
     }
 }

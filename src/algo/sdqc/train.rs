@@ -478,6 +478,7 @@ impl Trainer for Sdqc {
                 delta: p2.delta,
                 lr: p2.lr,
                 tau: c.tau,
+                cost_ensemble: p2.cost_ensemble,
             };
             let (pr, pc): ([f64; 3], [f64; 4]) = if let Some((fr, fc)) = &mut nets.fast {
                 let (s_h, s2_h, a_h) = (&mut s_buf, &mut s2_buf, &mut a_buf);
