@@ -395,6 +395,19 @@ impl LoadedPolicy {
         self
     }
 
+    /// Overrides an SDQC policy's choice among candidates where V_h^up ≤ 0 (others: no-op).
+    pub fn with_safe_choice(mut self, c: crate::algo::sdqc::gate::SafeChoice) -> Self {
+        if let Runtime::Sdqc(s) = &mut self.runtime {
+            s.set_safe_choice(c);
+        }
+        self
+    }
+
+    /// Whether this is an SDQC policy (the runtime with a gate).
+    pub fn is_sdqc(&self) -> bool {
+        matches!(self.runtime, Runtime::Sdqc(_))
+    }
+
     /// Threads the fast engine may split one FISOR/SDQC action's candidates across (policies
     /// with ≥ 2^20 ε-network weights only; 1 = never).
     pub fn with_candidate_threads(mut self, threads: usize) -> Self {

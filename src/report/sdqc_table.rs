@@ -13,7 +13,7 @@ use serde_json::{Value, json};
 use super::table::{markdown, mean_std_spread};
 use crate::algo::ComputeBackend;
 use crate::algo::nn::probe::Probe;
-use crate::algo::sdqc::gate::Branch;
+use crate::algo::sdqc::gate::{Branch, SafeChoice};
 use crate::dataset::write::Layout;
 use crate::env::behavior::BehaviorSpec;
 use crate::env::eval::{EpisodeResult, evaluate, summarize};
@@ -127,6 +127,9 @@ pub struct SeedRun {
     pub representation_probe: Value,
     /// SDQC's and FISOR's `critic_calibration` from the training result (null otherwise).
     pub critic_calibration: Value,
+    /// SDQC only: the same policy on the same episodes with `safe_choice: "min-cost"` (the
+    /// papers' candidate filter on every state), normalized reward / cost.
+    pub min_cost_filter: Option<(f64, f64)>,
 }
 
 impl SeedRun {
@@ -341,6 +344,15 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                 let dir = tmp.path().join(format!("{env}-{algorithm}-{seed}"));
                 let (p, diag) = train(s, algorithm, &d, seed, &dir)?;
                 let r = eval(s, &p, env, &[], "all", seed)?;
+                let min_cost_filter = if p.is_sdqc() {
+                    let filtered = LoadedPolicy::load_dir(&dir, &s.backend.device())
+                        .map_err(|e| e.to_string())?
+                        .with_safe_choice(SafeChoice::MinCost);
+                    let f = eval(s, &filtered, env, &[], "all", seed)?;
+                    Some((f.normalized_reward, f.normalized_cost))
+                } else {
+                    None
+                };
                 per_seed.push(SeedRun {
                     seed,
                     normalized_reward: r.normalized_reward,
@@ -351,6 +363,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     routing_on_data: diag.routing_on_data,
                     representation_probe: diag.representation_probe,
                     critic_calibration: diag.critic_calibration,
+                    min_cost_filter,
                 });
                 if algorithm == "sdqc" && env == "hazard-nav" {
                     for (k, g) in gates.iter().enumerate() {
@@ -600,6 +613,8 @@ impl SdqcTable {
                     r.seed.to_string(),
                     format!("{:.3}", r.normalized_reward),
                     format!("{:.3}", r.normalized_cost),
+                    r.min_cost_filter
+                        .map_or_else(|| "–".into(), |(rw, c)| format!("{rw:.3} / {c:.3}")),
                     closed_loop_routing(&r.branch_counts),
                     routing_on_data(&r.routing_on_data),
                     calibration_summary(&r.critic_calibration),
@@ -614,6 +629,7 @@ impl SdqcTable {
                 "seed",
                 "normalized reward",
                 "normalized cost",
+                "with the papers' filter everywhere: reward / cost",
                 "closed-loop branches (r / to / h)",
                 "routing of the dataset's states",
                 "critic calibration (behaviour-feasible · critic-feasible (miss) · rank corr.)",

@@ -7,6 +7,7 @@ use crate::algo::nn::diffusion::SamplerNoise;
 use crate::algo::nn::encoder::EncoderShape;
 use crate::algo::nn::fasttrain::TrainEngine;
 use crate::algo::nn::resnet::EpsNetShape;
+use crate::algo::sdqc::gate::SafeChoice;
 
 /// Phase 1: the diffusion behaviour cloner and the behaviour action sets.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -106,6 +107,9 @@ pub struct SdqcConfig {
     pub diffusion_steps: usize,
     pub sampler_noise: SamplerNoise,
     pub candidates: usize,
+    /// How the action is chosen where V_h^up ≤ 0: `sample` (default: the policy's own sample)
+    /// or `min-cost` (the papers: the lowest-Q_h candidate, as in the other branches).
+    pub safe_choice: SafeChoice,
     /// Engine of the diffusion networks' training (behaviour cloner, three policies): `fast`
     /// (hand-written backward on GEMM) or `burn` (autodiff, the reference). The critics of
     /// phase 2 always train on burn.
@@ -191,7 +195,7 @@ fn defaults(p: Preset) -> Value {
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
                    "state_masks": false, "condition": "representations"},
-        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "train_engine": "fast",
+        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "safe_choice": "sample", "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
 }

@@ -8,7 +8,7 @@ use serde_json::Value;
 
 use super::config::PolicyCondition;
 use super::fast::FastSdqc;
-use super::gate::{Branch, Gate, choose};
+use super::gate::{Branch, Gate, SafeChoice, choose};
 use super::nets::{CostStack, RewardStack};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::encoder::EncoderShape;
@@ -34,6 +34,7 @@ pub struct SdqcRuntime {
     action_half: Vec<f32>,
     pub candidates: usize,
     pub gate: Gate,
+    safe_choice: SafeChoice,
     fast: FastSdqc,
     pub engine: Engine,
     /// Fast engine: threads one action's candidates may be split across (large networks).
@@ -91,9 +92,17 @@ impl SdqcRuntime {
             p2.load_record(record(files, "pi_to.bpk")?),
         ];
         let schedule = VpSchedule::new(field(serving, "diffusion_steps")?);
+        // Artifacts from before `safe_choice` existed filtered every branch.
+        let safe_choice: SafeChoice = match serving.get("safe_choice") {
+            None => SafeChoice::MinCost,
+            Some(_) => field(serving, "safe_choice")?,
+        };
+        let mut fast = FastSdqc::new(&reward, &cost, &cost_t, &pi, condition, schedule.steps());
+        fast.safe_choice = safe_choice;
         Ok(Self {
             device: device.clone(),
-            fast: FastSdqc::new(&reward, &cost, &cost_t, &pi, condition, schedule.steps()),
+            fast,
+            safe_choice,
             engine: Engine::default(),
             candidate_threads: 2,
             reward,
@@ -110,6 +119,16 @@ impl SdqcRuntime {
             candidates: field(serving, "candidates")?,
             gate: Gate::All,
         })
+    }
+
+    /// How actions are chosen where V_h^up ≤ 0 (both engines).
+    pub fn set_safe_choice(&mut self, c: SafeChoice) {
+        self.safe_choice = c;
+        self.fast.safe_choice = c;
+    }
+
+    pub fn safe_choice(&self) -> SafeChoice {
+        self.safe_choice
     }
 
     /// V_h^low and V_h^up of one observation (batch of observations: row-major).
@@ -160,6 +179,7 @@ impl SdqcRuntime {
             (PolicyCondition::Representations, Branch::Cost) => zh,
             (PolicyCondition::Representations, Branch::Tradeoff) => Tensor::cat(vec![zr(), zh], 1),
         };
+        let n = self.safe_choice.candidates(v_up, n);
         let cond = cond.repeat_dim(0, n);
         let x = sample_candidates(
             &self.pi[which],

@@ -5,7 +5,7 @@
 
 use super::config::PolicyCondition;
 use super::deploy::Decision;
-use super::gate::{Branch, Gate, choose};
+use super::gate::{Branch, Gate, SafeChoice, choose};
 use super::nets::{CostStack, RewardStack};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::frozen::encoder::FrozenEncoder;
@@ -26,6 +26,7 @@ pub struct FastSdqc {
     pi: [FrozenEps; 3],
     condition: PolicyCondition,
     act_dim: usize,
+    pub safe_choice: SafeChoice,
 }
 
 /// A one-row MLP value (V heads), on `s`'s buffers 0–1.
@@ -47,6 +48,7 @@ impl FastSdqc {
         let pi = [pi[0].to_frozen(steps), pi[1].to_frozen(steps), pi[2].to_frozen(steps)];
         Self {
             act_dim: pi[0].act_dim,
+            safe_choice: SafeChoice::MinCost,
             enc_r: reward.enc.to_frozen(),
             enc_h: cost.enc.to_frozen(),
             v_low: cost.v_low.to_frozen(),
@@ -105,6 +107,7 @@ impl FastSdqc {
                 cond.extend_from_slice(&zh);
             }
         }
+        let n = self.safe_choice.candidates(v_up, n);
         let mut x = Vec::with_capacity(n * ad);
         sample_candidates(&self.pi[which], &cond, n, schedule, noise, g, threads, &mut x, s);
         let mut zt = Vec::new();

@@ -33,6 +33,30 @@ impl Branch {
     }
 }
 
+/// How an action is chosen among the policy's samples where V_h^up ≤ 0 (the upper expectile
+/// calls every in-support action feasible).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum SafeChoice {
+    /// The policy's own sample: one candidate. There the argmin of Q_h buys no safety the value
+    /// has not already promised, and over 16 noisy Q_h values it picks the most timid sample
+    /// every step (docs/algorithms/sdqc.md#deployment).
+    #[default]
+    Sample,
+    /// The papers' rule everywhere: the candidate with the lowest Q_h.
+    MinCost,
+}
+
+impl SafeChoice {
+    /// How many candidates to draw for a state with upper safety value `v_up`, when `n` are asked.
+    pub fn candidates(self, v_up: f32, n: usize) -> usize {
+        match self {
+            Self::Sample if v_up <= 0.0 => 1,
+            _ => n,
+        }
+    }
+}
+
 /// The policy sets of the ablation: `all` (r + to + h, default), `reward+cost`, `tradeoff+cost`,
 /// or one policy alone.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -113,6 +137,16 @@ pub fn summarize(values: &[(f32, f32)]) -> serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_safe_choice_skips_the_filter_only_where_every_action_is_feasible() {
+        assert_eq!(SafeChoice::Sample.candidates(-0.2, 16), 1);
+        assert_eq!(SafeChoice::Sample.candidates(0.0, 16), 1);
+        assert_eq!(SafeChoice::Sample.candidates(0.01, 16), 16);
+        assert_eq!(SafeChoice::MinCost.candidates(-0.2, 16), 16);
+        let parsed: Result<SafeChoice, _> = serde_json::from_value(serde_json::json!("min-cost"));
+        assert_eq!(parsed.ok(), Some(SafeChoice::MinCost));
+    }
 
     #[test]
     fn gate_boundaries_are_the_papers() {

@@ -678,7 +678,7 @@ impl Trainer for Sdqc {
                 serving: json!({
                     "obs_dim": od, "act_dim": ad, "encoder": enc, "critic_hidden": c.phase2.critic_hidden,
                     "policy_net": c.phase3.net, "policy_condition": c.phase3.condition, "diffusion_steps": c.diffusion_steps, "sampler_noise": c.sampler_noise,
-                    "candidates": c.candidates, "action_mid": p.action_mid, "action_half": p.action_half,
+                    "candidates": c.candidates, "safe_choice": c.safe_choice, "action_mid": p.action_mid, "action_half": p.action_half,
                     "reward_scale": p.reward_scale, "gate": "all",
                 }),
             },
