@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use serde_json::json;
 use warden::algo::sdqc::SdqcRuntime;
-use warden::algo::sdqc::gate::{Gate, choose};
+use warden::algo::sdqc::gate::{Gate, SafeChoice, choose};
 
 fn artifact(server: &TestServer, policy: &str) -> (warden::policy::artifact::Manifest, warden::algo::NamedBlobs) {
     warden::policy::artifact::read_dir(&server.dir.path().join("policies").join(policy)).expect("artifact verifies")
@@ -108,8 +108,15 @@ async fn sdqc_trains_three_phases_resumes_at_boundaries_and_deploys() {
     let obs = env.reset(3);
     let d = rt.deploy(&obs, 16, Gate::All, &mut warden::rng::rng(1));
     assert_eq!(d.branch, choose(d.v_up, d.v_low, Gate::All));
-    assert_eq!(d.candidates.len(), 16);
+    // Where V_h^up ≤ 0 the default draws the policy's own sample; elsewhere 16 candidates.
+    let want = if d.v_up <= 0.0 { 1 } else { 16 };
+    assert_eq!(d.candidates.len(), want, "v_up {}", d.v_up);
     assert_eq!(d.q_h, d.candidates.iter().map(|c| c.1).fold(f32::INFINITY, f32::min));
+    let mut filtered = SdqcRuntime::load(&m.serving, &files, &burn::tensor::Device::flex()).expect("runtime");
+    filtered.set_safe_choice(SafeChoice::MinCost);
+    let f = filtered.deploy(&obs, 16, Gate::All, &mut warden::rng::rng(1));
+    assert_eq!(f.candidates.len(), 16, "the papers' filter everywhere");
+    assert_eq!(f.q_h, f.candidates.iter().map(|c| c.1).fold(f32::INFINITY, f32::min));
     assert!(d.action.iter().all(|a| (-1.0..=1.0).contains(a)));
     assert_eq!(
         rt.deploy(&obs, 16, Gate::All, &mut warden::rng::rng(1)),
