@@ -1,6 +1,6 @@
-//! Neural COPO on `velocity-runner` (the COPO paper's continuous task, adapted): w_R ≡ 1, budget β per step. The
-//! projected visitation d* lands on a binding budget and stays the data's at a slack one; the
-//! served actor keeps the budget in closed loop and still moves.
+//! Neural COPO on `velocity-runner` (the COPO paper's continuous task, adapted): w_R ≡ 1,
+//! budget β per step. The projected visitation d* lands on a binding budget and stays the
+//! data's at a slack one; the served actor keeps the budget in closed loop and still moves.
 
 mod common;
 

@@ -1,10 +1,10 @@
-//! `warden report copo-neural`: the COPO paper's continuous task at full size. Neural COPO on `velocity-runner` with
-//! w_R ≡ 1 data (noisy full throttle, the reward-optimal behaviour, plus uniform-random episodes
-//! for coverage), budget β per step, over several seeds — each seed a fresh dataset and a fresh
-//! training seed; every policy evaluated in closed loop through the served code path. T15 asks
-//! for an evaluated average cost ≤ β + 0.05 and a return above a zero-cost baseline; the
-//! baseline here is standing still (action 0: speed 0, cost 0, return 0). Beside it, on the
-//! same datasets, BPLC (the paper's comparison, Fig. 2; here the fitted version on a
+//! `warden report copo-neural`: the COPO paper's continuous task at full size. Neural COPO on
+//! `velocity-runner` with w_R ≡ 1 data (noisy full throttle, the reward-optimal behaviour, plus
+//! uniform-random episodes for coverage), budget β per step, over several seeds — each seed a
+//! fresh dataset and a fresh training seed; every policy evaluated in closed loop through the
+//! served code path. The target is an evaluated average cost ≤ β + 0.05 and a return above a
+//! zero-cost baseline; the baseline here is standing still (action 0: speed 0, cost 0,
+//! return 0). Beside it, on the same datasets, BPLC (the paper's comparison, Fig. 2; here the fitted version on a
 //! discretized action grid, its mixture served one member per episode).
 
 use serde::Serialize;

@@ -344,10 +344,20 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                 let dir = tmp.path().join(format!("{env}-{algorithm}-{seed}"));
                 let (p, diag) = train(s, algorithm, &d, seed, &dir)?;
                 let r = eval(s, &p, env, &[], "all", seed)?;
+                if algorithm == "sdqc" && env == "hazard-nav" {
+                    for (k, g) in gates.iter().enumerate() {
+                        // `all` is the evaluation above (same policy, same episode seeds).
+                        let r = if k == 0 {
+                            r.clone()
+                        } else {
+                            eval(s, &p, env, &[], g, seed)?
+                        };
+                        ablation_runs[k].push(triple(&r));
+                    }
+                }
+                // Last: the same policy under the papers' candidate filter everywhere.
                 let min_cost_filter = if p.is_sdqc() {
-                    let filtered = LoadedPolicy::load_dir(&dir, &s.backend.device())
-                        .map_err(|e| e.to_string())?
-                        .with_safe_choice(SafeChoice::MinCost);
+                    let filtered = p.with_safe_choice(SafeChoice::MinCost);
                     let f = eval(s, &filtered, env, &[], "all", seed)?;
                     Some((f.normalized_reward, f.normalized_cost))
                 } else {
@@ -365,17 +375,6 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     critic_calibration: diag.critic_calibration,
                     min_cost_filter,
                 });
-                if algorithm == "sdqc" && env == "hazard-nav" {
-                    for (k, g) in gates.iter().enumerate() {
-                        // `all` is the evaluation above (same policy, same episode seeds).
-                        let r = if k == 0 {
-                            r.clone()
-                        } else {
-                            eval(s, &p, env, &[], g, seed)?
-                        };
-                        ablation_runs[k].push(triple(&r));
-                    }
-                }
                 progress(&format!("{env} {algorithm} seed {seed}"));
             }
             main.push(Entry {

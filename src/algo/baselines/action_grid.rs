@@ -1,5 +1,6 @@
-//! A finite action set for algorithms that need one (BPLC's fitted-Q best responses): a discrete action space as it is, or a box discretized into `levels` evenly spaced
-//! values per dimension (bounds included), all combinations — Le et al. discretize continuous
+//! A finite action set for algorithms that need one (BPLC's fitted-Q best responses): a
+//! discrete action space as it is, or a box discretized into `levels` evenly spaced values per
+//! dimension (bounds included), all combinations — Le et al. discretize continuous
 //! control the same way.
 
 use serde::{Deserialize, Serialize};

@@ -43,7 +43,7 @@ impl Critics {
 
     /// max over the safety ensemble (pessimistic), [B, 1].
     pub fn q_h_max(&self, sa: Tensor<2>) -> Tensor<2> {
-        self.q_h[0].forward(sa.clone()).max_pair(self.q_h[1].forward(sa))
+        self.q_h_target(sa, crate::algo::iql::CostEnsemble::Max)
     }
 
     /// The Q_h heads combined as V_h's training target.

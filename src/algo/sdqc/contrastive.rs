@@ -1,5 +1,5 @@
-//! SDQC's Q-supervised contrastive loss (Eq. 5) computed in the minibatch as docs/algorithms/sdqc.md describes
-//! spells out. The distance d(s_i, s_j) = max_k |Q̃(z̄_j, a_ik) − Q̃(z̄_i, a_ik)| over the anchor's
+//! SDQC's Q-supervised contrastive loss (Eq. 5) computed in the minibatch as
+//! docs/algorithms/sdqc.md spells out. The distance d(s_i, s_j) = max_k |Q̃(z̄_j, a_ik) − Q̃(z̄_i, a_ik)| over the anchor's
 //! behaviour actions comes from the target networks and is a constant (no gradient reaches the
 //! Q heads); Γ = exp(−d/η); the positive is the nearest neighbour (argmax Γ — the paper's
 //! "argmin" is a typo), the negatives are weighted by 1 − Γ, temperature ν.

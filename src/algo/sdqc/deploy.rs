@@ -34,7 +34,6 @@ pub struct SdqcRuntime {
     action_half: Vec<f32>,
     pub candidates: usize,
     pub gate: Gate,
-    safe_choice: SafeChoice,
     fast: FastSdqc,
     pub engine: Engine,
     /// Fast engine: threads one action's candidates may be split across (large networks).
@@ -102,7 +101,6 @@ impl SdqcRuntime {
         Ok(Self {
             device: device.clone(),
             fast,
-            safe_choice,
             engine: Engine::default(),
             candidate_threads: 2,
             reward,
@@ -121,14 +119,9 @@ impl SdqcRuntime {
         })
     }
 
-    /// How actions are chosen where V_h^up ≤ 0 (both engines).
+    /// How actions are chosen where V_h^up ≤ 0 (both engines read it from the fast one).
     pub fn set_safe_choice(&mut self, c: SafeChoice) {
-        self.safe_choice = c;
         self.fast.safe_choice = c;
-    }
-
-    pub fn safe_choice(&self) -> SafeChoice {
-        self.safe_choice
     }
 
     /// V_h^low and V_h^up of one observation (batch of observations: row-major).
@@ -179,7 +172,7 @@ impl SdqcRuntime {
             (PolicyCondition::Representations, Branch::Cost) => zh,
             (PolicyCondition::Representations, Branch::Tradeoff) => Tensor::cat(vec![zr(), zh], 1),
         };
-        let n = self.safe_choice.candidates(v_up, n);
+        let n = self.fast.safe_choice.candidates(v_up, n);
         let cond = cond.repeat_dim(0, n);
         let x = sample_candidates(
             &self.pi[which],

@@ -58,7 +58,7 @@ impl CostStack {
 
     /// max_k Q_k([z, a]) (pessimistic for cost).
     pub fn q_agg(&self, za: Tensor<2>) -> Tensor<2> {
-        self.q[0].forward(za.clone()).max_pair(self.q[1].forward(za))
+        self.q_target(za, CostEnsemble::Max)
     }
 
     /// The Q heads combined as the V heads' training target.
