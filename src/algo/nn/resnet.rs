@@ -2,10 +2,10 @@
 //! t → learnable Fourier features → MLP(cond, cond) with Mish; x = [a_t, s, cond] → Dense(H);
 //! blocks × { r = x; dropout; LayerNorm; Dense(4H); Mish; Dense(H); x = r + x } → Mish → Dense(A).
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::mish;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use super::fourier::FourierFeatures;
@@ -71,6 +71,33 @@ impl EpsNet {
             blocks,
             out: linear(h, action_dim, rng, device),
         }
+    }
+
+    /// This network as it reads a raw conditioning row s when it was trained on
+    /// (s − shift) ⊙ scale: the map folded into the input layer's rows of s and its bias (exact
+    /// up to rounding), so whoever serves it passes s unchanged.
+    pub fn fold_condition(mut self, action_dim: usize, shift: &[f32], scale: &[f32]) -> Self {
+        let weight = self.input.weight.val();
+        let (dims, device) = (weight.dims(), weight.device());
+        let h = dims[1];
+        let mut w = host(weight);
+        let mut b = match &self.input.bias {
+            Some(b) => host(b.val()),
+            None => vec![0.0; h],
+        };
+        for (i, (&m, &k)) in shift.iter().zip(scale).enumerate() {
+            let row = &mut w[(action_dim + i) * h..(action_dim + i + 1) * h];
+            for (bj, wj) in b.iter_mut().zip(row.iter_mut()) {
+                *wj *= k;
+                *bj -= m * *wj;
+            }
+        }
+        self.input.weight = Param::initialized(self.input.weight.id, tensor2(w, dims, &device));
+        self.input.bias = self
+            .input
+            .bias
+            .map(|p| Param::initialized(p.id, Tensor::from_data(TensorData::new(b, [h]), &device)));
+        self
     }
 
     pub fn blocks(&self) -> usize {
@@ -155,4 +182,52 @@ pub fn masks(net_blocks: usize, rows: usize, hidden: usize, p: f64, rng: &mut Rn
             .map(|_| tensor2(super::dropout_mask(rows * hidden, p, rng), [rows, hidden], device))
             .collect(),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Device, Tensor};
+
+    use super::{EpsNet, EpsNetShape};
+    use crate::algo::nn::{host, normal, tensor2};
+    use crate::rng::rng;
+
+    #[test]
+    fn a_folded_condition_map_reads_raw_rows_as_the_net_read_standardized_ones() {
+        let (ad, sd, rows) = (2, 3, 5);
+        let shape = EpsNetShape {
+            hidden: 16,
+            blocks: 2,
+            time_dim: 8,
+            cond_dim: 8,
+            dropout: 0.0,
+        };
+        let device = Device::flex();
+        let mut g = rng(3);
+        let net = EpsNet::new(ad, sd, &shape, &mut g, &device);
+        let (shift, scale) = ([0.5f32, -0.2, 0.0], [20.0f32, 4.0, 1.0]);
+        let raw: Vec<f32> = normal(rows * sd, &mut g).iter().map(|x| 0.5 + 0.05 * x).collect();
+        let standardized: Vec<f32> = raw
+            .chunks(sd)
+            .flat_map(|r| {
+                r.iter()
+                    .zip(&shift)
+                    .zip(&scale)
+                    .map(|((x, m), k)| (x - m) * k)
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let a = || tensor2(normal(rows * ad, &mut rng(4)), [rows, ad], &device);
+        let t = || tensor2(vec![0.0, 1.0, 2.0, 3.0, 4.0], [rows, 1], &device);
+        let s = |v: &Vec<f32>| -> Tensor<2> { tensor2(v.clone(), [rows, sd], &device) };
+        let want = host(net.forward(a(), s(&standardized), t(), &None));
+        let folded = net.fold_condition(ad, &shift, &scale);
+        let got = host(folded.forward(a(), s(&raw), t(), &None));
+        let worst = want.iter().zip(&got).map(|(w, g)| (w - g).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "folded net differs by {worst}");
+        assert!(
+            want.iter().any(|&w| w.abs() > 1e-3),
+            "a net that outputs zeros proves nothing"
+        );
+    }
 }

@@ -4,7 +4,7 @@ use serde_json::{Value, json};
 use crate::algo::config::{Preset, check_range, resolve};
 use crate::algo::iql::CostEnsemble;
 use crate::algo::nn::diffusion::SamplerNoise;
-use crate::algo::nn::encoder::EncoderShape;
+use crate::algo::nn::encoder::{EncoderKind, EncoderShape};
 use crate::algo::nn::fasttrain::TrainEngine;
 use crate::algo::nn::resnet::EpsNetShape;
 use crate::algo::sdqc::gate::SafeChoice;
@@ -32,7 +32,7 @@ pub struct Phase2 {
     pub steps: u64,
     pub batch: usize,
     pub lr: f64,
-    pub encoder: EncoderShape,
+    pub encoder: EncoderConfig,
     pub critic_hidden: usize,
     /// I: contrastive anchors per step.
     pub anchors: usize,
@@ -47,6 +47,77 @@ pub struct Phase2 {
     /// How the two Q_h heads combine into the V_h heads' target: `mean` (default) or `max`
     /// (the paper).
     pub cost_ensemble: CostEnsemble,
+}
+
+/// `phase2.encoder` as a job sets it: the encoder's shape, with `z_dim` a number or `"auto"`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderConfig {
+    pub kind: EncoderKind,
+    pub hidden: usize,
+    pub z_dim: ZDim,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub dropout: f64,
+    pub fourier_std: f64,
+}
+
+impl EncoderConfig {
+    /// The shape for observations of `obs_dim` dimensions (`z_dim` resolved).
+    pub fn shape(&self, obs_dim: usize) -> EncoderShape {
+        EncoderShape {
+            kind: self.kind,
+            hidden: self.hidden,
+            z_dim: self.z_dim.resolve(self.kind, obs_dim),
+            heads: self.heads,
+            head_dim: self.head_dim,
+            dropout: self.dropout,
+            fourier_std: self.fourier_std,
+        }
+    }
+}
+
+/// Dimension of z: fixed, or `"auto"` — the SDQC paper's rule, twice the observation's
+/// dimension for the MLP encoder and half of it for the ATN encoder (docs/algorithms/sdqc.md,
+/// "The representation's size").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "Value", into = "Value")]
+pub enum ZDim {
+    Auto,
+    Fixed(usize),
+}
+
+impl ZDim {
+    pub fn resolve(self, kind: EncoderKind, obs_dim: usize) -> usize {
+        match (self, kind) {
+            (Self::Fixed(z), _) => z,
+            (Self::Auto, EncoderKind::Mlp) => 2 * obs_dim,
+            (Self::Auto, EncoderKind::Atn) => obs_dim.div_ceil(2),
+        }
+    }
+}
+
+impl TryFrom<Value> for ZDim {
+    type Error = String;
+    fn try_from(v: Value) -> Result<Self, String> {
+        match &v {
+            Value::String(s) if s == "auto" => Ok(Self::Auto),
+            Value::Number(n) => match n.as_u64() {
+                Some(z @ 1..=4096) => Ok(Self::Fixed(z as usize)),
+                _ => Err(format!("{v} is not an integer in [1, 4096] or \"auto\"")),
+            },
+            _ => Err(format!("{v} is not an integer in [1, 4096] or \"auto\"")),
+        }
+    }
+}
+
+impl From<ZDim> for Value {
+    fn from(z: ZDim) -> Value {
+        match z {
+            ZDim::Auto => Value::from("auto"),
+            ZDim::Fixed(n) => Value::from(n),
+        }
+    }
 }
 
 /// What the three phase-3 policies are conditioned on.
@@ -90,6 +161,9 @@ pub struct Phase3 {
     pub state_masks: bool,
     /// `representations` (the paper) or `state` (ablation: the raw observation).
     pub condition: PolicyCondition,
+    /// Train each policy on its conditioning standardized over the dataset (per dimension mean
+    /// 0, spread 1), folded into the exported network; `false` feeds it raw.
+    pub standardize_condition: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -135,7 +209,7 @@ fn defaults(p: Preset) -> Value {
             150,
             64,
             32,
-            8,
+            json!(8),
             32,
             4,
             16,
@@ -153,7 +227,7 @@ fn defaults(p: Preset) -> Value {
             5_000,
             256,
             64,
-            16,
+            json!(16),
             64,
             4,
             64,
@@ -171,7 +245,7 @@ fn defaults(p: Preset) -> Value {
             500_000,
             512,
             256,
-            32,
+            json!("auto"),
             256,
             8,
             512,
@@ -194,7 +268,7 @@ fn defaults(p: Preset) -> Value {
                    "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta, "cost_ensemble": "mean"},
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
-                   "state_masks": false, "condition": "representations"},
+                   "state_masks": false, "condition": "representations", "standardize_condition": false},
         "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "safe_choice": "sample", "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
@@ -214,7 +288,6 @@ impl SdqcConfig {
         check_range("phase1.chunk", c.phase1.chunk, 1, 1 << 20)?;
         check_range("phase2.subset", c.phase2.subset, 2, c.phase2.batch)?;
         check_range("phase2.anchors", c.phase2.anchors, 1, c.phase2.subset)?;
-        check_range("phase2.encoder.z_dim", c.phase2.encoder.z_dim, 1, 4096)?;
         check_range("phase2.encoder.hidden", c.phase2.encoder.hidden, 1, 8192)?;
         check_range("phase2.critic_hidden", c.phase2.critic_hidden, 1, 8192)?;
         check_range("diffusion_steps", c.diffusion_steps, 1, 1000)?;
@@ -287,6 +360,23 @@ mod tests {
         for (preset, delta) in [("tiny", 1.0), ("cpu-small", 0.1), ("paper", 1.0)] {
             let parsed = SdqcConfig::parse(&json!({"preset": preset}));
             assert_eq!(parsed.map(|(c, _)| c.phase2.delta), Ok(delta), "{preset}");
+        }
+    }
+
+    #[test]
+    fn z_dim_is_a_number_or_auto() {
+        use super::ZDim;
+        use crate::algo::nn::encoder::EncoderKind::{Atn, Mlp};
+        let parsed = SdqcConfig::parse(&json!({"phase2": {"encoder": {"z_dim": "auto"}}}));
+        let (c, echo) = parsed.unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(c.phase2.encoder.z_dim, ZDim::Auto);
+        assert_eq!(echo["phase2"]["encoder"]["z_dim"], json!("auto"));
+        assert_eq!(c.phase2.encoder.shape(34).z_dim, 68);
+        assert_eq!(ZDim::Auto.resolve(Atn, 7), 4);
+        assert_eq!(ZDim::Fixed(16).resolve(Mlp, 34), 16);
+        for bad in [json!(0), json!("big"), json!(1.5), json!(5000)] {
+            let e = refusal(json!({"phase2": {"encoder": {"z_dim": bad}}}));
+            assert!(e.contains("`phase2.encoder.z_dim`") && e.contains("or \"auto\""), "{e}");
         }
     }
 

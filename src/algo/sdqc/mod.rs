@@ -2,6 +2,7 @@
 //! representations, built on FISOR (docs/algorithms/sdqc.md): three training phases and the
 //! gated deployment function.
 
+mod condition;
 mod config;
 pub mod contrastive;
 pub mod critic_losses;

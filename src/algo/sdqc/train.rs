@@ -15,6 +15,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use super::condition;
 use super::config::{PolicyCondition, SdqcConfig};
 use super::critic_losses::{StackBatch, cost_loss, reward_loss};
 use super::fast_critics::{CriticBatch, FastStack, Hyper};
@@ -314,7 +315,8 @@ impl Trainer for Sdqc {
         let plain = ctx.device();
         let dev = plain.clone().autodiff();
         let (od, ad, n) = (p.obs_dim, p.act_dim, p.len());
-        let (enc, zd, k) = (c.phase2.encoder, c.phase2.encoder.z_dim, c.phase1.behaviour_actions);
+        let enc = c.phase2.encoder.shape(od);
+        let (zd, k) = (enc.z_dim, c.phase1.behaviour_actions);
         let mut g = rng(self.seed);
         let eng = c.train_engine;
         let bc = EpsLearner::new(
@@ -564,14 +566,26 @@ impl Trainer for Sdqc {
             (&nets.reward_t, &nets.cost_t),
             &plain,
         );
-        let table = values.eval_all(&p.observations, &p.actions, n);
+        let mut table = values.eval_all(&p.observations, &p.actions, n);
+        // Conditioning standardized for training, folded back into the exported networks.
+        let fitted = condition::fit(p3.condition, &table.zr, &table.zh, zd, &p.observations, od);
+        let policy_inputs = condition::summary(&fitted, p3.standardize_condition);
+        let norms = p3.standardize_condition.then_some(fitted);
+        let mut cond_obs = p.observations.clone();
+        if let Some([r, h, _]) = &norms {
+            r.apply(&mut table.zr);
+            h.apply(&mut table.zh);
+            if p3.condition == PolicyCondition::State {
+                r.apply(&mut cond_obs);
+            }
+        }
         let mut pi_masks: [HostMasks; 3] = Default::default();
         while state.phase == 3 && state.step < p3.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
             let g = &mut state.rng;
             let bs = p3.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            Prepared::gather(&p.observations, od, &idx, &mut s_buf);
+            Prepared::gather(&cond_obs, od, &idx, &mut s_buf);
             Prepared::gather(&p.actions, ad, &idx, &mut a_buf);
             let Values {
                 zr,
@@ -662,8 +676,12 @@ impl Trainer for Sdqc {
                 checkpoint::module_bytes(&nets.cost_t.valid())?,
             ),
         ];
-        for (name, pi) in PI_NAMES.iter().zip(&nets.pi) {
-            files.push((format!("{name}.bpk"), checkpoint::module_bytes(&pi.ema_net()?.valid())?));
+        for (i, (name, pi)) in PI_NAMES.iter().zip(&nets.pi).enumerate() {
+            let mut net = pi.ema_net()?.valid();
+            if let Some(m) = &norms {
+                net = net.fold_condition(ad, &m[i].shift, &m[i].scale);
+            }
+            files.push((format!("{name}.bpk"), checkpoint::module_bytes(&net)?));
         }
         let (reward_v, cost_v) = (nets.reward.valid(), nets.cost.valid());
         let (gate_on_data, probe) = on_data::summarize(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, &plain);
@@ -683,7 +701,8 @@ impl Trainer for Sdqc {
                 }),
             },
             result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
-                           "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal}),
+                           "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal,
+                           "policy_inputs": policy_inputs}),
         })
     }
 }
