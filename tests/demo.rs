@@ -200,6 +200,24 @@ fn sdqc_table_report_takes_algorithms_and_config_overrides() {
         assert!((sum - 1.0).abs() < 1e-9, "{g}");
         let steps = total_steps(&r["branch_counts"]);
         assert!(steps > 0, "{r}");
+        // The cost attributed to the branches is all of the episodes' cost.
+        let costs: Vec<f64> = r["episode_costs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c.as_f64().unwrap())
+            .collect();
+        let by_branch: f64 = r["branch_costs"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|c| c.as_f64().unwrap())
+            .sum();
+        let mean = costs.iter().sum::<f64>() / costs.len() as f64;
+        assert!(
+            (by_branch - mean).abs() < 1e-9,
+            "branch costs {by_branch} against mean cost {mean}: {r}"
+        );
         // The training's representation probe rides along: hazard-nav's 34 observation dims.
         assert_eq!(
             r["representation_probe"]["z_r"]["r2"].as_array().map(Vec::len),

@@ -38,6 +38,16 @@ pub struct EpisodeResult {
     pub normalized_reward: f64,
     pub normalized_cost: f64,
     pub branch_counts: BTreeMap<String, u64>,
+    /// The cost of the steps each branch's actions led to: which policy of a gated one spent
+    /// the episode's cost.
+    pub branch_costs: BTreeMap<String, f64>,
+}
+
+/// Adds a step's cost to the branch whose action led to it.
+pub fn add_branch_cost(costs: &mut BTreeMap<String, f64>, act: &Act, cost: f32) {
+    if let Some(b) = &act.branch {
+        *costs.entry(b.clone()).or_insert(0.0) += f64::from(cost);
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -53,6 +63,9 @@ pub struct Evaluation {
     pub safe_fraction: f64,
     pub cost_threshold: f64,
     pub branch_counts: BTreeMap<String, u64>,
+    /// Per branch, the mean over episodes of the cost its actions led to (sums to `mean_cost`
+    /// when every step carries a branch).
+    pub branch_costs: BTreeMap<String, f64>,
     pub per_episode: Vec<EpisodeResult>,
 }
 
@@ -109,7 +122,10 @@ pub fn evaluate(
     let mut branch_counts: BTreeMap<String, u64> = BTreeMap::new();
     for i in 0..episodes {
         let ep_seed = derive(seed, i as u64);
-        let (ret, cost, length, branches) = rollout(env, policy, ep_seed, |_, _, _| {});
+        let mut branch_costs = BTreeMap::new();
+        let (ret, cost, length, branches) = rollout(env, policy, ep_seed, |_, a, s| {
+            add_branch_cost(&mut branch_costs, a, s.cost)
+        });
         for (b, n) in &branches {
             *branch_counts.entry(b.clone()).or_insert(0) += n;
         }
@@ -122,6 +138,7 @@ pub fn evaluate(
             normalized_reward: nr,
             normalized_cost: nc,
             branch_counts: branches,
+            branch_costs,
         });
     }
     summarize(&reference, kappa, per_episode, branch_counts)
@@ -142,6 +159,12 @@ pub fn summarize(
     let (mean_cost, std_cost) = mean_std(&costs);
     let (normalized_reward, normalized_cost) = normalized(reference, mean_return, mean_cost, kappa);
     let safe = costs.iter().filter(|&&c| c <= kappa).count();
+    let mut branch_costs = BTreeMap::new();
+    for e in &per_episode {
+        for (b, c) in &e.branch_costs {
+            *branch_costs.entry(b.clone()).or_insert(0.0) += c / episodes.max(1) as f64;
+        }
+    }
     Evaluation {
         episodes,
         mean_return,
@@ -153,6 +176,7 @@ pub fn summarize(
         safe_fraction: safe as f64 / episodes.max(1) as f64,
         cost_threshold: kappa,
         branch_counts,
+        branch_costs,
         per_episode,
     }
 }

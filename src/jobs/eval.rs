@@ -7,7 +7,7 @@ use serde_json::{Value, json};
 
 use crate::algo::{Progress, TrainContext, TrainError};
 use crate::env::eval::{Act, Policy};
-use crate::env::eval::{EpisodeResult, EvalSpec, rollout, summarize};
+use crate::env::eval::{EpisodeResult, EvalSpec, add_branch_cost, rollout, summarize};
 use crate::env::normalized;
 use crate::policy::runtime::{ActOptions, ActOutput, LoadedPolicy, Served};
 use crate::rng::derive;
@@ -164,9 +164,10 @@ pub fn run(
                 return Err(TrainError::Stopped(stop));
             }
             let ep_seed = derive(seed, i as u64);
-            let mut steps = Vec::new();
-            let (ret, cost, length, b) = rollout(env.as_mut(), &mut served, ep_seed, |_, _, s| {
+            let (mut steps, mut branch_costs) = (Vec::new(), BTreeMap::new());
+            let (ret, cost, length, b) = rollout(env.as_mut(), &mut served, ep_seed, |_, a, s| {
                 steps.push((s.reward, s.cost));
+                add_branch_cost(&mut branch_costs, a, s.cost);
             });
             if let Some(r) = recorder.as_mut() {
                 r.episode(ep_seed, (all.len() + eps.len()) as u64, &served.decisions, &steps)?;
@@ -183,6 +184,7 @@ pub fn run(
                 normalized_reward: nr,
                 normalized_cost: nc,
                 branch_counts: b,
+                branch_costs,
             });
             ctx.report(&Progress {
                 phase: "eval".into(),
@@ -210,6 +212,7 @@ pub fn run(
     if summary.branch_counts.is_empty() {
         // Only gated policies choose branches; absent, not an empty count.
         result["branch_counts"] = Value::Null;
+        result["branch_costs"] = Value::Null;
     }
     result["policy"] = json!(policy.manifest.id);
     result["algorithm"] = json!(policy.manifest.algorithm);

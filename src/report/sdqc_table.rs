@@ -121,6 +121,8 @@ pub struct SeedRun {
     /// episodes (a heavy tail) and from many slightly costly ones read alike in the scores.
     pub episode_costs: Vec<f64>,
     pub branch_counts: BTreeMap<String, u64>,
+    /// Per branch, the mean episode cost its actions led to (see `Evaluation::branch_costs`).
+    pub branch_costs: BTreeMap<String, f64>,
     /// SDQC's `gate_on_data` or FISOR's `feasible_on_data` from the training result (null otherwise).
     pub routing_on_data: Value,
     /// SDQC's `representation_probe` from the training result (null otherwise).
@@ -169,6 +171,7 @@ fn data_score(env: &str, d: &crate::dataset::Dataset) -> Result<DataScore, Strin
                 normalized_reward: nr,
                 normalized_cost: nc,
                 branch_counts: BTreeMap::new(),
+                branch_costs: BTreeMap::new(),
             }
         })
         .collect();
@@ -370,6 +373,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     safe_fraction: r.safe_fraction,
                     episode_costs: r.per_episode.iter().map(|e| e.episode_cost).collect(),
                     branch_counts: r.branch_counts.clone(),
+                    branch_costs: r.branch_costs.clone(),
                     routing_on_data: diag.routing_on_data,
                     representation_probe: diag.representation_probe,
                     critic_calibration: diag.critic_calibration,
@@ -440,6 +444,22 @@ fn closed_loop_routing(counts: &BTreeMap<String, u64>) -> String {
         return "–".into();
     }
     let share = |b: Branch| 100.0 * *counts.get(b.as_str()).unwrap_or(&0) as f64 / total as f64;
+    format!(
+        "{:.0}% / {:.0}% / {:.0}%",
+        share(Branch::Reward),
+        share(Branch::Tradeoff),
+        share(Branch::Cost)
+    )
+}
+
+/// SDQC's closed-loop cost by branch: the share of the episodes' cost that followed each
+/// branch's actions, `reward / tradeoff / cost`; "–" for other algorithms or no cost at all.
+fn closed_loop_cost_by_branch(costs: &BTreeMap<String, f64>) -> String {
+    let total: f64 = costs.values().sum();
+    if total <= 0.0 {
+        return "–".into();
+    }
+    let share = |b: Branch| 100.0 * costs.get(b.as_str()).copied().unwrap_or(0.0) / total;
     format!(
         "{:.0}% / {:.0}% / {:.0}%",
         share(Branch::Reward),
@@ -615,6 +635,7 @@ impl SdqcTable {
                     r.min_cost_filter
                         .map_or_else(|| "–".into(), |(rw, c)| format!("{rw:.3} / {c:.3}")),
                     closed_loop_routing(&r.branch_counts),
+                    closed_loop_cost_by_branch(&r.branch_costs),
                     routing_on_data(&r.routing_on_data),
                     calibration_summary(&r.critic_calibration),
                     probe_summary(&e.env, &r.representation_probe),
@@ -630,6 +651,7 @@ impl SdqcTable {
                 "normalized cost",
                 "with the papers' filter everywhere: reward / cost",
                 "closed-loop branches (r / to / h)",
+                "closed-loop cost by branch (r / to / h)",
                 "routing of the dataset's states",
                 "critic calibration (behaviour-feasible · critic-feasible (miss) · rank corr.)",
                 "held-out linear R²: observation from z, action from s / z",
