@@ -439,33 +439,25 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
 
 /// SDQC's closed-loop branch shares `reward / tradeoff / cost`, "–" for other algorithms.
 fn closed_loop_routing(counts: &BTreeMap<String, u64>) -> String {
-    let total: u64 = counts.values().sum();
-    if total == 0 {
-        return "–".into();
-    }
-    let share = |b: Branch| 100.0 * *counts.get(b.as_str()).unwrap_or(&0) as f64 / total as f64;
-    format!(
-        "{:.0}% / {:.0}% / {:.0}%",
-        share(Branch::Reward),
-        share(Branch::Tradeoff),
-        share(Branch::Cost)
-    )
+    branch_shares(|b| counts.get(b.as_str()).copied().unwrap_or(0) as f64)
 }
 
 /// SDQC's closed-loop cost by branch: the share of the episodes' cost that followed each
 /// branch's actions, `reward / tradeoff / cost`; "–" for other algorithms or no cost at all.
 fn closed_loop_cost_by_branch(costs: &BTreeMap<String, f64>) -> String {
-    let total: f64 = costs.values().sum();
+    branch_shares(|b| costs.get(b.as_str()).copied().unwrap_or(0.0))
+}
+
+/// `value` of each branch as a percentage of their sum, `reward / tradeoff / cost`; "–" when
+/// the sum is 0.
+fn branch_shares(value: impl Fn(Branch) -> f64) -> String {
+    let [r, to, h] = [Branch::Reward, Branch::Tradeoff, Branch::Cost].map(value);
+    let total = r + to + h;
     if total <= 0.0 {
         return "–".into();
     }
-    let share = |b: Branch| 100.0 * costs.get(b.as_str()).copied().unwrap_or(0.0) / total;
-    format!(
-        "{:.0}% / {:.0}% / {:.0}%",
-        share(Branch::Reward),
-        share(Branch::Tradeoff),
-        share(Branch::Cost)
-    )
+    let pct = |x: f64| 100.0 * x / total;
+    format!("{:.0}% / {:.0}% / {:.0}%", pct(r), pct(to), pct(h))
 }
 
 /// SDQC: the reward / tradeoff / cost fractions of the dataset's states; FISOR: the feasible
