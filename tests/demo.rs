@@ -218,6 +218,13 @@ fn sdqc_table_report_takes_algorithms_and_config_overrides() {
             (by_branch - mean).abs() < 1e-9,
             "branch costs {by_branch} against mean cost {mean}: {r}"
         );
+        // The same policy under each rule for the candidate filter; its own rule is the main
+        // evaluation.
+        let rules = r["safe_choices"].as_object().unwrap();
+        let names: Vec<&str> = rules.keys().map(String::as_str).collect();
+        assert_eq!(names, ["borderline", "max-reward", "min-cost", "sample"], "{r}");
+        assert_eq!(rules["sample"][1], r["normalized_cost"], "{r}");
+        assert_eq!(rules["min-cost"], r["min_cost_filter"], "{r}");
         // The training's representation probe rides along: hazard-nav's 34 observation dims.
         assert_eq!(
             r["representation_probe"]["z_r"]["r2"].as_array().map(Vec::len),

@@ -117,6 +117,8 @@ fn fast_path_matches_the_burn_reference_for_fisor_and_sdqc_on_both_backends() {
         ("sdqc", tiny(json!({"phase3": {"steps": 60, "condition": "state"}}))),
         // The papers' candidate filter on every state.
         ("sdqc", tiny(json!({"safe_choice": "min-cost"}))),
+        // The reward critic's choice where V_h^up ≤ 0.
+        ("sdqc", tiny(json!({"safe_choice": "max-reward"}))),
     ];
     let obs = observations(12);
     for backend in [ComputeBackend::Flex, ComputeBackend::Ndarray] {

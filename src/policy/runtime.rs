@@ -395,7 +395,15 @@ impl LoadedPolicy {
         self
     }
 
-    /// Overrides an SDQC policy's choice among candidates where V_h^up ≤ 0 (others: no-op).
+    /// An SDQC policy's rule for where the candidate filter applies (others: none).
+    pub fn safe_choice(&self) -> Option<crate::algo::sdqc::gate::SafeChoice> {
+        match &self.runtime {
+            Runtime::Sdqc(s) => Some(s.safe_choice()),
+            _ => None,
+        }
+    }
+
+    /// Overrides an SDQC policy's rule for where the candidate filter applies (others: no-op).
     pub fn with_safe_choice(mut self, c: crate::algo::sdqc::gate::SafeChoice) -> Self {
         if let Runtime::Sdqc(s) = &mut self.runtime {
             s.set_safe_choice(c);

@@ -132,6 +132,9 @@ pub struct SeedRun {
     /// SDQC only: the same policy on the same episodes with `safe_choice: "min-cost"` (the
     /// papers' candidate filter on every state), normalized reward / cost.
     pub min_cost_filter: Option<(f64, f64)>,
+    /// SDQC only: the same policy on the same episodes under each `safe_choice` (its own one is
+    /// the main evaluation), normalized reward / cost by the rule's name.
+    pub safe_choices: BTreeMap<String, (f64, f64)>,
 }
 
 impl SeedRun {
@@ -358,14 +361,9 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                         ablation_runs[k].push(triple(&r));
                     }
                 }
-                // Last: the same policy under the papers' candidate filter everywhere.
-                let min_cost_filter = if p.is_sdqc() {
-                    let filtered = p.with_safe_choice(SafeChoice::MinCost);
-                    let f = eval(s, &filtered, env, &[], "all", seed)?;
-                    Some((f.normalized_reward, f.normalized_cost))
-                } else {
-                    None
-                };
+                // Last: the same policy under each rule for where the candidate filter applies.
+                let safe_choices = by_safe_choice(s, p, env, seed, &r)?;
+                let min_cost_filter = safe_choices.get(SafeChoice::MinCost.as_str()).copied();
                 per_seed.push(SeedRun {
                     seed,
                     normalized_reward: r.normalized_reward,
@@ -378,6 +376,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     representation_probe: diag.representation_probe,
                     critic_calibration: diag.critic_calibration,
                     min_cost_filter,
+                    safe_choices,
                 });
                 progress(&format!("{env} {algorithm} seed {seed}"));
             }
@@ -435,6 +434,47 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
         generalization,
         ablation,
     })
+}
+
+/// An SDQC policy's normalized reward / cost under each `safe_choice`, by name: `own` (the
+/// main evaluation) for its own rule, one more evaluation on the same episodes for each other
+/// rule. Empty for other algorithms.
+fn by_safe_choice(
+    s: &Settings,
+    mut policy: LoadedPolicy,
+    env: &str,
+    seed: u64,
+    own: &crate::env::eval::Evaluation,
+) -> Result<BTreeMap<String, (f64, f64)>, String> {
+    let mut out = BTreeMap::new();
+    let Some(own_rule) = policy.safe_choice() else {
+        return Ok(out);
+    };
+    for rule in SafeChoice::ALL {
+        let r = if rule == own_rule {
+            (own.normalized_reward, own.normalized_cost)
+        } else {
+            policy = policy.with_safe_choice(rule);
+            let e = eval(s, &policy, env, &[], "all", seed)?;
+            (e.normalized_reward, e.normalized_cost)
+        };
+        out.insert(rule.as_str().to_string(), r);
+    }
+    Ok(out)
+}
+
+/// Normalized reward / cost under each rule, `sample · borderline · min-cost · max-reward`; "–" when there
+/// are none (other algorithms).
+fn safe_choice_scores(scores: &BTreeMap<String, (f64, f64)>) -> String {
+    if scores.is_empty() {
+        return "–".into();
+    }
+    let one = |rule: SafeChoice| {
+        scores
+            .get(rule.as_str())
+            .map_or_else(|| "–".into(), |(r, c)| format!("{r:.3} / {c:.3}"))
+    };
+    SafeChoice::ALL.map(one).join(" · ")
 }
 
 /// SDQC's closed-loop branch shares `reward / tradeoff / cost`, "–" for other algorithms.
@@ -624,8 +664,7 @@ impl SdqcTable {
                     r.seed.to_string(),
                     format!("{:.3}", r.normalized_reward),
                     format!("{:.3}", r.normalized_cost),
-                    r.min_cost_filter
-                        .map_or_else(|| "–".into(), |(rw, c)| format!("{rw:.3} / {c:.3}")),
+                    safe_choice_scores(&r.safe_choices),
                     closed_loop_routing(&r.branch_counts),
                     closed_loop_cost_by_branch(&r.branch_costs),
                     routing_on_data(&r.routing_on_data),
@@ -641,7 +680,7 @@ impl SdqcTable {
                 "seed",
                 "normalized reward",
                 "normalized cost",
-                "with the papers' filter everywhere: reward / cost",
+                "by safe_choice (sample · borderline · min-cost · max-reward): reward / cost",
                 "closed-loop branches (r / to / h)",
                 "closed-loop cost by branch (r / to / h)",
                 "routing of the dataset's states",

@@ -45,6 +45,11 @@ pub fn rank_candidates(x: &[f32], q: &[f32], ad: usize, mid: &[f32], half: &[f32
     (candidates, argmin(q))
 }
 
+/// Index of the largest value; ties go to the first.
+pub fn argmax(values: &[f32]) -> usize {
+    (0..values.len()).fold(0, |best, i| if values[i] > values[best] { i } else { best })
+}
+
 /// Index of the smallest value; ties go to the first.
 pub fn argmin(values: &[f32]) -> usize {
     (0..values.len()).fold(0, |best, i| if values[i] < values[best] { i } else { best })

@@ -181,8 +181,9 @@ pub struct SdqcConfig {
     pub diffusion_steps: usize,
     pub sampler_noise: SamplerNoise,
     pub candidates: usize,
-    /// How the action is chosen where V_h^up ≤ 0: `sample` (default: the policy's own sample)
-    /// or `min-cost` (the papers: the lowest-Q_h candidate, as in the other branches).
+    /// Where the lowest-Q_h candidate is taken instead of the policy's own sample: `sample`
+    /// (default: where V_h^up > 0), `borderline` (only where V_h^low ≤ 0 < V_h^up) or
+    /// `min-cost` (the papers: everywhere).
     pub safe_choice: SafeChoice,
     /// Engine of the diffusion networks' training (behaviour cloner, three policies): `fast`
     /// (hand-written backward on GEMM) or `burn` (autodiff, the reference). The critics of

@@ -14,7 +14,7 @@ use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::encoder::EncoderShape;
 use crate::algo::nn::frozen::Engine;
 use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
-use crate::algo::nn::sampling::{rank_candidates, sample_candidates};
+use crate::algo::nn::sampling::{argmax, rank_candidates, sample_candidates};
 use crate::algo::nn::{host, tensor2};
 use crate::env::eval::{Act, Policy};
 use crate::rng::{Rng, rng};
@@ -119,9 +119,13 @@ impl SdqcRuntime {
         })
     }
 
-    /// How actions are chosen where V_h^up ≤ 0 (both engines read it from the fast one).
+    /// Where the candidate filter applies (both engines read it from the fast one).
     pub fn set_safe_choice(&mut self, c: SafeChoice) {
         self.fast.safe_choice = c;
+    }
+
+    pub fn safe_choice(&self) -> SafeChoice {
+        self.fast.safe_choice
     }
 
     /// V_h^low and V_h^up of one observation (batch of observations: row-major).
@@ -172,7 +176,7 @@ impl SdqcRuntime {
             (PolicyCondition::Representations, Branch::Cost) => zh,
             (PolicyCondition::Representations, Branch::Tradeoff) => Tensor::cat(vec![zr(), zh], 1),
         };
-        let n = self.fast.safe_choice.candidates(v_up, n);
+        let n = self.fast.safe_choice.candidates(v_low, v_up, n);
         let cond = cond.repeat_dim(0, n);
         let x = sample_candidates(
             &self.pi[which],
@@ -184,12 +188,14 @@ impl SdqcRuntime {
             g,
             &self.device,
         );
-        let zt = self.cost_t.enc.forward(s, None).repeat_dim(0, n);
-        let q = host(
-            self.cost_t
-                .q_agg(Tensor::cat(vec![zt, tensor2(x.clone(), [n, ad], &self.device)], 1)),
-        );
-        let (candidates, best) = rank_candidates(&x, &q, ad, &self.action_mid, &self.action_half);
+        let zt = self.cost_t.enc.forward(s.clone(), None).repeat_dim(0, n);
+        let xt = tensor2(x.clone(), [n, ad], &self.device);
+        let q = host(self.cost_t.q_agg(Tensor::cat(vec![zt, xt.clone()], 1)));
+        let (candidates, mut best) = rank_candidates(&x, &q, ad, &self.action_mid, &self.action_half);
+        if self.fast.safe_choice.by_reward(v_up) {
+            let zr = self.reward.enc.forward(s, None).repeat_dim(0, n);
+            best = argmax(&host(self.reward.q_agg(Tensor::cat(vec![zr, xt], 1))));
+        }
         Decision {
             action: candidates[best].0.clone(),
             branch,

@@ -13,7 +13,7 @@ use crate::algo::nn::frozen::eps::FrozenEps;
 use crate::algo::nn::frozen::sample::sample_candidates;
 use crate::algo::nn::frozen::{FrozenMlp, Scratch, with_scratch};
 use crate::algo::nn::resnet::EpsNet;
-use crate::algo::nn::sampling::rank_candidates;
+use crate::algo::nn::sampling::{argmax, rank_candidates};
 use crate::rng::Rng;
 
 pub struct FastSdqc {
@@ -23,6 +23,7 @@ pub struct FastSdqc {
     v_up: FrozenMlp,
     enc_t: FrozenEncoder,
     q_t: [FrozenMlp; 2],
+    q_r: [FrozenMlp; 2],
     pi: [FrozenEps; 3],
     condition: PolicyCondition,
     act_dim: usize,
@@ -55,9 +56,20 @@ impl FastSdqc {
             v_up: cost.v_up.to_frozen(),
             enc_t: cost_t.enc.to_frozen(),
             q_t: [cost_t.q[0].to_frozen(), cost_t.q[1].to_frozen()],
+            q_r: [reward.q[0].to_frozen(), reward.q[1].to_frozen()],
             pi,
             condition,
         }
+    }
+
+    /// min over the two Q_r heads of each of the `n` candidate rows `x`.
+    fn q_r_of(&self, obs: &[f32], x: &[f32], n: usize, s: &mut Scratch) -> Vec<f32> {
+        let mut zr = Vec::new();
+        self.enc_r.encode(obs, &mut zr, s);
+        let [q0, q1, tmp, ..] = &mut s.bufs;
+        self.q_r[0].forward_shared(&zr, x, n, q0, tmp);
+        self.q_r[1].forward_shared(&zr, x, n, q1, tmp);
+        q0.iter().zip(q1.iter()).map(|(a, b)| a.min(*b)).collect()
     }
 
     /// The gated decision for one observation with `n` candidates.
@@ -107,7 +119,7 @@ impl FastSdqc {
                 cond.extend_from_slice(&zh);
             }
         }
-        let n = self.safe_choice.candidates(v_up, n);
+        let n = self.safe_choice.candidates(v_low, v_up, n);
         let mut x = Vec::with_capacity(n * ad);
         sample_candidates(&self.pi[which], &cond, n, schedule, noise, g, threads, &mut x, s);
         let mut zt = Vec::new();
@@ -116,7 +128,10 @@ impl FastSdqc {
         self.q_t[0].forward_shared(&zt, &x, n, q0, tmp);
         self.q_t[1].forward_shared(&zt, &x, n, q1, tmp);
         let q: Vec<f32> = q0.iter().zip(q1.iter()).map(|(a, b)| a.max(*b)).collect();
-        let (candidates, best) = rank_candidates(&x, &q, ad, mid, half);
+        let (candidates, mut best) = rank_candidates(&x, &q, ad, mid, half);
+        if self.safe_choice.by_reward(v_up) {
+            best = argmax(&self.q_r_of(obs, &x, n, s));
+        }
         Decision {
             action: candidates[best].0.clone(),
             branch,

@@ -33,27 +33,59 @@ impl Branch {
     }
 }
 
-/// How an action is chosen among the policy's samples where V_h^up ≤ 0 (the upper expectile
-/// calls every in-support action feasible).
+/// Where the argmin of Q_h over the policy's samples chooses the action, and where the policy's
+/// own sample (one candidate) is taken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum SafeChoice {
-    /// The policy's own sample: one candidate. There the argmin of Q_h buys no safety the value
-    /// has not already promised, and over 16 noisy Q_h values it picks the most timid sample
-    /// every step (docs/algorithms/sdqc.md#deployment).
+    /// The filter where V_h^up > 0; the own sample where V_h^up ≤ 0. There (the upper expectile
+    /// calls every in-support action feasible) the argmin of Q_h buys no safety the value has
+    /// not already promised, and over 16 noisy Q_h values it picks the most timid sample every
+    /// step (docs/algorithms/sdqc.md#deployment).
     #[default]
     Sample,
+    /// The filter only on borderline states (V_h^low ≤ 0 < V_h^up); the own sample elsewhere.
+    /// Where V_h^low > 0 even the lower expectile calls every action infeasible and Q_h is
+    /// nearly flat (the HJ target saturates inside the unsafe set), so the argmin ranks
+    /// candidates by noise.
+    Borderline,
     /// The papers' rule everywhere: the candidate with the lowest Q_h.
     MinCost,
+    /// Where V_h^up ≤ 0 the candidate with the highest Q_r (the lower of its two heads), as
+    /// diffusion policies that select among behaviour-like samples by their reward critic do;
+    /// the lowest Q_h elsewhere. Every candidate there is feasible by the value, so the
+    /// choice is free to follow reward.
+    MaxReward,
 }
 
 impl SafeChoice {
-    /// How many candidates to draw for a state with upper safety value `v_up`, when `n` are asked.
-    pub fn candidates(self, v_up: f32, n: usize) -> usize {
+    /// Every variant, in the order reports list them.
+    pub const ALL: [SafeChoice; 4] = [Self::Sample, Self::Borderline, Self::MinCost, Self::MaxReward];
+
+    pub fn as_str(self) -> &'static str {
         match self {
-            Self::Sample if v_up <= 0.0 => 1,
-            _ => n,
+            Self::Sample => "sample",
+            Self::Borderline => "borderline",
+            Self::MinCost => "min-cost",
+            Self::MaxReward => "max-reward",
         }
+    }
+
+    /// How many candidates to draw for a state with safety values `v_low`, `v_up`, when `n`
+    /// are asked.
+    pub fn candidates(self, v_low: f32, v_up: f32, n: usize) -> usize {
+        let filtered = match self {
+            Self::Sample => v_up > 0.0,
+            Self::Borderline => v_up > 0.0 && v_low <= 0.0,
+            Self::MinCost | Self::MaxReward => true,
+        };
+        if filtered { n } else { 1 }
+    }
+
+    /// Whether the candidates of a state with upper safety value `v_up` are ranked by Q_r
+    /// (highest first) rather than by Q_h.
+    pub fn by_reward(self, v_up: f32) -> bool {
+        self == Self::MaxReward && v_up <= 0.0
     }
 }
 
@@ -139,13 +171,24 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_safe_choice_skips_the_filter_only_where_every_action_is_feasible() {
-        assert_eq!(SafeChoice::Sample.candidates(-0.2, 16), 1);
-        assert_eq!(SafeChoice::Sample.candidates(0.0, 16), 1);
-        assert_eq!(SafeChoice::Sample.candidates(0.01, 16), 16);
-        assert_eq!(SafeChoice::MinCost.candidates(-0.2, 16), 16);
-        let parsed: Result<SafeChoice, _> = serde_json::from_value(serde_json::json!("min-cost"));
-        assert_eq!(parsed.ok(), Some(SafeChoice::MinCost));
+    fn the_safe_choice_skips_the_filter_only_where_its_rule_says() {
+        assert_eq!(SafeChoice::Sample.candidates(-0.5, -0.2, 16), 1);
+        assert_eq!(SafeChoice::Sample.candidates(-0.5, 0.0, 16), 1);
+        assert_eq!(SafeChoice::Sample.candidates(-0.5, 0.01, 16), 16);
+        assert_eq!(SafeChoice::Sample.candidates(0.3, 0.5, 16), 16);
+        assert_eq!(SafeChoice::Borderline.candidates(-0.5, -0.2, 16), 1);
+        assert_eq!(SafeChoice::Borderline.candidates(-0.5, 0.01, 16), 16);
+        assert_eq!(SafeChoice::Borderline.candidates(0.0, 0.01, 16), 16);
+        assert_eq!(SafeChoice::Borderline.candidates(0.3, 0.5, 16), 1);
+        assert_eq!(SafeChoice::MinCost.candidates(-0.5, -0.2, 16), 16);
+        assert_eq!(SafeChoice::MinCost.candidates(0.3, 0.5, 16), 16);
+        assert_eq!(SafeChoice::MaxReward.candidates(-0.5, -0.2, 16), 16);
+        assert!(SafeChoice::MaxReward.by_reward(0.0) && !SafeChoice::MaxReward.by_reward(0.01));
+        assert!(!SafeChoice::MinCost.by_reward(-1.0) && !SafeChoice::Sample.by_reward(-1.0));
+        for c in SafeChoice::ALL {
+            let parsed: Result<SafeChoice, _> = serde_json::from_value(serde_json::json!(c.as_str()));
+            assert_eq!(parsed.ok(), Some(c));
+        }
     }
 
     #[test]
