@@ -388,17 +388,25 @@ async fn startup_aliases_gate_readiness_and_overload_is_refused_at_once() {
         c.inference.startup_aliases = vec!["production".into()];
     })
     .await;
-    let r = server.http.get(server.url("/readyz")).send().await.unwrap();
-    assert_eq!(r.status().as_u16(), 503);
-    let body: serde_json::Value = r.json().await.unwrap();
-    assert_eq!(body["status"], "not_ready");
-    assert!(
-        body["pending_aliases"]["production"]
-            .as_str()
-            .unwrap()
-            .contains("production"),
-        "{body}"
-    );
+    // Not ready until the alias loads; once the startup task has tried, the reason names the
+    // alias (before its first try it says "not loaded yet" — wait for the try, bounded).
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        let r = server.http.get(server.url("/readyz")).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 503);
+        let body: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(body["status"], "not_ready");
+        let reason = body["pending_aliases"]["production"].as_str().unwrap().to_string();
+        if reason.contains("production") {
+            break;
+        }
+        assert_eq!(reason, "not loaded yet", "{body}");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the startup task never tried: {body}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
 
     let ds = upload_generated(&server, "hazard-nav", 2, 1).await;
     let policy = train(&server, "bc-all", &ds, json!({"preset": "tiny", "steps": 20})).await;
