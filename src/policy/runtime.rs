@@ -395,7 +395,7 @@ impl LoadedPolicy {
         self
     }
 
-    /// An SDQC policy's rule for where the candidate filter applies (others: none).
+    /// An SDQC policy's rule for choosing among its candidates (others: none).
     pub fn safe_choice(&self) -> Option<crate::algo::sdqc::gate::SafeChoice> {
         match &self.runtime {
             Runtime::Sdqc(s) => Some(s.safe_choice()),
@@ -403,7 +403,7 @@ impl LoadedPolicy {
         }
     }
 
-    /// Overrides an SDQC policy's rule for where the candidate filter applies (others: no-op).
+    /// Overrides an SDQC policy's rule for choosing among its candidates (others: no-op).
     pub fn with_safe_choice(mut self, c: crate::algo::sdqc::gate::SafeChoice) -> Self {
         if let Runtime::Sdqc(s) = &mut self.runtime {
             s.set_safe_choice(c);

@@ -361,7 +361,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                         ablation_runs[k].push(triple(&r));
                     }
                 }
-                // Last: the same policy under each rule for where the candidate filter applies.
+                // Last: the same policy under each rule for choosing among its candidates.
                 let safe_choices = by_safe_choice(s, p, env, seed, &r)?;
                 let min_cost_filter = safe_choices.get(SafeChoice::MinCost.as_str()).copied();
                 per_seed.push(SeedRun {

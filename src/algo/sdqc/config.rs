@@ -181,9 +181,10 @@ pub struct SdqcConfig {
     pub diffusion_steps: usize,
     pub sampler_noise: SamplerNoise,
     pub candidates: usize,
-    /// Where the lowest-Q_h candidate is taken instead of the policy's own sample: `sample`
-    /// (default: where V_h^up > 0), `borderline` (only where V_h^low ≤ 0 < V_h^up) or
-    /// `min-cost` (the papers: everywhere).
+    /// How the action is chosen among the candidates: `sample` (default: the lowest Q_h where
+    /// V_h^up > 0, the policy's own sample elsewhere), `borderline` (the lowest Q_h only where
+    /// V_h^low ≤ 0 < V_h^up), `min-cost` (the papers: the lowest Q_h everywhere) or
+    /// `max-reward` (the highest Q_r where V_h^up ≤ 0, the lowest Q_h elsewhere).
     pub safe_choice: SafeChoice,
     /// Engine of the diffusion networks' training (behaviour cloner, three policies): `fast`
     /// (hand-written backward on GEMM) or `burn` (autodiff, the reference). The critics of

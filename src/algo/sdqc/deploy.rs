@@ -119,7 +119,7 @@ impl SdqcRuntime {
         })
     }
 
-    /// Where the candidate filter applies (both engines read it from the fast one).
+    /// How the action is chosen among the candidates (both engines read it from the fast one).
     pub fn set_safe_choice(&mut self, c: SafeChoice) {
         self.fast.safe_choice = c;
     }

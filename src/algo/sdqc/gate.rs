@@ -33,8 +33,8 @@ impl Branch {
     }
 }
 
-/// Where the argmin of Q_h over the policy's samples chooses the action, and where the policy's
-/// own sample (one candidate) is taken.
+/// How the action is chosen among the policy's samples, by state: the argmin of Q_h (the
+/// papers' filter), the policy's own sample (one candidate), or the argmax of Q_r.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum SafeChoice {
