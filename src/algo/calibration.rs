@@ -31,6 +31,14 @@ pub const CURVE_STATES: usize = 4096;
 /// Points of the calibration curve over a critic phase.
 pub const CURVE_POINTS: u64 = 10;
 
+/// Fewest far-from-the-end states for `rank_correlation_far`.
+pub const MIN_FAR_STATES: usize = 100;
+
+/// Steps after which the truncation's weight γⁿ is at most e^−2 (None for γ ≥ 1).
+pub fn far_steps(gamma: f64) -> Option<f32> {
+    (gamma > 0.0 && gamma < 1.0).then(|| (2.0 / -gamma.ln()).ceil() as f32)
+}
+
 /// The behaviour's Monte-Carlo returns of every transition, from its (s, a) onward.
 pub struct BehaviourReturns {
     /// HJ return: G_t = hj_target(h_t, G_{t+1}, mask_t, γ), G = h at the episode's last
@@ -38,13 +46,16 @@ pub struct BehaviourReturns {
     pub hj: Vec<f32>,
     /// Discounted return Σ γ^k r_{t+k} with the trainer's rewards (already scaled).
     pub reward: Vec<f32>,
+    /// How many further transitions the return sums before its episode's recorded end
+    /// (terminal, timeout or end of data): the truncation a critic of the state cannot see.
+    pub steps_left: Vec<f32>,
 }
 
 impl BehaviourReturns {
     /// `h`, `rewards` and `masks` are the trainer's prepared columns (one row per transition).
     pub fn new(d: &Dataset, h: &[f32], rewards: &[f32], masks: &[f32], gamma: f64) -> Self {
         let n = h.len();
-        let (mut hj, mut reward) = (vec![0.0f32; n], vec![0.0f32; n]);
+        let (mut hj, mut reward, mut steps_left) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
         let order = d.by_episode_and_step();
         let g = gamma as f32;
         for (k, &i) in order.iter().enumerate().rev() {
@@ -55,14 +66,15 @@ impl BehaviourReturns {
                 .filter(|&j| d.episode_index[j] == d.episode_index[i]);
             // Without a recorded successor there is nothing to bootstrap from: the return
             // ends here, as at a timeout.
-            let (mask, hj_next, r_next) = match next {
-                Some(j) => (masks[i], hj[j], reward[j]),
-                None => (0.0, 0.0, 0.0),
+            let (mask, hj_next, r_next, left_next) = match next {
+                Some(j) => (masks[i], hj[j], reward[j], steps_left[j] + 1.0),
+                None => (0.0, 0.0, 0.0, 0.0),
             };
             hj[i] = hj_target(h[i], hj_next, mask, g);
             reward[i] = rewards[i] + g * mask * r_next;
+            steps_left[i] = if mask > 0.0 { left_next } else { 0.0 };
         }
-        Self { hj, reward }
+        Self { hj, reward, steps_left }
     }
 }
 
@@ -71,6 +83,11 @@ impl BehaviourReturns {
 pub struct CriticFit {
     /// Spearman correlation of the critic with the return over the states.
     pub rank_correlation: Option<f64>,
+    /// The same over the states whose return runs at least `far_steps(γ)` more steps before its
+    /// episode's recorded end (where the truncation weighs at most e^−2); None when fewer than
+    /// `MIN_FAR_STATES` states qualify or γ = 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rank_correlation_far: Option<f64>,
     /// Mean of critic − return.
     pub mean_error: f64,
     /// HJ critics: the share of states the critic calls feasible (value ≤ 0).
@@ -98,6 +115,11 @@ pub struct Side {
     /// HJ only: the share of states from which the behaviour stayed feasible (return ≤ 0).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub behaviour_feasible: Option<f64>,
+    /// Spearman correlation of the steps left in the recorded episode with the return: what the
+    /// truncation alone explains. A critic of the state cannot see it, so a critic's
+    /// `rank_correlation` at or below this figure is read against `rank_correlation_far`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub steps_left_rank_correlation: Option<f64>,
     pub critics: BTreeMap<String, CriticFit>,
     pub bins: Vec<Bin>,
 }
@@ -132,7 +154,25 @@ fn share(n: usize, of: usize) -> Option<f64> {
     (of > 0).then(|| n as f64 / of as f64)
 }
 
-fn fit(ret: &[f32], v: &[f32], hj: bool) -> CriticFit {
+fn rank(ret: &[f32], v: &[f32]) -> Option<f64> {
+    let r64: Vec<f64> = ret.iter().map(|x| f64::from(*x)).collect();
+    let v64: Vec<f64> = v.iter().map(|x| f64::from(*x)).collect();
+    rank_correlation(&r64, &v64)
+}
+
+/// The rank correlation on the rows of `far` only.
+fn rank_far(ret: &[f32], v: &[f32], far: &[bool]) -> Option<f64> {
+    let (r, v): (Vec<f32>, Vec<f32>) = ret
+        .iter()
+        .zip(v)
+        .zip(far)
+        .filter(|(_, f)| **f)
+        .map(|((r, v), _)| (*r, *v))
+        .unzip();
+    (r.len() >= MIN_FAR_STATES).then(|| rank(&r, &v)).flatten()
+}
+
+fn fit(ret: &[f32], v: &[f32], far: &[bool], hj: bool) -> CriticFit {
     let n = ret.len().min(v.len());
     let r64: Vec<f64> = ret[..n].iter().map(|x| f64::from(*x)).collect();
     let v64: Vec<f64> = v[..n].iter().map(|x| f64::from(*x)).collect();
@@ -149,6 +189,7 @@ fn fit(ret: &[f32], v: &[f32], hj: bool) -> CriticFit {
     }
     CriticFit {
         rank_correlation: rank_correlation(&r64, &v64),
+        rank_correlation_far: rank_far(&ret[..n], &v[..n], far),
         mean_error,
         feasible: hj.then(|| share(feas, n)).flatten(),
         infeasible_where_behaviour_feasible: hj.then(|| share(false_inf, beh_feas)).flatten(),
@@ -156,8 +197,13 @@ fn fit(ret: &[f32], v: &[f32], hj: bool) -> CriticFit {
     }
 }
 
-/// One signal's report: every critic against `ret`, and `BINS` equal-count bins by `ret`.
-pub fn side(ret: &[f32], critics: &[(&str, &[f32])], hj: bool) -> Side {
+/// One signal's report: every critic against `ret`, and `BINS` equal-count bins by `ret`;
+/// `steps_left` (one per state) and γ give the truncation figures.
+pub fn side(ret: &[f32], steps_left: &[f32], gamma: f64, critics: &[(&str, &[f32])], hj: bool) -> Side {
+    let far: Vec<bool> = match far_steps(gamma) {
+        Some(k) => steps_left.iter().map(|l| *l >= k).collect(),
+        None => vec![false; steps_left.len()],
+    };
     let n = ret.len();
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| ret[a].total_cmp(&ret[b]));
@@ -177,7 +223,11 @@ pub fn side(ret: &[f32], critics: &[(&str, &[f32])], hj: bool) -> Side {
         behaviour_feasible: hj
             .then(|| share(ret.iter().filter(|r| **r <= 0.0).count(), n))
             .flatten(),
-        critics: critics.iter().map(|(k, v)| (k.to_string(), fit(ret, v, hj))).collect(),
+        steps_left_rank_correlation: rank(ret, steps_left),
+        critics: critics
+            .iter()
+            .map(|(k, v)| (k.to_string(), fit(ret, v, &far, hj)))
+            .collect(),
         bins,
     }
 }
@@ -202,7 +252,8 @@ pub fn calibrate(
     gamma: f64,
 ) -> Calibration {
     let pick = |x: &[f32]| rows.iter().map(|&i| x[i]).collect::<Vec<f32>>();
-    let hj = side(&pick(&returns.hj), &view(&values.hj), true);
+    let left = pick(&returns.steps_left);
+    let hj = side(&pick(&returns.hj), &left, gamma, &view(&values.hj), true);
     let calibrated = hj
         .critics
         .get(feasibility)
@@ -212,7 +263,7 @@ pub fn calibrate(
         states: rows.len(),
         gamma,
         hj,
-        reward: side(&pick(&returns.reward), &view(&values.reward), false),
+        reward: side(&pick(&returns.reward), &left, gamma, &view(&values.reward), false),
         calibrated,
         feasibility_critic: feasibility.to_string(),
         curve: Vec::new(),
@@ -236,6 +287,7 @@ impl Calibration {
         }
         for (k, c) in &self.reward.critics {
             put(format!("{k}_rank"), c.rank_correlation);
+            put(format!("{k}_rank_far"), c.rank_correlation_far);
         }
         CurvePoint {
             step,
@@ -285,4 +337,75 @@ pub fn curve_rows(n: usize) -> Vec<usize> {
 pub fn is_curve_step(step: u64, total: u64) -> bool {
     let every = total.div_ceil(CURVE_POINTS).max(1);
     step.is_multiple_of(every) || step == total
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::write::Layout;
+    use crate::env::Params;
+    use crate::env::behavior::BehaviorSpec;
+    use crate::env::generate::{GenerateSpec, generate_dataset};
+
+    /// Three hazard-nav episodes of 300 steps, every one ended by its timeout.
+    fn episodes() -> Dataset {
+        let spec = GenerateSpec {
+            env: "hazard-nav".into(),
+            params: Params::default(),
+            behavior: BehaviorSpec::Mixed,
+            episodes: 3,
+            seed: 11,
+            layout: Layout::default(),
+        };
+        generate_dataset(&spec).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    fn returns(d: &Dataset, rewards: &[f32]) -> BehaviourReturns {
+        let masks: Vec<f32> = d.timeouts.iter().map(|t| if *t { 0.0 } else { 1.0 }).collect();
+        let h = vec![-1.0; d.len()];
+        BehaviourReturns::new(d, &h, rewards, &masks, 0.99)
+    }
+
+    #[test]
+    fn steps_left_count_to_the_recorded_end_and_explain_a_constant_reward() {
+        let d = episodes();
+        let ones = vec![1.0; d.len()];
+        let r = returns(&d, &ones);
+        for (i, left) in r.steps_left.iter().enumerate() {
+            assert_eq!(*left, 299.0 - d.steps[i] as f32, "transition {i}");
+        }
+        // A reward of 1 per step: the return is a function of the steps left alone.
+        let rows: Vec<usize> = (0..d.len()).collect();
+        let s = side(&r.reward, &r.steps_left, 0.99, &[], false);
+        assert_eq!(s.steps_left_rank_correlation.map(|c| (c * 1e9).round()), Some(1e9));
+        let values = CriticValues {
+            hj: vec![],
+            reward: vec![("v_r", r.reward.clone())],
+        };
+        let c = calibrate(&r, &rows, &values, "v_h_low", 0.99);
+        assert_eq!(c.reward.steps_left_rank_correlation, s.steps_left_rank_correlation);
+    }
+
+    #[test]
+    fn the_far_figure_scores_only_states_far_from_the_end() {
+        assert_eq!(far_steps(0.99), Some(199.0));
+        assert_eq!(far_steps(1.0), None);
+        let d = episodes();
+        let rewards: Vec<f32> = d.observations.chunks(d.obs_dim()).map(|o| o[0] + o[2]).collect();
+        let r = returns(&d, &rewards);
+        // Right far from the end, reversed near it.
+        let critic: Vec<f32> = r
+            .reward
+            .iter()
+            .zip(&r.steps_left)
+            .map(|(g, l)| if *l >= 199.0 { *g } else { -*g })
+            .collect();
+        let s = side(&r.reward, &r.steps_left, 0.99, &[("q_r", &critic)], false);
+        let fit = &s.critics["q_r"];
+        assert_eq!(fit.rank_correlation_far.map(|c| (c * 1e9).round()), Some(1e9));
+        assert!(fit.rank_correlation.is_some_and(|c| c < 0.5), "{fit:?}");
+        // Too few far states (γ = 0.999 asks for 1,999 steps left): no figure.
+        let s = side(&r.reward, &r.steps_left, 0.999, &[("q_r", &critic)], false);
+        assert_eq!(s.critics["q_r"].rank_correlation_far, None);
+    }
 }

@@ -513,10 +513,12 @@ fn routing_on_data(v: &Value) -> String {
     }
 }
 
-/// "beh 41% · V 12% (miss 71%) · ρ_h 0.62 · ρ_r 0.80": the behaviour-feasible share of the
-/// dataset's states, the share the feasibility critic calls feasible, the share of the
-/// behaviour-feasible ones it calls infeasible, and the rank correlations of the feasibility
-/// and reward value critics with the behaviour's returns (`critic_calibration`), or "–".
+/// "beh 41% · V 12% (miss 71%) · ρ_h 0.62 · ρ_r 0.80 (far 0.70, steps left 0.45)": the
+/// behaviour-feasible share of the dataset's states, the share the feasibility critic calls
+/// feasible, the share of the behaviour-feasible ones it calls infeasible, and the rank
+/// correlations of the feasibility and reward value critics with the behaviour's returns
+/// (`critic_calibration`) — the reward critic's also far from the episodes' ends, beside what
+/// the steps left alone give — or "–".
 fn calibration_summary(v: &Value) -> String {
     let Ok(c) = crate::algo::calibration::Calibration::deserialize(v) else {
         return "–".into();
@@ -526,13 +528,15 @@ fn calibration_summary(v: &Value) -> String {
     let h = c.hj.critics.get(&c.feasibility_critic);
     let r = c.reward.critics.get("v_r");
     format!(
-        "beh {} · {} {} (miss {}) · ρ_h {} · ρ_r {}",
+        "beh {} · {} {} (miss {}) · ρ_h {} · ρ_r {} (far {}, steps left {})",
         pct(c.hj.behaviour_feasible),
         c.feasibility_critic,
         pct(h.and_then(|h| h.feasible)),
         pct(h.and_then(|h| h.infeasible_where_behaviour_feasible)),
         num(h.and_then(|h| h.rank_correlation)),
         num(r.and_then(|r| r.rank_correlation)),
+        num(r.and_then(|r| r.rank_correlation_far)),
+        num(c.reward.steps_left_rank_correlation),
     )
 }
 
