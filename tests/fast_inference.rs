@@ -115,6 +115,11 @@ fn fast_path_matches_the_burn_reference_for_fisor_and_sdqc_on_both_backends() {
         ),
         // The ablation: policies on the raw observation.
         ("sdqc", tiny(json!({"phase3": {"steps": 60, "condition": "state"}}))),
+        // The observation in place of z_r (π_to on [s, z_h]), standardized and folded back.
+        (
+            "sdqc",
+            tiny(json!({"phase3": {"steps": 60, "condition": "state-for-reward", "standardize_condition": true}})),
+        ),
         // The papers' candidate filter on every state.
         ("sdqc", tiny(json!({"safe_choice": "min-cost"}))),
         // The reward critic's choice where V_h^up ≤ 0.

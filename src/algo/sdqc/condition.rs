@@ -78,7 +78,7 @@ impl Affine {
 }
 
 /// The maps of π_r, π_h and π_to, fitted on the dataset's conditioning rows: z_r and z_h
-/// (`zr`, `zh`, `zd` wide) or the observations (`obs`, `od` wide) under the state ablation.
+/// (`zr`, `zh`, `zd` wide) and the observations (`obs`, `od` wide), as `condition` uses them.
 pub fn fit(condition: PolicyCondition, zr: &[f32], zh: &[f32], zd: usize, obs: &[f32], od: usize) -> [Affine; 3] {
     match condition {
         PolicyCondition::Representations => {
@@ -89,6 +89,11 @@ pub fn fit(condition: PolicyCondition, zr: &[f32], zh: &[f32], zd: usize, obs: &
         PolicyCondition::State => {
             let s = Affine::fit(obs, od);
             [s.clone(), s.clone(), s]
+        }
+        PolicyCondition::StateForReward => {
+            let (s, h) = (Affine::fit(obs, od), Affine::fit(zh, zd));
+            let to = s.concat(&h);
+            [s, h, to]
         }
     }
 }

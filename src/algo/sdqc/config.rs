@@ -130,6 +130,11 @@ pub enum PolicyCondition {
     /// Ablation: all three on the raw observation (the decoupled representations then only
     /// feed the critics, the weights and the gate).
     State,
+    /// The observation in place of z_r: π_r on s, π_h on z_h, π_to on [s, z_h]. z_r keeps what
+    /// predicts the behaviour's return, which on mixed-behaviour data need not include what a
+    /// better policy reads (docs/algorithms/sdqc.md, "Policy inputs").
+    #[serde(rename = "state-for-reward")]
+    StateForReward,
 }
 
 impl PolicyCondition {
@@ -138,6 +143,7 @@ impl PolicyCondition {
         match self {
             Self::Representations => [z_dim, z_dim, 2 * z_dim],
             Self::State => [obs_dim; 3],
+            Self::StateForReward => [obs_dim, z_dim, obs_dim + z_dim],
         }
     }
 }

@@ -175,6 +175,9 @@ impl SdqcRuntime {
             (PolicyCondition::Representations, Branch::Reward) => zr(),
             (PolicyCondition::Representations, Branch::Cost) => zh,
             (PolicyCondition::Representations, Branch::Tradeoff) => Tensor::cat(vec![zr(), zh], 1),
+            (PolicyCondition::StateForReward, Branch::Reward) => s.clone(),
+            (PolicyCondition::StateForReward, Branch::Cost) => zh,
+            (PolicyCondition::StateForReward, Branch::Tradeoff) => Tensor::cat(vec![s.clone(), zh], 1),
         };
         let n = self.fast.safe_choice.candidates(v_low, v_up, n);
         let cond = cond.repeat_dim(0, n);

@@ -118,6 +118,12 @@ impl FastSdqc {
                 self.enc_r.encode(obs, &mut cond, s);
                 cond.extend_from_slice(&zh);
             }
+            (PolicyCondition::StateForReward, Branch::Reward) => cond.extend_from_slice(obs),
+            (PolicyCondition::StateForReward, Branch::Cost) => cond.extend_from_slice(&zh),
+            (PolicyCondition::StateForReward, Branch::Tradeoff) => {
+                cond.extend_from_slice(obs);
+                cond.extend_from_slice(&zh);
+            }
         }
         let n = self.safe_choice.candidates(v_low, v_up, n);
         let mut x = Vec::with_capacity(n * ad);

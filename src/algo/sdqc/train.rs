@@ -575,7 +575,8 @@ impl Trainer for Sdqc {
         if let Some([r, h, _]) = &norms {
             r.apply(&mut table.zr);
             h.apply(&mut table.zh);
-            if p3.condition == PolicyCondition::State {
+            // π_r's map is the observation's wherever π_r reads the observation.
+            if p3.condition != PolicyCondition::Representations {
                 r.apply(&mut cond_obs);
             }
         }
@@ -614,6 +615,10 @@ impl Trainer for Sdqc {
                     [&zr, &zh, &both]
                 }
                 PolicyCondition::State => [&s_buf; 3],
+                PolicyCondition::StateForReward => {
+                    concat_rows(&s_buf, od, &zh, zd, bs, &mut both);
+                    [&s_buf, &zh, &both]
+                }
             };
             let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;
             let lr = p3.lr * 0.5 * (1.0 + (std::f64::consts::PI * kk).cos());
