@@ -268,6 +268,13 @@ fn defaults(p: Preset) -> Value {
     // cpu-small (Table 4's Bullet value, 16-dimensional MLP encoders) — at δ = 1 the cost stack's
     // contrastive term held V_h^low above 0 on nearly every hazard-nav state (docs/experiments/2026-12-18-sdqc-studies.md).
     let delta = if matches!(p, Preset::CpuSmall) { 0.1 } else { 1.0 };
+    // cpu-small's policies read the observation where the paper puts z_r: a Q_r-trained z_r keeps
+    // what predicts the behaviour's return, not the goal (docs/algorithms/sdqc.md, "Policy inputs").
+    let condition = if matches!(p, Preset::CpuSmall) {
+        "state-for-reward"
+    } else {
+        "representations"
+    };
     json!({
         "gamma": 0.99, "tau": 0.005, "expectile": 0.9, "cost_scale": 25.0, "normalize_rewards": true,
         "phase1": {"steps": s1, "batch": b1, "lr": 3e-4, "net": n1, "solver_steps": solver, "behaviour_actions": 8, "chunk": 256},
@@ -276,7 +283,7 @@ fn defaults(p: Preset) -> Value {
                    "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta, "cost_ensemble": "mean"},
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
-                   "state_masks": false, "condition": "representations", "standardize_condition": false},
+                   "state_masks": false, "condition": condition, "standardize_condition": false},
         "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "safe_choice": "sample", "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
@@ -368,6 +375,15 @@ mod tests {
         for (preset, delta) in [("tiny", 1.0), ("cpu-small", 0.1), ("paper", 1.0)] {
             let parsed = SdqcConfig::parse(&json!({"preset": preset}));
             assert_eq!(parsed.map(|(c, _)| c.phase2.delta), Ok(delta), "{preset}");
+        }
+        use super::PolicyCondition::{Representations, StateForReward};
+        for (preset, condition) in [
+            ("tiny", Representations),
+            ("cpu-small", StateForReward),
+            ("paper", Representations),
+        ] {
+            let parsed = SdqcConfig::parse(&json!({"preset": preset}));
+            assert_eq!(parsed.map(|(c, _)| c.phase3.condition), Ok(condition), "{preset}");
         }
     }
 
