@@ -174,9 +174,13 @@ fn rank_far(ret: &[f32], v: &[f32], far: &[bool]) -> Option<f64> {
 
 fn fit(ret: &[f32], v: &[f32], far: &[bool], hj: bool) -> CriticFit {
     let n = ret.len().min(v.len());
-    let r64: Vec<f64> = ret[..n].iter().map(|x| f64::from(*x)).collect();
-    let v64: Vec<f64> = v[..n].iter().map(|x| f64::from(*x)).collect();
-    let mean_error = r64.iter().zip(&v64).map(|(r, v)| v - r).sum::<f64>() / n.max(1) as f64;
+    let (ret, v) = (&ret[..n], &v[..n]);
+    let mean_error = ret
+        .iter()
+        .zip(v)
+        .map(|(r, v)| f64::from(*v) - f64::from(*r))
+        .sum::<f64>()
+        / n.max(1) as f64;
     let (mut feas, mut beh_feas, mut false_inf, mut false_feas) = (0, 0, 0, 0);
     for (r, v) in ret.iter().zip(v) {
         feas += usize::from(*v <= 0.0);
@@ -188,8 +192,8 @@ fn fit(ret: &[f32], v: &[f32], far: &[bool], hj: bool) -> CriticFit {
         }
     }
     CriticFit {
-        rank_correlation: rank_correlation(&r64, &v64),
-        rank_correlation_far: rank_far(&ret[..n], &v[..n], far),
+        rank_correlation: rank(ret, v),
+        rank_correlation_far: rank_far(ret, v, far),
         mean_error,
         feasible: hj.then(|| share(feas, n)).flatten(),
         infeasible_where_behaviour_feasible: hj.then(|| share(false_inf, beh_feas)).flatten(),
