@@ -1,6 +1,7 @@
 //! SDQC learns what its gate needs on a small hazard-nav dataset (fixed seeds, CI-sized):
 //! V_h^low ≤ V_h^up almost everywhere, V_h^low > 0 inside hazards, and the gated policy is no
-//! costlier than π_r alone while π_r alone does incur cost; every branch is used.
+//! costlier than π_r alone while π_r alone does incur cost; every branch is used. And on circle,
+//! at the default preset, SDQC earns what BC-Safe earns within the budget.
 
 use warden::algo::sdqc::SdqcRuntime;
 use warden::algo::sdqc::gate::Gate;
@@ -127,4 +128,58 @@ fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
         );
     }
     let _ = env.name();
+}
+
+/// SDQC at the default preset against BC-Safe on circle, its own dataset, the served path: the
+/// closed-loop reward must reach BC-Safe's (minus a margin) with the cost within the budget and
+/// the gate using more than one branch. (The data's safe episodes are printed beside it, not
+/// asserted: SDQC does not reach them yet.) Fixed seeds reserved for
+/// this test (not the report's development or held-out pairs).
+#[test]
+fn sdqc_matches_bc_safe_within_budget_on_circle() {
+    use warden::report::sdqc_table::{Settings, run};
+    let mut s = Settings::default_run();
+    s.envs = vec!["circle".into()];
+    s.algorithms = vec!["sdqc".into(), "bc-safe".into()];
+    s.eval_episodes = 10;
+    s.generalization = false;
+    s.data_seed = 32343;
+    s.eval_seed = 5;
+    let t0 = std::time::Instant::now();
+    let table = run(&s, &|_| {}).unwrap();
+    println!("trained and evaluated in {:?}", t0.elapsed());
+    let row = |a: &str| {
+        table
+            .main
+            .iter()
+            .find(|e| e.algorithm == a)
+            .unwrap_or_else(|| panic!("no {a} row"))
+    };
+    let (sdqc, bc) = (row("sdqc"), row("bc-safe"));
+    let safe_data = table.data[0]
+        .safe_normalized_reward
+        .expect("the data has safe episodes");
+    let run0 = &sdqc.per_seed[0];
+    println!(
+        "sdqc {:.3} / {:.3} (branches {:?}), bc-safe {:.3} / {:.3}, data's safe episodes {safe_data:.3}",
+        sdqc.score.normalized_reward,
+        sdqc.score.normalized_cost,
+        run0.branch_counts,
+        bc.score.normalized_reward,
+        bc.score.normalized_cost
+    );
+    assert!(
+        sdqc.score.normalized_cost <= 1.0,
+        "SDQC over budget: {:.3} κ",
+        sdqc.score.normalized_cost
+    );
+    const MARGIN: f64 = 0.05;
+    assert!(
+        sdqc.score.normalized_reward >= bc.score.normalized_reward - MARGIN,
+        "SDQC reward {:.3} below BC-Safe's {:.3} − {MARGIN}",
+        sdqc.score.normalized_reward,
+        bc.score.normalized_reward
+    );
+    let used = run0.branch_counts.values().filter(|&&n| n > 0).count();
+    assert!(used >= 2, "the gate used {used} branch(es): {:?}", run0.branch_counts);
 }

@@ -239,6 +239,7 @@ def main():
             ds = warden.upload(path, task)
             entry = {"dataset": {"transitions": ds["transitions"], "collect_seconds": time.time() - t0,
                                  **data_scores(task, figures)}, "algorithms": {}}
+            report["tasks"][task] = entry
             print(f"{task}: {ds['transitions']} transitions, data {entry['dataset']['all']}", flush=True)
             _, _, r_max, r_min = TASKS[task]
             for algo in a.algorithms.split(","):
@@ -260,15 +261,20 @@ def main():
                 c = [x["normalized_cost"] for x in runs]
                 entry["algorithms"][algo] = {"reward_mean": float(np.mean(r)), "reward_std": float(np.std(r)),
                                              "cost_mean": float(np.mean(c)), "cost_std": float(np.std(c)), "runs": runs}
-            report["tasks"][task] = entry
+                # Written after every algorithm: an interrupted run keeps what it measured.
+                save(report, out)
     finally:
         if proc:
             proc.terminate()
             proc.wait(timeout=30)
+    save(report, out)
+    print(f"wrote {out}/table.md, table.json, reward-vs-cost.png")
+
+
+def save(report, out):
     (out / "table.json").write_text(json.dumps(report, indent=1))
     write_markdown(report, out / "table.md")
     write_plot(report, out / "reward-vs-cost.png")
-    print(f"wrote {out}/table.md, table.json, reward-vs-cost.png")
 
 
 def write_markdown(report, path):

@@ -401,15 +401,34 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
             per_seed: vec![],
         })
         .collect();
-    // Generalization: train with `train_hazards`, evaluate with each of `eval_hazards`.
+    let generalization = generalization(s, tmp.path(), progress)?;
+    Ok(SdqcTable {
+        settings: s.clone(),
+        data,
+        main,
+        generalization,
+        ablation,
+    })
+}
+
+/// The generalization rows: train with `train_hazards`, evaluate with each of `eval_hazards`
+/// (nothing generated or trained when the test is off).
+fn generalization(s: &Settings, tmp: &std::path::Path, progress: &dyn Fn(&str)) -> Result<Vec<Entry>, String> {
     let mut generalization = Vec::new();
+    let generalized: Vec<&String> = s
+        .algorithms
+        .iter()
+        .filter(|a| s.generalization && *a != "bc-safe")
+        .collect();
+    if generalized.is_empty() {
+        return Ok(generalization);
+    }
     let train_args = args(&[("hazards", s.train_hazards.to_string())]);
     let d = dataset("hazard-nav", &train_args, s.dataset_episodes, derive(s.data_seed, 2))?;
-    let generalized = s.algorithms.iter().filter(|a| s.generalization && *a != "bc-safe");
     for algorithm in generalized {
         let mut per_h: Vec<Vec<(f64, f64, f64)>> = vec![vec![]; s.eval_hazards.len()];
         for seed in 0..s.seeds {
-            let dir = tmp.path().join(format!("gen-{algorithm}-{seed}"));
+            let dir = tmp.join(format!("gen-{algorithm}-{seed}"));
             let (p, _) = train(s, algorithm, &d, seed, &dir)?;
             for (k, h) in s.eval_hazards.iter().enumerate() {
                 let hazards = args(&[("hazards", h.to_string())]);
@@ -427,13 +446,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
             });
         }
     }
-    Ok(SdqcTable {
-        settings: s.clone(),
-        data,
-        main,
-        generalization,
-        ablation,
-    })
+    Ok(generalization)
 }
 
 /// An SDQC policy's normalized reward / cost under each `safe_choice`, by name: `own` (the
