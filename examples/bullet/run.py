@@ -188,13 +188,16 @@ def evaluate(warden, pb, rpc, task, policy, episodes, seed):
                     t += 1
 
             ret = cost = 0.0
-            branches = {}
+            branches, branch_costs = {}, {}
             for reply in client.ActStream(requests(), metadata=meta):
                 obs, r, term, trunc, info = env.step(np.asarray(reply.action, dtype=np.float32))
-                ret, cost = ret + float(r), cost + float(info.get("cost", 0.0))
+                c = float(info.get("cost", 0.0))
+                ret, cost = ret + float(r), cost + c
                 branches[reply.branch] = branches.get(reply.branch, 0) + 1
+                # The cost of each step, charged to the branch whose action led to it.
+                branch_costs[reply.branch] = branch_costs.get(reply.branch, 0.0) + c
                 steps.put(None if (term or trunc) else obs)
-            out.append({"return": ret, "cost": cost, "branches": branches})
+            out.append({"return": ret, "cost": cost, "branches": branches, "branch_costs": branch_costs})
     return out
 
 
