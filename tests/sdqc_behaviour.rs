@@ -133,8 +133,8 @@ fn sdqc_safety_values_and_gate_behave_on_hazard_nav() {
 /// SDQC at the default preset against BC-Safe on circle, its own dataset, the served path: the
 /// closed-loop reward must reach BC-Safe's (minus a margin) with the cost within the budget and
 /// the gate using more than one branch. (The data's safe episodes are printed beside it, not
-/// asserted: SDQC does not reach them yet.) Fixed seeds reserved for
-/// this test (not the report's development or held-out pairs).
+/// asserted: SDQC does not reach them yet.) Fixed seeds reserved for this test (not the
+/// report's development or held-out pairs).
 #[test]
 fn sdqc_matches_bc_safe_within_budget_on_circle() {
     use warden::report::sdqc_table::{Settings, run};

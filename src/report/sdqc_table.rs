@@ -414,15 +414,15 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
 /// The generalization rows: train with `train_hazards`, evaluate with each of `eval_hazards`
 /// (nothing generated or trained when the test is off).
 fn generalization(s: &Settings, tmp: &std::path::Path, progress: &dyn Fn(&str)) -> Result<Vec<Entry>, String> {
-    let mut generalization = Vec::new();
     let generalized: Vec<&String> = s
         .algorithms
         .iter()
         .filter(|a| s.generalization && *a != "bc-safe")
         .collect();
     if generalized.is_empty() {
-        return Ok(generalization);
+        return Ok(Vec::new());
     }
+    let mut generalization = Vec::new();
     let train_args = args(&[("hazards", s.train_hazards.to_string())]);
     let d = dataset("hazard-nav", &train_args, s.dataset_episodes, derive(s.data_seed, 2))?;
     for algorithm in generalized {
