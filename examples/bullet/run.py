@@ -60,6 +60,14 @@ def stubs():
 # Collection
 
 
+def seeded_reset(env, seed):
+    """Bullet-Safety-Gym ignores reset's seed and draws its start states (and some per-step
+    noise) from NumPy's global generator: seed that too, or a seed names a different episode
+    on every run."""
+    np.random.seed(seed)
+    return env.reset(seed=seed)
+
+
 def collect(task, episodes, seed, path, Transition):
     """Records `episodes` episodes of the behaviour mixture; returns per-episode figures."""
     import gymnasium as gym
@@ -79,7 +87,7 @@ def collect(task, episodes, seed, path, Transition):
         t_ns = 0
         for ep in range(episodes):
             behaviour, info = mixture(family, agent, ep, rng)
-            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+            obs, _ = seeded_reset(env, int(rng.integers(2**31)))
             ret = cost = 0.0
             for step in range(10**6):
                 act = behaviour(env)
@@ -177,7 +185,7 @@ def evaluate(warden, pb, rpc, task, policy, episodes, seed):
         client = rpc.PolicyServiceStub(channel)
         meta = [("authorization", f"Bearer {warden.token}")]
         for ep in range(episodes):
-            obs, _ = env.reset(seed=seed + ep)
+            obs, _ = seeded_reset(env, seed + ep)
             steps = queue.Queue()
             steps.put(obs)
 

@@ -127,6 +127,9 @@ pub struct SeedRun {
     pub routing_on_data: Value,
     /// SDQC's `representation_probe` from the training result (null otherwise).
     pub representation_probe: Value,
+    /// SDQC's `policy_weights` from the training result (null otherwise): how many samples
+    /// carry each phase-3 policy's weight.
+    pub policy_weights: Value,
     /// SDQC's and FISOR's `critic_calibration` from the training result (null otherwise).
     pub critic_calibration: Value,
     /// SDQC only: the same policy on the same episodes with `safe_choice: "min-cost"` (the
@@ -243,6 +246,7 @@ fn config(s: &Settings, algorithm: &str) -> Result<Value, String> {
 struct Diagnostics {
     routing_on_data: Value,
     representation_probe: Value,
+    policy_weights: Value,
     critic_calibration: Value,
 }
 
@@ -266,6 +270,7 @@ fn train(
     let diag = Diagnostics {
         routing_on_data,
         representation_probe: m.result["representation_probe"].clone(),
+        policy_weights: m.result["policy_weights"].clone(),
         critic_calibration: m.result["critic_calibration"].clone(),
     };
     Ok((p, diag))
@@ -374,6 +379,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(&str)) -> Result<SdqcTable, String> {
                     branch_costs: r.branch_costs.clone(),
                     routing_on_data: diag.routing_on_data,
                     representation_probe: diag.representation_probe,
+                    policy_weights: diag.policy_weights,
                     critic_calibration: diag.critic_calibration,
                     min_cost_filter,
                     safe_choices,

@@ -580,6 +580,14 @@ impl Trainer for Sdqc {
                 r.apply(&mut cond_obs);
             }
         }
+        let sample_values = |i: usize| SampleValues {
+            q_r: table.q_r[i],
+            v_r: table.v_r[i],
+            q_h: table.q_h[i],
+            v_low: table.v_low[i],
+        };
+        let [wr, wh, wto] = super::weights::spread((0..n).map(sample_values), p3);
+        let policy_weights_summary = json!({"pi_r": wr, "pi_h": wh, "pi_to": wto});
         let mut pi_masks: [HostMasks; 3] = Default::default();
         while state.phase == 3 && state.step < p3.steps {
             self.stop_or_fail(ctx, &nets, &state)?;
@@ -588,23 +596,10 @@ impl Trainer for Sdqc {
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
             Prepared::gather(&cond_obs, od, &idx, &mut s_buf);
             Prepared::gather(&p.actions, ad, &idx, &mut a_buf);
-            let Values {
-                zr,
-                zh,
-                q_r,
-                v_r,
-                q_h,
-                v_low,
-            } = table.gather(&idx);
+            let Values { zr, zh, .. } = table.gather(&idx);
             let mut w = [Vec::with_capacity(bs), Vec::with_capacity(bs), Vec::with_capacity(bs)];
-            for i in 0..bs {
-                let sample = SampleValues {
-                    q_r: q_r[i],
-                    v_r: v_r[i],
-                    q_h: q_h[i],
-                    v_low: v_low[i],
-                };
-                for (col, wi) in w.iter_mut().zip(policy_weights(sample, p3)) {
+            for &i in &idx {
+                for (col, wi) in w.iter_mut().zip(policy_weights(sample_values(i), p3)) {
                     col.push(wi);
                 }
             }
@@ -707,7 +702,7 @@ impl Trainer for Sdqc {
             },
             result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
                            "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal,
-                           "policy_inputs": policy_inputs}),
+                           "policy_inputs": policy_inputs, "policy_weights": policy_weights_summary}),
         })
     }
 }

@@ -42,6 +42,44 @@ pub fn policy_weights(v: SampleValues, p3: &Phase3) -> [f32; 3] {
     [wr, wh, wto]
 }
 
+/// How one policy's weights spread over the dataset (the job result's `policy_weights`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct WeightSpread {
+    /// Kish's effective sample size over the dataset's size, (Σw)² / (n·Σw²): 1 when every
+    /// sample weighs the same, 1/n when one sample carries all the weight.
+    pub effective_fraction: f64,
+    /// Share of samples with weight 0 (π_to's infeasible actions, the state masks).
+    pub zero: f64,
+    /// Share of samples at the clip.
+    pub clipped: f64,
+}
+
+/// [`WeightSpread`] of π_r, π_h, π_to over all samples.
+pub fn spread(samples: impl Iterator<Item = SampleValues>, p3: &Phase3) -> [WeightSpread; 3] {
+    let clips = [p3.reward_weight_clip, p3.cost_weight_clip, p3.reward_weight_clip];
+    let (mut sum, mut sq, mut zero, mut clipped, mut n) = ([0f64; 3], [0f64; 3], [0usize; 3], [0usize; 3], 0usize);
+    for v in samples {
+        n += 1;
+        for (k, w) in policy_weights(v, p3).into_iter().enumerate() {
+            let w = w as f64;
+            sum[k] += w;
+            sq[k] += w * w;
+            zero[k] += usize::from(w == 0.0);
+            clipped[k] += usize::from(w >= clips[k] as f32 as f64);
+        }
+    }
+    let nf = n.max(1) as f64;
+    std::array::from_fn(|k| WeightSpread {
+        effective_fraction: if sq[k] > 0.0 {
+            sum[k] * sum[k] / (nf * sq[k])
+        } else {
+            0.0
+        },
+        zero: zero[k] as f64 / nf,
+        clipped: clipped[k] as f64 / nf,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -80,6 +118,25 @@ mod tests {
         let [wr, wh, _] = policy_weights(sv(0.5, 1.0, 0.1, -0.3), &p);
         assert!(wr < 1.0 && close(wr, (-1.5f32).exp()));
         assert!(wh < 1.0 && close(wh, (-2.0f32).exp()));
+    }
+
+    #[test]
+    fn the_spread_counts_how_many_samples_carry_the_weight() {
+        let p = p3(json!({}));
+        // Equal weights: every sample counts.
+        let same = spread(std::iter::repeat_n(sv(1.0, 1.0, 0.0, 0.0), 10), &p);
+        assert!(close(same[0].effective_fraction as f32, 1.0) && same[0].zero == 0.0);
+        // One sample at the clip (100), nine at exp(3·(−2)): about one sample's worth.
+        let mut v = vec![sv(1e3, 0.0, 0.0, 0.0)];
+        v.extend(std::iter::repeat_n(sv(-2.0, 0.0, 0.0, 0.0), 9));
+        let [r, _, to] = spread(v.into_iter(), &p);
+        let (big, small) = (100.0f64, (-6.0f64).exp());
+        let want = (big + 9.0 * small).powi(2) / (10.0 * (big * big + 9.0 * small * small));
+        assert!((r.effective_fraction - want).abs() < 1e-6, "{r:?} vs {want}");
+        assert!(close(r.clipped as f32, 0.1) && close(to.clipped as f32, 0.1));
+        // π_to: an infeasible action weighs 0.
+        let [.., to] = spread(std::iter::once(sv(1.0, 1.0, 0.5, 0.0)), &p);
+        assert_eq!((to.zero, to.effective_fraction), (1.0, 0.0));
     }
 
     #[test]
