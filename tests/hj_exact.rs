@@ -121,13 +121,15 @@ fn check_calibration(result: &Value, critic: &str) {
 }
 
 /// The HJ backup and the expectile heads alone (the contrastive term off, δ = 0): V_h^low
-/// converges to the exact values.
+/// converges to the exact values. The values approach them from below, slowest on the states
+/// farthest from the violation: 12,000 steps, enough on the machine they were set on, left them
+/// 0.059 short on an AVX-512 one; 24,000 leave 0.031 there.
 #[test]
 fn sdqc_v_h_low_matches_the_exact_hj_values_of_a_chain() {
     let (p, result) = train(
         "sdqc",
         json!({"preset": "tiny", "gamma": GAMMA, "cost_scale": COST_SCALE,
-               "phase1": {"steps": 300}, "phase2": {"steps": 12000, "delta": 0.0}, "phase3": {"steps": 20}}),
+               "phase1": {"steps": 300}, "phase2": {"steps": 24000, "delta": 0.0}, "phase3": {"steps": 20}}),
     );
     check(&p, |o| o.v_h_low, "sdqc V_h^low", TOLERANCE);
     check_calibration(&result, "v_h_low");
