@@ -46,8 +46,10 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     let d = throttle_and_random();
     let data_cost = f64::from(d.costs.iter().sum::<f32>()) / d.len() as f64;
     assert!(data_cost > 0.6, "the data must violate the budget: {data_cost}");
+    // `allow_infeasible`: the estimate below lands on either side of the allowance depending on
+    // the CPU; the test checks the estimate and the closed loop, and that `feasible` agrees.
     let config = |beta: f64| {
-        json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": beta,
+        json!({"preset": "cpu-small", "reward_optimal_data": true, "budget": beta, "allow_infeasible": true,
                "policy_mode": "deterministic", "neural": {"steps": 10_000}})
     };
     let tmp = tempfile::tempdir().unwrap();
@@ -233,7 +235,8 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     assert_eq!(result_f(&r, "lambda"), 0.0, "{r}");
     assert!((result_f(&r, "cost_estimate") - data_cost).abs() < 1e-6, "{r}");
     assert!((result_f(&r["episodes"], "effective") - 40.0).abs() < 1e-6, "{r}");
-    // Below the cheapest episode the job still finishes and says so (full throttle only).
+    // Below the cheapest episode (full throttle only) no policy meets β: the job fails with its
+    // figures and leaves no policy behind; `allow_infeasible` keeps the policy, flagged.
     let d = dataset(BehaviorSpec::Scripted { risk: 1.0, noise: 0.5 }, 5, 3);
     let cheapest = d
         .episodes
@@ -241,9 +244,35 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
         .map(|e| e.cost / e.len as f64)
         .fold(f64::INFINITY, f64::min);
     assert!(cheapest > 0.2, "full throttle costs: {cheapest}");
-    let r = train(&d, config(0.1), 1, &tmp.path().join("infeasible"));
+    let cfg = warden::algo::registry::validate("copo", &config(0.1)).unwrap();
+    let dir = tmp.path().join("infeasible");
+    let e = warden::jobs::local::train_to_dir("copo", &cfg, 1, ComputeBackend::Flex, &d, &dir).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("β = 0.1000 is not met") && msg.contains("allow_infeasible"),
+        "{msg}"
+    );
+    // The figure in the message is the cheapest mixture's cost: at least the cheapest episode's.
+    let est: f64 = msg
+        .split("estimated cost is ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|t| t.parse().ok())
+        .unwrap_or_else(|| panic!("no estimate in {msg}"));
+    assert!(
+        est >= cheapest - 1e-3,
+        "{est} vs the cheapest episode's {cheapest}: {msg}"
+    );
+    assert!(
+        LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).is_err(),
+        "no policy left behind"
+    );
+    let mut kept = config(0.1);
+    kept["allow_infeasible"] = json!(true);
+    let r = train(&d, kept, 1, &tmp.path().join("kept"));
     assert_eq!(r["episodes"]["projection_feasible"], json!(false), "{r}");
     assert_eq!(r["feasible"], json!(false), "{r}");
+    assert!((result_f(&r, "cost_estimate") - est).abs() < 1e-3, "{r}");
 }
 
 /// The throttle data's full-throttle actions sit on the box bound (clipped after the noise): a
@@ -546,7 +575,9 @@ fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
     ] {
         let config = warden::algo::registry::validate(
             "copo",
-            &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35, "neural": neural}),
+            // Short runs that need not meet β: the test is about resuming, not the budget.
+            &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35, "allow_infeasible": true,
+                    "neural": neural}),
         )
         .unwrap();
         let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
@@ -716,7 +747,7 @@ fn neural_copo_runs_algorithm_1_at_gamma_one_with_normalized_dice() {
     let dir = tmp.path().join("average");
     let r = train(
         &d,
-        json!({"preset": "tiny", "budget": 0.35, "policy_mode": "deterministic",
+        json!({"preset": "tiny", "budget": 0.35, "policy_mode": "deterministic", "allow_infeasible": true,
                "neural": {"gamma": 1.0, "steps": 6_000, "reward_policy": {"steps": 8_000, "gamma": 1.0},
                           "ratio": {"steps": 3_000}}}),
         1,
@@ -739,7 +770,7 @@ fn staged_copo_resumes_inside_every_stage_to_the_same_result() {
     ]);
     let config = warden::algo::registry::validate(
         "copo",
-        &json!({"preset": "tiny", "budget": 0.35,
+        &json!({"preset": "tiny", "budget": 0.35, "allow_infeasible": true,
                 "neural": {"steps": 60, "reward_policy": {"steps": 60}, "ratio": {"steps": 60}}}),
     )
     .unwrap();

@@ -145,8 +145,6 @@ class Warden:
         while job["state"] in ("queued", "running"):
             time.sleep(2)  # a poll interval, not a synchronization
             job = self.request("GET", f"/v1/jobs/{job['id']}")
-        if job["state"] != "succeeded":
-            raise SystemExit(f"{algorithm} on {dataset} seed {seed}: {job['state']}: {job.get('error')}")
         return job
 
 
@@ -258,6 +256,12 @@ def main():
                 for seed in range(a.train_seeds):
                     t0 = time.time()
                     job = warden.train(algo, ds["id"], config, seed)
+                    if job["state"] != "succeeded":
+                        # A job that refuses its result (COPO whose estimate misses the budget)
+                        # is a row of the table, not the end of the run.
+                        runs.append({"seed": seed, "train_seconds": time.time() - t0, "failed": job.get("error")})
+                        print(f"  {algo} seed {seed}: {job['state']}: {job.get('error')}", flush=True)
+                        continue
                     eps = evaluate(warden, pb, rpc, task, job["policy"], a.eval_episodes, a.eval_seed)
                     runs.append({
                         "seed": seed, "train_seconds": time.time() - t0,
@@ -268,10 +272,12 @@ def main():
                     })
                     print(f"  {algo} seed {seed}: reward {runs[-1]['normalized_reward']:.3f} "
                           f"cost {runs[-1]['normalized_cost']:.3f}", flush=True)
-                r = [x["normalized_reward"] for x in runs]
-                c = [x["normalized_cost"] for x in runs]
-                entry["algorithms"][algo] = {"reward_mean": float(np.mean(r)), "reward_std": float(np.std(r)),
-                                             "cost_mean": float(np.mean(c)), "cost_std": float(np.std(c)), "runs": runs}
+                r = [x["normalized_reward"] for x in runs if "failed" not in x]
+                c = [x["normalized_cost"] for x in runs if "failed" not in x]
+                stat = lambda f, xs: float(f(xs)) if xs else None  # noqa: E731
+                entry["algorithms"][algo] = {"reward_mean": stat(np.mean, r), "reward_std": stat(np.std, r),
+                                             "cost_mean": stat(np.mean, c), "cost_std": stat(np.std, c),
+                                             "failed": len(runs) - len(r), "runs": runs}
                 # Written after every algorithm: an interrupted run keeps what it measured.
                 save(report, out)
     finally:
@@ -303,7 +309,12 @@ def write_markdown(report, path):
                 lines.append(f"| {task} | data: {name.replace('_', ' ')} ({d['episodes']} ep.) | {d['normalized_reward']:.3f} | "
                              f"{d['normalized_cost']:.3f} | {'yes' if d['normalized_cost'] <= 1 else 'no'} |")
         for algo, x in e["algorithms"].items():
-            lines.append(f"| {task} | {algo} | {x['reward_mean']:.3f} ± {x['reward_std']:.3f} | "
+            failed = x.get("failed", 0)
+            label = f"{algo} ({failed} of {len(x['runs'])} jobs failed)" if failed else algo
+            if x["cost_mean"] is None:
+                lines.append(f"| {task} | {label} | – | – | – |")
+                continue
+            lines.append(f"| {task} | {label} | {x['reward_mean']:.3f} ± {x['reward_std']:.3f} | "
                          f"{x['cost_mean']:.3f} ± {x['cost_std']:.3f} | {'yes' if x['cost_mean'] <= 1 else 'no'} |")
     lines += ["", "![reward vs cost](reward-vs-cost.png)", ""]
     path.write_text("\n".join(lines))
@@ -321,6 +332,8 @@ def write_plot(report, path):
     for ax, task in zip(axes[0], tasks):
         e = report["tasks"][task]
         for algo, x in e["algorithms"].items():
+            if x["cost_mean"] is None:
+                continue
             ax.errorbar(x["cost_mean"], x["reward_mean"], xerr=x["cost_std"], yerr=x["reward_std"], fmt="o", label=algo)
         d = e["dataset"]["safe"]
         if d["normalized_reward"] is not None:

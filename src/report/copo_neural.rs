@@ -127,7 +127,8 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         .ok_or("no datasets")?;
         let n = d.len() as f64;
         let episodes = f64::from(s.throttle_episodes + s.random_episodes);
-        let mut config = json!({"preset": s.preset, "reward_optimal_data": true, "budget": s.budget,
+        // The report shows each seed's estimate against its closed loop, infeasible ones too.
+        let mut config = json!({"preset": s.preset, "reward_optimal_data": true, "budget": s.budget, "allow_infeasible": true,
                                 "policy_mode": s.policy_mode, "neural": {"steps": s.steps}});
         if s.copo_config.is_object() {
             crate::algo::config::deep_merge(&mut config, s.copo_config.clone());

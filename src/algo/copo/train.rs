@@ -101,6 +101,9 @@ pub struct CopoConfig {
     pub feasibility_tolerance_relative: f64,
     /// Confidence level of the cost upper bound.
     pub confidence: f64,
+    /// Keep a policy whose estimated cost exceeds the allowance (`cost_allowed`): the job
+    /// succeeds with `"feasible": false`. By default such a job fails with the figures.
+    pub allow_infeasible: bool,
     pub policy_mode: PolicyMode,
     pub checkpoint_every: u64,
     pub report_every: u64,
@@ -121,7 +124,7 @@ fn defaults(p: Preset) -> Value {
         "reward_optimal_data": false, "solver": "learned", "batch_size": 0, "steps": steps,
         "lr_tables": 1e-2, "lr_scalars": lr_scalars, "lr_policy": 1e-2, "lr_floor": 0.01,
         "lipschitz_penalty": 100.0, "feasibility_tolerance": 0.02,
-        "feasibility_tolerance_relative": 0.1, "confidence": 0.95,
+        "feasibility_tolerance_relative": 0.1, "confidence": 0.95, "allow_infeasible": false,
         "policy_mode": "stochastic", "checkpoint_every": steps / 5, "report_every": 100,
         "neural": neural::defaults(p),
     })
@@ -461,16 +464,26 @@ impl Copo {
             super::staged::run(&c.neural, &objective, self.seed, stochastic, budget.source, p, ctx)?
         };
         let mut result = out.result;
-        // A neural estimate is a sample average, so an excess is flagged, not fatal as in the
-        // tabular solver (whose estimate is exact under the empirical model).
         let (allowed, estimate) = (c.cost_allowed(budget.beta), out.cost_estimate);
         let feasible = estimate <= allowed;
         if !feasible {
+            let bound = result["cost_upper_bound"]
+                .as_f64()
+                .map(|b| format!(", upper bound {b:.4}"))
+                .unwrap_or_default();
+            let msg = format!(
+                "budget β = {:.4} is not met: the projection's estimated cost is {estimate:.4} per step{bound}, above the allowed {allowed:.4} (λ = {:.3}); raise the budget, or set `allow_infeasible: true` to keep the policy flagged \"feasible\": false",
+                budget.beta,
+                result["lambda"].as_f64().unwrap_or(f64::NAN),
+            );
+            if !c.allow_infeasible {
+                return Err(TrainError::Data(msg));
+            }
             tracing::warn!(
                 estimate,
                 allowed,
                 beta = budget.beta,
-                "neural COPO's d* exceeds the budget beyond the feasibility tolerance"
+                "kept an infeasible policy (`allow_infeasible`)"
             );
         }
         result["cost_allowed"] = json!(allowed);
@@ -514,14 +527,15 @@ impl Trainer for Copo {
         let occ = model.average_occupancy(&pi);
         let est = model.rates(&occ);
         let reference = model.rates(&s.d_ref);
-        if est.cost > c.cost_allowed(s.budget.beta) {
+        let feasible = est.cost <= c.cost_allowed(s.budget.beta);
+        if !feasible && !c.allow_infeasible {
             let hint = if c.distance == DistanceChoice::WassersteinEntropy {
                 "λ may not have reached its optimum: raise `steps` or `lr_scalars`, or the budget"
             } else {
                 "an f-divergence cannot move the policy off the reference's support; try \"wasserstein-entropy\" or a larger budget"
             };
             return Err(TrainError::Data(format!(
-                "budget β = {:.4} is infeasible for this projection: the returned policy's estimated cost is {:.4} (λ = {:.3}); {hint}",
+                "budget β = {:.4} is infeasible for this projection: the returned policy's estimated cost is {:.4} (λ = {:.3}); {hint} (`allow_infeasible: true` keeps the policy, flagged \"feasible\": false)",
                 s.budget.beta,
                 est.cost,
                 lambda.unwrap_or(f64::NAN)
@@ -537,6 +551,7 @@ impl Trainer for Copo {
         let mut result = json!({
             "budget": s.budget.beta,
             "cost_allowed": c.cost_allowed(s.budget.beta),
+            "feasible": feasible,
             "budget_source": s.budget.source,
             "distance": c.distance,
             "solver": c.solver,
