@@ -269,6 +269,7 @@ def main():
                         "normalized_cost": float(np.mean([e["cost"] / KAPPA for e in eps])),
                         "episodes": eps,
                         "critic_calibration": (job.get("result") or {}).get("critic_calibration"),
+                        "policy_weights": (job.get("result") or {}).get("policy_weights"),
                     })
                     print(f"  {algo} seed {seed}: reward {runs[-1]['normalized_reward']:.3f} "
                           f"cost {runs[-1]['normalized_cost']:.3f}", flush=True)
