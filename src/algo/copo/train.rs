@@ -479,12 +479,7 @@ impl Copo {
             if !c.allow_infeasible {
                 return Err(TrainError::Data(msg));
             }
-            tracing::warn!(
-                estimate,
-                allowed,
-                beta = budget.beta,
-                "kept an infeasible policy (`allow_infeasible`)"
-            );
+            tracing::warn!(%msg, "kept an infeasible policy (`allow_infeasible`)");
         }
         result["cost_allowed"] = json!(allowed);
         result["feasible"] = json!(feasible);
