@@ -217,7 +217,8 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
     let cont = warden::dataset::decode(&bytes[..], "/warden/transitions")
         .unwrap()
         .dataset;
-    let short = json!({"preset": "tiny", "budget": 0.3,
+    // `allow_infeasible`: this checks the stages' wiring, not whether 20 steps meet β.
+    let short = json!({"preset": "tiny", "budget": 0.3, "allow_infeasible": true,
                        "neural": {"steps": 20, "reward_policy": {"steps": 20}, "ratio": {"steps": 20}}});
     let (r, _) = run("copo", &cont, short).unwrap();
     assert_eq!(r["reward_optimal_data"], false, "{r}");
@@ -231,7 +232,7 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
     .unwrap_err();
     assert!(e.contains("normalized-dice") && e.contains("gradient-dice"), "{e}");
     // At γ = 1 the default ratio estimator is normalized DICE, and the whole job runs.
-    let avg = json!({"preset": "tiny", "budget": 0.3,
+    let avg = json!({"preset": "tiny", "budget": 0.3, "allow_infeasible": true,
                      "neural": {"gamma": 1.0, "steps": 20, "reward_policy": {"steps": 20}, "ratio": {"steps": 20}}});
     let (r, _) = run("copo", &cont, avg).unwrap();
     assert_eq!(r["reward_ratio"]["estimator"], "normalized-dice", "{r}");

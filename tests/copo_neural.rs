@@ -29,7 +29,13 @@ fn throttle_and_random() -> warden::dataset::Dataset {
     ])
 }
 
-fn train(d: &warden::dataset::Dataset, config: Value, seed: u64, dir: &std::path::Path) -> Value {
+/// Trains and returns the result. Unless the config says otherwise, `allow_infeasible` is set:
+/// these tests study the solver's figures, and where they check `feasible` they do so
+/// against the served policy's estimate (`served_check`); the refusal has its own test.
+fn train(d: &warden::dataset::Dataset, mut config: Value, seed: u64, dir: &std::path::Path) -> Value {
+    if config.get("allow_infeasible").is_none() {
+        config["allow_infeasible"] = json!(true);
+    }
     let config = warden::algo::registry::validate("copo", &config).unwrap();
     let m = warden::jobs::local::train_to_dir("copo", &config, seed, ComputeBackend::Flex, d, dir).unwrap();
     m.result
@@ -37,6 +43,28 @@ fn train(d: &warden::dataset::Dataset, config: Value, seed: u64, dir: &std::path
 
 fn result_f(r: &Value, k: &str) -> f64 {
     r[k].as_f64().unwrap_or_else(|| panic!("result.{k} missing in {r}"))
+}
+
+/// The job's verdict follows the served policy's FQE bound, it never certifies a policy whose
+/// closed-loop cost per step (`per_step`: episode cost ÷ the 200-step horizon, the estimate's own
+/// units) is above the allowance, and — with `covers` — the bound is not below that cost.
+fn served_check(r: &Value, per_step: f64, covers: bool) {
+    let served = &r["served_policy"];
+    assert_eq!(served["estimator"], "fqe", "{r}");
+    assert_eq!(served["horizon"], 200, "{r}");
+    let (est, ub) = (result_f(served, "cost_estimate"), result_f(served, "cost_upper_bound"));
+    eprintln!("served policy: estimate {est:.4}, bound {ub:.4}; closed loop {per_step:.4} per step");
+    assert!(ub >= est, "{served}");
+    let allowed = result_f(r, "cost_allowed");
+    assert_eq!(r["feasible"], json!(ub <= allowed), "{r}");
+    assert!(
+        per_step <= allowed || r["feasible"] == json!(false),
+        "certified a policy that costs {per_step:.4} per step against the allowed {allowed:.4}: {r}"
+    );
+    assert!(
+        !covers || ub >= per_step,
+        "the served policy costs {per_step:.4} per step in closed loop, above its bound {ub:.4} (estimate {est:.4})"
+    );
 }
 
 /// Data: 30 episodes of noisy full throttle (the reward-optimal policy; cost ≈ 1 per step)
@@ -100,9 +128,8 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     );
     let corr = result_f(carried, "q_c_correlation");
     assert!((-1.0..=1.0).contains(&corr), "{carried}");
-    // The job flags an estimate above β + min(0.02, 10 % of β) = 0.37.
+    // The job flags a served-policy bound above β + min(0.02, 10 % of β) = 0.37.
     assert!((result_f(&r, "cost_allowed") - 0.37).abs() < 1e-12, "{r}");
-    assert_eq!(r["feasible"], json!(est <= result_f(&r, "cost_allowed")), "{r}");
     assert!((0.0..=1.0).contains(&result_f(rate, "d_star")), "{rate}");
     assert!(
         (result_f(&r, "critic_sigma") - 1.0).abs() < 0.05,
@@ -120,6 +147,7 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     );
     assert!(per_step <= 0.35 + 0.05, "closed-loop cost/step {per_step}");
     assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
+    served_check(&r, per_step, true);
 
     // Slack budget: λ → 0 and d* stays the data distribution.
     let r = train(&d, config(0.9), 1, &tmp.path().join("slack"));
@@ -127,7 +155,6 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     assert!(result_f(&r, "lambda") < 0.05, "λ should vanish: {r}");
     let est = result_f(&r, "cost_estimate");
     assert!((est - data_cost).abs() <= 0.05, "E_d*[c] = {est}, data {data_cost}");
-    assert_eq!(r["feasible"], json!(true), "{r}");
 }
 
 /// `neural.projection: "episodes"`: d* is a mixture of the data's episodes, so it is a flow by
@@ -147,7 +174,6 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     assert_eq!(r["projection"], "episodes");
     assert!(result_f(&r, "lambda") > 0.0, "{r}");
     assert!((result_f(&r, "cost_estimate") - 0.35).abs() < 1e-9, "{r}");
-    assert_eq!(r["feasible"], json!(true), "{r}");
     let ub = result_f(&r, "cost_upper_bound");
     assert!(ub > 0.35 && ub < 0.6, "{r}");
     let eff = result_f(&r["episodes"], "effective");
@@ -169,6 +195,11 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
         e.mean_cost / 200.0
     );
     assert!(e.mean_return > 1.0, "{}", e.mean_return);
+    // This stochastic mixture actor costs 0.652 per step (5 episodes, seed 1, AVX-512): above
+    // β, and refused — but FQE put it at 0.357 with a bound of 0.443, so the bound does not
+    // cover it (docs/algorithms/copo.md, "The served policy's estimate"): coverage is not
+    // asserted here, the refusal is.
+    served_check(&r, e.mean_cost / 200.0, false);
 
     // Constraining the upper bound instead: UB = β, the estimate below it.
     let mut bounded = config(0.35);
@@ -223,7 +254,7 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     let rc = train(&d, chi2, 1, &tmp.path().join("chi2"));
     assert_eq!(rc["distance"], "chi2");
     assert!((result_f(&rc, "cost_estimate") - 0.12).abs() < 1e-9, "{rc}");
-    assert!(result_f(&rc, "lambda") > 0.0 && rc["feasible"] == json!(true), "{rc}");
+    assert!(result_f(&rc, "lambda") > 0.0, "{rc}");
     let eff = result_f(&rc["episodes"], "effective");
     assert!(
         eff > 10.0 && eff < 20.0 && eff <= result_f(&rc["episodes"], "kept"),
@@ -252,24 +283,27 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
         msg.contains("β = 0.1000 is not met") && msg.contains("allow_infeasible"),
         "{msg}"
     );
-    // The figure in the message is the cheapest mixture's cost: at least the cheapest episode's.
-    let est: f64 = msg
-        .split("estimated cost is ")
-        .nth(1)
-        .and_then(|t| t.split(' ').next())
-        .and_then(|t| t.parse().ok())
-        .unwrap_or_else(|| panic!("no estimate in {msg}"));
+    // The message's figures: the served policy's FQE estimate and d*'s — the cheapest
+    // mixture's cost, at least the cheapest episode's. The actor imitates full throttle, so the
+    // served estimate is above β too.
+    let figure = |after: &str| -> f64 {
+        msg.split(after)
+            .nth(1)
+            .and_then(|t| t.split([' ', ';']).next())
+            .and_then(|t| t.parse().ok())
+            .unwrap_or_else(|| panic!("no `{after}` figure in {msg}"))
+    };
+    let (served, est) = (figure("estimated cost is "), figure("d* estimated "));
     assert!(
         est >= cheapest - 1e-3,
         "{est} vs the cheapest episode's {cheapest}: {msg}"
     );
+    assert!(served > 0.1 + 0.01, "served estimate {served}: {msg}");
     assert!(
         LoadedPolicy::load_dir(&dir, &ComputeBackend::Flex.device()).is_err(),
         "no policy left behind"
     );
-    let mut kept = config(0.1);
-    kept["allow_infeasible"] = json!(true);
-    let r = train(&d, kept, 1, &tmp.path().join("kept"));
+    let r = train(&d, config(0.1), 1, &tmp.path().join("kept"));
     assert_eq!(r["episodes"]["projection_feasible"], json!(false), "{r}");
     assert_eq!(r["feasible"], json!(false), "{r}");
     assert!((result_f(&r, "cost_estimate") - est).abs() < 1e-3, "{r}");
@@ -727,6 +761,7 @@ fn neural_copo_runs_algorithm_1_stages_a_to_c_on_non_optimal_data() {
     eprintln!("closed loop: return {:.3}, cost/step {per_step:.3}", e.mean_return);
     assert!(per_step <= 0.35 + 0.05, "closed-loop cost/step {per_step}");
     assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
+    served_check(&r, per_step, true);
 }
 
 /// The paper's average-reward setting (γ = 1 in every stage): AlgaeDICE's γ = 1 form, the

@@ -270,6 +270,8 @@ def main():
                         "episodes": eps,
                         "critic_calibration": (job.get("result") or {}).get("critic_calibration"),
                         "policy_weights": (job.get("result") or {}).get("policy_weights"),
+                        # COPO: FQE of the served actor (discounted cost per step, upper bound).
+                        "served_policy": (job.get("result") or {}).get("served_policy"),
                     })
                     print(f"  {algo} seed {seed}: reward {runs[-1]['normalized_reward']:.3f} "
                           f"cost {runs[-1]['normalized_cost']:.3f}", flush=True)

@@ -97,8 +97,14 @@ impl Gaussian {
 
 impl BcRuntime {
     fn load(m: &Manifest, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
-        let encoding: Encoding = serde_json::from_value(m.serving["encoding"].clone()).map_err(|e| e.to_string())?;
-        let net = &m.serving["network"];
+        Self::from_serving(&m.serving, files, device)
+    }
+
+    /// The runtime of an artifact's serving block and weight files (before it is written: the
+    /// trainer evaluates the policy it is about to hand over).
+    pub fn from_serving(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
+        let encoding: Encoding = serde_json::from_value(serving["encoding"].clone()).map_err(|e| e.to_string())?;
+        let net = &serving["network"];
         let get = |k: &str| {
             net[k]
                 .as_u64()
@@ -158,7 +164,7 @@ impl BcRuntime {
             &mut rng(0),
             device,
         );
-        let cost_gate = match &m.serving["cost_gate"] {
+        let cost_gate = match &serving["cost_gate"] {
             Value::Null => None,
             cg => {
                 if gaussian.is_none_or(|g| g.components <= 1) {
@@ -188,6 +194,12 @@ impl BcRuntime {
             encoding,
             gaussian,
         })
+    }
+
+    /// Whether `act` samples (a stochastic Gaussian actor) rather than returning one action
+    /// per observation.
+    pub fn is_stochastic(&self) -> bool {
+        self.gaussian.is_some_and(|g| g.stochastic)
     }
 
     pub fn act(&self, obs: &[f32], g: &mut crate::rng::Rng) -> Vec<f32> {

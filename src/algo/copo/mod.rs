@@ -11,6 +11,7 @@ pub mod exact;
 pub mod metric;
 pub mod neural;
 pub mod ratio;
+pub mod served;
 pub mod staged;
 pub mod tabular;
 pub mod train;

@@ -89,6 +89,8 @@ pub struct NeuralConfig {
     pub reward_policy: super::algae::AlgaeConfig,
     /// Algorithm 1 stage B (the DICE ratio w_R of π_R) when the data is not reward-optimal.
     pub ratio: super::ratio::RatioConfig,
+    /// FQE of the served actor, on which `feasible` is decided.
+    pub served_estimate: super::served::ServedEstimateConfig,
 }
 
 /// Policy extraction.
@@ -180,6 +182,7 @@ pub fn defaults(p: Preset) -> Value {
         "actor_distribution": "tanh-gaussian", "actor_fit": "likelihood", "actor_components": 1,
         "cost_credit": 0.0, "cost_credit_gamma": 0.95, "cost_gate": 0.0, "cost_gate_steps": 4_000, "cost_gate_lr": 1e-3,
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
+        "served_estimate": super::served::defaults(p),
     })
 }
 
@@ -281,6 +284,7 @@ impl NeuralConfig {
         self.reward_policy.check()?;
         self.ratio.check()?;
         self.ratio.estimator_for(self.gamma)?;
+        self.served_estimate.check()?;
         Ok(())
     }
 }

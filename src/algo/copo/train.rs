@@ -464,16 +464,29 @@ impl Copo {
             super::staged::run(&c.neural, &objective, self.seed, stochastic, budget.source, p, ctx)?
         };
         let mut result = out.result;
-        let (allowed, estimate) = (c.cost_allowed(budget.beta), out.cost_estimate);
-        let feasible = estimate <= allowed;
+        // Feasibility is the served actor's, by FQE on the same data: d* is what the dual
+        // projected, not what the extracted actor does.
+        let served = super::served::estimate(
+            &out.artifact,
+            d,
+            &neural::prepare(d)?,
+            &c.neural,
+            c.confidence,
+            self.seed,
+            ctx,
+        )?;
+        result["served_policy"] = served.to_json();
+        let allowed = c.cost_allowed(budget.beta);
+        let feasible = served.cost_upper_bound <= allowed;
         if !feasible {
-            let bound = result["cost_upper_bound"]
-                .as_f64()
-                .map(|b| format!(", upper bound {b:.4}"))
-                .unwrap_or_default();
             let msg = format!(
-                "budget β = {:.4} is not met: the projection's estimated cost is {estimate:.4} per step{bound}, above the allowed {allowed:.4} (λ = {:.3}); raise the budget, or set `allow_infeasible: true` to keep the policy flagged \"feasible\": false",
+                "budget β = {:.4} is not met: the served policy's estimated cost is {:.4} per step (FQE over {} bootstrap replicates, upper bound {:.4} at {:.0} %), above the allowed {allowed:.4}; the projection d* estimated {:.4} (λ = {:.3}); raise the budget, or set `allow_infeasible: true` to keep the policy flagged \"feasible\": false",
                 budget.beta,
+                served.cost_estimate,
+                served.replicates.len(),
+                served.cost_upper_bound,
+                100.0 * served.confidence,
+                out.cost_estimate,
                 result["lambda"].as_f64().unwrap_or(f64::NAN),
             );
             if !c.allow_infeasible {
@@ -483,6 +496,7 @@ impl Copo {
         }
         result["cost_allowed"] = json!(allowed);
         result["feasible"] = json!(feasible);
+        result["feasible_by"] = json!("served_policy.cost_upper_bound");
         Ok(TrainOutcome {
             artifact: out.artifact,
             result,
