@@ -93,6 +93,20 @@ pub fn blob<'a>(blobs: &'a [(String, Vec<u8>)], name: &str) -> Result<&'a [u8], 
         .ok_or_else(|| TrainError::Checkpoint(format!("missing blob `{name}`")))
 }
 
+/// Loads the weight file `name` of an artifact's files into `template`.
+pub fn named_record(
+    files: &[(String, Vec<u8>)],
+    name: &str,
+    template: crate::algo::nn::mlp::Mlp,
+) -> Result<crate::algo::nn::mlp::Mlp, String> {
+    let bytes = files
+        .iter()
+        .find(|f| f.0 == name)
+        .map(|f| f.1.as_slice())
+        .ok_or(format!("missing {name}"))?;
+    load_module(template, bytes).map_err(|e| format!("{name}: {e}"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

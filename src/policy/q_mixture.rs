@@ -29,12 +29,7 @@ pub struct QMixtureRuntime {
 
 /// Loads the file `name` of the artifact into `template`.
 pub(super) fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp, String> {
-    let bytes = files
-        .iter()
-        .find(|f| f.0 == name)
-        .map(|f| f.1.as_slice())
-        .ok_or(format!("missing {name}"))?;
-    crate::algo::checkpoint::load_module(template, bytes).map_err(|e| format!("{name}: {e}"))
+    crate::algo::checkpoint::named_record(files, name, template)
 }
 
 impl QMixtureRuntime {

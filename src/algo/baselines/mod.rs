@@ -6,3 +6,4 @@ pub mod bc;
 pub mod bplc;
 pub mod bplc_neural;
 pub mod fqi;
+pub mod mlp_policy;

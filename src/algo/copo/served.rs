@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use super::neural::Prepared;
+use crate::algo::baselines::mlp_policy::BcRuntime;
 use crate::algo::config::{Preset, check_range};
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::flat::flatten;
@@ -32,7 +33,6 @@ use crate::algo::nn::fasttrain::mlp::{MlpLayout, MlpWork};
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::{Artifact, Progress, TrainContext, TrainError};
 use crate::dataset::Dataset;
-use crate::policy::runtime::BcRuntime;
 use crate::rng::{Rng, derive, rng};
 
 /// `config.neural.served_estimate`.
@@ -94,7 +94,8 @@ pub struct Inputs {
     pub k: usize,
     pub x: Vec<f32>,
     pub x2: Vec<f32>,
-    /// Per transition: its [s0, a_k] rows start at `initial_row[i]·K` when it starts an episode.
+    /// [s0, 0, a_k] rows; transition i's start at row `initial_row[i]`·K when it starts an
+    /// episode.
     pub x0: Vec<f32>,
     pub initial_row: Vec<Option<usize>>,
 }
@@ -110,9 +111,8 @@ pub struct Rewards<'a> {
 
 impl Rewards<'_> {
     /// The range of each head's value: Σ of at most H per-step rewards, ÷ H. Targets are
-    /// clipped there (the clipped backup still contracts) — without it, Q values extrapolated
-    /// at the actor's actions fed back into the targets, and on velocity-runner the fit
-    /// diverged (estimates of −6.9 for a cost in [0, 1]).
+    /// clipped there (the clipped backup still contracts): without it, Q values extrapolated
+    /// at the actor's actions feed back into the targets and the fit can diverge.
     fn ranges(&self) -> [(f32, f32); HEADS] {
         let range = |v: &[f32]| v.iter().fold((0.0f32, 0.0f32), |(lo, hi), x| (lo.min(*x), hi.max(*x)));
         [range(self.cost), range(self.reward)]
