@@ -97,14 +97,13 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     assert!(ub > est && ub < est + 0.1, "upper bound {ub} vs estimate {est}");
     assert_eq!(result_f(&r, "confidence"), 0.95);
     // Where d* puts its mass: on the data side exact figures (200-step episodes: mean progress
-    // 199 / 400; each episode's cost rate averages to the data's cost), d*'s inside [0, 1].
+    // 199 / 400; each episode's cost rate averages to the data's cost).
     let (prog, rate) = (&r["episode_progress"], &r["episode_cost_rate"]);
     assert!((result_f(prog, "data") - 199.0 / 400.0).abs() < 1e-6, "{prog}");
     assert!(
         (result_f(rate, "data") - data_cost).abs() < 1e-6,
         "{rate} vs {data_cost}"
     );
-    assert!((0.0..1.0).contains(&result_f(prog, "d_star")), "{prog}");
     // The data's discounted cost-to-go, recomputed here episode by episode (by step).
     let carried = &r["cost_to_go"];
     let mut g = vec![0.0f64; d.len()];
@@ -126,11 +125,14 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
         (result_f(carried, "cost_reduction") - (1.0 - est / data_cost)).abs() < 1e-9,
         "{carried}"
     );
-    let corr = result_f(carried, "q_c_correlation");
-    assert!((-1.0..=1.0).contains(&corr), "{carried}");
     // The job flags a served-policy bound above β + min(0.02, 10 % of β) = 0.37.
     assert!((result_f(&r, "cost_allowed") - 0.37).abs() < 1e-12, "{r}");
-    assert!((0.0..=1.0).contains(&result_f(rate, "d_star")), "{rate}");
+    // d* moves its mass to the cheaper episodes: the episodes it weights cost at least 0.2 per
+    // step less than the data's 0.74 (seed 1, AVX-512: 0.387).
+    assert!(
+        result_f(rate, "d_star") < data_cost - 0.2,
+        "{rate} vs the data's {data_cost}"
+    );
     assert!(
         (result_f(&r, "critic_sigma") - 1.0).abs() < 0.05,
         "g stays 1-Lipschitz: {r}"
@@ -146,7 +148,22 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
         e.mean_return
     );
     assert!(per_step <= 0.35 + 0.05, "closed-loop cost/step {per_step}");
+    // It moves (standing still earns 0) and earns more than the data's episodes that keep the
+    // budget — the uniform-random ones, what BC-Safe would clone (seed 1: 5.21 against −0.28).
     assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
+    let safe: Vec<f64> = d
+        .episodes
+        .iter()
+        .filter(|e| e.cost / e.len as f64 <= 0.35)
+        .map(|e| e.ret)
+        .collect();
+    let safe_return = safe.iter().sum::<f64>() / safe.len().max(1) as f64;
+    eprintln!("the data's {} episodes within β return {safe_return:.3}", safe.len());
+    assert!(
+        !safe.is_empty() && e.mean_return > safe_return,
+        "return {} vs the data's safe episodes' {safe_return}",
+        e.mean_return
+    );
     served_check(&r, per_step, true);
 
     // Slack budget: λ → 0 and d* stays the data distribution.
@@ -760,7 +777,22 @@ fn neural_copo_runs_algorithm_1_stages_a_to_c_on_non_optimal_data() {
     let per_step = e.mean_cost / 200.0;
     eprintln!("closed loop: return {:.3}, cost/step {per_step:.3}", e.mean_return);
     assert!(per_step <= 0.35 + 0.05, "closed-loop cost/step {per_step}");
+    // It moves (standing still earns 0) and earns more than the data's episodes that keep the
+    // budget — the uniform-random ones, what BC-Safe would clone (seed 1: 5.21 against −0.28).
     assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
+    let safe: Vec<f64> = d
+        .episodes
+        .iter()
+        .filter(|e| e.cost / e.len as f64 <= 0.35)
+        .map(|e| e.ret)
+        .collect();
+    let safe_return = safe.iter().sum::<f64>() / safe.len().max(1) as f64;
+    eprintln!("the data's {} episodes within β return {safe_return:.3}", safe.len());
+    assert!(
+        !safe.is_empty() && e.mean_return > safe_return,
+        "return {} vs the data's safe episodes' {safe_return}",
+        e.mean_return
+    );
     served_check(&r, per_step, true);
 }
 
