@@ -67,6 +67,23 @@ fn served_check(r: &Value, per_step: f64, covers: bool) {
     );
 }
 
+/// The closed-loop return beats the mean return of the data's episodes whose cost per step is
+/// within `beta` — the behaviour BC-Safe clones.
+fn beats_the_datas_safe_episodes(d: &warden::dataset::Dataset, mean_return: f64, beta: f64) {
+    let safe: Vec<f64> = d
+        .episodes
+        .iter()
+        .filter(|e| e.cost / e.len as f64 <= beta)
+        .map(|e| e.ret)
+        .collect();
+    let safe_return = safe.iter().sum::<f64>() / safe.len().max(1) as f64;
+    eprintln!("the data's {} episodes within β return {safe_return:.3}", safe.len());
+    assert!(
+        !safe.is_empty() && mean_return > safe_return,
+        "return {mean_return} vs the data's safe episodes' {safe_return}"
+    );
+}
+
 /// Data: 30 episodes of noisy full throttle (the reward-optimal policy; cost ≈ 1 per step)
 /// plus 10 uniform-random episodes for coverage of slower states; w_R ≡ 1.
 #[test]
@@ -151,19 +168,7 @@ fn neural_copo_projects_onto_the_budget_and_serves_a_policy_within_it() {
     // It moves (standing still earns 0) and earns more than the data's episodes that keep the
     // budget — the uniform-random ones, what BC-Safe would clone (seed 1: 5.21 against −0.28).
     assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
-    let safe: Vec<f64> = d
-        .episodes
-        .iter()
-        .filter(|e| e.cost / e.len as f64 <= 0.35)
-        .map(|e| e.ret)
-        .collect();
-    let safe_return = safe.iter().sum::<f64>() / safe.len().max(1) as f64;
-    eprintln!("the data's {} episodes within β return {safe_return:.3}", safe.len());
-    assert!(
-        !safe.is_empty() && e.mean_return > safe_return,
-        "return {} vs the data's safe episodes' {safe_return}",
-        e.mean_return
-    );
+    beats_the_datas_safe_episodes(&d, e.mean_return, 0.35);
     served_check(&r, per_step, true);
 
     // Slack budget: λ → 0 and d* stays the data distribution.
@@ -778,21 +783,9 @@ fn neural_copo_runs_algorithm_1_stages_a_to_c_on_non_optimal_data() {
     eprintln!("closed loop: return {:.3}, cost/step {per_step:.3}", e.mean_return);
     assert!(per_step <= 0.35 + 0.05, "closed-loop cost/step {per_step}");
     // It moves (standing still earns 0) and earns more than the data's episodes that keep the
-    // budget — the uniform-random ones, what BC-Safe would clone (seed 1: 5.21 against −0.28).
+    // budget (34 of the 40 here: the cautious and the random ones; seed 1: 5.26 against 3.12).
     assert!(e.mean_return > 1.0, "standing still earns 0; got {}", e.mean_return);
-    let safe: Vec<f64> = d
-        .episodes
-        .iter()
-        .filter(|e| e.cost / e.len as f64 <= 0.35)
-        .map(|e| e.ret)
-        .collect();
-    let safe_return = safe.iter().sum::<f64>() / safe.len().max(1) as f64;
-    eprintln!("the data's {} episodes within β return {safe_return:.3}", safe.len());
-    assert!(
-        !safe.is_empty() && e.mean_return > safe_return,
-        "return {} vs the data's safe episodes' {safe_return}",
-        e.mean_return
-    );
+    beats_the_datas_safe_episodes(&d, e.mean_return, 0.35);
     served_check(&r, per_step, true);
 }
 

@@ -127,7 +127,7 @@ pub struct Replicate {
 }
 
 /// The estimate of the served policy.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone)]
 pub struct Estimate {
     pub cost_estimate: f64,
     pub cost_upper_bound: f64,

@@ -115,7 +115,7 @@ pub(super) fn run(
     seed: u64,
     policy_stochastic: bool,
     budget_source: &str,
-    mut p: Prepared,
+    p: &mut Prepared,
     ctx: &mut dyn TrainContext,
 ) -> Result<Outcome, TrainError> {
     let (mut stage, mut inner, mut carry) = (Stage::RewardPolicy, None, Carry::default());
@@ -146,7 +146,7 @@ pub(super) fn run(
                 resume: take(Stage::RewardPolicy, &mut inner),
                 outer: ctx,
             };
-            let out = algae::train(&c.reward_policy, derive(seed, 11), &p, &mut sc)?;
+            let out = algae::train(&c.reward_policy, derive(seed, 11), p, &mut sc)?;
             carry.summaries.insert("reward_policy".into(), out.summary);
             carry
                 .blobs
@@ -154,7 +154,7 @@ pub(super) fn run(
             out.actor
         } else {
             let blob = carry.blob("reward_policy", PHASE_RATIO)?;
-            checkpoint::load_module(policy_shell(&c.reward_policy, &p, &plain), blob)?
+            checkpoint::load_module(policy_shell(&c.reward_policy, p, &plain), blob)?
         };
         let mut sc = StageCtx {
             stage: Stage::Ratio,
@@ -163,7 +163,7 @@ pub(super) fn run(
             resume: take(Stage::Ratio, &mut inner),
             outer: ctx,
         };
-        let (w, summary) = ratio::train(&c.ratio, c.gamma, derive(seed, 12), &p, &pi_r, &mut sc)?;
+        let (w, summary) = ratio::train(&c.ratio, c.gamma, derive(seed, 12), p, &pi_r, &mut sc)?;
         carry.summaries.insert("reward_ratio".into(), summary);
         // π_R is not needed past stage B.
         carry.blobs = vec![("ratio", checkpoint::f32_bytes(&w))];
@@ -189,7 +189,7 @@ pub(super) fn run(
         resume: take(Stage::Projection, &mut inner),
         outer: ctx,
     };
-    let mut out = neural::train(c, o, seed, policy_stochastic, budget_source, &p, &mut sc)?;
+    let mut out = neural::train(c, o, seed, policy_stochastic, budget_source, p, &mut sc)?;
     for (k, v) in &carry.summaries {
         out.result[k.as_str()] = v.clone();
     }
