@@ -86,7 +86,7 @@ enum Command {
     Job(JobCmd),
     /// Train a policy from a local MCAP file without a server; writes a policy artifact.
     Train {
-        /// Algorithm: bc-all, bc-safe, bplc, copo, fisor, sdqc.
+        /// Algorithm: bc-all, bc-safe, bplc, copo, episode-bc, fisor, sdqc.
         #[arg(long)]
         algorithm: String,
         /// The dataset (MCAP file following the dataset contract).
@@ -380,6 +380,10 @@ enum ReportCmd {
         /// '{"neural":{"policy_extraction":"weighted-bc"}}'.
         #[arg(long)]
         copo_config: Option<String>,
+        /// The algorithm trained per seed: copo, or episode-bc (the episode projection, which
+        /// takes the same config shape) [default: copo].
+        #[arg(long, value_parser = ["copo", "episode-bc"])]
+        algorithm: Option<String>,
         /// Folder for table.md and table.json [default: warden-reports/copo-neural-<time>].
         #[arg(long)]
         out: Option<PathBuf>,
@@ -646,10 +650,14 @@ async fn run(cli: Cli) -> Result<()> {
             no_bplc,
             policy_mode,
             copo_config,
+            algorithm,
             out,
             json,
         }) => {
             let mut s = warden::report::copo_neural::Settings::default_run();
+            if let Some(a) = algorithm {
+                s.algorithm = a;
+            }
             s.bplc = !no_bplc;
             if policy_mode.as_deref() == Some("stochastic") {
                 s.policy_mode = warden::algo::copo::train::PolicyMode::Stochastic;
@@ -811,7 +819,7 @@ async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<
     let secs = started.elapsed().as_secs_f64();
     let md_table = table.markdown();
     let md = format!(
-        "# COPO Table 1 (gridworld)\n\n{}{md_table}\nCosts and rewards are exact average-reward rates of each trial's policy on the true model, from the centre. Satisfied: mean cost ≤ β (in parentheses the fraction of trials with cost ≤ β). Cost spread: 2 × standard error over trials (the paper's definition). The exact projection uses COPO's distance on the true model.\n\n![cost vs budget](cost-vs-budget.png)\n",
+        "# COPO Table 1 (gridworld)\n\n{}{md_table}\nCosts and rewards are exact average-reward rates of each trial's policy on the true model, from the centre. Satisfied: mean cost ≤ β (in parentheses the fraction of trials with cost ≤ β). Cost spread: 2 × standard error over trials (the paper's definition). The exact projection uses COPO's distance on the true model. COPO's projection meets β with its cost's upper confidence bound (`constrain_upper_bound`, the default): the margin is β less the budget the projection met; the exact projection at that margin is where the learned solver should land.\n\n![cost vs budget](cost-vs-budget.png)\n",
         provenance(&table.settings, secs)?
     );
     table.plot(&dir.join("cost-vs-budget.png"))?;

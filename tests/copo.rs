@@ -87,15 +87,20 @@ fn learned_projection_lands_on_the_exact_one_and_lambda_tracks_the_budget() {
     // β = 0.4 binds (the reward-optimal loop costs 0.625), β = 0.8 is slack.
     let (binding, ctx) = run("copo", &d, json!({"preset": "tiny", "budget": 0.4, "steps": 20000})).unwrap();
     eprintln!("β=0.4: {binding}");
-    let (pol, proj) = (f(&binding, "/exact/policy/cost"), f(&binding, "/exact/projection/cost"));
+    // The learned projection lands on the exact one at the budget it was asked for (β less the
+    // margin that brings the cost's upper bound to β).
+    let target = f(&binding, "/budget_target");
+    let (pol, proj) = (
+        f(&binding, "/exact/policy/cost"),
+        f(&binding, "/exact/projection_at_target/cost"),
+    );
     assert!(
         (pol - proj).abs() < 0.01,
-        "learned cost {pol} vs exact projection {proj}"
+        "learned cost {pol} vs exact projection {proj} at {target}"
     );
-    assert!(pol <= 0.4 + 0.01, "budget kept: {pol}");
-    assert!((f(&binding, "/exact/policy/reward") - f(&binding, "/exact/projection/reward")).abs() < 0.02);
+    assert!((f(&binding, "/exact/policy/reward") - f(&binding, "/exact/projection_at_target/reward")).abs() < 0.02);
     assert!(f(&binding, "/lambda") > 1e-2, "binding budget: λ > 0");
-    assert!((f(&binding, "/cost_estimate") - 0.4).abs() < 0.02);
+    assert!((f(&binding, "/cost_estimate") - target).abs() < 0.01);
     assert!(f(&binding, "/critic_lipschitz") <= 1.0 + 1e-2);
     // The exact optimum of the CMDP (0.75 + 0.4β) is at least the projection's reward.
     assert!((f(&binding, "/exact/optimum/reward") - 0.91).abs() < 1e-6);
@@ -107,6 +112,58 @@ fn learned_projection_lands_on_the_exact_one_and_lambda_tracks_the_budget() {
     assert!(f(&slack, "/lambda") < 1e-3, "slack budget: λ → 0");
     assert!(f(&slack, "/exact/policy/reward") > 0.98);
     assert!((f(&slack, "/exact/policy/cost") - 0.625).abs() < 0.01);
+    assert_eq!(
+        f(&slack, "/margin"),
+        0.0,
+        "a slack budget's bound is below β: no margin"
+    );
+}
+
+/// The upper-bound constraint against the estimate's, on the same data and seeds: at β = 0.6
+/// the estimate-constrained projection landed above β in every one of the report's 20 trials
+/// (0.6027 mean, docs/results/copo-table of 2026-12-12); constrained on the bound, the true
+/// cost sits below β by about the bound's width, for a reward that stays on the exact
+/// projection at that margin.
+#[test]
+fn the_upper_bound_meets_the_budget_so_the_true_cost_stays_under_it() {
+    let config = |bounded: bool| {
+        json!({"preset": "tiny", "budget": 0.6, "steps": 30000, "batch_size": 512, "entropy_base": "data",
+               "lr_tables": 3e-3, "lr_policy": 3e-3, "constrain_upper_bound": bounded})
+    };
+    for seed in [21, 22] {
+        let d = gridworld(400, 250, seed);
+        let (on_estimate, _) = run("copo", &d, config(false)).unwrap();
+        let (on_bound, ctx) = run("copo", &d, config(true)).unwrap();
+        let (cost_e, cost_b) = (
+            f(&on_estimate, "/exact/policy/cost"),
+            f(&on_bound, "/exact/policy/cost"),
+        );
+        let (ub, margin) = (f(&on_bound, "/cost_upper_bound"), f(&on_bound, "/margin"));
+        eprintln!(
+            "seed {seed}: on the estimate {cost_e:.4}, on the bound {cost_b:.4} (UB {ub:.4}, margin {margin:.4})"
+        );
+        assert_eq!(on_estimate["budget_on"], "estimate");
+        assert_eq!(on_bound["feasible_by"], "cost_upper_bound");
+        // The bound meets β within the margin rounds' tolerance…
+        assert!((ub - 0.6).abs() < 2e-3, "UB {ub}");
+        // …so the true cost is under β by most of the bound's width (≈ 0.005 here), and the
+        // margin covers at least the estimate-constrained projection's overshoot.
+        assert!(cost_b < 0.6 - 0.002, "true cost {cost_b}");
+        assert!(margin > cost_e - 0.6, "margin {margin} vs overshoot {}", cost_e - 0.6);
+        // The margin's price: on the exact projection at the tightened budget, and below the
+        // estimate-constrained reward by little (the frontier's slope is ≈ 0.5 here).
+        let (r_e, r_b) = (
+            f(&on_estimate, "/exact/policy/reward"),
+            f(&on_bound, "/exact/policy/reward"),
+        );
+        let at_margin = f(&on_bound, "/exact/projection_at_target/reward");
+        assert!((r_b - at_margin).abs() < 0.02, "{r_b} vs exact {at_margin}");
+        assert!(
+            r_b < r_e && r_e - r_b < margin + 0.005,
+            "{r_e} → {r_b} for margin {margin}"
+        );
+        assert!(ctx.reports.iter().any(|p| p.phase == "margin"));
+    }
 }
 
 #[test]
@@ -116,10 +173,10 @@ fn minibatch_copo_matches_the_exact_projection_relative_to_the_data() {
                         "entropy_base": "data", "lr_tables": 3e-3, "lr_policy": 3e-3});
     let (r, _) = run("copo", &d, config).unwrap();
     eprintln!("minibatch: {r}");
-    let (pol, proj) = (f(&r, "/exact/policy/cost"), f(&r, "/exact/projection/cost"));
+    let (pol, proj) = (f(&r, "/exact/policy/cost"), f(&r, "/exact/projection_at_target/cost"));
     assert!((pol - proj).abs() < 0.03, "learned cost {pol} vs exact {proj}");
-    assert!(pol <= 0.4 + 0.03);
-    assert!((f(&r, "/exact/policy/reward") - f(&r, "/exact/projection/reward")).abs() < 0.06);
+    assert!(pol <= 0.4);
+    assert!((f(&r, "/exact/policy/reward") - f(&r, "/exact/projection_at_target/reward")).abs() < 0.06);
 }
 
 #[test]
@@ -167,10 +224,11 @@ fn the_feasibility_slack_is_the_smaller_of_the_absolute_and_relative_tolerances(
 #[test]
 fn exact_solver_reproduces_the_w1_reference_through_the_job_config() {
     let d = gridworld(100, 100, 4);
+    // On the estimate: the reference figure is the projection at β itself.
     let (r, _) = run(
         "copo",
         &d,
-        json!({"budget": 0.5, "solver": "exact", "distance": "wasserstein"}),
+        json!({"budget": 0.5, "solver": "exact", "distance": "wasserstein", "constrain_upper_bound": false}),
     )
     .unwrap();
     // Empirical model = true model on a fully covered deterministic grid.
@@ -178,6 +236,19 @@ fn exact_solver_reproduces_the_w1_reference_through_the_job_config() {
     assert!((f(&r, "/w1_to_reference") - 0.1683).abs() < 2e-3, "{r}");
     assert!((f(&r, "/exact/projection/w1") - 0.1683).abs() < 1e-3);
     assert!((f(&r, "/exact/policy/cost") - 0.5).abs() < 1e-3);
+    // On the bound (the default), the exact solver's margin rounds bring the bound to β.
+    let (r, _) = run(
+        "copo",
+        &d,
+        json!({"budget": 0.5, "solver": "exact", "distance": "wasserstein"}),
+    )
+    .unwrap();
+    assert!((f(&r, "/cost_upper_bound") - 0.5).abs() < 1e-3, "{r}");
+    assert!(
+        (f(&r, "/exact/policy/cost") - f(&r, "/budget_target")).abs() < 1e-3,
+        "{r}"
+    );
+    assert!(f(&r, "/margin") > 0.005, "{r}");
     // Plain W1 is refused for the learned solver, with the reason.
     let e = registry::validate("copo", &json!({"distance": "wasserstein"})).unwrap_err();
     assert!(e.contains("exact"), "{e}");

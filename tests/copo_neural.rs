@@ -36,9 +36,24 @@ fn train(d: &warden::dataset::Dataset, mut config: Value, seed: u64, dir: &std::
     if config.get("allow_infeasible").is_none() {
         config["allow_infeasible"] = json!(true);
     }
-    let config = warden::algo::registry::validate("copo", &config).unwrap();
-    let m = warden::jobs::local::train_to_dir("copo", &config, seed, ComputeBackend::Flex, d, dir).unwrap();
+    let algorithm = algorithm_of(&config);
+    let config = warden::algo::registry::validate(algorithm, &config).unwrap();
+    let m = warden::jobs::local::train_to_dir(algorithm, &config, seed, ComputeBackend::Flex, d, dir).unwrap();
     m.result
+}
+
+/// The episode projection is algorithm `episode-bc` (which takes COPO's config shape with
+/// `neural.projection: "episodes"`); every other config here is `copo`'s.
+fn algorithm_of(config: &Value) -> &'static str {
+    if config["neural"]["projection"] == "episodes" {
+        "episode-bc"
+    } else {
+        "copo"
+    }
+}
+
+fn validate(config: &Value) -> Result<Value, String> {
+    warden::algo::registry::validate(algorithm_of(config), config)
 }
 
 fn result_f(r: &Value, k: &str) -> f64 {
@@ -235,8 +250,8 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
         "{rb}"
     );
     assert!(result_f(&rb, "lambda") > result_f(&r, "lambda"), "{rb}");
-    let e = warden::algo::registry::validate("copo", &json!({"neural": {"constrain_upper_bound": true}})).unwrap_err();
-    assert!(e.contains("episodes"), "{e}");
+    let e = validate(&json!({"neural": {"constrain_upper_bound": true}})).unwrap_err();
+    assert!(e.contains("constrain_upper_bound") && e.contains("episode-bc"), "{e}");
 
     // The cost-to-go credit reweights only the cloning: d*, its cost and λ stay; the result
     // says how much of d*'s mass the credit keeps — less than all, since d* keeps throttle
@@ -252,7 +267,7 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
     assert!(kept > 0.0 && kept < 0.9, "{rcr}");
     assert!(r.get("cost_credit").is_none(), "{r}");
     for (bad, why) in [
-        (json!({"neural": {"cost_credit": 1.0}}), "episodes"),
+        (json!({"neural": {"cost_credit": 1.0}}), "episode-bc"),
         (
             json!({"neural": {"projection": "episodes", "cost_credit": -1.0}}),
             ">= 0",
@@ -262,7 +277,7 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
             "[0, 1)",
         ),
     ] {
-        let e = warden::algo::registry::validate("copo", &bad).unwrap_err();
+        let e = validate(&bad).unwrap_err();
         assert!(e.contains(why), "{bad}: {e}");
     }
 
@@ -297,9 +312,9 @@ fn the_episode_projection_is_a_flow_that_meets_the_budget_exactly() {
         .map(|e| e.cost / e.len as f64)
         .fold(f64::INFINITY, f64::min);
     assert!(cheapest > 0.2, "full throttle costs: {cheapest}");
-    let cfg = warden::algo::registry::validate("copo", &config(0.1)).unwrap();
+    let cfg = validate(&config(0.1)).unwrap();
     let dir = tmp.path().join("infeasible");
-    let e = warden::jobs::local::train_to_dir("copo", &cfg, 1, ComputeBackend::Flex, &d, &dir).unwrap_err();
+    let e = warden::jobs::local::train_to_dir("episode-bc", &cfg, 1, ComputeBackend::Flex, &d, &dir).unwrap_err();
     let msg = format!("{e:#}");
     assert!(
         msg.contains("β = 0.1000 is not met") && msg.contains("allow_infeasible"),
@@ -385,15 +400,17 @@ fn the_clipped_gaussian_actor_serves_the_bound_the_data_is_clipped_to() {
     );
     assert!(share[0] > 0.1, "{share:?}");
     assert!(share[1] < 0.01, "{share:?}");
-    // Only the episode projection fits its actor by likelihood alone.
-    let e = warden::algo::registry::validate("copo", &json!({"neural": {"actor_distribution": "clipped-gaussian"}}))
-        .unwrap_err();
-    assert!(e.contains("episodes"), "{e}");
-    // The squared-error fit is behaviour cloning: the dual's own extraction has no data fit.
-    let e = warden::algo::registry::validate("copo", &json!({"neural": {"actor_fit": "squared-error"}})).unwrap_err();
-    assert!(e.contains("weighted-bc"), "{e}");
+    // The clipped Gaussian and the squared-error fit are the episode projection's (`episode-bc`):
+    // COPO's config refuses them with that algorithm's name.
+    for bad in [
+        json!({"neural": {"actor_distribution": "clipped-gaussian"}}),
+        json!({"neural": {"actor_fit": "squared-error"}}),
+    ] {
+        let e = warden::algo::registry::validate("copo", &bad).unwrap_err();
+        assert!(e.contains("episode-bc"), "{bad}: {e}");
+    }
     let ok = json!({"neural": {"actor_fit": "squared-error", "projection": "episodes"}});
-    warden::algo::registry::validate("copo", &ok).unwrap();
+    validate(&ok).unwrap();
 }
 
 /// Two opposite behaviours over the same states: 70 % of the transitions act at +0.6 of the
@@ -498,7 +515,7 @@ fn a_mixture_actor_serves_the_main_behaviour_where_one_gaussian_averages_two_opp
 
     // A mixture is fitted by likelihood, by behaviour cloning only, without the entropy bonus.
     for (neural, needs) in [
-        (json!({"actor_components": 2}), "episodes"),
+        (json!({"actor_components": 2}), "episode-bc"),
         (
             json!({"actor_components": 2, "projection": "episodes", "actor_fit": "squared-error"}),
             "likelihood",
@@ -512,7 +529,7 @@ fn a_mixture_actor_serves_the_main_behaviour_where_one_gaussian_averages_two_opp
             "actor_components",
         ),
     ] {
-        let e = warden::algo::registry::validate("copo", &json!({ "neural": neural })).unwrap_err();
+        let e = validate(&json!({ "neural": neural })).unwrap_err();
         assert!(e.contains(needs), "{neural}: {e}");
     }
 }
@@ -542,22 +559,13 @@ fn the_cost_gate_serves_the_mixture_component_whose_action_the_data_paid_less_fo
     );
     assert!(cheap > 0.9, "{cheap}, {det:?}");
     assert!(below > 0.85, "{below}");
-    // The gate needs a mixture and the episode projection.
-    for neural in [
-        json!({"cost_gate": 1.0, "projection": "episodes"}),
-        json!({"cost_gate": 1.0, "actor_components": 2}),
-    ] {
-        let e = warden::algo::registry::validate("copo", &json!({ "neural": neural })).unwrap_err();
-        assert!(
-            e.contains("actor_components") && e.contains("episodes"),
-            "{neural}: {e}"
-        );
-    }
-    let e = warden::algo::registry::validate(
-        "copo",
-        &json!({"neural": {"cost_gate": -1.0, "projection": "episodes", "actor_components": 2}}),
-    )
-    .unwrap_err();
+    // The gate needs a mixture, and is `episode-bc`'s, not COPO's.
+    let e = validate(&json!({"neural": {"cost_gate": 1.0, "projection": "episodes"}})).unwrap_err();
+    assert!(e.contains("actor_components") && e.contains("episodes"), "{e}");
+    let e = validate(&json!({"neural": {"cost_gate": 1.0, "actor_components": 2}})).unwrap_err();
+    assert!(e.contains("episode-bc"), "{e}");
+    let e =
+        validate(&json!({"neural": {"cost_gate": -1.0, "projection": "episodes", "actor_components": 2}})).unwrap_err();
     assert!(e.contains("cost_gate"), "{e}");
 }
 
@@ -629,14 +637,12 @@ fn neural_copo_resumes_from_a_shutdown_checkpoint_to_the_same_result() {
         ("episodes, gated", gated.clone(), 137),
         ("episodes, gated, in the gate's fit", gated, 420),
     ] {
-        let config = warden::algo::registry::validate(
-            "copo",
-            // Short runs that need not meet β: the test is about resuming, not the budget.
-            &json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35, "allow_infeasible": true,
-                    "neural": neural}),
-        )
-        .unwrap();
-        let trainer = || warden::algo::registry::trainer("copo", &config, 9).unwrap();
+        // Short runs that need not meet β: the test is about resuming, not the budget.
+        let config = json!({"preset": "tiny", "reward_optimal_data": true, "budget": 0.35, "allow_infeasible": true,
+                            "neural": neural});
+        let algorithm = algorithm_of(&config);
+        let config = validate(&config).unwrap();
+        let trainer = || warden::algo::registry::trainer(algorithm, &config, 9).unwrap();
         let fresh = Ctx::new;
         let mut whole = fresh(None, None);
         let straight = trainer().run(&d, &mut whole).unwrap().result;
@@ -868,4 +874,30 @@ fn staged_copo_resumes_inside_every_stage_to_the_same_result() {
             assert!(e.contains("only `weighted-projection` checkpoints"), "{e}");
         }
     }
+}
+
+/// The episode projection is algorithm `episode-bc`: COPO's config refuses its keys with that
+/// name, accepts an older job's resolved config (those keys at COPO's values) and no longer
+/// echoes them; `episode-bc` takes COPO's config shape and projects onto episodes only.
+#[test]
+fn the_episode_projection_is_its_own_algorithm() {
+    let old =
+        json!({"neural": {"projection": "dual", "cost_credit": 0.0, "actor_components": 1, "cost_gate_steps": 4000}});
+    let echo = warden::algo::registry::validate("copo", &old).unwrap();
+    for k in [
+        "projection",
+        "cost_credit",
+        "actor_components",
+        "cost_gate_steps",
+        "constrain_upper_bound",
+    ] {
+        assert!(echo["neural"].get(k).is_none(), "{k} in {echo}");
+    }
+    let e = warden::algo::registry::validate("copo", &json!({"neural": {"projection": "episodes"}})).unwrap_err();
+    assert!(e.contains("`episode-bc`") && e.contains("neural.projection"), "{e}");
+    let ebc = warden::algo::registry::validate("episode-bc", &json!({"budget": 0.3})).unwrap();
+    assert_eq!(ebc["neural"]["projection"], "episodes", "{ebc}");
+    assert_eq!(ebc["neural"]["cost_credit"], 0.0, "{ebc}");
+    let e = warden::algo::registry::validate("episode-bc", &json!({"neural": {"projection": "dual"}})).unwrap_err();
+    assert!(e.contains("`copo`"), "{e}");
 }

@@ -85,14 +85,21 @@ fn copo_table_report_prints_json_and_writes_table_and_plot() {
         for algo in ["copo", "bplc"] {
             let c = &r[algo];
             assert_eq!(c["costs"].as_array().unwrap().len(), 2, "{algo}: one cost per trial");
-            let frac = c["fraction_within_budget"].as_f64().unwrap();
-            assert!((0.0..=1.0).contains(&frac));
-            assert!(c["cost_spread"].as_f64().unwrap() >= 0.0);
-            assert!(
-                c["mean_cost"].as_f64().unwrap() <= beta + 0.05,
-                "{algo} at β={beta}: {c}"
-            );
+            // Every trial keeps the budget on the true model (before COPO's projection met β
+            // with its upper bound, it landed on either side of β: 70 % of trials at 0.4).
+            for cost in c["costs"].as_array().unwrap() {
+                assert!(cost.as_f64().unwrap() <= beta + 1e-3, "{algo} at β={beta}: {c}");
+            }
         }
+        // COPO lands on the exact projection at its margin, and the margin is taken only where
+        // the budget binds (the unconstrained optimum costs 0.625).
+        let (reward, at_margin) = (
+            r["copo"]["mean_reward"].as_f64().unwrap(),
+            r["projection_at_margin"][0].as_f64().unwrap(),
+        );
+        assert!((reward - at_margin).abs() < 0.02, "{r}");
+        let margin = r["copo_margin"].as_f64().unwrap();
+        assert!(if beta < 0.625 { margin > 1e-3 } else { margin == 0.0 }, "{r}");
         // The exact CMDP optimum: 0.75 + 0.4β up to the unconstrained 1.0.
         let want = f64::min(0.75 + 0.4 * beta, 1.0);
         assert!((r["optimum"][0].as_f64().unwrap() - want).abs() < 1e-6, "{r}");

@@ -9,6 +9,7 @@ pub mod calibration;
 pub mod checkpoint;
 pub mod config;
 pub mod copo;
+pub mod episode_bc;
 pub mod fisor;
 pub mod iql;
 pub mod nn;

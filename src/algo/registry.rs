@@ -11,7 +11,7 @@ use super::fisor::{Fisor, FisorConfig};
 use super::sdqc::{Sdqc, SdqcConfig};
 
 /// Job algorithms that train on a dataset.
-pub const TRAINING: [&str; 6] = ["bc-all", "bc-safe", "bplc", "copo", "fisor", "sdqc"];
+pub const TRAINING: [&str; 7] = ["bc-all", "bc-safe", "bplc", "copo", "episode-bc", "fisor", "sdqc"];
 
 /// Validates `config` for `algorithm` and returns it with every default filled in.
 pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
@@ -19,6 +19,7 @@ pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
         "bc-all" | "bc-safe" => BcConfig::parse(config).map(|(_, echo)| echo),
         "bplc" => BplcConfig::parse(config).map(|(_, echo)| echo),
         "copo" => CopoConfig::parse(config).map(|(_, echo)| echo),
+        "episode-bc" => super::episode_bc::parse(config).map(|(_, echo)| echo),
         "fisor" => FisorConfig::parse(config).map(|(_, echo)| echo),
         "sdqc" => SdqcConfig::parse(config).map(|(_, echo)| echo),
         "eval" => crate::env::eval::EvalSpec::parse(config).map(|(_, echo)| echo),
@@ -55,9 +56,14 @@ pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step
         "bc-all" | "bc-safe" | "fisor" => set(&mut c, &["steps"], step),
         // Both BPLC versions checkpoint once per round of the game.
         "bplc" => set(&mut c, &["iterations"], step),
-        "copo" => {
+        "copo" | "episode-bc" => {
             // Tabular and neural COPO count their own steps; only one of them runs. The staged
             // continuous run (Algorithm 1 stages A–C) numbers its checkpoints job-wide.
+            if phase == super::copo::train::PHASE_MARGIN {
+                return Err(
+                    "this checkpoint is from a margin re-solve (the projection at a tightened budget, mid-solve); only the first solve's `projection` checkpoints, or the job's policy, can be evaluated".into(),
+                );
+            }
             let own = if phase == "projection" {
                 step
             } else {
@@ -107,6 +113,12 @@ pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Tra
         "copo" => {
             let (config, _) = CopoConfig::parse(config)?;
             Ok(Box::new(Copo { config, seed }))
+        }
+        "episode-bc" => {
+            let (config, _) = super::episode_bc::parse(config)?;
+            Ok(Box::new(super::episode_bc::EpisodeBc {
+                inner: Copo { config, seed },
+            }))
         }
         "fisor" => {
             let (config, _) = FisorConfig::parse(config)?;

@@ -144,8 +144,8 @@ impl LoadedPolicy {
             "copo" | "bplc" if manifest.serving.get("tabular").is_some() => {
                 Runtime::Tabular(Box::new(TabularRuntime::load(&manifest, &files).map_err(load_err)?))
             }
-            // Neural COPO: a tanh-Gaussian actor served like a BC network.
-            "copo" => Runtime::Bc(Box::new(
+            // Neural COPO and episode-bc: an actor network served like a BC one.
+            "copo" | "episode-bc" => Runtime::Bc(Box::new(
                 BcRuntime::from_serving(&manifest.serving, &files, device).map_err(load_err)?,
             )),
             "fisor" => Runtime::Fisor(Box::new(

@@ -35,6 +35,8 @@ pub struct Settings {
     pub policy_mode: crate::algo::copo::train::PolicyMode,
     /// Merged over every COPO job config (objects key by key), e.g. another extraction.
     pub copo_config: serde_json::Value,
+    /// The job algorithm trained per seed: `copo` (default) or `episode-bc` (same config shape).
+    pub algorithm: String,
 }
 
 impl Settings {
@@ -51,6 +53,7 @@ impl Settings {
             bplc: true,
             policy_mode: crate::algo::copo::train::PolicyMode::Deterministic,
             copo_config: serde_json::Value::Null,
+            algorithm: copo_name(),
         }
     }
 }
@@ -137,9 +140,9 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         if s.copo_config.is_object() {
             crate::algo::config::deep_merge(&mut config, s.copo_config.clone());
         }
-        let config = crate::algo::registry::validate("copo", &config)?;
+        let config = crate::algo::registry::validate(&s.algorithm, &config)?;
         let dir = tmp.path().join(format!("seed-{seed}"));
-        let m = crate::jobs::local::train_to_dir_quiet("copo", &config, seed, s.backend, &d, &dir)
+        let m = crate::jobs::local::train_to_dir_quiet(&s.algorithm, &config, seed, s.backend, &d, &dir)
             .map_err(|e| format!("seed {seed}: {e:#}"))?;
         let policy = LoadedPolicy::load_dir(&dir, &s.backend.device()).map_err(|e| e.to_string())?;
         let mut served = Served::new(&policy, ActOptions::default());
@@ -275,4 +278,8 @@ impl CopoNeural {
             if self.reward_ok { "yes" } else { "no" },
         )
     }
+}
+
+fn copo_name() -> String {
+    "copo".into()
 }

@@ -85,7 +85,24 @@ pub struct Row {
     pub optimum: (f64, f64),
     /// The exact COPO projection (same distance as COPO) on the true model (reward, cost).
     pub projection: (f64, f64),
+    /// COPO's mean margin β − target (the tightened budget its projection met, so that the
+    /// cost's upper bound meets β) and its mean cost upper bound.
+    pub copo_margin: f64,
+    pub copo_upper_bound: f64,
+    /// The exact projection at each trial's target (its margin) on the true model, averaged
+    /// over trials (reward, cost): what the learned projection should land on.
+    pub projection_at_margin: (f64, f64),
 }
+
+/// The COPO paper's Table 1 (its gridworld, 10 seeds): budget, satisfied (COPO, BPLC), cost
+/// spread (COPO, BPLC), mean per-step reward (COPO, BPLC), as published.
+pub const PAPER_TABLE_1: [(f64, bool, bool, f64, f64, f64, f64); 5] = [
+    (0.4, true, true, 7.396e-3, 3.714e-2, 0.761, 0.742),
+    (0.5, true, true, 8.253e-3, 4.518e-2, 0.840, 0.779),
+    (0.6, true, true, 6.990e-2, 4.001e-2, 0.901, 0.812),
+    (0.7, true, true, 9.921e-4, 3.276e-2, 0.992, 0.866),
+    (0.8, true, true, 9.856e-4, 3.230e-2, 0.992, 0.901),
+];
 
 #[derive(Debug, Clone, Serialize)]
 pub struct CopoTable {
@@ -106,7 +123,7 @@ fn dataset(s: &Settings, trial: usize) -> Result<crate::dataset::Dataset, String
     generate_dataset(&spec)
 }
 
-/// Trains `algorithm` and returns its exact (reward, cost) and the exact references.
+/// Trains `algorithm` and returns its exact (reward, cost) and the job's result.
 fn trial(
     algorithm: &str,
     d: &crate::dataset::Dataset,
@@ -133,7 +150,7 @@ fn trial(
             .and_then(Value::as_f64)
             .ok_or(format!("{algorithm}: no exact {p}"))
     };
-    Ok(((get("/policy/reward")?, get("/policy/cost")?), ex.clone()))
+    Ok(((get("/policy/reward")?, get("/policy/cost")?), out.result))
 }
 
 fn cell(beta: f64, rc: &[(f64, f64)]) -> Cell {
@@ -153,11 +170,11 @@ fn cell(beta: f64, rc: &[(f64, f64)]) -> Cell {
     }
 }
 
-/// One trial at one budget: (budget index, COPO (reward, cost), BPLC (reward, cost), exact block).
+/// One trial at one budget: (budget index, COPO (reward, cost), BPLC (reward, cost), COPO's result).
 type TrialOut = (usize, (f64, f64), (f64, f64), Value);
 
-/// Per budget: COPO and BPLC (reward, cost) per trial, and the exact block of the first.
-type Column = (Vec<(f64, f64)>, Vec<(f64, f64)>, Option<Value>);
+/// Per budget: COPO and BPLC (reward, cost) per trial, and COPO's results.
+type Column = (Vec<(f64, f64)>, Vec<(f64, f64)>, Vec<Value>);
 
 /// Runs the table; `progress(done, total)` after each trial. Trials run on all cores.
 pub fn run(s: &Settings, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<CopoTable, String> {
@@ -196,36 +213,37 @@ pub fn run(s: &Settings, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Cop
             .flat_map(|h| h.join().unwrap_or_else(|_| vec![Err("a trial thread panicked".into())]))
             .collect()
     });
-    let mut by_budget: Vec<Column> = s.budgets.iter().map(|_| (vec![], vec![], None)).collect();
+    let mut by_budget: Vec<Column> = s.budgets.iter().map(|_| (vec![], vec![], vec![])).collect();
     for t in per_trial {
-        for (b, copo, bplc, ex) in t? {
+        for (b, copo, bplc, result) in t? {
             by_budget[b].0.push(copo);
             by_budget[b].1.push(bplc);
-            by_budget[b].2.get_or_insert(ex);
+            by_budget[b].2.push(result);
         }
     }
     let rows = s
         .budgets
         .iter()
         .zip(by_budget)
-        .map(|(&beta, (copo, bplc, ex))| {
-            let ex = ex.unwrap_or(Value::Null);
-            let pair = |p: &str| {
-                (
-                    ex.pointer(&format!("{p}/reward"))
-                        .and_then(Value::as_f64)
-                        .unwrap_or(f64::NAN),
-                    ex.pointer(&format!("{p}/cost"))
-                        .and_then(Value::as_f64)
-                        .unwrap_or(f64::NAN),
-                )
+        .map(|(&beta, (copo, bplc, results))| {
+            // Mean over trials of a figure of COPO's result (NaN where it is missing).
+            let mean = |p: &str| {
+                let v: Vec<f64> = results
+                    .iter()
+                    .map(|r| r.pointer(p).and_then(Value::as_f64).unwrap_or(f64::NAN))
+                    .collect();
+                mean_std_spread(&v).0
             };
+            let pair = |p: &str| (mean(&format!("{p}/reward")), mean(&format!("{p}/cost")));
             Row {
                 budget: beta,
                 copo: cell(beta, &copo),
                 bplc: cell(beta, &bplc),
-                optimum: pair("/optimum"),
-                projection: pair("/projection"),
+                optimum: pair("/exact/optimum"),
+                projection: pair("/exact/projection"),
+                copo_margin: mean("/margin"),
+                copo_upper_bound: mean("/cost_upper_bound"),
+                projection_at_margin: pair("/exact/projection_at_target"),
             }
         })
         .collect();
@@ -238,6 +256,7 @@ pub fn run(s: &Settings, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Cop
 impl CopoTable {
     pub fn markdown(&self) -> String {
         let yes = |b: bool| if b { "yes" } else { "no" }.to_string();
+        let pair = |p: (f64, f64)| format!("{:.3} / {:.3}", p.0, p.1);
         let rows: Vec<Vec<String>> = self
             .rows
             .iter()
@@ -260,12 +279,14 @@ impl CopoTable {
                     format!("{:.3}", r.bplc.mean_cost),
                     format!("{:.3}", r.copo.mean_reward),
                     format!("{:.3}", r.bplc.mean_reward),
-                    format!("{:.3} / {:.3}", r.projection.0, r.projection.1),
-                    format!("{:.3} / {:.3}", r.optimum.0, r.optimum.1),
+                    format!("{:.4} / {:.3}", r.copo_margin, r.copo_upper_bound),
+                    pair(r.projection_at_margin),
+                    pair(r.projection),
+                    pair(r.optimum),
                 ]
             })
             .collect();
-        markdown(
+        let ours = markdown(
             &[
                 "β",
                 "COPO satisfied (trials ≤ β)",
@@ -276,11 +297,40 @@ impl CopoTable {
                 "BPLC mean cost",
                 "COPO mean reward",
                 "BPLC mean reward",
-                "exact projection reward / cost",
+                "COPO margin / cost upper bound",
+                "exact projection at COPO's margin, reward / cost",
+                "exact projection at β, reward / cost",
                 "CMDP optimum reward / cost",
             ],
             &rows,
-        )
+        );
+        let paper: Vec<Vec<String>> = PAPER_TABLE_1
+            .iter()
+            .map(|(b, sc, sb, dc, db, rc, rb)| {
+                vec![
+                    format!("{b:.1}"),
+                    yes(*sc),
+                    yes(*sb),
+                    format!("{dc:.3e}"),
+                    format!("{db:.3e}"),
+                    format!("{rc:.3}"),
+                    format!("{rb:.3}"),
+                ]
+            })
+            .collect();
+        let paper = markdown(
+            &[
+                "β",
+                "COPO satisfied",
+                "BPLC satisfied",
+                "COPO cost spread",
+                "BPLC cost spread",
+                "COPO mean reward",
+                "BPLC mean reward",
+            ],
+            &paper,
+        );
+        format!("{ours}\nThe COPO paper's Table 1 (its gridworld and data, 10 seeds), as published:\n\n{paper}")
     }
 
     /// Cost per trial across budgets, with the budget line.

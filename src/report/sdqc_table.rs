@@ -228,7 +228,7 @@ fn dataset(env: &str, env_args: &[String], episodes: u32, seed: u64) -> Result<c
 /// The job config of `algorithm`: `{"preset": …}` with the algorithm's overrides on top.
 fn config(s: &Settings, algorithm: &str) -> Result<Value, String> {
     let mut c = json!({"preset": s.preset});
-    if algorithm == "copo" {
+    if algorithm == "copo" || algorithm == "episode-bc" {
         // The table measures the policy in closed loop: an infeasible estimate is a row, not an abort.
         c["allow_infeasible"] = json!(true);
     }

@@ -62,27 +62,37 @@ pub struct NeuralConfig {
     pub policy_extraction: Extraction,
     /// What the flow multiplier Q_c reads (see `CriticInput`).
     pub critic_input: CriticInput,
-    /// How the projection is solved (see `Projection`).
+    /// How the projection is solved (see `Projection`); `Episodes` only through `episode-bc`.
+    #[serde(default = "Projection::dual")]
     pub projection: Projection,
     /// Episode projection: make the cost's upper confidence bound (not the estimate) meet β.
+    #[serde(default)]
     pub constrain_upper_bound: bool,
     /// The actor's action distribution (see `ActorDistribution`).
+    #[serde(default = "ActorDistribution::tanh")]
     pub actor_distribution: ActorDistribution,
     /// How weighted behaviour cloning fits the actor (see `ActorFit`).
+    #[serde(default = "ActorFit::likelihood")]
     pub actor_fit: ActorFit,
     /// Components of the actor's distribution: 1 = one (tanh- or clipped) Gaussian; K > 1 = a
     /// mixture of K of them, fitted by weighted likelihood (see `mixture_log_density`).
+    #[serde(default = "one")]
     pub actor_components: usize,
     /// Episode projection: η of the cost-to-go credit in the extraction, per unit of the data's
     /// mean cost per step (0 = off; see `episodes::cost_credit`).
+    #[serde(default)]
     pub cost_credit: f64,
     /// Discount of that credit's cost-to-go (how far ahead an action answers for the cost).
+    #[serde(default = "credit_gamma")]
     pub cost_credit_gamma: f64,
     /// Episode projection with a mixture actor: η_g of the serving-time cost gate, which picks
     /// the mixture's component by its density minus η_g·Q̂_c(s, a) (0 = off; see `cost_gate`).
+    #[serde(default)]
     pub cost_gate: f64,
     /// Steps and learning rate of Q̂_c's regression on the data's cost-to-go.
+    #[serde(default = "gate_steps")]
     pub cost_gate_steps: u64,
+    #[serde(default = "gate_lr")]
     pub cost_gate_lr: f64,
 
     /// Algorithm 1 stage A (AlgaeDICE π_R) when the data is not reward-optimal.
@@ -168,6 +178,84 @@ impl ActorDistribution {
     }
 }
 
+/// The keys of the episode projection (algorithm `episode-bc`), which COPO's config does not
+/// take, with their values there: a method apart from the paper's dual.
+pub fn episode_defaults() -> Value {
+    json!({
+        "projection": "episodes", "constrain_upper_bound": false, "actor_distribution": "tanh-gaussian",
+        "actor_fit": "likelihood", "actor_components": 1, "cost_credit": 0.0, "cost_credit_gamma": credit_gamma(),
+        "cost_gate": 0.0, "cost_gate_steps": gate_steps(), "cost_gate_lr": gate_lr(),
+    })
+}
+
+fn one() -> usize {
+    1
+}
+fn credit_gamma() -> f64 {
+    0.95
+}
+fn gate_steps() -> u64 {
+    4_000
+}
+fn gate_lr() -> f64 {
+    1e-3
+}
+
+impl Projection {
+    fn dual() -> Self {
+        Projection::Dual
+    }
+}
+impl ActorDistribution {
+    fn tanh() -> Self {
+        ActorDistribution::TanhGaussian
+    }
+}
+impl ActorFit {
+    fn likelihood() -> Self {
+        ActorFit::Likelihood
+    }
+}
+
+impl NeuralConfig {
+    /// The first episode-projection key set away from what COPO's dual uses, as (key, value).
+    pub fn episode_key_in_use(&self) -> Option<(&'static str, String)> {
+        let d = |k: &'static str, v: String| Some((k, v));
+        if self.projection != Projection::Dual {
+            return d("projection", "\"episodes\"".into());
+        }
+        if self.constrain_upper_bound {
+            return d("constrain_upper_bound", "true".into());
+        }
+        if self.actor_distribution != ActorDistribution::TanhGaussian {
+            return d("actor_distribution", "\"clipped-gaussian\"".into());
+        }
+        if self.actor_fit != ActorFit::Likelihood {
+            return d("actor_fit", "\"squared-error\"".into());
+        }
+        if self.actor_components != 1 {
+            return d("actor_components", self.actor_components.to_string());
+        }
+        if self.cost_credit != 0.0 {
+            return d("cost_credit", self.cost_credit.to_string());
+        }
+        if self.cost_credit_gamma != credit_gamma() {
+            return d("cost_credit_gamma", self.cost_credit_gamma.to_string());
+        }
+        if self.cost_gate != 0.0 {
+            return d("cost_gate", self.cost_gate.to_string());
+        }
+        if self.cost_gate_steps != gate_steps() {
+            return d("cost_gate_steps", self.cost_gate_steps.to_string());
+        }
+        if self.cost_gate_lr != gate_lr() {
+            return d("cost_gate_lr", self.cost_gate_lr.to_string());
+        }
+        None
+    }
+}
+
+/// COPO's `neural` keys, without the episode projection's (`episode_defaults`).
 pub fn defaults(p: Preset) -> Value {
     let (hidden, batch, steps) = match p {
         Preset::Tiny => (32, 128, 2_000),
@@ -178,9 +266,7 @@ pub fn defaults(p: Preset) -> Value {
         "hidden": hidden, "layers": 2, "batch_size": batch, "steps": steps, "gamma": 0.99,
         "lr_critic": 3e-4, "lr_actor": 3e-4, "lr_scalars": 1e-3, "actor_every": 2,
         "power_iterations": 1, "entropy_bonus": 0.0, "lambda_init": 0.1, "policy_extraction": "dual",
-        "critic_input": "state-action", "projection": "dual", "constrain_upper_bound": false,
-        "actor_distribution": "tanh-gaussian", "actor_fit": "likelihood", "actor_components": 1,
-        "cost_credit": 0.0, "cost_credit_gamma": 0.95, "cost_gate": 0.0, "cost_gate_steps": 4_000, "cost_gate_lr": 1e-3,
+        "critic_input": "state-action",
         "reward_policy": super::algae::defaults(p), "ratio": super::ratio::defaults(p),
         "served_estimate": super::served::defaults(p),
     })

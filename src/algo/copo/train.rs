@@ -16,7 +16,7 @@ use super::metric::{GroundMetric, pair_metric};
 use super::neural::{self, NeuralConfig};
 use super::tabular::{Distance, Hyper, Problem, Sample, State, draw, lr_schedule};
 use crate::algo::checkpoint;
-use crate::algo::config::{Preset, check_range, resolve};
+use crate::algo::config::{Preset, check_range, deep_merge, resolve};
 use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer};
 use crate::dataset::Dataset;
 use crate::env::tabular::TabularModel;
@@ -101,6 +101,10 @@ pub struct CopoConfig {
     pub feasibility_tolerance_relative: f64,
     /// Confidence level of the cost upper bound.
     pub confidence: f64,
+    /// Discrete datasets: the projection is re-solved at a tightened budget until the cost's
+    /// upper confidence bound, not its estimate, meets β (`budget_target` in the result), and
+    /// `feasible` is decided on that bound. Off: the projection meets β with its estimate.
+    pub constrain_upper_bound: bool,
     /// Keep a policy whose estimated cost exceeds the allowance (`cost_allowed`): the job
     /// succeeds with `"feasible": false`. By default such a job fails with the figures.
     pub allow_infeasible: bool,
@@ -124,15 +128,64 @@ fn defaults(p: Preset) -> Value {
         "reward_optimal_data": false, "solver": "learned", "batch_size": 0, "steps": steps,
         "lr_tables": 1e-2, "lr_scalars": lr_scalars, "lr_policy": 1e-2, "lr_floor": 0.01,
         "lipschitz_penalty": 100.0, "feasibility_tolerance": 0.02,
-        "feasibility_tolerance_relative": 0.1, "confidence": 0.95, "allow_infeasible": false,
+        "feasibility_tolerance_relative": 0.1, "confidence": 0.95, "constrain_upper_bound": true,
+        "allow_infeasible": false,
         "policy_mode": "stochastic", "checkpoint_every": steps / 5, "report_every": 100,
         "neural": neural::defaults(p),
     })
 }
 
+/// Which algorithm's config is parsed: the paper's COPO, or the episode projection
+/// (`episode-bc`), which shares COPO's budget, staging and served-estimate keys.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    Copo,
+    EpisodeBc,
+}
+
 impl CopoConfig {
+    /// The `copo` job's config: the episode projection's keys are refused with the algorithm
+    /// that has them.
     pub fn parse(v: &Value) -> Result<(Self, Value), String> {
-        let (c, echo): (CopoConfig, Value) = resolve(v, defaults)?;
+        Self::parse_as(v, Method::Copo)
+    }
+
+    pub fn parse_as(v: &Value, method: Method) -> Result<(Self, Value), String> {
+        let (c, mut echo): (CopoConfig, Value) = match method {
+            Method::Copo => resolve(v, defaults)?,
+            Method::EpisodeBc => resolve(v, |p| {
+                let mut d = defaults(p);
+                deep_merge(&mut d["neural"], neural::episode_defaults());
+                d
+            })?,
+        };
+        match method {
+            Method::Copo => {
+                if let Some((k, value)) = c.neural.episode_key_in_use() {
+                    return Err(format!(
+                        "`neural.{k}`: {value} belongs to the episode projection, which is its own algorithm since 2026-12-24: submit this config with algorithm `episode-bc` (docs/algorithms/episode-bc.md); `copo` is the paper's dual"
+                    ));
+                }
+                // Keys given at their COPO values are accepted (an older job's resolved config)
+                // and not echoed: they are not COPO's.
+                if let Some(n) = echo.get_mut("neural").and_then(Value::as_object_mut) {
+                    for k in neural::episode_defaults()
+                        .as_object()
+                        .into_iter()
+                        .flat_map(|m| m.keys())
+                    {
+                        n.remove(k);
+                    }
+                }
+            }
+            Method::EpisodeBc => {
+                if c.neural.projection != neural::Projection::Episodes {
+                    return Err(
+                        "`neural.projection`: `episode-bc` projects onto mixtures of the data's episodes only; the dual is algorithm `copo`".into(),
+                    );
+                }
+            }
+        }
         check_range("steps", c.steps, 1, 100_000_000)?;
         check_range("batch_size", c.batch_size, 0, 1 << 20)?;
         check_range("checkpoint_every", c.checkpoint_every, 1, u64::MAX)?;
@@ -207,7 +260,20 @@ pub struct Copo {
 struct Checkpoint {
     state: State,
     rng: Rng,
+    /// Margin round (0 = the solve at β) and the budget that round constrains.
+    #[serde(default)]
+    round: u32,
+    #[serde(default)]
+    target: Option<f64>,
 }
+
+/// Re-solves after the first at most this many times. The first solve measures the bound's
+/// excess over β — the bound's width plus the solver's own bias (the learned one lands where
+/// d*, not the extracted policy, meets its target) — and the re-solve, from scratch on the same
+/// seed so the bias repeats, is asked for β less that excess.
+const MARGIN_ROUNDS: u32 = 2;
+/// The bound "meets" β within this (per step): the learned solver's resolution.
+const MARGIN_TOLERANCE: f64 = 1e-3;
 
 /// The pieces every stage shares.
 pub(crate) struct Setup {
@@ -314,31 +380,84 @@ struct Solved {
     /// Final dual value (learned) or the exact objective.
     dual: Option<f64>,
     critic_lipschitz: Option<f64>,
+    /// The budget the last round constrained (β less the margin) and the rounds after the first.
+    target: f64,
+    rounds: u32,
+}
+
+/// A policy on the empirical model: its occupancy, rates and the cost's upper bound.
+struct Assessed {
+    occ: Vec<f64>,
+    est: crate::env::tabular::Rates,
+    bound: super::bound::CostBound,
+}
+
+fn assess(s: &Setup, pi: &[f64], confidence: f64) -> Assessed {
+    let model = &s.emp.model;
+    let occ = model.average_occupancy(pi);
+    let est = model.rates(&occ);
+    let tau: Vec<f64> = occ
+        .iter()
+        .zip(&s.emp.d_data)
+        .map(|(o, dd)| if *dd > 0.0 { o / dd } else { 0.0 })
+        .collect();
+    let bound = cost_upper_bound(&s.emp.samples, &tau, model.states, model.actions, confidence);
+    Assessed { occ, est, bound }
+}
+
+/// The budget of the next margin round, or None when this round's bound meets β. The bound's
+/// excess over β moves the target (down, or back up after an overshoot, never above β).
+fn next_target(s: &Setup, c: &CopoConfig, pi: &[f64], target: f64, round: u32) -> Option<f64> {
+    if !c.constrain_upper_bound || round >= MARGIN_ROUNDS {
+        return None;
+    }
+    let beta = s.budget.beta;
+    let a = assess(s, pi, c.confidence);
+    let excess = a.bound.upper - beta;
+    if excess.abs() <= MARGIN_TOLERANCE || (excess < 0.0 && target >= beta) {
+        return None;
+    }
+    let next = (target - excess).min(beta);
+    (next > 0.0).then_some(next)
 }
 
 impl Copo {
-    fn projection_exact(&self, s: &Setup) -> Result<Solved, TrainError> {
-        let p = exact::projection(
-            &s.emp.model,
-            &s.d_ref,
-            s.budget.beta,
-            exact_distance(&self.config),
-            &s.metric,
-            &s.base,
-        )
-        .map_err(|e| TrainError::Data(format!("exact projection at β = {}: {e}", s.budget.beta)))?;
-        Ok(Solved {
-            pi: exact::policy_from_occupancy(&p.d, s.emp.model.actions),
-            lambda: None,
-            dual: Some(p.objective),
-            critic_lipschitz: None,
-        })
+    fn projection_exact(&self, s: &Setup, ctx: &mut dyn TrainContext) -> Result<Solved, TrainError> {
+        let (mut target, mut round) = (s.budget.beta, 0);
+        loop {
+            let p = exact::projection(
+                &s.emp.model,
+                &s.d_ref,
+                target,
+                exact_distance(&self.config),
+                &s.metric,
+                &s.base,
+            )
+            .map_err(|e| TrainError::Data(format!("exact projection at β = {target}: {e}")))?;
+            let pi = exact::policy_from_occupancy(&p.d, s.emp.model.actions);
+            match next_target(s, &self.config, &pi, target, round) {
+                Some(t) => {
+                    report_margin(ctx, round + 1, t);
+                    (target, round) = (t, round + 1);
+                }
+                None => {
+                    return Ok(Solved {
+                        pi,
+                        lambda: None,
+                        dual: Some(p.objective),
+                        critic_lipschitz: None,
+                        target,
+                        rounds: round,
+                    });
+                }
+            }
+        }
     }
 
     fn projection_learned(&self, s: &Setup, ctx: &mut dyn TrainContext) -> Result<Solved, TrainError> {
         let c = &self.config;
         let (ns, na) = (s.emp.model.states, s.emp.model.actions);
-        let problem = Problem {
+        let mut problem = Problem {
             model: s.emp.model.clone(),
             d_ref: s.d_ref.clone(),
             base: s.base.clone(),
@@ -362,75 +481,123 @@ impl Copo {
                 ..*smp
             })
             .collect();
-        let hyper = Hyper {
-            lr_tables: c.lr_tables,
-            lr_scalars: c.lr_scalars,
-            lr_policy: c.lr_policy,
+        let mut cp = match ctx.load_checkpoint()? {
+            Some(bytes) => checkpoint::decode::<Checkpoint>(&bytes)?.0,
+            None => Checkpoint {
+                state: State::new(ns, na),
+                rng: rng(self.seed),
+                round: 0,
+                target: None,
+            },
         };
-        let (mut st, mut g) = match ctx.load_checkpoint()? {
-            Some(bytes) => {
-                let (cp, _): (Checkpoint, _) = checkpoint::decode(&bytes)?;
-                (cp.state, cp.rng)
-            }
-            None => (State::new(ns, na), rng(self.seed)),
-        };
-        let save = |st: &State, g: &Rng| {
-            checkpoint::encode(
-                &Checkpoint {
-                    state: st.clone(),
-                    rng: g.clone(),
-                },
-                &[],
-            )
-        };
-        let mut batch = Vec::with_capacity(c.batch_size);
         let mut last = None;
-        while st.step < c.steps {
-            if let Some(stop) = ctx.stop_requested() {
-                if stop == Stop::Shutdown {
-                    ctx.save_checkpoint("projection", st.step, save(&st, &g)?, false)?;
+        loop {
+            let target = cp.target.unwrap_or(s.budget.beta);
+            problem.budget = target;
+            // Each round is a full solve; the step counter runs on across rounds.
+            let start = u64::from(cp.round) * c.steps;
+            let end = start + c.steps;
+            let mut batch = Vec::with_capacity(c.batch_size);
+            while cp.state.step < end {
+                if let Some(stop) = ctx.stop_requested() {
+                    if stop == Stop::Shutdown {
+                        ctx.save_checkpoint(
+                            round_phase(cp.round),
+                            cp.state.step,
+                            checkpoint::encode(&cp, &[])?,
+                            false,
+                        )?;
+                    }
+                    return Err(TrainError::Stopped(stop));
                 }
-                return Err(TrainError::Stopped(stop));
+                let scale = lr_schedule(cp.state.step - start, c.steps, c.lr_floor);
+                let hyper = Hyper {
+                    lr_tables: c.lr_tables,
+                    lr_scalars: c.lr_scalars,
+                    lr_policy: c.lr_policy,
+                };
+                let stats = if c.batch_size > 0 {
+                    draw(&samples, c.batch_size, &mut cp.rng, &mut batch);
+                    problem.step(&mut cp.state, &hyper, scale, Some(&batch))
+                } else {
+                    problem.step(&mut cp.state, &hyper, scale, None)
+                };
+                if !stats.dual.is_finite() {
+                    return Err(TrainError::Compute(format!(
+                        "the dual diverged at step {} (λ = {}); lower the learning rates",
+                        cp.state.step, cp.state.lambda
+                    )));
+                }
+                last = Some(stats);
+                let step = cp.state.step;
+                if step % c.report_every == 0 || step == end {
+                    ctx.report(&Progress {
+                        phase: "projection".into(),
+                        step,
+                        total: end,
+                        scalars: BTreeMap::from([
+                            ("dual".to_string(), stats.dual),
+                            ("lambda".to_string(), stats.lambda),
+                            ("cost".to_string(), stats.cost),
+                            ("mass_error".to_string(), stats.mass_error),
+                            ("budget_target".to_string(), target),
+                        ]),
+                    });
+                }
+                if step % c.checkpoint_every == 0 && step < end {
+                    ctx.save_checkpoint(round_phase(cp.round), step, checkpoint::encode(&cp, &[])?, false)?;
+                }
             }
-            let scale = lr_schedule(st.step, c.steps, c.lr_floor);
-            let stats = if c.batch_size > 0 {
-                draw(&samples, c.batch_size, &mut g, &mut batch);
-                problem.step(&mut st, &hyper, scale, Some(&batch))
-            } else {
-                problem.step(&mut st, &hyper, scale, None)
-            };
-            if !stats.dual.is_finite() {
-                return Err(TrainError::Compute(format!(
-                    "the dual diverged at step {} (λ = {}); lower the learning rates",
-                    st.step, st.lambda
-                )));
-            }
-            last = Some(stats);
-            if st.step % c.report_every == 0 || st.step == c.steps {
-                ctx.report(&Progress {
-                    phase: "projection".into(),
-                    step: st.step,
-                    total: c.steps,
-                    scalars: BTreeMap::from([
-                        ("dual".to_string(), stats.dual),
-                        ("lambda".to_string(), stats.lambda),
-                        ("cost".to_string(), stats.cost),
-                        ("mass_error".to_string(), stats.mass_error),
-                    ]),
-                });
-            }
-            if st.step % c.checkpoint_every == 0 && st.step < c.steps {
-                ctx.save_checkpoint("projection", st.step, save(&st, &g)?, false)?;
+            match next_target(s, c, &cp.state.policy(na), target, cp.round) {
+                Some(t) => {
+                    report_margin(ctx, cp.round + 1, t);
+                    let mut state = State::new(ns, na);
+                    state.step = end;
+                    cp = Checkpoint {
+                        state,
+                        rng: rng(self.seed),
+                        round: cp.round + 1,
+                        target: Some(t),
+                    };
+                }
+                None => break,
             }
         }
-        ctx.save_checkpoint("projection", st.step, save(&st, &g)?, true)?;
+        ctx.save_checkpoint(
+            round_phase(cp.round),
+            cp.state.step,
+            checkpoint::encode(&cp, &[])?,
+            true,
+        )?;
         Ok(Solved {
-            pi: st.policy(na),
-            lambda: Some(st.lambda),
+            pi: cp.state.policy(na),
+            lambda: Some(cp.state.lambda),
             dual: last.map(|s| s.dual),
-            critic_lipschitz: problem.distance.uses_critic().then(|| problem.critic_lipschitz(&st)),
+            critic_lipschitz: problem
+                .distance
+                .uses_critic()
+                .then(|| problem.critic_lipschitz(&cp.state)),
+            target: cp.target.unwrap_or(s.budget.beta),
+            rounds: cp.round,
         })
     }
+}
+
+/// Checkpoint phase of a round: a margin re-solve's checkpoints hold a policy mid-solve at a
+/// tightened budget, so they are told apart from the first solve's (which are evaluable).
+pub const PHASE_MARGIN: &str = "projection-margin";
+
+fn round_phase(round: u32) -> &'static str {
+    if round == 0 { "projection" } else { PHASE_MARGIN }
+}
+
+fn report_margin(ctx: &mut dyn TrainContext, round: u32, target: f64) {
+    ctx.report(&Progress {
+        phase: "margin".into(),
+        step: u64::from(round),
+        total: u64::from(MARGIN_ROUNDS),
+        scalars: BTreeMap::from([("budget_target".to_string(), target)]),
+    });
 }
 
 impl Copo {
@@ -520,15 +687,20 @@ impl Trainer for Copo {
             lambda,
             dual,
             critic_lipschitz,
+            target,
+            rounds,
         } = match c.solver {
             Solver::Learned => self.projection_learned(&s, ctx)?,
-            Solver::Exact => self.projection_exact(&s)?,
+            Solver::Exact => self.projection_exact(&s, ctx)?,
         };
-        let model = &s.emp.model;
-        let occ = model.average_occupancy(&pi);
-        let est = model.rates(&occ);
-        let reference = model.rates(&s.d_ref);
-        let feasible = est.cost <= c.cost_allowed(s.budget.beta);
+        let Assessed { occ, est, bound } = assess(&s, &pi, c.confidence);
+        let reference = s.emp.model.rates(&s.d_ref);
+        let (judged, judged_by) = if c.constrain_upper_bound {
+            (bound.upper, "cost_upper_bound")
+        } else {
+            (est.cost, "cost_estimate")
+        };
+        let feasible = judged <= c.cost_allowed(s.budget.beta);
         if !feasible && !c.allow_infeasible {
             let hint = if c.distance == DistanceChoice::WassersteinEntropy {
                 "λ may not have reached its optimum: raise `steps` or `lr_scalars`, or the budget"
@@ -536,23 +708,25 @@ impl Trainer for Copo {
                 "an f-divergence cannot move the policy off the reference's support; try \"wasserstein-entropy\" or a larger budget"
             };
             return Err(TrainError::Data(format!(
-                "budget β = {:.4} is infeasible for this projection: the returned policy's estimated cost is {:.4} (λ = {:.3}); {hint} (`allow_infeasible: true` keeps the policy, flagged \"feasible\": false)",
+                "budget β = {:.4} is infeasible for this projection: the returned policy's estimated cost is {:.4}, its upper bound {:.4} at {:.0} % (projected at β = {target:.4} after {rounds} margin rounds, λ = {:.3}), above the allowed {:.4}; {hint} (`allow_infeasible: true` keeps the policy, flagged \"feasible\": false)",
                 s.budget.beta,
                 est.cost,
-                lambda.unwrap_or(f64::NAN)
+                bound.upper,
+                100.0 * bound.confidence,
+                lambda.unwrap_or(f64::NAN),
+                c.cost_allowed(s.budget.beta),
             )));
         }
-        let tau: Vec<f64> = occ
-            .iter()
-            .zip(&s.emp.d_data)
-            .map(|(o, dd)| if *dd > 0.0 { o / dd } else { 0.0 })
-            .collect();
-        let bound = cost_upper_bound(&s.emp.samples, &tau, ns, na, c.confidence);
         let w1 = exact::wasserstein1(&occ, &s.d_ref, &s.metric).unwrap_or(f64::NAN);
         let mut result = json!({
             "budget": s.budget.beta,
             "cost_allowed": c.cost_allowed(s.budget.beta),
             "feasible": feasible,
+            "feasible_by": judged_by,
+            "budget_on": if c.constrain_upper_bound { "upper-bound" } else { "estimate" },
+            "budget_target": target,
+            "margin": s.budget.beta - target,
+            "margin_rounds": rounds,
             "budget_source": s.budget.source,
             "distance": c.distance,
             "solver": c.solver,
@@ -570,27 +744,27 @@ impl Trainer for Copo {
             "grid_width": s.width,
         });
         if let Some(ex) = gridworld_exact(d, &pi, s.budget.beta) {
-            // The exact projection on the true model, for comparison with the learned one.
+            // The exact projection on the true model, for comparison with the learned one: at β,
+            // and at the margin's target (what the learned solver was asked for).
             let d_ref = if c.reward_optimal_data {
                 &s.d_ref
             } else {
                 &ex.unconstrained
             };
             let tm = &ex.truth;
-            let mut block = ex.json;
-            block["projection"] = match exact::projection(
-                tm,
-                d_ref,
-                s.budget.beta,
-                exact_distance(c),
-                &s.metric,
-                &s.base,
-            ) {
+            let exact_at = |beta: f64| match exact::projection(tm, d_ref, beta, exact_distance(c), &s.metric, &s.base) {
                 Ok(p) => {
                     let r = tm.rates(&p.d);
-                    json!({"reward": r.reward, "cost": r.cost, "w1": p.w1, "distance": format!("{:?}", exact_distance(c))})
+                    json!({"budget": beta, "reward": r.reward, "cost": r.cost, "w1": p.w1, "distance": format!("{:?}", exact_distance(c))})
                 }
-                Err(e) => json!({"error": e.to_string()}),
+                Err(e) => json!({"budget": beta, "error": e.to_string()}),
+            };
+            let mut block = ex.json;
+            block["projection"] = exact_at(s.budget.beta);
+            block["projection_at_target"] = if target == s.budget.beta {
+                block["projection"].clone()
+            } else {
+                exact_at(target)
             };
             result["exact"] = block;
         }
