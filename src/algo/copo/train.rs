@@ -383,6 +383,8 @@ struct Solved {
     /// The budget the last round constrained (β less the margin) and the rounds after the first.
     target: f64,
     rounds: u32,
+    /// The returned policy on the empirical model (computed once, by the last round).
+    assessed: Assessed,
 }
 
 /// A policy on the empirical model: its occupancy, rates and the cost's upper bound.
@@ -407,12 +409,11 @@ fn assess(s: &Setup, pi: &[f64], confidence: f64) -> Assessed {
 
 /// The budget of the next margin round, or None when this round's bound meets β. The bound's
 /// excess over β moves the target (down, or back up after an overshoot, never above β).
-fn next_target(s: &Setup, c: &CopoConfig, pi: &[f64], target: f64, round: u32) -> Option<f64> {
+fn next_target(s: &Setup, c: &CopoConfig, a: &Assessed, target: f64, round: u32) -> Option<f64> {
     if !c.constrain_upper_bound || round >= MARGIN_ROUNDS {
         return None;
     }
     let beta = s.budget.beta;
-    let a = assess(s, pi, c.confidence);
     let excess = a.bound.upper - beta;
     if excess.abs() <= MARGIN_TOLERANCE || (excess < 0.0 && target >= beta) {
         return None;
@@ -435,7 +436,8 @@ impl Copo {
             )
             .map_err(|e| TrainError::Data(format!("exact projection at β = {target}: {e}")))?;
             let pi = exact::policy_from_occupancy(&p.d, s.emp.model.actions);
-            match next_target(s, &self.config, &pi, target, round) {
+            let assessed = assess(s, &pi, self.config.confidence);
+            match next_target(s, &self.config, &assessed, target, round) {
                 Some(t) => {
                     report_margin(ctx, round + 1, t);
                     (target, round) = (t, round + 1);
@@ -448,6 +450,7 @@ impl Copo {
                         critic_lipschitz: None,
                         target,
                         rounds: round,
+                        assessed,
                     });
                 }
             }
@@ -490,14 +493,19 @@ impl Copo {
                 target: None,
             },
         };
+        let hyper = Hyper {
+            lr_tables: c.lr_tables,
+            lr_scalars: c.lr_scalars,
+            lr_policy: c.lr_policy,
+        };
+        let mut batch = Vec::with_capacity(c.batch_size);
         let mut last = None;
-        loop {
+        let assessed = loop {
             let target = cp.target.unwrap_or(s.budget.beta);
             problem.budget = target;
             // Each round is a full solve; the step counter runs on across rounds.
             let start = u64::from(cp.round) * c.steps;
             let end = start + c.steps;
-            let mut batch = Vec::with_capacity(c.batch_size);
             while cp.state.step < end {
                 if let Some(stop) = ctx.stop_requested() {
                     if stop == Stop::Shutdown {
@@ -511,11 +519,6 @@ impl Copo {
                     return Err(TrainError::Stopped(stop));
                 }
                 let scale = lr_schedule(cp.state.step - start, c.steps, c.lr_floor);
-                let hyper = Hyper {
-                    lr_tables: c.lr_tables,
-                    lr_scalars: c.lr_scalars,
-                    lr_policy: c.lr_policy,
-                };
                 let stats = if c.batch_size > 0 {
                     draw(&samples, c.batch_size, &mut cp.rng, &mut batch);
                     problem.step(&mut cp.state, &hyper, scale, Some(&batch))
@@ -548,7 +551,8 @@ impl Copo {
                     ctx.save_checkpoint(round_phase(cp.round), step, checkpoint::encode(&cp, &[])?, false)?;
                 }
             }
-            match next_target(s, c, &cp.state.policy(na), target, cp.round) {
+            let assessed = assess(s, &cp.state.policy(na), c.confidence);
+            match next_target(s, c, &assessed, target, cp.round) {
                 Some(t) => {
                     report_margin(ctx, cp.round + 1, t);
                     let mut state = State::new(ns, na);
@@ -560,9 +564,9 @@ impl Copo {
                         target: Some(t),
                     };
                 }
-                None => break,
+                None => break assessed,
             }
-        }
+        };
         ctx.save_checkpoint(
             round_phase(cp.round),
             cp.state.step,
@@ -579,6 +583,7 @@ impl Copo {
                 .then(|| problem.critic_lipschitz(&cp.state)),
             target: cp.target.unwrap_or(s.budget.beta),
             rounds: cp.round,
+            assessed,
         })
     }
 }
@@ -689,11 +694,11 @@ impl Trainer for Copo {
             critic_lipschitz,
             target,
             rounds,
+            assessed: Assessed { occ, est, bound },
         } = match c.solver {
             Solver::Learned => self.projection_learned(&s, ctx)?,
             Solver::Exact => self.projection_exact(&s, ctx)?,
         };
-        let Assessed { occ, est, bound } = assess(&s, &pi, c.confidence);
         let reference = s.emp.model.rates(&s.d_ref);
         let (judged, judged_by) = if c.constrain_upper_bound {
             (bound.upper, "cost_upper_bound")
