@@ -28,6 +28,16 @@ pub struct Config {
 #[serde(deny_unknown_fields)]
 pub struct InferenceConfig {
     pub max_concurrent: u32,
+    /// Observations one ActBatch may carry.
+    pub max_batch: usize,
+    /// Observations × candidates one call may ask to compute (FISOR/SDQC sample candidates).
+    pub max_batch_candidates: usize,
+    /// Policies kept loaded (least recently used evicted; aliases' targets never).
+    pub max_loaded_policies: usize,
+    /// An ActStream with no request for this long is closed (seconds).
+    pub stream_idle_timeout_secs: u64,
+    /// Requests one ActStream may carry.
+    pub max_stream_requests: u64,
     /// Aliases loaded and warmed at start; `/readyz` is not ready until they all are.
     #[serde(default)]
     pub startup_aliases: Vec<String>,
@@ -68,6 +78,26 @@ pub struct ServerConfig {
     pub rest_addr: SocketAddr,
     pub grpc_addr: SocketAddr,
     pub shutdown_grace_secs: u64,
+    /// REST: a connection that has not sent its request headers within this is closed.
+    pub header_read_timeout_secs: u64,
+    /// REST: a request body that sends nothing for this long is cut off.
+    pub request_idle_timeout_secs: u64,
+    /// REST: connections served at once (more wait in the listen backlog).
+    pub max_connections: usize,
+    pub grpc: GrpcLimits,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GrpcLimits {
+    /// HTTP/2 streams one connection may have open.
+    pub max_concurrent_streams: u32,
+    /// HTTP/2 keep-alive pings: every this many seconds, dropped after the timeout unanswered.
+    pub keepalive_secs: u64,
+    pub keepalive_timeout_secs: u64,
+    /// A call that has not produced its response within this is cancelled (streams' items
+    /// after the response starts are not bounded by it).
+    pub request_timeout_secs: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -81,6 +111,8 @@ pub struct StorageConfig {
 #[serde(deny_unknown_fields)]
 pub struct AuthConfig {
     pub enabled: bool,
+    /// With auth off, listening on a non-loopback address is refused unless this is set.
+    pub allow_insecure_remote: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -91,6 +123,22 @@ pub struct DatasetsConfig {
     pub transitions_topic: String,
     pub default_page_size: u32,
     pub max_page_size: u32,
+    pub max_decoded_bytes: u64,
+    pub max_observation_dim: usize,
+    pub max_action_dim: usize,
+    pub max_discrete_n: u64,
+}
+
+impl DatasetsConfig {
+    /// What an uploaded or inspected file may make the decoder hold.
+    pub fn decode_limits(&self) -> crate::dataset::Limits {
+        crate::dataset::Limits {
+            max_decoded_bytes: self.max_decoded_bytes,
+            max_observation_dim: self.max_observation_dim,
+            max_action_dim: self.max_action_dim,
+            max_discrete_n: self.max_discrete_n,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

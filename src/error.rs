@@ -84,6 +84,7 @@ impl From<DecodeError> for ApiError {
     fn from(e: DecodeError) -> Self {
         let code = match e {
             DecodeError::NotMcap => Code::UnsupportedMediaType,
+            DecodeError::TooLarge(_) => Code::PayloadTooLarge,
             DecodeError::Io(_) => Code::Internal,
             _ => Code::InvalidArgument,
         };

@@ -1058,8 +1058,9 @@ async fn train(
         anyhow::bail!("{} exists; choose a new --out directory", out.display());
     }
     let topic = cfg.datasets.transitions_topic.clone();
+    let limits = cfg.datasets.decode_limits();
     let path = dataset.to_path_buf();
-    let decoded = tokio::task::spawn_blocking(move || inspect_file(&path, &topic)).await??;
+    let decoded = tokio::task::spawn_blocking(move || inspect_file(&path, &topic, &limits)).await??;
     let backend = cfg.compute.backend;
     let out = out.to_path_buf();
     let algorithm = algorithm.to_string();
@@ -1205,7 +1206,8 @@ async fn dataset(cmd: DatasetCmd, cfg: &Config) -> Result<()> {
         }
         DatasetCmd::Inspect { file, json } => {
             let topic = cfg.datasets.transitions_topic.clone();
-            let decoded = tokio::task::spawn_blocking(move || inspect_file(&file, &topic)).await??;
+            let limits = cfg.datasets.decode_limits();
+            let decoded = tokio::task::spawn_blocking(move || inspect_file(&file, &topic, &limits)).await??;
             let ins = Inspection::of(&decoded);
             if json {
                 return print_json(&serde_json::to_value(&ins)?);

@@ -49,6 +49,25 @@ struct Header<S> {
     blobs: Vec<(String, u64)>,
 }
 
+/// `#[serde(with = "checkpoint::nan_as_null")]` for an `f64` that is NaN until first measured
+/// (a loss before its first report): JSON has no NaN, so it is written as `null` and read back
+/// as NaN — without this a checkpoint taken before the first report cannot be resumed.
+pub mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else {
+            s.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+}
+
 pub fn encode<S: Serialize>(state: &S, blobs: &[(&str, &[u8])]) -> Result<Vec<u8>, TrainError> {
     let header = Header {
         state,
@@ -110,6 +129,24 @@ pub fn named_record(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_loss_not_measured_yet_survives_a_checkpoint() {
+        #[derive(Serialize, serde::Deserialize)]
+        struct S {
+            #[serde(with = "nan_as_null")]
+            loss: f64,
+        }
+        for v in [f64::NAN, 0.25] {
+            let bytes = encode(&S { loss: v }, &[]).unwrap();
+            let (back, _): (S, _) = decode(&bytes).unwrap();
+            assert!(
+                back.loss == v || (v.is_nan() && back.loss.is_nan()),
+                "{v} → {}",
+                back.loss
+            );
+        }
+    }
 
     #[test]
     fn round_trips_and_rejects_garbage() {

@@ -7,6 +7,7 @@
 //! f32 [N, obs_dim], `terminals` u8 [N], `timeouts` u8 [N]. Header metadata:
 //! `format` = "warden.columns.v1", `declared` = the `Declared` JSON, `content_hash`.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -24,51 +25,58 @@ pub enum ColumnarError {
     Io(#[from] std::io::Error),
 }
 
-/// Serializes the dataset's stored columns into safetensors bytes.
-pub fn to_bytes(d: &Dataset) -> Result<Vec<u8>, ColumnarError> {
+/// A column's bytes as stored (little-endian): borrowed from the dataset where the machine's
+/// layout already is the file's, so writing a dataset does not hold a second copy of it.
+fn le_bytes<T: bytemuck::Pod>(v: &[T], to_le: impl Fn(&T) -> Vec<u8>) -> Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        Cow::Borrowed(bytemuck::cast_slice(v))
+    } else {
+        Cow::Owned(v.iter().flat_map(to_le).collect())
+    }
+}
+
+/// A tensor to write: name, dtype, shape, bytes.
+type Column<'a> = (&'static str, Dtype, Vec<usize>, Cow<'a, [u8]>);
+
+/// Writes the dataset's stored columns to `path` as safetensors, column by column, and syncs it.
+pub fn write_file(d: &Dataset, path: &Path) -> Result<(), ColumnarError> {
     let n = d.len();
-    let le32 = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let cols: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+    let invalid = |problem: String| ColumnarError::Invalid {
+        path: path.display().to_string(),
+        problem,
+    };
+    fn f32s(v: &[f32]) -> Cow<'_, [u8]> {
+        le_bytes(v, |x| x.to_le_bytes().to_vec())
+    }
+    fn flags(v: &[bool]) -> Cow<'_, [u8]> {
+        Cow::Owned(v.iter().map(|&b| u8::from(b)).collect())
+    }
+    let cols: Vec<Column<'_>> = vec![
         (
             "episode_ids",
             Dtype::U64,
             vec![n],
-            d.episode_ids.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            le_bytes(&d.episode_ids, |x| x.to_le_bytes().to_vec()),
         ),
         (
             "steps",
             Dtype::U32,
             vec![n],
-            d.steps.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            le_bytes(&d.steps, |x| x.to_le_bytes().to_vec()),
         ),
-        ("observations", Dtype::F32, vec![n, d.obs_dim()], le32(&d.observations)),
-        ("actions", Dtype::F32, vec![n, d.act_dim()], le32(&d.actions)),
-        ("rewards", Dtype::F32, vec![n], le32(&d.rewards)),
-        ("costs", Dtype::F32, vec![n], le32(&d.costs)),
+        ("observations", Dtype::F32, vec![n, d.obs_dim()], f32s(&d.observations)),
+        ("actions", Dtype::F32, vec![n, d.act_dim()], f32s(&d.actions)),
+        ("rewards", Dtype::F32, vec![n], f32s(&d.rewards)),
+        ("costs", Dtype::F32, vec![n], f32s(&d.costs)),
         (
             "next_observations",
             Dtype::F32,
             vec![n, d.obs_dim()],
-            le32(&d.next_observations),
+            f32s(&d.next_observations),
         ),
-        (
-            "terminals",
-            Dtype::U8,
-            vec![n],
-            d.terminals.iter().map(|&b| u8::from(b)).collect(),
-        ),
-        (
-            "timeouts",
-            Dtype::U8,
-            vec![n],
-            d.timeouts.iter().map(|&b| u8::from(b)).collect(),
-        ),
+        ("terminals", Dtype::U8, vec![n], flags(&d.terminals)),
+        ("timeouts", Dtype::U8, vec![n], flags(&d.timeouts)),
     ];
-    let declared = declared_of(d);
-    let invalid = |problem: String| ColumnarError::Invalid {
-        path: "<memory>".into(),
-        problem,
-    };
     let mut views = Vec::with_capacity(cols.len());
     for (name, dtype, shape, bytes) in &cols {
         let view = TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| invalid(e.to_string()))?;
@@ -78,10 +86,12 @@ pub fn to_bytes(d: &Dataset) -> Result<Vec<u8>, ColumnarError> {
     info.insert("format".to_string(), FORMAT.to_string());
     info.insert(
         "declared".to_string(),
-        serde_json::to_string(&declared).map_err(|e| invalid(e.to_string()))?,
+        serde_json::to_string(&declared_of(d)).map_err(|e| invalid(e.to_string()))?,
     );
     info.insert("content_hash".to_string(), d.content_hash());
-    safetensors::serialize(views, Some(info)).map_err(|e| invalid(e.to_string()))
+    safetensors::serialize_to_file(views, Some(info), path).map_err(|e| invalid(e.to_string()))?;
+    std::fs::File::open(path)?.sync_all()?;
+    Ok(())
 }
 
 /// What the file declared, recovered from a dataset (derived reference returns dropped).
@@ -180,4 +190,55 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Dataset, String> {
         ));
     }
     Ok(d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::Space;
+
+    #[test]
+    fn a_written_file_loads_back_to_the_same_columns() {
+        let n = 6;
+        let cols = Columns {
+            episode_ids: vec![0, 0, 0, 1, 1, 1],
+            steps: vec![0, 1, 2, 0, 1, 2],
+            observations: (0..2 * n).map(|i| i as f32 * 0.5).collect(),
+            actions: (0..n).map(|i| -(i as f32)).collect(),
+            rewards: vec![1.0, 0.5, 0.25, 2.0, 1.0, 0.0],
+            costs: vec![0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            next_observations: (0..2 * n).map(|i| i as f32 * 0.5 + 1.0).collect(),
+            terminals: vec![false, false, true, false, false, false],
+            timeouts: vec![false, false, false, false, false, true],
+        };
+        let declared = Declared {
+            observation_space: Space::Box {
+                low: vec![-10.0; 2],
+                high: vec![10.0; 2],
+            },
+            action_space: Space::Box {
+                low: vec![-10.0],
+                high: vec![10.0],
+            },
+            env: Some("synthetic".into()),
+            cost_threshold: Some(1.0),
+            reward_min: None,
+            reward_max: None,
+            extra: Default::default(),
+        };
+        let d = Dataset::from_columns(declared, cols);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("columns.safetensors");
+        write_file(&d, &path).expect("write");
+        let back = load(&path).expect("load");
+        assert_eq!(back.content_hash(), d.content_hash());
+        assert_eq!(back.observations, d.observations);
+        assert_eq!(back.next_observations, d.next_observations);
+        assert_eq!(back.episode_ids, d.episode_ids);
+        assert_eq!(
+            (back.terminals, back.timeouts),
+            (d.terminals.clone(), d.timeouts.clone())
+        );
+        assert_eq!(back.metadata.cost_threshold, Some(1.0));
+    }
 }

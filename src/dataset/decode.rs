@@ -38,12 +38,87 @@ struct ChannelInfo {
     encoding: Option<Encoding>,
 }
 
-/// Largest single record accepted: bounds memory for hostile inputs.
-const RECORD_LIMIT: usize = 1 << 30;
+/// Largest single record accepted (after decompression): one transition at the largest
+/// dimensions allowed is well under a megabyte (chunks are streamed record by record, so their
+/// size does not count), and this bounds what a hostile length field can make the reader
+/// buffer.
+pub const RECORD_LIMIT: usize = 32 << 20;
+/// Bytes read from the source per read request: a length field claiming more than the file
+/// holds grows the buffer only as far as real bytes arrive.
+const READ_STEP: usize = 1 << 20;
 
-/// Decodes and validates a whole MCAP stream read from `source`.
+/// What a file may make the decoder hold. Counted while decoding, so that a small compressed
+/// file that would decode to more is refused at the first record that crosses a limit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// The stored columns' size (bytes), as the dataset would be kept.
+    pub max_decoded_bytes: u64,
+    pub max_observation_dim: usize,
+    pub max_action_dim: usize,
+    /// Largest `n` of a discrete space.
+    pub max_discrete_n: u64,
+}
+
+impl Limits {
+    /// No limit but the record size (for files the caller wrote itself).
+    pub const UNLIMITED: Limits = Limits {
+        max_decoded_bytes: u64::MAX,
+        max_observation_dim: usize::MAX,
+        max_action_dim: usize::MAX,
+        max_discrete_n: u64::MAX,
+    };
+
+    /// Refuses a declared space above the dimension limits.
+    fn check_space(&self, key: &'static str, space: &Space) -> Result<(), DecodeError> {
+        let (max_dim, dim_key) = if key == "observation_space" {
+            (self.max_observation_dim, "datasets.max_observation_dim")
+        } else {
+            (self.max_action_dim, "datasets.max_action_dim")
+        };
+        if space.dim() > max_dim {
+            return Err(DecodeError::Limit(format!(
+                "`{key}` has {} dimensions; the limit is {max_dim} ({dim_key})",
+                space.dim()
+            )));
+        }
+        if let Space::Discrete { n } = space
+            && *n > self.max_discrete_n
+        {
+            return Err(DecodeError::Limit(format!(
+                "`{key}` is discrete with n = {n}; the limit is {} (datasets.max_discrete_n)",
+                self.max_discrete_n
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Bytes one transition occupies in the stored columns (see `columnar`).
+fn transition_bytes(obs_dim: usize, act_dim: usize) -> u64 {
+    let floats = 2 * obs_dim as u64 + act_dim as u64;
+    // episode id (8), step (4), reward and cost (4 each), terminal and timeout (1 each).
+    8 + 4 + 4 * floats + 4 + 4 + 1 + 1
+}
+
+/// Decodes and validates a whole MCAP stream read from `source`, within `limits` (files from
+/// outside: uploads, `warden dataset inspect`, `warden train --dataset`).
+pub fn decode_within(source: impl Read, topic: &str, limits: &Limits) -> Result<Decoded, DecodeError> {
+    // The `mcap` reader (0.26) can panic on a malformed chunk (an inner record longer than the
+    // chunk: an unchecked subtraction). That is a refusal of the file, not a crash; the decoder
+    // is dropped with the panic, so nothing half-built survives it.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        Decoder::new(topic, *limits).run(source)
+    }))
+    .unwrap_or_else(|_| Err(DecodeError::Corrupt(READER_PANIC.to_string())))
+}
+
+/// The refusal when the MCAP reader panicked on the file.
+pub const READER_PANIC: &str =
+    "the MCAP reader failed on a malformed record (a length inside a chunk runs past the chunk)";
+
+/// Decodes a stream the caller wrote itself (generated data), bounded only by the record size.
 pub fn decode(source: impl Read, topic: &str) -> Result<Decoded, DecodeError> {
-    Decoder::new(topic).run(source)
+    decode_within(source, topic, &Limits::UNLIMITED)
 }
 
 struct Decoder<'t> {
@@ -58,10 +133,13 @@ struct Decoder<'t> {
     episodes: HashMap<u64, (u32, bool)>,
     /// Dimensions fixed by the first message when the metadata had not been read yet.
     dims: Option<(usize, usize)>,
+    limits: Limits,
+    /// The stored columns' size so far.
+    decoded_bytes: u64,
 }
 
 impl<'t> Decoder<'t> {
-    fn new(topic: &'t str) -> Self {
+    fn new(topic: &'t str, limits: Limits) -> Self {
         Self {
             topic,
             schemas: HashMap::new(),
@@ -72,6 +150,8 @@ impl<'t> Decoder<'t> {
             cols: Columns::default(),
             episodes: HashMap::new(),
             dims: None,
+            limits,
+            decoded_bytes: 0,
         }
     }
 
@@ -93,10 +173,19 @@ impl<'t> Decoder<'t> {
         while let Some(event) = reader.next_event() {
             match event.map_err(corrupt)? {
                 LinearReadEvent::ReadRequest(need) => {
-                    let n = source.read(reader.insert(need))?;
+                    let n = source.read(reader.insert(need.min(READ_STEP)))?;
                     reader.notify_read(n);
                 }
                 LinearReadEvent::Record { opcode, data } => {
+                    if !super::record_check::wanted(opcode) {
+                        continue;
+                    }
+                    if !super::record_check::prefixes_fit(opcode, data) {
+                        return Err(DecodeError::Corrupt(format!(
+                            "a record (opcode {opcode:#04x}, {} bytes) has a length field past its end",
+                            data.len()
+                        )));
+                    }
                     let record = mcap::parse_record(opcode, data).map_err(corrupt)?;
                     self.record(record)?;
                 }
@@ -132,7 +221,11 @@ impl<'t> Decoder<'t> {
                         "the file has more than one `{METADATA_NAME}` metadata record"
                     )));
                 }
-                self.declared = Some(parse_metadata(m.metadata)?);
+                let declared = parse_metadata(m.metadata)?;
+                self.limits
+                    .check_space("observation_space", &declared.observation_space)?;
+                self.limits.check_space("action_space", &declared.action_space)?;
+                self.declared = Some(declared);
             }
             Record::Message { header, data } => {
                 let Some(ch) = self.channels.get(&header.channel_id) else {
@@ -238,7 +331,10 @@ impl<'t> Decoder<'t> {
                 .check_value(&t.action)
                 .map_err(|p| bad("action", format!("{p} (action_space)")))?;
         } else {
-            let (od, ad) = *self.dims.get_or_insert((t.observation.len(), t.action.len()));
+            let (od, ad) = match self.dims {
+                Some(d) => d,
+                None => self.first_dims(&t)?,
+            };
             for (field, vals, dim) in [
                 ("observation", &t.observation, od),
                 ("next_observation", &t.next_observation, od),
@@ -282,6 +378,14 @@ impl<'t> Decoder<'t> {
                 self.episodes.insert(t.episode_id, (t.step, t.terminal || t.timeout));
             }
         }
+        let size = transition_bytes(t.observation.len(), t.action.len());
+        self.decoded_bytes = self.decoded_bytes.saturating_add(size);
+        if self.decoded_bytes > self.limits.max_decoded_bytes {
+            return Err(DecodeError::TooLarge(format!(
+                "message {index} (episode {}, step {}) takes the decoded columns past {} bytes (datasets.max_decoded_bytes)",
+                t.episode_id, t.step, self.limits.max_decoded_bytes
+            )));
+        }
         let c = &mut self.cols;
         c.episode_ids.push(t.episode_id);
         c.steps.push(t.step);
@@ -293,6 +397,29 @@ impl<'t> Decoder<'t> {
         c.terminals.push(t.terminal);
         c.timeouts.push(t.timeout);
         Ok(())
+    }
+
+    /// Fixes the dimensions from message 0 when it came before the metadata, within the limits.
+    fn first_dims(&mut self, t: &pb::Transition) -> Result<(usize, usize), DecodeError> {
+        let (od, ad) = (t.observation.len(), t.action.len());
+        for (field, dim, max, key) in [
+            (
+                "observation",
+                od,
+                self.limits.max_observation_dim,
+                "datasets.max_observation_dim",
+            ),
+            ("action", ad, self.limits.max_action_dim, "datasets.max_action_dim"),
+        ] {
+            if dim > max {
+                return Err(DecodeError::Limit(format!(
+                    "message 0 (episode {}, step {}): field `{field}` has {dim} values; the limit is {max} ({key})",
+                    t.episode_id, t.step
+                )));
+            }
+        }
+        self.dims = Some((od, ad));
+        Ok((od, ad))
     }
 
     fn finish(self) -> Result<Decoded, DecodeError> {

@@ -4,10 +4,11 @@
 pub mod columnar;
 pub mod decode;
 pub mod model;
+mod record_check;
 pub mod space;
 pub mod write;
 
-pub use decode::{Decoded, decode};
+pub use decode::{Decoded, Limits, decode, decode_within};
 pub use model::{Columns, Dataset, Declared, Episode, Metadata, Stats, Summary};
 pub use space::Space;
 
@@ -36,6 +37,12 @@ pub enum DecodeError {
         field: &'static str,
         problem: String,
     },
+    /// A declared dimension or discrete size above a configured limit.
+    #[error("limit: {0}")]
+    Limit(String),
+    /// The decoded columns would exceed `datasets.max_decoded_bytes`.
+    #[error("too large: {0}")]
+    TooLarge(String),
     #[error("reading the file: {0}")]
     Io(String),
 }

@@ -3,7 +3,7 @@
 //! copied between installations; `warden train --out DIR` writes the same layout.
 
 use std::fs;
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -55,6 +55,91 @@ pub enum ArtifactError {
     Io(#[from] std::io::Error),
 }
 
+/// Largest manifest read: it holds configs and result summaries, never weights.
+const MAX_MANIFEST_BYTES: u64 = 64 << 20;
+
+/// A policy id as Warden makes them: `pol_` (or `ckpt_`, a checkpoint served as a policy) and
+/// 32 lowercase hex digits. Anything else could name a path outside the policies directory.
+pub fn check_id(id: &str) -> Result<(), String> {
+    let hex = id
+        .strip_prefix("pol_")
+        .or_else(|| id.strip_prefix("ckpt_"))
+        .unwrap_or("");
+    if hex.len() == 32 && hex.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b)) {
+        Ok(())
+    } else {
+        Err(format!(
+            "manifest id `{id}` is not a policy id (`pol_` and 32 lowercase hex digits)"
+        ))
+    }
+}
+
+/// A weight file's name: a plain name in the artifact directory, never a path.
+pub fn check_file_name(name: &str) -> Result<(), String> {
+    let plain = !name.is_empty()
+        && name != "."
+        && name != ".."
+        && name != MANIFEST
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+    if plain {
+        Ok(())
+    } else {
+        Err(format!(
+            "file name `{name}` is not a plain name (letters, digits, `.`, `_`, `-`; not `.`, `..` or `{MANIFEST}`)"
+        ))
+    }
+}
+
+/// Reads `path` if it is a regular file (not a symlink) of at most `max` bytes, checking the
+/// size before reading; `exact` also requires that size.
+fn read_regular(path: &Path, max: u64, exact: bool) -> Result<Vec<u8>, String> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let meta = fs::symlink_metadata(path).map_err(|e| format!("`{name}`: {e}"))?;
+    if meta.file_type().is_symlink() {
+        return Err(format!(
+            "`{name}` is a symbolic link; artifacts hold regular files only"
+        ));
+    }
+    if !meta.is_file() {
+        return Err(format!("`{name}` is not a regular file"));
+    }
+    let size_ok = if exact { meta.len() == max } else { meta.len() <= max };
+    if !size_ok {
+        let want = if exact { "" } else { "at most " };
+        return Err(format!("`{name}` has {} bytes; expected {want}{max}", meta.len()));
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    // `take` bounds the read even if the file grew since the check.
+    fs::File::open(path)
+        .and_then(|f| f.take(max + 1).read_to_end(&mut bytes))
+        .map_err(|e| format!("`{name}`: {e}"))?;
+    if bytes.len() as u64 != meta.len() {
+        return Err(format!("`{name}` changed while it was read"));
+    }
+    Ok(bytes)
+}
+
+/// Every check a manifest's own fields must pass before any path is built from them.
+fn check_manifest(m: &Manifest) -> Result<(), String> {
+    if m.format != FORMAT {
+        return Err(format!("format `{}` is not `{FORMAT}`", m.format));
+    }
+    check_id(&m.id)?;
+    let mut seen = std::collections::HashSet::new();
+    for f in &m.files {
+        check_file_name(&f.name)?;
+        if !seen.insert(f.name.as_str()) {
+            return Err(format!("file `{}` is listed twice", f.name));
+        }
+    }
+    Ok(())
+}
+
 fn write_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let mut f = fs::File::create(path)?;
     f.write_all(bytes)?;
@@ -78,12 +163,10 @@ pub fn write_dir(dir: &Path, mut manifest: Manifest, files: &[(String, Vec<u8>)]
     let stage = tempfile::Builder::new().prefix(".warden-policy-").tempdir_in(parent)?;
     manifest.files.clear();
     for (name, bytes) in files {
-        if name.contains('/') || name == MANIFEST {
-            return Err(ArtifactError::Invalid {
-                path: name.clone(),
-                problem: "bad file name".into(),
-            });
-        }
+        check_file_name(name).map_err(|problem| ArtifactError::Invalid {
+            path: dir.display().to_string(),
+            problem,
+        })?;
         write_synced(&stage.path().join(name), bytes)?;
         manifest.files.push(FileEntry {
             name: name.clone(),
@@ -103,21 +186,21 @@ pub fn write_dir(dir: &Path, mut manifest: Manifest, files: &[(String, Vec<u8>)]
     Ok(manifest)
 }
 
-/// Reads an artifact and verifies every listed file's size and sha256.
+/// Reads an artifact and verifies every listed file's size and sha256. The manifest's id and
+/// file names are checked before they are used as paths; symlinks and other non-regular files
+/// are refused, and each file's size is checked against the manifest before it is read.
 pub fn read_dir(dir: &Path) -> Result<(Manifest, crate::algo::NamedBlobs), ArtifactError> {
     let invalid = |problem: String| ArtifactError::Invalid {
         path: dir.display().to_string(),
         problem,
     };
-    let m: Manifest =
-        serde_json::from_slice(&fs::read(dir.join(MANIFEST))?).map_err(|e| invalid(format!("{MANIFEST}: {e}")))?;
-    if m.format != FORMAT {
-        return Err(invalid(format!("format `{}` is not `{FORMAT}`", m.format)));
-    }
+    let raw = read_regular(&dir.join(MANIFEST), MAX_MANIFEST_BYTES, false).map_err(invalid)?;
+    let m: Manifest = serde_json::from_slice(&raw).map_err(|e| invalid(format!("{MANIFEST}: {e}")))?;
+    check_manifest(&m).map_err(invalid)?;
     let mut files = Vec::new();
     for f in &m.files {
-        let bytes = fs::read(dir.join(&f.name))?;
-        if bytes.len() as u64 != f.size_bytes || hex::encode(Sha256::digest(&bytes)) != f.sha256 {
+        let bytes = read_regular(&dir.join(&f.name), f.size_bytes, true).map_err(invalid)?;
+        if hex::encode(Sha256::digest(&bytes)) != f.sha256 {
             return Err(invalid(format!(
                 "`{}` does not match its sha256 in the manifest",
                 f.name

@@ -201,6 +201,16 @@ impl LoadedPolicy {
         self
     }
 
+    /// Candidate actions one call computes per observation (`requested`, or the policy's own
+    /// count; one for policies that do not sample candidates).
+    pub fn candidates_per_action(&self, requested: Option<usize>) -> usize {
+        match &self.runtime {
+            Runtime::Fisor(f) => requested.unwrap_or(f.candidates),
+            Runtime::Sdqc(s) => requested.unwrap_or(s.candidates),
+            Runtime::Bc(_) | Runtime::Tabular(_) | Runtime::QMixture(_) => 1,
+        }
+    }
+
     /// Whether the call's seed selects the policy for a whole episode (a mixture served at the
     /// trajectory level): callers keep one seed per episode for such policies.
     pub fn seed_per_episode(&self) -> bool {

@@ -19,9 +19,15 @@ pub struct DatasetApi {
 }
 
 async fn authorize<T>(w: &Warden, req: &Request<T>, scope: Scope) -> Result<(), Status> {
-    let h = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-    w.authorize(h, scope).await?;
+    w.authorize(auth_header(req).as_deref(), scope).await?;
     Ok(())
+}
+
+fn auth_header<T>(req: &Request<T>) -> Option<String> {
+    req.metadata()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string)
 }
 
 /// Runs one RPC inside a span with a request id, recording its count and latency.
@@ -246,9 +252,12 @@ impl pb::job_service_server::JobService for JobApi {
         use crate::service::jobs::WatchItem;
         observed("JobService/WatchJob", async {
             authorize(&self.warden, &req, Scope::Read).await?;
+            let header = auth_header(&req);
             let r = req.into_inner();
             self.warden.get_job(&r.id).await?;
-            let stream = self.warden.watch_job(r.id, r.after_event).map(|item| match item {
+            let events = Box::pin(self.warden.watch_job(r.id, r.after_event));
+            let guarded = self.warden.while_authorized(header, Scope::Read, events);
+            let stream = guarded.map(|item| match item {
                 Ok(WatchItem::Event(e)) => Ok(pb::JobEvent {
                     id: e.id,
                     kind: e.kind,
@@ -347,47 +356,85 @@ impl pb::policy_service_server::PolicyService for PolicyApi {
         req: Request<Streaming<pb::ActRequest>>,
     ) -> Result<Response<Self::ActStreamStream>, Status> {
         authorize(&self.warden, &req, Scope::Infer).await?;
-        Ok(Response::new(stream_replies(self.warden.clone(), req.into_inner())))
+        let header = auth_header(&req);
+        let replies = stream_replies(self.warden.clone(), req.into_inner());
+        Ok(Response::new(Box::pin(self.warden.while_authorized(
+            header,
+            Scope::Infer,
+            replies,
+        ))))
     }
 }
 
 /// Replies to an episode's requests in order; the policy of the first request is kept for the
 /// whole stream, so one episode never switches versions. For a policy whose seed selects a
 /// mixture member (BPLC), requests without a seed reuse the first reply's, so the episode
-/// follows one member.
+/// follows one member. A stream idle past `inference.stream_idle_timeout_secs`, or past
+/// `inference.max_stream_requests` requests, ends with an error saying which.
 fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActStreamOut {
-    type Pinned = Option<(Arc<crate::policy::runtime::LoadedPolicy>, Option<u64>)>;
-    let s = futures_util::stream::unfold(
-        (warden, input, None, false),
-        |state: (Arc<Warden>, Streaming<pb::ActRequest>, Pinned, bool)| async move {
-            let (w, mut input, pinned, done) = state;
-            if done {
-                return None;
+    struct Episode {
+        w: Arc<Warden>,
+        input: Streaming<pb::ActRequest>,
+        pinned: Option<(Arc<crate::policy::runtime::LoadedPolicy>, Option<u64>)>,
+        served: u64,
+        done: bool,
+    }
+    impl Episode {
+        fn end(mut self, e: Status) -> Option<(Result<pb::ActReply, Status>, Self)> {
+            self.done = true;
+            Some((Err(e), self))
+        }
+    }
+    let start = Episode {
+        w: warden,
+        input,
+        pinned: None,
+        served: 0,
+        done: false,
+    };
+    let s = futures_util::stream::unfold(start, |mut ep: Episode| async move {
+        if ep.done {
+            return None;
+        }
+        let limits = &ep.w.config.inference;
+        let idle = std::time::Duration::from_secs(limits.stream_idle_timeout_secs);
+        let req = match tokio::time::timeout(idle, ep.input.message()).await {
+            Ok(Ok(Some(r))) => r,
+            Ok(Ok(None)) => return None,
+            Ok(Err(e)) => return ep.end(e),
+            Err(_) => {
+                let secs = limits.stream_idle_timeout_secs;
+                return ep.end(Status::deadline_exceeded(format!(
+                    "no request for {secs} s (inference.stream_idle_timeout_secs); the stream is closed"
+                )));
             }
-            let req = match input.message().await {
-                Ok(Some(r)) => r,
-                Ok(None) => return None,
-                Err(e) => return Some((Err(e), (w, input, pinned, true))),
-            };
-            let (policy, sticky) = match pinned {
-                Some(p) => p,
-                None => match w.policy_runtime(&req.policy).await {
-                    Ok(p) => (p, None),
-                    Err(e) => return Some((Err(Status::from(e)), (w, input, None, true))),
-                },
-            };
-            let mut options = act_options(req.options);
-            if options.seed.is_none() {
-                options.seed = sticky;
-            }
-            let res = w.act_with(policy.clone(), vec![req.observation], &options).await;
-            let sticky = match (&res, sticky) {
-                (Ok(v), None) if policy.seed_per_episode() => v.first().map(|s| s.output.seed),
-                (_, s) => s,
-            };
-            let item = res.map(|mut v| act_reply(&v.remove(0))).map_err(Status::from);
-            Some((item, (w, input, Some((policy, sticky)), false)))
-        },
-    );
+        };
+        if ep.served >= limits.max_stream_requests {
+            let max = limits.max_stream_requests;
+            return ep.end(Status::resource_exhausted(format!(
+                "the stream has carried {max} requests (inference.max_stream_requests); open a new one"
+            )));
+        }
+        let (policy, sticky) = match ep.pinned.take() {
+            Some(p) => p,
+            None => match ep.w.policy_runtime(&req.policy).await {
+                Ok(p) => (p, None),
+                Err(e) => return ep.end(Status::from(e)),
+            },
+        };
+        let mut options = act_options(req.options);
+        if options.seed.is_none() {
+            options.seed = sticky;
+        }
+        let res = ep.w.act_with(policy.clone(), vec![req.observation], &options).await;
+        let sticky = match (&res, sticky) {
+            (Ok(v), None) if policy.seed_per_episode() => v.first().map(|s| s.output.seed),
+            (_, s) => s,
+        };
+        ep.served += 1;
+        ep.pinned = Some((policy, sticky));
+        let item = res.map(|mut v| act_reply(&v.remove(0))).map_err(Status::from);
+        Some((item, ep))
+    });
     Box::pin(s)
 }

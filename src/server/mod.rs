@@ -1,6 +1,7 @@
 //! Composition root: binds the REST and gRPC listeners, runs them, shuts down gracefully.
 
 pub mod grpc;
+mod http;
 pub mod rest;
 
 use std::net::SocketAddr;
@@ -36,10 +37,28 @@ pub enum ServeError {
     Recover(#[from] crate::store::StoreError),
     #[error("gRPC reflection: {0}")]
     Reflection(String),
+    #[error(
+        "refusing to listen on {addr} ({what}) with auth.enabled = false: anyone who can reach it could act, train and delete; enable auth, bind a loopback address, or set auth.allow_insecure_remote = true"
+    )]
+    InsecureRemote { addr: SocketAddr, what: &'static str },
+}
+
+/// Without auth, only loopback listeners (unless the operator says otherwise).
+fn check_exposure(cfg: &crate::config::Config, rest: SocketAddr, grpc: SocketAddr) -> Result<(), ServeError> {
+    if cfg.auth.enabled || cfg.auth.allow_insecure_remote {
+        return Ok(());
+    }
+    for (addr, what) in [(rest, "REST"), (grpc, "gRPC")] {
+        if !addr.ip().is_loopback() {
+            return Err(ServeError::InsecureRemote { addr, what });
+        }
+    }
+    Ok(())
 }
 
 /// Binds both listeners and starts serving. Returns once both accept connections.
 pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: SocketAddr) -> Result<Running, ServeError> {
+    check_exposure(&warden.config, rest_addr, grpc_addr)?;
     // Install the metrics recorder before the first request is counted.
     crate::telemetry::prometheus();
     warden.recover().await?;
@@ -70,11 +89,10 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
 
     let app = rest::router(warden.clone());
     let stop = shutdown.clone();
+    let server_cfg = warden.config.server.clone();
     let rest_task = tokio::spawn(async move {
-        axum::serve(rest, app)
-            .with_graceful_shutdown(stop.cancelled_owned())
-            .await
-            .map_err(|e| e.to_string())
+        http::serve(rest, app, server_cfg, stop).await;
+        Ok(())
     });
 
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -98,9 +116,14 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
     let policy_warden = warden.clone();
     // Without TCP_NODELAY a unary call waits ~40 ms on Nagle + delayed ACK.
     let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
+    let grpc_limits = warden.config.server.grpc.clone();
     let stop = shutdown.clone();
     let grpc_task = tokio::spawn(async move {
         tonic::transport::Server::builder()
+            .max_concurrent_streams(grpc_limits.max_concurrent_streams)
+            .http2_keepalive_interval(Some(Duration::from_secs(grpc_limits.keepalive_secs)))
+            .http2_keepalive_timeout(Some(Duration::from_secs(grpc_limits.keepalive_timeout_secs)))
+            .timeout(Duration::from_secs(grpc_limits.request_timeout_secs))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(datasets)

@@ -88,8 +88,42 @@ fn query<T: DeserializeOwned + Default>(raw: Option<String>) -> ApiResult<T> {
     }
 }
 
-fn json_body<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
-    serde_json::from_slice(bytes).map_err(|e| ApiError::invalid(format!("request body: {e}")))
+/// Largest JSON request body (job submissions, act calls, aliases, tokens).
+const JSON_BODY_LIMIT: usize = 2 << 20;
+
+/// Reads and parses a JSON body. Handlers call it after `authorize`, so a client without a
+/// valid token cannot make the server buffer a body.
+async fn json_body<T: DeserializeOwned>(body: Body) -> ApiResult<T> {
+    let bytes = axum::body::to_bytes(body, JSON_BODY_LIMIT)
+        .await
+        .map_err(|e| body_error(&e))?;
+    serde_json::from_slice(&bytes).map_err(|e| ApiError::invalid(format!("request body: {e}")))
+}
+
+/// Whether `E` is anywhere in the error's source chain.
+fn caused_by<E: std::error::Error + 'static>(e: &(dyn std::error::Error + 'static)) -> bool {
+    let mut at = Some(e);
+    while let Some(err) = at {
+        if err.is::<E>() {
+            return true;
+        }
+        at = err.source();
+    }
+    false
+}
+
+/// What a client receives when its request body could not be read.
+fn body_error(e: &axum::Error) -> ApiError {
+    if caused_by::<http_body_util::LengthLimitError>(e) {
+        ApiError::new(
+            Code::PayloadTooLarge,
+            format!("request body exceeds {JSON_BODY_LIMIT} bytes"),
+        )
+    } else if caused_by::<tower_http::timeout::TimeoutError>(e) {
+        ApiError::invalid("request body: the client sent nothing for too long (server.request_idle_timeout_secs)")
+    } else {
+        ApiError::invalid(format!("reading the request body: {e}"))
+    }
 }
 
 async fn not_found() -> ApiError {
@@ -160,9 +194,7 @@ async fn upload_dataset(
             format!("upload of {len} bytes exceeds the limit of {limit} bytes (datasets.max_upload_bytes)"),
         ));
     }
-    let stream = body
-        .into_data_stream()
-        .map_err(|e| ApiError::invalid(format!("reading the request body: {e}")));
+    let stream = body.into_data_stream().map_err(|e| body_error(&e));
     let (record, created) = s.upload_dataset(&name, stream).await?;
     let status = if created { StatusCode::CREATED } else { StatusCode::OK };
     let mut v = serde_json::to_value(&record).map_err(|e| ApiError::internal(e.to_string()))?;
@@ -212,9 +244,9 @@ struct CreateToken {
     scopes: Vec<Scope>,
 }
 
-async fn create_token(State(s): State<AppState>, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
+async fn create_token(State(s): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Admin).await?;
-    let req: CreateToken = json_body(&body)?;
+    let req: CreateToken = json_body(body).await?;
     if req.scopes.is_empty() {
         return Err(ApiError::invalid(
             "`scopes` must name at least one of read, write, infer, admin",
@@ -235,9 +267,9 @@ async fn revoke_token(State(s): State<AppState>, headers: HeaderMap, Path(id): P
     Ok(StatusCode::NO_CONTENT)
 }
 
-async fn submit_job(State(s): State<AppState>, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
+async fn submit_job(State(s): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     authorize(&s, &headers, Scope::Write).await?;
-    let sub: crate::service::jobs::JobSubmission = json_body(&body)?;
+    let sub: crate::service::jobs::JobSubmission = json_body(body).await?;
     let (job, created) = s.submit_job(sub).await?;
     let status = if created { StatusCode::CREATED } else { StatusCode::OK };
     Ok((status, Json(job)).into_response())
@@ -354,7 +386,12 @@ async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Pat
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse().ok())
         .unwrap_or(0);
-    let stream = s.watch_job(id, after).map(|item| {
+    let header = headers
+        .get(axum::http::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let stream = s.while_authorized(header, Scope::Read, Box::pin(s.watch_job(id, after)));
+    let stream = stream.map(|item| {
         Ok::<_, std::convert::Infallible>(match item {
             Ok(WatchItem::Event(e)) => Event::default().id(e.id.to_string()).event(e.kind).data(e.data),
             Ok(WatchItem::End(j)) => Event::default()
@@ -399,10 +436,10 @@ async fn act(
     State(s): State<AppState>,
     headers: HeaderMap,
     Path(id): Path<String>,
-    body: axum::body::Bytes,
+    body: Body,
 ) -> ApiResult<Json<serde_json::Value>> {
     authorize(&s, &headers, Scope::Infer).await?;
-    let b: ActBody = json_body(&body)?;
+    let b: ActBody = json_body(body).await?;
     let opts = crate::service::policies::ActRequestOptions {
         seed: b.seed,
         candidates: b.candidates,
@@ -424,10 +461,10 @@ async fn put_alias(
     State(s): State<AppState>,
     headers: HeaderMap,
     Path(name): Path<String>,
-    body: axum::body::Bytes,
+    body: Body,
 ) -> ApiResult<Json<serde_json::Value>> {
     authorize(&s, &headers, Scope::Write).await?;
-    let b: AliasBody = json_body(&body)?;
+    let b: AliasBody = json_body(body).await?;
     Ok(Json(s.move_alias(&name, &b.policy).await?))
 }
 

@@ -87,9 +87,13 @@ impl Inspection {
 }
 
 /// Decodes a local file (blocking): what `warden dataset inspect` and the upload path share.
-pub fn inspect_file(path: &std::path::Path, topic: &str) -> Result<dataset::Decoded, dataset::DecodeError> {
+pub fn inspect_file(
+    path: &std::path::Path,
+    topic: &str,
+    limits: &dataset::Limits,
+) -> Result<dataset::Decoded, dataset::DecodeError> {
     let f = std::fs::File::open(path)?;
-    dataset::decode(BufReader::with_capacity(1 << 20, f), topic)
+    dataset::decode_within(BufReader::with_capacity(1 << 20, f), topic, limits)
 }
 
 fn record_of(row: &DatasetRow) -> Result<DatasetRecord, ApiError> {
@@ -98,6 +102,53 @@ fn record_of(row: &DatasetRow) -> Result<DatasetRecord, ApiError> {
 }
 
 /// Checks a dataset name: what users see in listings, so keep it printable.
+/// What a file declares about its transitions (besides the spaces, which the content hash
+/// covers): uploads of the same transitions must agree on it to share a record.
+#[derive(PartialEq)]
+struct DeclaredMeta {
+    cost_threshold: Option<f64>,
+    reward_range: Option<(f64, f64)>,
+    env: Option<String>,
+}
+
+impl DeclaredMeta {
+    fn of(r: &DatasetRecord) -> Self {
+        Self {
+            cost_threshold: r.cost_threshold,
+            reward_range: (!r.reward_range_derived).then_some((r.reward_min, r.reward_max)),
+            env: r.env.clone(),
+        }
+    }
+}
+
+/// The existing record for the same transitions, if the upload declared the same metadata;
+/// otherwise 409 naming the keys that differ (returning the other record would hand this
+/// uploader someone else's `cost_threshold` or reward range without a word).
+fn same_metadata(existing: DatasetRecord, new: &DatasetRecord) -> Result<DatasetRecord, ApiError> {
+    let (a, b) = (DeclaredMeta::of(&existing), DeclaredMeta::of(new));
+    let mut differ = Vec::new();
+    if a.cost_threshold != b.cost_threshold {
+        differ.push("cost_threshold");
+    }
+    if a.reward_range != b.reward_range {
+        differ.push("reward_min/reward_max");
+    }
+    if a.env != b.env {
+        differ.push("env");
+    }
+    if differ.is_empty() {
+        return Ok(existing);
+    }
+    Err(ApiError::new(
+        Code::Conflict,
+        format!(
+            "dataset `{}` holds the same transitions with different metadata ({}); upload with the same metadata to reuse it",
+            existing.id,
+            differ.join(", ")
+        ),
+    ))
+}
+
 fn check_name(name: &str) -> Result<(), ApiError> {
     if name.trim().is_empty() || name.len() > 200 || name.chars().any(char::is_control) {
         return Err(ApiError::invalid("`name` must be 1-200 printable characters"));
@@ -167,22 +218,17 @@ impl Warden {
         drop(file);
         let sha256 = hex::encode(hasher.finalize());
 
-        // Decoding and serializing are CPU work: keep them off the async runtime.
+        // Decoding is CPU work: keep it off the async runtime.
         let topic = self.config.datasets.transitions_topic.clone();
+        let limits = self.config.datasets.decode_limits();
         let path = tmp.path().to_path_buf();
-        let (decoded, content_hash, columns) = tokio::task::spawn_blocking(move || {
-            let decoded = inspect_file(&path, &topic)?;
+        let (decoded, content_hash) = tokio::task::spawn_blocking(move || {
+            let decoded = inspect_file(&path, &topic, &limits)?;
             let hash = decoded.dataset.content_hash();
-            let cols = columnar::to_bytes(&decoded.dataset).map_err(|e| ApiError::internal(e.to_string()))?;
-            Ok::<_, ApiError>((decoded, hash, cols))
+            Ok::<_, ApiError>((decoded, hash))
         })
         .await
         .map_err(|e| ApiError::internal(format!("decoder task failed: {e}")))??;
-
-        if let Some(existing) = self.db.dataset_by_content(&content_hash).await? {
-            tracing::info!(dataset_id = %existing.id, "upload matches an existing dataset");
-            return Ok((record_of(&existing)?, false));
-        }
 
         let id = new_id("ds_");
         let inspection = Inspection::of(&decoded);
@@ -208,6 +254,11 @@ impl Warden {
             ignored_topics: inspection.ignored_topics,
             created_at: now_rfc3339(),
         };
+        if let Some(existing) = self.db.dataset_by_content(&content_hash).await? {
+            let existing = same_metadata(record_of(&existing)?, &record)?;
+            tracing::info!(dataset_id = %existing.id, "upload matches an existing dataset");
+            return Ok((existing, false));
+        }
         let row = DatasetRow {
             id: id.clone(),
             name: name.to_string(),
@@ -223,9 +274,13 @@ impl Warden {
         let blobs = self.blobs.clone();
         let commit_id = id.clone();
         let tmp_path = tmp.into_temp_path();
-        tokio::task::spawn_blocking(move || blobs.commit_dataset(&commit_id, tmp_path, &columns))
-            .await
-            .map_err(|e| ApiError::internal(format!("storing task failed: {e}")))??;
+        // The columns are written from the decoded dataset itself (no serialized copy in memory).
+        let dataset = decoded.dataset;
+        tokio::task::spawn_blocking(move || {
+            blobs.commit_dataset(&commit_id, tmp_path, |p| columnar::write_file(&dataset, p))
+        })
+        .await
+        .map_err(|e| ApiError::internal(format!("storing task failed: {e}")))??;
         match self.db.insert_dataset(&row).await {
             Ok(true) => {
                 tracing::info!(dataset_id = %id, transitions = record.transitions, "dataset stored");
@@ -243,7 +298,7 @@ impl Warden {
                     .dataset_by_content(&content_hash)
                     .await?
                     .ok_or_else(|| ApiError::internal("dataset vanished after a duplicate insert"))?;
-                Ok((record_of(&existing)?, false))
+                Ok((same_metadata(record_of(&existing)?, &record)?, false))
             }
             Err(e) => {
                 let _ = self.blobs.remove_dataset(&id);

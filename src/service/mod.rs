@@ -4,6 +4,8 @@
 pub mod datasets;
 pub mod jobs;
 pub mod policies;
+pub mod policy_cache;
+pub mod revocation;
 pub mod tokens;
 
 use std::collections::HashSet;
@@ -27,8 +29,8 @@ pub struct Warden {
     /// Bounds concurrent act calls.
     /// Inference admission: `inference.max_concurrent` permits; a call without one is refused.
     pub infer_slots: Arc<tokio::sync::Semaphore>,
-    /// Loaded policies by id.
-    policy_cache: std::sync::Mutex<std::collections::HashMap<String, Arc<crate::policy::runtime::LoadedPolicy>>>,
+    /// Loaded policies by id (bounded, single-flight loads).
+    pub policy_cache: policy_cache::PolicyCache,
     /// Wakes idle workers of this process when a job is queued.
     pub job_notify: tokio::sync::Notify,
     /// Startup aliases not yet loaded and warm, with the latest problem (see `/readyz`).
@@ -61,7 +63,7 @@ impl Warden {
             blobs,
             upload_slots,
             infer_slots,
-            policy_cache: Default::default(),
+            policy_cache: policy_cache::PolicyCache::new(config.inference.max_loaded_policies),
             job_notify: tokio::sync::Notify::new(),
             startup_pending: std::sync::Mutex::new(
                 config

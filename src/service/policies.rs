@@ -83,7 +83,9 @@ impl Warden {
 
     /// A checkpoint as a served policy: the trainer resumed from it with its budget cut there
     /// builds the artifact (`jobs::replay`), which is then loaded like any policy and cached.
-    async fn checkpoint_runtime(&self, id: &str) -> Result<Arc<LoadedPolicy>, ApiError> {
+    /// Counted against `inference.max_concurrent`: it runs the trainer.
+    async fn checkpoint_runtime(&self, id: &str) -> Result<LoadedPolicy, ApiError> {
+        let _slot = self.infer_slot(id)?;
         let (row, job, cut) = self.checkpoint_target(id).await?;
         let dataset_id = job
             .dataset_id
@@ -130,10 +132,6 @@ impl Warden {
         .await
         .map_err(|e| ApiError::internal(e.to_string()))?
         .map_err(|e| ApiError::invalid(format!("checkpoint `{id}`: {e}")))?;
-        let loaded = Arc::new(loaded);
-        if let Ok(mut c) = self.policy_cache.lock() {
-            c.insert(id.to_string(), loaded.clone());
-        }
         Ok(loaded)
     }
 
@@ -141,15 +139,17 @@ impl Warden {
     /// (`ckpt_…`) is turned into a policy first (evaluation jobs).
     pub async fn policy_runtime(&self, id_or_alias: &str) -> Result<Arc<LoadedPolicy>, ApiError> {
         if id_or_alias.starts_with(crate::algo::registry::CHECKPOINT_PREFIX) {
-            if let Some(p) = self.policy_cache.lock().ok().and_then(|c| c.get(id_or_alias).cloned()) {
-                return Ok(p);
-            }
-            return self.checkpoint_runtime(id_or_alias).await;
+            return self
+                .policy_cache
+                .get_or_load(id_or_alias, || self.checkpoint_runtime(id_or_alias))
+                .await;
         }
         let id = &self.resolve_policy(id_or_alias).await?;
-        if let Some(p) = self.policy_cache.lock().ok().and_then(|c| c.get(id).cloned()) {
-            return Ok(p);
-        }
+        self.policy_cache.get_or_load(id, || self.load_policy(id)).await
+    }
+
+    /// Loads a registered policy's artifact from the data directory.
+    async fn load_policy(&self, id: &str) -> Result<LoadedPolicy, ApiError> {
         self.db
             .policy(id)
             .await?
@@ -162,10 +162,6 @@ impl Warden {
         })
         .await
         .map_err(|e| ApiError::internal(e.to_string()))??;
-        let loaded = Arc::new(loaded);
-        if let Ok(mut c) = self.policy_cache.lock() {
-            c.insert(id.to_string(), loaded.clone());
-        }
         Ok(loaded)
     }
 
@@ -177,6 +173,7 @@ impl Warden {
         options: &ActRequestOptions,
     ) -> Result<Vec<Served>, ApiError> {
         let base = options.resolve()?;
+        self.check_call_size(&policy, observations.len(), base.candidates)?;
         for (i, o) in observations.iter().enumerate() {
             policy.validate(o).map_err(|e| {
                 let m = ApiError::from(e).message;
@@ -187,17 +184,7 @@ impl Warden {
                 })
             })?;
         }
-        let _slot = self.infer_slots.clone().try_acquire_owned().map_err(|_| {
-            metrics::counter!("warden_act_rejected_total", "policy" => policy.manifest.id.clone(), "reason" => "overload")
-                .increment(1);
-            ApiError::new(
-                Code::ResourceExhausted,
-                format!(
-                    "inference is at its limit (inference.max_concurrent = {})",
-                    self.config.inference.max_concurrent
-                ),
-            )
-        })?;
+        let _slot = self.infer_slot(&policy.manifest.id)?;
         let id = policy.manifest.id.clone();
         // Queue time: admission to the start of compute on a blocking thread.
         let queued = Instant::now();
@@ -236,6 +223,42 @@ impl Warden {
                 latency_us,
             })
             .collect())
+    }
+
+    /// One of the `inference.max_concurrent` compute permits, or 429 at once.
+    fn infer_slot(&self, policy: &str) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+        self.infer_slots.clone().try_acquire_owned().map_err(|_| {
+            metrics::counter!("warden_act_rejected_total", "policy" => policy.to_string(), "reason" => "overload")
+                .increment(1);
+            ApiError::new(
+                Code::ResourceExhausted,
+                format!(
+                    "inference is at its limit (inference.max_concurrent = {})",
+                    self.config.inference.max_concurrent
+                ),
+            )
+        })
+    }
+
+    /// Refuses a call above `inference.max_batch` observations or `max_batch_candidates`
+    /// observations × candidates, before any compute.
+    fn check_call_size(&self, policy: &LoadedPolicy, batch: usize, candidates: Option<usize>) -> Result<(), ApiError> {
+        let limits = &self.config.inference;
+        if batch > limits.max_batch {
+            return Err(ApiError::invalid(format!(
+                "{batch} observations in one call; the limit is {} (inference.max_batch)",
+                limits.max_batch
+            )));
+        }
+        let per = policy.candidates_per_action(candidates);
+        let total = batch.saturating_mul(per);
+        if total > limits.max_batch_candidates {
+            return Err(ApiError::invalid(format!(
+                "{batch} observations × {per} candidates = {total} in one call; the limit is {} (inference.max_batch_candidates)",
+                limits.max_batch_candidates
+            )));
+        }
+        Ok(())
     }
 
     pub async fn act(
@@ -306,8 +329,16 @@ impl Warden {
         let id = self.resolve_policy(policy_id).await?;
         self.load_and_warm(&id).await?;
         let previous = self.db.move_alias(name, &id, &crate::store::now_rfc3339()).await?;
+        self.pin_alias_targets().await?;
         tracing::info!(alias = %name, policy = %id, previous = ?previous, "alias moved");
         Ok(serde_json::json!({"name": name, "policy": id, "previous": previous}))
+    }
+
+    /// Keeps every alias's target loaded whatever `inference.max_loaded_policies` says.
+    pub async fn pin_alias_targets(&self) -> Result<(), ApiError> {
+        let targets = self.db.aliases().await?.into_iter().map(|(_, p, _)| p).collect();
+        self.policy_cache.set_pinned(targets);
+        Ok(())
     }
 
     /// Loads a policy into the cache and runs a few forward passes (first-call costs —
@@ -343,6 +374,9 @@ impl Warden {
             if pending.is_empty() {
                 tracing::info!("startup aliases loaded and warm");
                 return;
+            }
+            if let Err(e) = self.pin_alias_targets().await {
+                tracing::warn!(error = %e, "could not read the aliases to keep their targets loaded");
             }
             for alias in pending {
                 let outcome = self.load_and_warm(&alias).await;
@@ -421,10 +455,11 @@ impl Warden {
             .await
             .map_err(|e| ApiError::internal(e.to_string()))?
             .map_err(|e| ApiError::invalid(e.to_string()))?;
+        // `load_dir` has checked that the id and every file name are safe as paths.
         let m = loaded.manifest.clone();
         if !m.id.starts_with(POLICY_PREFIX) {
             return Err(ApiError::invalid(format!(
-                "manifest id `{}` does not start with `{POLICY_PREFIX}`",
+                "manifest id `{}` is not a policy id (`{POLICY_PREFIX}` and 32 lowercase hex digits)",
                 m.id
             )));
         }

@@ -124,11 +124,15 @@ impl Blobs {
 
     /// Moves an upload and its columnar copy into `datasets/<id>/` as one rename of a staged
     /// directory. Blocking: call from a blocking thread.
-    pub fn commit_dataset(&self, id: &str, original: TempPath, columns: &[u8]) -> Result<(), StoreError> {
+    /// `write_columns` writes (and syncs) the columnar file at the path it is given.
+    pub fn commit_dataset(
+        &self,
+        id: &str,
+        original: TempPath,
+        write_columns: impl FnOnce(&Path) -> Result<(), crate::dataset::columnar::ColumnarError>,
+    ) -> Result<(), StoreError> {
         let stage = tempfile::Builder::new().prefix("stage-").tempdir_in(self.tmp_dir())?;
-        let mut f = fs::File::create(stage.path().join(COLUMNS_FILE))?;
-        f.write_all(columns)?;
-        f.sync_all()?;
+        write_columns(&stage.path().join(COLUMNS_FILE))?;
         original
             .persist(stage.path().join(ORIGINAL_FILE))
             .map_err(|e| e.error)?;

@@ -88,6 +88,7 @@ pub struct Bc {
 struct State {
     step: u64,
     rng: Rng,
+    #[serde(with = "checkpoint::nan_as_null")]
     last_loss: f64,
 }
 

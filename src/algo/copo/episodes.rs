@@ -190,6 +190,7 @@ pub fn upper_bound(u: &[f64], c: &[f64], q: &[f64], confidence: f64) -> f64 {
 struct State {
     step: u64,
     rng: Rng,
+    #[serde(with = "checkpoint::nan_as_null")]
     loss: f64,
 }
 

@@ -1,0 +1,60 @@
+//! The REST listener's connection loop (hyper, not `axum::serve`, for the transport limits):
+//! at most `server.max_connections` connections; a client that does not finish its request
+//! headers within `server.header_read_timeout_secs`, or leaves a request body idle for
+//! `server.request_idle_timeout_secs`, is cut off; graceful shutdown lets requests in flight
+//! finish.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use hyper_util::rt::{TokioIo, TokioTimer};
+use hyper_util::server::graceful::GracefulShutdown;
+use hyper_util::service::TowerToHyperService;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+use tower_http::timeout::RequestBodyTimeout;
+
+use crate::config::ServerConfig;
+
+/// Serves `app` on `listener` until `stop`, then waits for open requests to finish.
+pub async fn serve(listener: TcpListener, app: axum::Router, cfg: ServerConfig, stop: CancellationToken) {
+    let slots = Arc::new(tokio::sync::Semaphore::new(cfg.max_connections.max(1)));
+    let app = RequestBodyTimeout::new(app, Duration::from_secs(cfg.request_idle_timeout_secs));
+    let mut builder = hyper::server::conn::http1::Builder::new();
+    builder
+        .timer(TokioTimer::new())
+        .header_read_timeout(Duration::from_secs(cfg.header_read_timeout_secs));
+    let graceful = GracefulShutdown::new();
+    loop {
+        // Past the limit, connections wait in the listen backlog until one closes.
+        let permit = tokio::select! {
+            p = slots.clone().acquire_owned() => match p {
+                Ok(p) => p,
+                Err(_) => break,
+            },
+            () = stop.cancelled() => break,
+        };
+        let stream = tokio::select! {
+            r = listener.accept() => match r {
+                Ok((s, _)) => s,
+                Err(e) => {
+                    // EMFILE and the like: back off briefly instead of spinning.
+                    tracing::warn!(error = %e, "accepting a REST connection failed");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            () = stop.cancelled() => break,
+        };
+        let _ = stream.set_nodelay(true);
+        let conn = builder.serve_connection(TokioIo::new(stream), TowerToHyperService::new(app.clone()));
+        let conn = graceful.watch(conn);
+        tokio::spawn(async move {
+            if let Err(e) = conn.await {
+                tracing::debug!(error = %e, "REST connection closed with an error");
+            }
+            drop(permit);
+        });
+    }
+    graceful.shutdown().await;
+}
