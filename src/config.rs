@@ -84,6 +84,8 @@ pub struct ServerConfig {
     pub request_idle_timeout_secs: u64,
     /// REST: connections served at once (more wait in the listen backlog).
     pub max_connections: usize,
+    /// Job watchers (WatchJob, SSE events) open at once; more are refused with 429.
+    pub max_watchers: usize,
     pub grpc: GrpcLimits,
 }
 

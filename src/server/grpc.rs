@@ -255,7 +255,7 @@ impl pb::job_service_server::JobService for JobApi {
             let header = auth_header(&req);
             let r = req.into_inner();
             self.warden.get_job(&r.id).await?;
-            let events = Box::pin(self.warden.watch_job(r.id, r.after_event));
+            let events = Box::pin(self.warden.watch_job(r.id, r.after_event)?);
             let guarded = self.warden.while_authorized(header, Scope::Read, events);
             let stream = guarded.map(|item| match item {
                 Ok(WatchItem::Event(e)) => Ok(pb::JobEvent {

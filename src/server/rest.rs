@@ -390,7 +390,7 @@ async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Pat
         .get(axum::http::header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .map(str::to_string);
-    let stream = s.while_authorized(header, Scope::Read, Box::pin(s.watch_job(id, after)));
+    let stream = s.while_authorized(header, Scope::Read, Box::pin(s.watch_job(id, after)?));
     let stream = stream.map(|item| {
         Ok::<_, std::convert::Infallible>(match item {
             Ok(WatchItem::Event(e)) => Event::default().id(e.id.to_string()).event(e.kind).data(e.data),

@@ -331,41 +331,82 @@ pub enum WatchItem {
 
 impl Warden {
     /// Every event of a job after `after`, then new ones as they are stored, then `End` once
-    /// the job is final. Reads the database, so it follows jobs run by any worker process.
+    /// the job is final. Reads the database, so it follows jobs run by any worker process; it
+    /// waits for the database's commit signal (this process's commits; other processes' through
+    /// LISTEN/NOTIFY on PostgreSQL and `PRAGMA data_version` on SQLite) and re-reads every
+    /// [`WATCH_FALLBACK`] regardless. At most `server.max_watchers` at once: beyond, 429.
     pub fn watch_job(
         self: &std::sync::Arc<Self>,
         id: String,
         after: i64,
-    ) -> impl futures_util::Stream<Item = Result<WatchItem, ApiError>> + Send + 'static {
-        let w = self.clone();
-        futures_util::stream::unfold((w, id, after, false), |(w, id, last, done)| async move {
-            if done {
+    ) -> Result<impl futures_util::Stream<Item = Result<WatchItem, ApiError>> + Send + 'static, ApiError> {
+        let permit = self.watch_slots.clone().try_acquire_owned().map_err(|_| {
+            ApiError::new(
+                Code::ResourceExhausted,
+                format!(
+                    "too many open job watchers (server.max_watchers = {}); retry later",
+                    self.config.server.max_watchers
+                ),
+            )
+        })?;
+        let signal = self.db.event_signal();
+        let state = Watch {
+            w: self.clone(),
+            id,
+            last: after,
+            done: false,
+            signal,
+            _permit: permit,
+        };
+        Ok(futures_util::stream::unfold(state, |mut st| async move {
+            if st.done {
                 return None;
             }
             loop {
+                st.signal.borrow_and_update();
                 // Read the job before its events: a final state is committed together with its
                 // event, so every event up to the final one is visible to the read below.
-                let final_job = match w.get_job(&id).await {
+                let final_job = match st.w.get_job(&st.id).await {
                     Ok(j) => Some(j).filter(|j| is_terminal(&j.state)),
-                    Err(e) => return Some((vec![Err(e)], (w, id, last, true))),
+                    Err(e) => {
+                        st.done = true;
+                        return Some((vec![Err(e)], st));
+                    }
                 };
-                let events = match w.job_events(&id, last).await {
+                let events = match st.w.job_events(&st.id, st.last).await {
                     Ok(e) => e,
-                    Err(e) => return Some((vec![Err(e)], (w, id, last, true))),
+                    Err(e) => {
+                        st.done = true;
+                        return Some((vec![Err(e)], st));
+                    }
                 };
                 if let Some(l) = events.last() {
-                    let next = l.id;
-                    return Some((
-                        events.into_iter().map(|e| Ok(WatchItem::Event(e))).collect(),
-                        (w, id, next, false),
-                    ));
+                    st.last = l.id;
+                    return Some((events.into_iter().map(|e| Ok(WatchItem::Event(e))).collect(), st));
                 }
                 if let Some(j) = final_job {
-                    return Some((vec![Ok(WatchItem::End(Box::new(j)))], (w, id, last, true)));
+                    st.done = true;
+                    return Some((vec![Ok(WatchItem::End(Box::new(j)))], st));
                 }
-                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+                tokio::select! {
+                    _ = st.signal.changed() => {}
+                    () = tokio::time::sleep(WATCH_FALLBACK) => {}
+                }
             }
         })
-        .flat_map(futures_util::stream::iter)
+        .flat_map(futures_util::stream::iter))
     }
+}
+
+/// How often a watcher re-reads without a commit signal (a safety net: signals carry it).
+pub const WATCH_FALLBACK: std::time::Duration = std::time::Duration::from_secs(5);
+
+struct Watch {
+    w: std::sync::Arc<Warden>,
+    id: String,
+    last: i64,
+    done: bool,
+    signal: tokio::sync::watch::Receiver<u64>,
+    /// Held while the stream is open (`server.max_watchers`).
+    _permit: tokio::sync::OwnedSemaphorePermit,
 }

@@ -26,7 +26,8 @@ pub struct Warden {
     pub blobs: Blobs,
     /// Bounds concurrent uploads; beyond it requests are shed with 429.
     upload_slots: Arc<tokio::sync::Semaphore>,
-    /// Bounds concurrent act calls.
+    /// Open job watchers (WatchJob, SSE events): `server.max_watchers`.
+    pub watch_slots: Arc<tokio::sync::Semaphore>,
     /// Inference admission: `inference.max_concurrent` permits; a call without one is refused.
     pub infer_slots: Arc<tokio::sync::Semaphore>,
     /// Loaded policies by id (bounded, single-flight loads).
@@ -58,11 +59,13 @@ impl Warden {
             config.datasets.max_concurrent_uploads as usize,
         ));
         let infer_slots = Arc::new(tokio::sync::Semaphore::new(config.inference.max_concurrent as usize));
+        let watch_slots = Arc::new(tokio::sync::Semaphore::new(config.server.max_watchers));
         Ok(Arc::new(Self {
             db,
             blobs,
             upload_slots,
             infer_slots,
+            watch_slots,
             policy_cache: policy_cache::PolicyCache::new(config.inference.max_loaded_policies),
             job_notify: tokio::sync::Notify::new(),
             startup_pending: std::sync::Mutex::new(

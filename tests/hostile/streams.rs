@@ -156,3 +156,55 @@ async fn a_revoked_token_ends_its_open_streams() {
     drop(tx);
     w.cancel_job(&job_id).await.expect("cancel the long job");
 }
+
+/// Reads an SSE response to its end; returns the event names seen.
+async fn sse_events(resp: reqwest::Response) -> Vec<String> {
+    let mut text = String::new();
+    let mut body = resp.bytes_stream();
+    while let Some(chunk) = tokio::time::timeout(Duration::from_secs(120), body.next())
+        .await
+        .expect("the job's events keep coming until it ends")
+    {
+        text.push_str(&String::from_utf8_lossy(&chunk.unwrap()));
+    }
+    text.lines()
+        .filter_map(|l| l.strip_prefix("event: ").map(str::to_string))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn job_watchers_are_capped_and_released_when_they_end() {
+    let server = TestServer::start_with(|c| c.server.max_watchers = 2).await;
+    let ds = upload_generated(&server, "hazard-nav", 3, 2).await;
+    let (_, j) = server
+        .submit(json!({"algorithm": "bc-all", "dataset": ds, "seed": 1, "config": {"preset": "tiny", "steps": 400}}))
+        .await;
+    let id = j["id"].as_str().unwrap().to_string();
+    let open = || {
+        server
+            .http
+            .get(server.url(&format!("/v1/jobs/{id}/events")))
+            .bearer_auth(&server.admin)
+            .send()
+    };
+    let (a, b) = (open().await.unwrap(), open().await.unwrap());
+    assert_eq!((a.status().as_u16(), b.status().as_u16()), (200, 200));
+    let third = open().await.unwrap();
+    assert_eq!(third.status().as_u16(), 429);
+    let v: serde_json::Value = third.json().await.unwrap();
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("server.max_watchers"),
+        "{v}"
+    );
+    // Both watchers follow the job to its end, then their slots are free again.
+    for events in [sse_events(a).await, sse_events(b).await] {
+        assert_eq!(events.last().map(String::as_str), Some("end"), "{events:?}");
+        assert!(events.iter().any(|e| e == "progress"), "{events:?}");
+    }
+    let again = open().await.unwrap();
+    assert_eq!(again.status().as_u16(), 200);
+    assert_eq!(sse_events(again).await.last().map(String::as_str), Some("end"));
+}

@@ -6,6 +6,9 @@ use sqlx::any::AnyRow;
 use super::{Backend, Db, is_unique_violation};
 use crate::store::StoreError;
 
+/// Events read per query: a watcher of a long job pages through them.
+pub const EVENT_PAGE: i64 = 500;
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobRow {
     pub id: String,
@@ -166,7 +169,7 @@ impl Db {
         match res {
             Ok(_) => {
                 state_event_tx(&mut tx, &j.id, 1, r#"{"state":"queued"}"#).await?;
-                tx.commit().await?;
+                self.commit(tx).await?;
                 Ok((
                     self.job(&j.id)
                         .await?
@@ -240,7 +243,7 @@ impl Db {
             let ev = r#"{"state":"failed","error":"the worker vanished (lease expired) on the last attempt"}"#;
             state_event_tx(&mut tx, id, 1, ev).await?;
         }
-        tx.commit().await?;
+        self.commit(tx).await?;
         Ok(ids)
     }
 
@@ -286,7 +289,7 @@ impl Db {
             let ev = serde_json::json!({"state": "running", "attempt": j.attempts, "worker": owner}).to_string();
             state_event_tx(&mut tx, &j.id, 1, &ev).await?;
         }
-        tx.commit().await?;
+        self.commit(tx).await?;
         Ok(claimed)
     }
 
@@ -356,7 +359,7 @@ impl Db {
         .execute(&mut *tx)
         .await?;
         let changed = state_event_tx(&mut tx, id, res.rows_affected(), event).await?;
-        tx.commit().await?;
+        self.commit(tx).await?;
         Ok(changed)
     }
 
@@ -383,7 +386,7 @@ impl Db {
         .execute(&mut *tx)
         .await?;
         let changed = state_event_tx(&mut tx, id, res.rows_affected(), event).await?;
-        tx.commit().await?;
+        self.commit(tx).await?;
         Ok(changed)
     }
 
@@ -400,7 +403,7 @@ impl Db {
         .execute(&mut *tx)
         .await?;
         let changed = state_event_tx(&mut tx, id, res.rows_affected(), event).await?;
-        tx.commit().await?;
+        self.commit(tx).await?;
         Ok(changed)
     }
 
@@ -417,7 +420,7 @@ impl Db {
         .execute(&mut *tx)
         .await?;
         state_event_tx(&mut tx, id, res.rows_affected(), r#"{"state":"cancelled"}"#).await?;
-        tx.commit().await?;
+        self.commit(tx).await?;
         sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_ms = $2 WHERE id = $1 AND state = 'running'")
             .bind(id)
             .bind(now_ms)
@@ -434,16 +437,20 @@ impl Db {
             .bind(data)
             .execute(&self.pool)
             .await?;
+        self.announce_events().await;
         Ok(())
     }
 
+    /// At most [`EVENT_PAGE`] events after `after` (callers page on).
     pub async fn events_after(&self, job_id: &str, after: i64) -> Result<Vec<EventRow>, StoreError> {
-        let rows =
-            sqlx::query("SELECT id, job_id, at, kind, data FROM job_events WHERE job_id = $1 AND id > $2 ORDER BY id")
-                .bind(job_id)
-                .bind(after)
-                .fetch_all(&self.pool)
-                .await?;
+        let rows = sqlx::query(
+            "SELECT id, job_id, at, kind, data FROM job_events WHERE job_id = $1 AND id > $2 ORDER BY id LIMIT $3",
+        )
+        .bind(job_id)
+        .bind(after)
+        .bind(EVENT_PAGE)
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter()
             .map(|r| {
                 Ok(EventRow {

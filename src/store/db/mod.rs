@@ -7,6 +7,7 @@ mod datasets;
 mod jobs;
 mod tokens;
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use sqlx::any::{AnyPoolOptions, install_default_drivers};
@@ -32,7 +33,13 @@ pub enum Backend {
 pub struct Db {
     pool: AnyPool,
     backend: Backend,
+    /// Counts job events committed (by this process, and on PostgreSQL by any process, through
+    /// `LISTEN`): watchers wait on it instead of polling.
+    events: Arc<tokio::sync::watch::Sender<u64>>,
 }
+
+/// The PostgreSQL channel job-event commits are announced on.
+const EVENTS_CHANNEL: &str = "warden_job_events";
 
 pub(crate) fn is_unique_violation(e: &sqlx::Error) -> bool {
     matches!(e, sqlx::Error::Database(d) if d.is_unique_violation())
@@ -75,7 +82,31 @@ impl Db {
             Backend::Sqlite => SQLITE.run(&pool).await?,
             Backend::Postgres => POSTGRES.run(&pool).await?,
         }
-        Ok(Self { pool, backend })
+        let events = Arc::new(tokio::sync::watch::Sender::new(0));
+        match backend {
+            Backend::Postgres => tokio::spawn(listen_for_events(url.clone(), Arc::downgrade(&events))),
+            Backend::Sqlite => tokio::spawn(watch_sqlite_commits(url.clone(), Arc::downgrade(&events))),
+        };
+        Ok(Self { pool, backend, events })
+    }
+
+    /// Wakes whenever a job event may have been committed (see `events`).
+    pub fn event_signal(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.events.subscribe()
+    }
+
+    /// After a commit that may have stored job events: wake this process's watchers, and on
+    /// PostgreSQL every other process's (`NOTIFY` is delivered at commit).
+    pub(crate) async fn announce_events(&self) {
+        if self.backend == Backend::Postgres
+            && let Err(e) = sqlx::query("SELECT pg_notify($1, '')")
+                .bind(EVENTS_CHANNEL)
+                .execute(&self.pool)
+                .await
+        {
+            tracing::warn!(error = %e, "could not announce job events to other processes");
+        }
+        self.events.send_modify(|n| *n = n.wrapping_add(1));
     }
 
     pub fn backend(&self) -> Backend {
@@ -93,8 +124,82 @@ impl Db {
         }
     }
 
+    /// Commits a job transaction and announces the events it may hold.
+    pub(crate) async fn commit(&self, tx: sqlx::Transaction<'static, sqlx::Any>) -> Result<(), sqlx::Error> {
+        tx.commit().await?;
+        self.announce_events().await;
+        Ok(())
+    }
+
     pub async fn ping(&self) -> Result<(), StoreError> {
         sqlx::query("SELECT 1").execute(&self.pool).await?;
         Ok(())
+    }
+}
+
+/// How often SQLite is asked whether another connection committed.
+const SQLITE_COMMIT_POLL: Duration = Duration::from_millis(200);
+
+/// SQLite has no NOTIFY: one connection per process asks `PRAGMA data_version` (which changes
+/// when any other connection commits) and wakes the watchers when it does — one cheap query per
+/// process, instead of two per watcher.
+async fn watch_sqlite_commits(url: String, events: std::sync::Weak<tokio::sync::watch::Sender<u64>>) {
+    use sqlx::Connection;
+    let mut conn = match sqlx::sqlite::SqliteConnection::connect(&url).await {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::warn!(error = %e, "cannot watch the database for other processes' commits");
+            return;
+        }
+    };
+    let mut last: Option<i64> = None;
+    loop {
+        tokio::time::sleep(SQLITE_COMMIT_POLL).await;
+        let Some(tx) = events.upgrade() else {
+            return;
+        };
+        match sqlx::query_scalar::<_, i64>("PRAGMA data_version")
+            .fetch_one(&mut conn)
+            .await
+        {
+            Ok(v) => {
+                if last.is_some_and(|l| l != v) {
+                    tx.send_modify(|n| *n = n.wrapping_add(1));
+                }
+                last = Some(v);
+            }
+            Err(e) => tracing::debug!(error = %e, "PRAGMA data_version failed"),
+        }
+    }
+}
+
+/// Forwards other processes' job-event announcements to this process's watchers, reconnecting
+/// after errors, until the database handle is dropped.
+async fn listen_for_events(url: String, events: std::sync::Weak<tokio::sync::watch::Sender<u64>>) {
+    loop {
+        let listener = async {
+            let mut l = sqlx::postgres::PgListener::connect(&url).await?;
+            l.listen(EVENTS_CHANNEL).await?;
+            Ok::<_, sqlx::Error>(l)
+        };
+        match listener.await {
+            Ok(mut l) => loop {
+                match l.recv().await {
+                    Ok(_) => match events.upgrade() {
+                        Some(tx) => tx.send_modify(|n| *n = n.wrapping_add(1)),
+                        None => return,
+                    },
+                    Err(e) => {
+                        tracing::warn!(error = %e, "job-event listener lost its connection; reconnecting");
+                        break;
+                    }
+                }
+            },
+            Err(e) => tracing::warn!(error = %e, "job-event listener could not connect; retrying"),
+        }
+        if events.strong_count() == 0 {
+            return;
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
     }
 }
