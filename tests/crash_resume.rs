@@ -164,3 +164,177 @@ async fn two_workers_on_postgres_never_run_a_job_twice() {
     drop((a, b));
     assert!(!workers.is_empty());
 }
+
+/// What the database holds of a job: its row, every event, checkpoint and metric point.
+async fn job_snapshot(server: &TestServer, id: &str) -> String {
+    let db = &server.warden().db;
+    let job = db.job(id).await.unwrap().expect("job");
+    let mut events = Vec::new();
+    let mut after = 0;
+    loop {
+        let page = db.events_after(id, after).await.unwrap();
+        let Some(last) = page.last() else { break };
+        after = last.id;
+        events.extend(page.into_iter().map(|e| (e.id, e.kind, e.data)));
+    }
+    let checkpoints: Vec<_> = db
+        .checkpoints(id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|c| (c.id, c.step, c.sha256))
+        .collect();
+    let metrics: Vec<_> = db
+        .metrics(id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|m| (m.name, m.step, m.at_ms))
+        .collect();
+    format!(
+        "{:?} {:?} {:?} {events:?} {checkpoints:?} {metrics:?}",
+        job.state, job.attempts, job.result
+    )
+}
+
+fn signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .expect("kill")
+        .success();
+    assert!(ok, "kill {sig}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_paused_past_its_lease_writes_nothing_when_it_resumes() {
+    let server = TestServer::start_with(|c| c.jobs.workers = 0).await;
+    let db_url = server.warden().config.database_url();
+    let ds = upload_generated(&server, "hazard-nav", 4, 7).await;
+    let body = json!({"algorithm": "bc-all", "dataset": ds, "seed": 13,
+                      "config": {"preset": "tiny", "steps": 20000, "checkpoint_every": 500, "report_every": 10}});
+    let (_, a) = server.submit(body.clone()).await;
+    let a = a["id"].as_str().unwrap().to_string();
+
+    // The first worker logs to a pipe: its "lease lost" line says it has resumed and given up.
+    let mut first = Command::new(BIN)
+        .args(["worker", "--workers", "1", "--data-dir"])
+        .arg(server.dir.path())
+        .env("WARDEN__STORAGE__DATABASE_URL", &db_url)
+        .env("WARDEN__JOBS__LEASE_MS", "3000")
+        .env("WARDEN__JOBS__HEARTBEAT_MS", "300")
+        .env("WARDEN__JOBS__POLL_MS", "50")
+        .env("WARDEN__JOBS__PROGRESS_INTERVAL_MS", "20")
+        .env("WARDEN__LOG__FORMAT", "json")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn warden worker");
+    let (log_tx, mut log) = tokio::sync::mpsc::unbounded_channel::<String>();
+    let stderr = first.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = log_tx.send(line);
+        }
+    });
+    let first = Worker(first);
+
+    // Pause it (SIGSTOP) right after a checkpoint, mid-training.
+    let (mut rx, _follower) = server.watch(&a);
+    while let Some((kind, data)) = rx.recv().await {
+        if kind == "checkpoint" && data["step"].as_u64().unwrap_or(0) >= 1000 {
+            signal(&first.0, "-STOP");
+            break;
+        }
+    }
+    // A second worker takes the job over once the lease lapses and finishes it.
+    let second = spawn_worker(server.dir.path(), &db_url);
+    let (_, job_a) = server.follow(&a).await;
+    assert_eq!(job_a["state"], "succeeded", "{job_a}");
+    assert_eq!(job_a["attempts"], 2, "{job_a}");
+    let before = job_snapshot(&server, &a).await;
+
+    // Resumed, the first worker finds its claim gone: nothing it tries to write may land.
+    signal(&first.0, "-CONT");
+    let gave_up = tokio::time::timeout(std::time::Duration::from_secs(60), async {
+        while let Some(line) = log.recv().await {
+            if line.contains("lease lost") {
+                return true;
+            }
+        }
+        false
+    })
+    .await;
+    assert_eq!(gave_up, Ok(true), "the resumed worker notices it lost the job");
+    assert_eq!(
+        job_snapshot(&server, &a).await,
+        before,
+        "the stale worker's writes landed"
+    );
+
+    // And the taken-over run's weights equal an uninterrupted run's.
+    drop(first);
+    let (_, b) = server.submit(body).await;
+    let (_, job_b) = server.follow(b["id"].as_str().unwrap()).await;
+    assert_eq!(job_b["state"], "succeeded");
+    drop(second);
+    assert_eq!(
+        policy_sha(&server, job_a["policy"].as_str().unwrap()),
+        policy_sha(&server, job_b["policy"].as_str().unwrap()),
+        "the taken-over run and an uninterrupted one must give identical weights"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_sigkills_at_seeded_points_still_give_the_uninterrupted_weights() {
+    use rand::RngExt;
+    const SEED: u64 = 0x0C0FFEE;
+    const STEPS: u64 = 12_000;
+    let server = TestServer::start_with(|c| c.jobs.workers = 0).await;
+    let db_url = server.warden().config.database_url();
+    let ds = upload_generated(&server, "hazard-nav", 4, 7).await;
+    let config = json!({"preset": "tiny", "steps": STEPS, "checkpoint_every": 400, "report_every": 10});
+    let (_, a) = server
+        .submit(json!({"algorithm": "bc-all", "dataset": ds, "seed": 17, "max_attempts": 12, "config": config}))
+        .await;
+    let a = a["id"].as_str().unwrap().to_string();
+    let mut g = warden::rng::rng(SEED);
+    let mut points: Vec<u64> = (0..10).map(|_| g.random_range(200..STEPS - 200)).collect();
+    points.sort_unstable();
+    eprintln!("SIGKILL after the first progress report at or past steps {points:?} (seed {SEED:#x})");
+
+    let (mut rx, _follower) = server.watch(&a);
+    for point in &points {
+        let worker = spawn_worker(server.dir.path(), &db_url);
+        while let Some((kind, data)) = rx.recv().await {
+            if kind == "progress" && data["step"].as_u64().unwrap_or(0) >= *point {
+                break;
+            }
+        }
+        drop(worker); // SIGKILL, wherever the trainer is
+    }
+    let last = spawn_worker(server.dir.path(), &db_url);
+    let (_, job_a) = server.follow(&a).await;
+    assert_eq!(job_a["state"], "succeeded", "{job_a}");
+    assert_eq!(
+        job_a["attempts"], 11,
+        "ten killed attempts and the one that finished: {job_a}"
+    );
+
+    let (_, b) = server
+        .submit(json!({"algorithm": "bc-all", "dataset": ds, "seed": 17, "config": config}))
+        .await;
+    let (_, job_b) = server.follow(b["id"].as_str().unwrap()).await;
+    assert_eq!(
+        (job_b["state"].as_str(), job_b["attempts"].as_i64()),
+        (Some("succeeded"), Some(1))
+    );
+    drop(last);
+    assert_eq!(
+        policy_sha(&server, job_a["policy"].as_str().unwrap()),
+        policy_sha(&server, job_b["policy"].as_str().unwrap()),
+        "ten times killed and uninterrupted runs must give identical weights"
+    );
+}

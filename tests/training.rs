@@ -258,7 +258,11 @@ fn trained_artifacts_import_serve_and_export() {
     let (b, fb) = warden::policy::artifact::read_dir(&exported).unwrap();
     assert_eq!(a.files, b.files);
     assert_eq!(fa, fb);
-    std::fs::write(out.join("policy.bpk"), b"tampered").unwrap();
+    // Same size, different bytes: only the hash can tell (a wrong size is refused before
+    // reading, tests/hostile/artifacts.rs).
+    let mut weights = std::fs::read(out.join("policy.bpk")).unwrap();
+    weights[0] ^= 0xFF;
+    std::fs::write(out.join("policy.bpk"), weights).unwrap();
     let bad = Command::new(bin)
         .args(["policy", "import"])
         .arg(&out)

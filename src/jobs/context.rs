@@ -8,7 +8,7 @@ use std::time::Instant;
 use crate::algo::{Progress, Stop, TrainContext, TrainError};
 use crate::service::Warden;
 use crate::service::jobs::now_ms;
-use crate::store::{CheckpointRow, MetricRow, new_id, now_rfc3339};
+use crate::store::{CheckpointRow, Claim, MetricRow, new_id, now_rfc3339};
 
 /// Stop flag values shared between the worker, its heartbeat and the trainer.
 pub const RUN: u8 = 0;
@@ -34,7 +34,8 @@ pub struct JobContext {
     pub warden: Arc<Warden>,
     pub rt: tokio::runtime::Handle,
     pub job_id: String,
-    pub owner: String,
+    /// The fencing token every write of this attempt carries.
+    pub claim: Claim,
     pub attempt: u32,
     pub device: burn::tensor::Device,
     pub stop: Arc<AtomicU8>,
@@ -54,11 +55,16 @@ impl JobContext {
         stop: Arc<AtomicU8>,
     ) -> Self {
         let device = warden.config.compute.backend.device();
+        let claim = Claim {
+            job_id: job_id.clone(),
+            owner,
+            attempt: i64::from(attempt),
+        };
         Self {
             warden,
             rt,
             job_id,
-            owner,
+            claim,
             attempt,
             device,
             stop,
@@ -72,10 +78,14 @@ impl JobContext {
         let res = self.rt.block_on(
             self.warden
                 .db
-                .insert_event(&self.job_id, &now_rfc3339(), kind, &data.to_string()),
+                .insert_event(&self.claim, &now_rfc3339(), kind, &data.to_string()),
         );
-        if let Err(e) = res {
-            tracing::warn!(job_id = %self.job_id, error = %e, "could not record a job event");
+        match res {
+            Ok(true) => {}
+            Ok(false) => {
+                tracing::warn!(job_id = %self.job_id, kind, "event not recorded: this attempt no longer holds the job")
+            }
+            Err(e) => tracing::warn!(job_id = %self.job_id, error = %e, "could not record a job event"),
         }
     }
 
@@ -86,7 +96,10 @@ impl JobContext {
             return;
         };
         for old in rows.iter().filter(|c| !c.is_final).skip(keep) {
-            if self.rt.block_on(self.warden.db.delete_checkpoint(&old.id)).is_ok() {
+            if matches!(
+                self.rt.block_on(self.warden.db.delete_checkpoint(&self.claim, &old.id)),
+                Ok(true)
+            ) {
                 self.warden.blobs.remove_file(std::path::Path::new(&old.path));
             }
         }
@@ -156,14 +169,20 @@ impl TrainContext for JobContext {
         }
         let db = &self.warden.db;
         let res = self.rt.block_on(async {
-            db.set_progress(&self.job_id, &self.owner, &progress.to_string(), ms)
-                .await?;
-            db.insert_metrics(&self.job_id, &rows).await?;
-            db.insert_event(&self.job_id, &now_rfc3339(), "progress", &progress.to_string())
-                .await
+            Ok::<_, crate::store::StoreError>(
+                db.set_progress(&self.claim, &progress.to_string(), ms).await?
+                    && db.insert_metrics(&self.claim, &rows).await?
+                    && db
+                        .insert_event(&self.claim, &now_rfc3339(), "progress", &progress.to_string())
+                        .await?,
+            )
         });
-        if let Err(e) = res {
-            tracing::warn!(job_id = %self.job_id, error = %e, "could not store progress");
+        match res {
+            Ok(true) => {}
+            Ok(false) => {
+                tracing::warn!(job_id = %self.job_id, "progress not stored: this attempt no longer holds the job")
+            }
+            Err(e) => tracing::warn!(job_id = %self.job_id, error = %e, "could not store progress"),
         }
     }
 
@@ -188,9 +207,15 @@ impl TrainContext for JobContext {
             is_final,
             created_at: now_rfc3339(),
         };
-        self.rt
-            .block_on(self.warden.db.insert_checkpoint(&row))
+        let held = self
+            .rt
+            .block_on(self.warden.db.insert_checkpoint(&self.claim, &row))
             .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+        if !held {
+            // Another attempt owns the job: its checkpoints are the ones that count.
+            self.warden.blobs.remove_file(&path);
+            return Err(TrainError::Stopped(Stop::LeaseLost));
+        }
         self.event(
             "checkpoint",
             serde_json::json!({"id": row.id, "phase": phase, "step": step, "sha256": sha256, "final": is_final}),

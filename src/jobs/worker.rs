@@ -13,7 +13,7 @@ use crate::algo::{Stop, TrainError, registry};
 use crate::policy::artifact;
 use crate::service::Warden;
 use crate::service::jobs::now_ms;
-use crate::store::{JobRow, PolicyRow, new_id, now_rfc3339};
+use crate::store::{Claim, JobRow, PolicyRow, new_id, now_rfc3339};
 
 /// A name for this process's workers, unique across hosts and restarts.
 pub fn worker_name(index: u32) -> String {
@@ -86,26 +86,49 @@ async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &Canc
         stop.store(stop_code(Stop::Cancelled), Ordering::Relaxed);
     }
 
+    let claim = Claim {
+        job_id: job.id.clone(),
+        owner: owner.to_string(),
+        attempt: job.attempts,
+    };
     // Heartbeat: renew the lease, pick up cancellation from other processes, notice loss.
     let hb = {
-        let (w, id, owner, stop) = (warden.clone(), job.id.clone(), owner.to_string(), stop.clone());
-        let (every, lease) = (warden.config.jobs.heartbeat_ms, warden.config.jobs.lease_ms as i64);
+        let (w, claim, stop) = (warden.clone(), claim.clone(), stop.clone());
+        let (every, lease) = (warden.config.jobs.heartbeat_ms, warden.config.jobs.lease_ms);
+        // Stop before the lease can lapse under us: one beat of margin.
+        let give_up = Duration::from_millis(lease.saturating_sub(every));
         tokio::spawn(async move {
+            let mut renewed = Instant::now();
+            let lost = |stop: &std::sync::atomic::AtomicU8| {
+                let _ = stop.compare_exchange(0, stop_code(Stop::LeaseLost), Ordering::Relaxed, Ordering::Relaxed);
+            };
             loop {
                 tokio::time::sleep(Duration::from_millis(every)).await;
                 metrics::counter!("warden_worker_heartbeats_total").increment(1);
-                match w.db.heartbeat(&id, &owner, now_ms(), lease).await {
+                match w.db.heartbeat(&claim, now_ms(), lease as i64).await {
                     Ok(None) => {
-                        let _ =
-                            stop.compare_exchange(0, stop_code(Stop::LeaseLost), Ordering::Relaxed, Ordering::Relaxed);
+                        lost(&stop);
                         break;
                     }
-                    Ok(Some(true)) => {
-                        let _ =
-                            stop.compare_exchange(0, stop_code(Stop::Cancelled), Ordering::Relaxed, Ordering::Relaxed);
+                    Ok(Some(cancel)) => {
+                        renewed = Instant::now();
+                        if cancel {
+                            let _ = stop.compare_exchange(
+                                0,
+                                stop_code(Stop::Cancelled),
+                                Ordering::Relaxed,
+                                Ordering::Relaxed,
+                            );
+                        }
                     }
-                    Ok(Some(false)) => {}
-                    Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
+                    Err(e) => {
+                        tracing::warn!(error = %e, "heartbeat failed");
+                        if renewed.elapsed() >= give_up {
+                            tracing::error!("the lease could not be renewed in time; stopping the trainer");
+                            lost(&stop);
+                            break;
+                        }
+                    }
                 }
             }
         })
@@ -128,13 +151,14 @@ async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &Canc
     on_shutdown.abort();
     warden.unregister_running(&job.id);
     let secs = started.elapsed().as_secs_f64();
-    finish(warden, &job, owner, outcome, secs).await;
+    finish(warden, &job, &claim, outcome, secs).await;
 }
 
 enum Outcome {
     Done {
-        /// The trained policy (none for evaluation jobs).
-        policy_id: Option<String>,
+        /// The trained policy, its artifact written, its row registered with the job's end
+        /// (none for evaluation jobs).
+        policy: Option<PolicyRow>,
         result: serde_json::Value,
     },
     Error(TrainError),
@@ -217,11 +241,8 @@ async fn run_trainer(
         manifest: serde_json::to_string(&manifest).unwrap_or_default(),
         created_at: manifest.created_at.clone(),
     };
-    if let Err(e) = warden.db.insert_policy(&row).await {
-        return Outcome::Error(TrainError::Checkpoint(e.to_string()));
-    }
     Outcome::Done {
-        policy_id: Some(policy_id),
+        policy: Some(row),
         result: outcome.result,
     }
 }
@@ -260,17 +281,14 @@ async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std
             if write_mcap {
                 result["rollouts"] = serde_json::json!({"url": format!("/v1/jobs/{}/rollouts", job.id)});
             }
-            Outcome::Done {
-                policy_id: None,
-                result,
-            }
+            Outcome::Done { policy: None, result }
         }
         Ok(Err(e)) => Outcome::Error(e),
         Err(e) => Outcome::Error(TrainError::Compute(format!("evaluation thread panicked: {e}"))),
     }
 }
 
-async fn finish(warden: &Arc<Warden>, job: &JobRow, owner: &str, outcome: Outcome, secs: f64) {
+async fn finish(warden: &Arc<Warden>, job: &JobRow, claim: &Claim, outcome: Outcome, secs: f64) {
     let (db, now, at) = (&warden.db, now_ms(), now_rfc3339());
     let labels = |state: &str| [("algorithm", job.algorithm.clone()), ("state", state.to_string())];
     let record = |state: &str| {
@@ -279,24 +297,27 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, owner: &str, outcome: Outcom
     };
     // Each state change and its event are written in one transaction.
     let res = match outcome {
-        Outcome::Done { policy_id, result } => {
+        Outcome::Done { policy, result } => {
             record("succeeded");
+            let policy_id = policy.as_ref().map(|p| p.id.clone());
             let ev = serde_json::json!({"state": "succeeded", "policy": policy_id}).to_string();
             let r = db
                 .finish_job(
-                    &job.id,
-                    owner,
+                    claim,
                     "succeeded",
                     None,
                     Some(&result.to_string()),
-                    policy_id.as_deref(),
+                    policy.as_ref(),
                     now,
                     &at,
                     &ev,
                 )
                 .await;
-            if matches!(r, Ok(true)) {
-                tracing::info!(policy_id = ?policy_id, secs, "job succeeded");
+            match (&r, &policy_id) {
+                (Ok(true), _) => tracing::info!(policy_id = ?policy_id, secs, "job succeeded"),
+                // Not registered: the artifact must not outlive the refusal.
+                (_, Some(id)) => warden.blobs.remove_policy_dir(id),
+                _ => {}
             }
             r
         }
@@ -304,8 +325,7 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, owner: &str, outcome: Outcom
             record("cancelled");
             tracing::info!("job cancelled");
             db.finish_job(
-                &job.id,
-                owner,
+                claim,
                 "cancelled",
                 None,
                 None,
@@ -319,7 +339,7 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, owner: &str, outcome: Outcom
         Outcome::Error(TrainError::Stopped(Stop::Shutdown)) => {
             record("released");
             tracing::info!("job checkpointed and released for another worker");
-            db.release_job(&job.id, owner, now, r#"{"state":"queued","reason":"worker shutdown"}"#)
+            db.release_job(claim, now, r#"{"state":"queued","reason":"worker shutdown"}"#)
                 .await
         }
         Outcome::Error(TrainError::Stopped(Stop::LeaseLost)) => {
@@ -341,12 +361,12 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, owner: &str, outcome: Outcom
                     .min(600_000);
                 tracing::warn!(error = %msg, backoff_ms = backoff, "attempt failed; will retry");
                 let ev = serde_json::json!({"state": "queued", "error": msg, "retry_in_ms": backoff}).to_string();
-                db.retry_job(&job.id, owner, &msg, now + backoff as i64, now, &ev).await
+                db.retry_job(claim, &msg, now + backoff as i64, now, &ev).await
             } else {
                 record("failed");
                 tracing::error!(error = %msg, "job failed");
                 let ev = serde_json::json!({"state": "failed", "error": msg}).to_string();
-                db.finish_job(&job.id, owner, "failed", Some(&msg), None, None, now, &at, &ev)
+                db.finish_job(claim, "failed", Some(&msg), None, None, now, &at, &ev)
                     .await
             }
         }

@@ -80,6 +80,15 @@ impl Blobs {
         self.root.join("policies").join(policy_id)
     }
 
+    /// Removes an artifact that was written but never registered (its job's end was refused).
+    pub fn remove_policy_dir(&self, policy_id: &str) {
+        if let Err(e) = fs::remove_dir_all(self.policy_dir(policy_id))
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            tracing::warn!(policy_id, error = %e, "could not remove an unregistered policy artifact");
+        }
+    }
+
     /// Writes a checkpoint atomically (temp file, fsync, rename, fsync of the directory) and
     /// returns its path and sha256. Blocking.
     pub fn write_checkpoint(&self, job_id: &str, step: u64, bytes: &[u8]) -> Result<(PathBuf, String), StoreError> {

@@ -5,7 +5,9 @@ pub mod blobs;
 pub mod db;
 
 pub use blobs::Blobs;
-pub use db::{Backend, CheckpointRow, DatasetRow, Db, EventRow, JobFilter, JobRow, MetricRow, PolicyRow, TokenRow};
+pub use db::{
+    Backend, CheckpointRow, Claim, DatasetRow, Db, EventRow, JobFilter, JobRow, MetricRow, PolicyRow, TokenRow,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {

@@ -6,6 +6,20 @@ use sqlx::any::AnyRow;
 use super::{Backend, Db, is_unique_violation};
 use crate::store::StoreError;
 
+/// The claim a worker holds on a job (its fencing token): the worker's writes for the job land
+/// only while the job is still running under this owner and attempt. A worker that was paused
+/// past its lease, or lost it, is refused by the database itself.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Claim {
+    pub job_id: String,
+    pub owner: String,
+    pub attempt: i64,
+}
+
+const HOLDS: &str = "SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'";
+const HOLDS_LOCKED: &str =
+    "SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' FOR SHARE";
+
 /// Events read per query: a watcher of a long job pages through them.
 pub const EVENT_PAGE: i64 = 500;
 
@@ -295,19 +309,14 @@ impl Db {
 
     /// Extends a lease. `None` when this worker no longer holds the job (lease lost);
     /// otherwise whether cancellation was requested.
-    pub async fn heartbeat(
-        &self,
-        id: &str,
-        owner: &str,
-        now_ms: i64,
-        lease_ms: i64,
-    ) -> Result<Option<bool>, StoreError> {
+    pub async fn heartbeat(&self, claim: &Claim, now_ms: i64, lease_ms: i64) -> Result<Option<bool>, StoreError> {
         let r = sqlx::query(
-            "UPDATE jobs SET lease_expires_ms = $3, updated_ms = $4 WHERE id = $1 AND lease_owner = $2 AND state = 'running' \
-             RETURNING cancel_requested",
+            "UPDATE jobs SET lease_expires_ms = $4, updated_ms = $5 \
+             WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' RETURNING cancel_requested",
         )
-        .bind(id)
-        .bind(owner)
+        .bind(&claim.job_id)
+        .bind(&claim.owner)
+        .bind(claim.attempt)
         .bind(now_ms + lease_ms)
         .bind(now_ms)
         .fetch_optional(&self.pool)
@@ -316,12 +325,14 @@ impl Db {
             .transpose()?)
     }
 
-    pub async fn set_progress(&self, id: &str, owner: &str, progress: &str, now_ms: i64) -> Result<bool, StoreError> {
+    pub async fn set_progress(&self, claim: &Claim, progress: &str, now_ms: i64) -> Result<bool, StoreError> {
         let res = sqlx::query(
-            "UPDATE jobs SET progress = $3, updated_ms = $4 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+            "UPDATE jobs SET progress = $4, updated_ms = $5 \
+             WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'",
         )
-        .bind(id)
-        .bind(owner)
+        .bind(&claim.job_id)
+        .bind(&claim.owner)
+        .bind(claim.attempt)
         .bind(progress)
         .bind(now_ms)
         .execute(&self.pool)
@@ -329,36 +340,41 @@ impl Db {
         Ok(res.rows_affected() > 0)
     }
 
-    /// Ends a job this worker holds: `succeeded`, `failed` or `cancelled`.
+    /// Ends a job this worker holds: `succeeded` (registering its policy in the same
+    /// transaction), `failed` or `cancelled`. `false` when the claim is not held: nothing is
+    /// written, the policy row included.
     #[allow(clippy::too_many_arguments)]
     pub async fn finish_job(
         &self,
-        id: &str,
-        owner: &str,
+        claim: &Claim,
         state: &str,
         error: Option<&str>,
         result: Option<&str>,
-        policy_id: Option<&str>,
+        policy: Option<&PolicyRow>,
         now_ms: i64,
         at: &str,
         event: &str,
     ) -> Result<bool, StoreError> {
         let mut tx = self.begin_write().await?;
         let res = sqlx::query(
-            "UPDATE jobs SET state = $3, error = $4, result = $5, policy_id = $6, lease_owner = NULL, lease_expires_ms = NULL, \
-             finished_at = $8, updated_ms = $7 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+            "UPDATE jobs SET state = $4, error = $5, result = $6, policy_id = $7, lease_owner = NULL, lease_expires_ms = NULL, \
+             finished_at = $9, updated_ms = $8 WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'",
         )
-        .bind(id)
-        .bind(owner)
+        .bind(&claim.job_id)
+        .bind(&claim.owner)
+        .bind(claim.attempt)
         .bind(state)
         .bind(error)
         .bind(result)
-        .bind(policy_id)
+        .bind(policy.map(|p| p.id.as_str()))
         .bind(now_ms)
         .bind(at)
         .execute(&mut *tx)
         .await?;
-        let changed = state_event_tx(&mut tx, id, res.rows_affected(), event).await?;
+        let changed = state_event_tx(&mut tx, &claim.job_id, res.rows_affected(), event).await?;
+        if changed && let Some(p) = policy {
+            insert_policy_tx(&mut tx, p).await?;
+        }
         self.commit(tx).await?;
         Ok(changed)
     }
@@ -366,8 +382,7 @@ impl Db {
     /// Puts a failed attempt back in the queue after `not_before_ms`.
     pub async fn retry_job(
         &self,
-        id: &str,
-        owner: &str,
+        claim: &Claim,
         error: &str,
         not_before_ms: i64,
         now_ms: i64,
@@ -375,34 +390,36 @@ impl Db {
     ) -> Result<bool, StoreError> {
         let mut tx = self.begin_write().await?;
         let res = sqlx::query(
-            "UPDATE jobs SET state = 'queued', error = $3, not_before_ms = $4, lease_owner = NULL, lease_expires_ms = NULL, \
-             updated_ms = $5 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+            "UPDATE jobs SET state = 'queued', error = $4, not_before_ms = $5, lease_owner = NULL, lease_expires_ms = NULL, \
+             updated_ms = $6 WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'",
         )
-        .bind(id)
-        .bind(owner)
+        .bind(&claim.job_id)
+        .bind(&claim.owner)
+        .bind(claim.attempt)
         .bind(error)
         .bind(not_before_ms)
         .bind(now_ms)
         .execute(&mut *tx)
         .await?;
-        let changed = state_event_tx(&mut tx, id, res.rows_affected(), event).await?;
+        let changed = state_event_tx(&mut tx, &claim.job_id, res.rows_affected(), event).await?;
         self.commit(tx).await?;
         Ok(changed)
     }
 
     /// Gives a job back on shutdown without spending an attempt.
-    pub async fn release_job(&self, id: &str, owner: &str, now_ms: i64, event: &str) -> Result<bool, StoreError> {
+    pub async fn release_job(&self, claim: &Claim, now_ms: i64, event: &str) -> Result<bool, StoreError> {
         let mut tx = self.begin_write().await?;
         let res = sqlx::query(
             "UPDATE jobs SET state = 'queued', attempts = attempts - 1, lease_owner = NULL, lease_expires_ms = NULL, \
-             not_before_ms = 0, updated_ms = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+             not_before_ms = 0, updated_ms = $4 WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'",
         )
-        .bind(id)
-        .bind(owner)
+        .bind(&claim.job_id)
+        .bind(&claim.owner)
+        .bind(claim.attempt)
         .bind(now_ms)
         .execute(&mut *tx)
         .await?;
-        let changed = state_event_tx(&mut tx, id, res.rows_affected(), event).await?;
+        let changed = state_event_tx(&mut tx, &claim.job_id, res.rows_affected(), event).await?;
         self.commit(tx).await?;
         Ok(changed)
     }
@@ -429,16 +446,43 @@ impl Db {
         self.job(id).await
     }
 
-    pub async fn insert_event(&self, job_id: &str, at: &str, kind: &str, data: &str) -> Result<(), StoreError> {
+    /// A write transaction in which `claim` is held (PostgreSQL: the job row is share-locked
+    /// until commit, so a concurrent claim waits); `None` when it is not held any more.
+    async fn fenced(&self, claim: &Claim) -> Result<Option<sqlx::Transaction<'static, sqlx::Any>>, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let q = match self.backend {
+            Backend::Sqlite => HOLDS,
+            Backend::Postgres => HOLDS_LOCKED,
+        };
+        let held = sqlx::query(q)
+            .bind(&claim.job_id)
+            .bind(&claim.owner)
+            .bind(claim.attempt)
+            .fetch_optional(&mut *tx)
+            .await?
+            .is_some();
+        if held {
+            Ok(Some(tx))
+        } else {
+            tx.rollback().await?;
+            Ok(None)
+        }
+    }
+
+    /// Records a job event under `claim`; `false` (nothing written) when it is not held.
+    pub async fn insert_event(&self, claim: &Claim, at: &str, kind: &str, data: &str) -> Result<bool, StoreError> {
+        let Some(mut tx) = self.fenced(claim).await? else {
+            return Ok(false);
+        };
         sqlx::query("INSERT INTO job_events (job_id, at, kind, data) VALUES ($1, $2, $3, $4)")
-            .bind(job_id)
+            .bind(&claim.job_id)
             .bind(at)
             .bind(kind)
             .bind(data)
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await?;
-        self.announce_events().await;
-        Ok(())
+        self.commit(tx).await?;
+        Ok(true)
     }
 
     /// At most [`EVENT_PAGE`] events after `after` (callers page on).
@@ -465,13 +509,16 @@ impl Db {
             .map_err(Into::into)
     }
 
-    pub async fn insert_metrics(&self, job_id: &str, rows: &[MetricRow]) -> Result<(), StoreError> {
-        let mut tx = self.begin_write().await?;
+    /// Stores metric points under `claim`; `false` (nothing written) when it is not held.
+    pub async fn insert_metrics(&self, claim: &Claim, rows: &[MetricRow]) -> Result<bool, StoreError> {
+        let Some(mut tx) = self.fenced(claim).await? else {
+            return Ok(false);
+        };
         for m in rows {
             sqlx::query(
                 "INSERT INTO job_metrics (job_id, phase, step, name, value, at_ms) VALUES ($1, $2, $3, $4, $5, $6)",
             )
-            .bind(job_id)
+            .bind(&claim.job_id)
             .bind(&m.phase)
             .bind(m.step)
             .bind(&m.name)
@@ -481,7 +528,7 @@ impl Db {
             .await?;
         }
         tx.commit().await?;
-        Ok(())
+        Ok(true)
     }
 
     pub async fn metrics(&self, job_id: &str) -> Result<Vec<MetricRow>, StoreError> {
@@ -505,23 +552,14 @@ impl Db {
             .map_err(Into::into)
     }
 
-    pub async fn insert_checkpoint(&self, c: &CheckpointRow) -> Result<(), StoreError> {
-        sqlx::query(
-            "INSERT INTO checkpoints (id, job_id, phase, step, path, sha256, size_bytes, is_final, created_at) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
-        )
-        .bind(&c.id)
-        .bind(&c.job_id)
-        .bind(&c.phase)
-        .bind(c.step)
-        .bind(&c.path)
-        .bind(&c.sha256)
-        .bind(c.size_bytes)
-        .bind(i64::from(c.is_final))
-        .bind(&c.created_at)
-        .execute(&self.pool)
-        .await?;
-        Ok(())
+    /// Registers a checkpoint under `claim`; `false` (nothing written) when it is not held.
+    pub async fn insert_checkpoint(&self, claim: &Claim, c: &CheckpointRow) -> Result<bool, StoreError> {
+        let Some(mut tx) = self.fenced(claim).await? else {
+            return Ok(false);
+        };
+        insert_checkpoint_tx(&mut tx, c).await?;
+        tx.commit().await?;
+        Ok(true)
     }
 
     /// One checkpoint by id.
@@ -547,12 +585,19 @@ impl Db {
         Ok(rows.iter().map(checkpoint).collect::<Result<_, _>>()?)
     }
 
-    pub async fn delete_checkpoint(&self, id: &str) -> Result<(), StoreError> {
-        sqlx::query("DELETE FROM checkpoints WHERE id = $1")
+    /// Deletes a checkpoint row of the claimed job (retention); `false` when the claim is not
+    /// held, so a stale worker cannot prune what the current one resumes from.
+    pub async fn delete_checkpoint(&self, claim: &Claim, id: &str) -> Result<bool, StoreError> {
+        let Some(mut tx) = self.fenced(claim).await? else {
+            return Ok(false);
+        };
+        sqlx::query("DELETE FROM checkpoints WHERE id = $1 AND job_id = $2")
             .bind(id)
-            .execute(&self.pool)
+            .bind(&claim.job_id)
+            .execute(&mut *tx)
             .await?;
-        Ok(())
+        tx.commit().await?;
+        Ok(true)
     }
 
     pub async fn insert_policy(&self, p: &PolicyRow) -> Result<(), StoreError> {
@@ -587,6 +632,41 @@ impl Db {
         .await?;
         Ok(rows.iter().map(policy).collect::<Result<_, _>>()?)
     }
+}
+
+async fn insert_checkpoint_tx(
+    tx: &mut sqlx::Transaction<'static, sqlx::Any>,
+    c: &CheckpointRow,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO checkpoints (id, job_id, phase, step, path, sha256, size_bytes, is_final, created_at) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
+    )
+    .bind(&c.id)
+    .bind(&c.job_id)
+    .bind(&c.phase)
+    .bind(c.step)
+    .bind(&c.path)
+    .bind(&c.sha256)
+    .bind(c.size_bytes)
+    .bind(i64::from(c.is_final))
+    .bind(&c.created_at)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+async fn insert_policy_tx(tx: &mut sqlx::Transaction<'static, sqlx::Any>, p: &PolicyRow) -> Result<(), StoreError> {
+    sqlx::query("INSERT INTO policies (id, job_id, algorithm, dataset_id, manifest, created_at) VALUES ($1, $2, $3, $4, $5, $6)")
+        .bind(&p.id)
+        .bind(&p.job_id)
+        .bind(&p.algorithm)
+        .bind(&p.dataset_id)
+        .bind(&p.manifest)
+        .bind(&p.created_at)
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
 }
 
 /// Records a state event in the same transaction as the state change it describes, so an

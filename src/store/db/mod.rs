@@ -15,7 +15,7 @@ use sqlx::{AnyPool, Executor};
 
 pub use aliases::AliasMove;
 pub use datasets::DatasetRow;
-pub use jobs::{CheckpointRow, EventRow, JobFilter, JobRow, MetricRow, PolicyRow};
+pub use jobs::{CheckpointRow, Claim, EventRow, JobFilter, JobRow, MetricRow, PolicyRow};
 pub use tokens::TokenRow;
 
 use super::StoreError;
