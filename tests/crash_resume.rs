@@ -22,9 +22,10 @@ impl Drop for Worker {
     }
 }
 
-fn spawn_worker(data: &std::path::Path, db_url: &str) -> Worker {
-    let child = Command::new(BIN)
-        .args(["worker", "--workers", "1", "--data-dir"])
+/// `warden worker` on the test's data directory and database, with short lease timings.
+fn worker_command(data: &std::path::Path, db_url: &str) -> Command {
+    let mut c = Command::new(BIN);
+    c.args(["worker", "--workers", "1", "--data-dir"])
         .arg(data)
         .env("WARDEN__STORAGE__DATABASE_URL", db_url)
         .env("WARDEN__JOBS__LEASE_MS", "3000")
@@ -32,7 +33,12 @@ fn spawn_worker(data: &std::path::Path, db_url: &str) -> Worker {
         .env("WARDEN__JOBS__POLL_MS", "50")
         .env("WARDEN__JOBS__PROGRESS_INTERVAL_MS", "20")
         .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
+        .stdout(Stdio::null());
+    c
+}
+
+fn spawn_worker(data: &std::path::Path, db_url: &str) -> Worker {
+    let child = worker_command(data, db_url)
         .stderr(Stdio::null())
         .spawn()
         .expect("spawn warden worker");
@@ -217,17 +223,7 @@ async fn a_worker_paused_past_its_lease_writes_nothing_when_it_resumes() {
     let a = a["id"].as_str().unwrap().to_string();
 
     // The first worker logs to a pipe: its "lease lost" line says it has resumed and given up.
-    let mut first = Command::new(BIN)
-        .args(["worker", "--workers", "1", "--data-dir"])
-        .arg(server.dir.path())
-        .env("WARDEN__STORAGE__DATABASE_URL", &db_url)
-        .env("WARDEN__JOBS__LEASE_MS", "3000")
-        .env("WARDEN__JOBS__HEARTBEAT_MS", "300")
-        .env("WARDEN__JOBS__POLL_MS", "50")
-        .env("WARDEN__JOBS__PROGRESS_INTERVAL_MS", "20")
-        .env("WARDEN__LOG__FORMAT", "json")
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
+    let mut first = worker_command(server.dir.path(), &db_url)
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn warden worker");

@@ -600,16 +600,11 @@ impl Db {
         Ok(true)
     }
 
+    /// Registers an imported policy (a trained one is registered by `finish_job`).
     pub async fn insert_policy(&self, p: &PolicyRow) -> Result<(), StoreError> {
-        sqlx::query("INSERT INTO policies (id, job_id, algorithm, dataset_id, manifest, created_at) VALUES ($1, $2, $3, $4, $5, $6)")
-            .bind(&p.id)
-            .bind(&p.job_id)
-            .bind(&p.algorithm)
-            .bind(&p.dataset_id)
-            .bind(&p.manifest)
-            .bind(&p.created_at)
-            .execute(&self.pool)
-            .await?;
+        let mut tx = self.begin_write().await?;
+        insert_policy_tx(&mut tx, p).await?;
+        tx.commit().await?;
         Ok(())
     }
 
