@@ -287,7 +287,7 @@ async fn a_worker_paused_past_its_lease_writes_nothing_when_it_resumes() {
 async fn ten_sigkills_at_seeded_points_still_give_the_uninterrupted_weights() {
     use rand::RngExt;
     const SEED: u64 = 0x0C0FFEE;
-    const STEPS: u64 = 12_000;
+    const STEPS: u64 = 20_000;
     let server = TestServer::start_with(|c| c.jobs.workers = 0).await;
     let db_url = server.warden().config.database_url();
     let ds = upload_generated(&server, "hazard-nav", 4, 7).await;
@@ -297,15 +297,22 @@ async fn ten_sigkills_at_seeded_points_still_give_the_uninterrupted_weights() {
         .await;
     let a = a["id"].as_str().unwrap().to_string();
     let mut g = warden::rng::rng(SEED);
-    let mut points: Vec<u64> = (0..10).map(|_| g.random_range(200..STEPS - 200)).collect();
+    // In the first half: a kill must land before the attempt can finish (events reach the test
+    // ~0.2 s late; the trainer runs several thousand steps a second).
+    let mut points: Vec<u64> = (0..10).map(|_| g.random_range(200..STEPS / 2)).collect();
     points.sort_unstable();
     eprintln!("SIGKILL after the first progress report at or past steps {points:?} (seed {SEED:#x})");
 
     let (mut rx, _follower) = server.watch(&a);
-    for point in &points {
+    for (k, point) in points.iter().enumerate() {
         let worker = spawn_worker(server.dir.path(), &db_url);
+        // Count only this attempt's reports: the killed one's may still be in flight.
+        let mut claimed = false;
         while let Some((kind, data)) = rx.recv().await {
-            if kind == "progress" && data["step"].as_u64().unwrap_or(0) >= *point {
+            if kind == "state" && data["state"] == "running" && data["attempt"] == k as u64 + 1 {
+                claimed = true;
+            }
+            if claimed && kind == "progress" && data["step"].as_u64().unwrap_or(0) >= *point {
                 break;
             }
         }
