@@ -425,3 +425,46 @@ async fn shutdown_checkpoints_and_releases_and_a_corrupt_checkpoint_falls_back()
         w.await.unwrap();
     }
 }
+
+/// Leases are measured by the database's clock: a claim's lease ends `lease_ms` after the
+/// database's now, whatever the worker host's clock says (on SQLite and on PostgreSQL).
+async fn lease_follows_the_database_clock(server: &TestServer) {
+    let ds = upload_generated(server, "hazard-nav", 2, 3).await;
+    submit_ok(
+        server,
+        json!({"algorithm": "bc-all", "dataset": ds, "config": {"preset": "tiny", "steps": 10}}),
+    )
+    .await;
+    let db = &server.warden().db;
+    let before = db.clock_ms().await.unwrap();
+    let job = db
+        .claim_job("clock-test", 60_000, &warden::store::now_rfc3339())
+        .await
+        .unwrap()
+        .expect("the queued job is claimed");
+    let after = db.clock_ms().await.unwrap();
+    let expires = job.lease_expires_ms.expect("a running job has a lease");
+    assert!(
+        (before + 60_000..=after + 60_000).contains(&expires),
+        "lease ends at {expires}, database clock {before}..{after} + 60 s"
+    );
+    let host = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64;
+    // Same machine here, so the clocks agree; the lease was not computed from the host's.
+    assert!((host - after).abs() < 5_000, "database clock {after}, host {host}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn leases_follow_the_database_clock_on_sqlite_and_postgres() {
+    let server = TestServer::start_with(|c| c.jobs.workers = 0).await;
+    lease_follows_the_database_clock(&server).await;
+    let url = postgres_url().await;
+    let pg = TestServer::start_with(|c| {
+        c.storage.database_url = url.clone();
+        c.jobs.workers = 0;
+    })
+    .await;
+    lease_follows_the_database_clock(&pg).await;
+}

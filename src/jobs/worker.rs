@@ -43,16 +43,12 @@ async fn run_worker(warden: Arc<Warden>, owner: String, shutdown: CancellationTo
     tracing::info!("worker started");
     let cfg = warden.config.jobs.clone();
     while !shutdown.is_cancelled() {
-        if let Ok(failed) = warden.db.fail_exhausted(now_ms(), &now_rfc3339()).await {
+        if let Ok(failed) = warden.db.fail_exhausted(&now_rfc3339()).await {
             for id in failed {
                 tracing::warn!(job_id = %id, "job failed: its worker vanished on the last attempt");
             }
         }
-        match warden
-            .db
-            .claim_job(&owner, now_ms(), cfg.lease_ms as i64, &now_rfc3339())
-            .await
-        {
+        match warden.db.claim_job(&owner, cfg.lease_ms as i64, &now_rfc3339()).await {
             Ok(Some(job)) => {
                 let span =
                     tracing::info_span!("job", job_id = %job.id, algorithm = %job.algorithm, attempt = job.attempts);
@@ -105,7 +101,7 @@ async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &Canc
             loop {
                 tokio::time::sleep(Duration::from_millis(every)).await;
                 metrics::counter!("warden_worker_heartbeats_total").increment(1);
-                match w.db.heartbeat(&claim, now_ms(), lease as i64).await {
+                match w.db.heartbeat(&claim, lease as i64).await {
                     Ok(None) => {
                         lost(&stop);
                         break;
@@ -361,7 +357,7 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, claim: &Claim, outcome: Outc
                     .min(600_000);
                 tracing::warn!(error = %msg, backoff_ms = backoff, "attempt failed; will retry");
                 let ev = serde_json::json!({"state": "queued", "error": msg, "retry_in_ms": backoff}).to_string();
-                db.retry_job(claim, &msg, now + backoff as i64, now, &ev).await
+                db.retry_job(claim, &msg, backoff as i64, &ev).await
             } else {
                 record("failed");
                 tracing::error!(error = %msg, "job failed");

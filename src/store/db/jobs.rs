@@ -16,6 +16,19 @@ pub struct Claim {
     pub attempt: i64,
 }
 
+/// The database's clock in epoch milliseconds, as SQL: lease and backoff times are read from it,
+/// never from a worker host's clock (hosts disagree; the database is the one judge).
+macro_rules! sqlite_now {
+    () => {
+        "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)"
+    };
+}
+macro_rules! postgres_now {
+    () => {
+        "CAST(EXTRACT(EPOCH FROM clock_timestamp()) * 1000 AS BIGINT)"
+    };
+}
+
 const HOLDS: &str = "SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'";
 const HOLDS_LOCKED: &str =
     "SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' FOR SHARE";
@@ -237,18 +250,29 @@ impl Db {
             .collect::<Result<_, sqlx::Error>>()?)
     }
 
-    /// Fails running jobs whose lease expired and that have no attempts left.
-    pub async fn fail_exhausted(&self, now_ms: i64, at: &str) -> Result<Vec<String>, StoreError> {
+    /// Fails running jobs whose lease expired (by the database's clock) and that have no
+    /// attempts left.
+    pub async fn fail_exhausted(&self, at: &str) -> Result<Vec<String>, StoreError> {
+        let q = match self.backend {
+            Backend::Sqlite => concat!(
+                "UPDATE jobs SET state = 'failed', lease_owner = NULL, finished_at = $1, updated_ms = ",
+                sqlite_now!(),
+                ", error = 'the worker vanished (lease expired) on the last attempt' \
+                 WHERE state = 'running' AND lease_expires_ms < ",
+                sqlite_now!(),
+                " AND attempts >= max_attempts RETURNING id"
+            ),
+            Backend::Postgres => concat!(
+                "UPDATE jobs SET state = 'failed', lease_owner = NULL, finished_at = $1, updated_ms = ",
+                postgres_now!(),
+                ", error = 'the worker vanished (lease expired) on the last attempt' \
+                 WHERE state = 'running' AND lease_expires_ms < ",
+                postgres_now!(),
+                " AND attempts >= max_attempts RETURNING id"
+            ),
+        };
         let mut tx = self.begin_write().await?;
-        let rows = sqlx::query(
-            "UPDATE jobs SET state = 'failed', lease_owner = NULL, finished_at = $2, updated_ms = $1, \
-             error = 'the worker vanished (lease expired) on the last attempt' \
-             WHERE state = 'running' AND lease_expires_ms < $1 AND attempts >= max_attempts RETURNING id",
-        )
-        .bind(now_ms)
-        .bind(at)
-        .fetch_all(&mut *tx)
-        .await?;
+        let rows = sqlx::query(q).bind(at).fetch_all(&mut *tx).await?;
         let ids: Vec<String> = rows
             .iter()
             .map(|r| r.try_get::<String, _>("id"))
@@ -265,36 +289,37 @@ impl Db {
     /// running with an expired lease (its worker died). One statement, so two workers never
     /// claim the same job: SQLite serializes writers; PostgreSQL skips rows another
     /// transaction has locked.
-    pub async fn claim_job(
-        &self,
-        owner: &str,
-        now_ms: i64,
-        lease_ms: i64,
-        at: &str,
-    ) -> Result<Option<JobRow>, StoreError> {
+    pub async fn claim_job(&self, owner: &str, lease_ms: i64, at: &str) -> Result<Option<JobRow>, StoreError> {
         let q = match self.backend {
             Backend::Sqlite => concat!(
-                "UPDATE jobs SET state = 'running', lease_owner = $1, lease_expires_ms = $3, attempts = attempts + 1, \
-                 started_at = COALESCE(started_at, $4), updated_ms = $2 \
-                 WHERE id = (SELECT id FROM jobs WHERE ((state = 'queued' AND not_before_ms <= $2) \
-                 OR (state = 'running' AND lease_expires_ms < $2 AND attempts < max_attempts)) \
-                 ORDER BY priority DESC, id ASC LIMIT 1) RETURNING ",
+                "UPDATE jobs SET state = 'running', lease_owner = $1, lease_expires_ms = ",
+                sqlite_now!(),
+                " + $2, attempts = attempts + 1, started_at = COALESCE(started_at, $3), updated_ms = ",
+                sqlite_now!(),
+                " WHERE id = (SELECT id FROM jobs WHERE ((state = 'queued' AND not_before_ms <= ",
+                sqlite_now!(),
+                ") OR (state = 'running' AND lease_expires_ms < ",
+                sqlite_now!(),
+                " AND attempts < max_attempts)) ORDER BY priority DESC, id ASC LIMIT 1) RETURNING ",
                 job_cols!()
             ),
             Backend::Postgres => concat!(
-                "UPDATE jobs SET state = 'running', lease_owner = $1, lease_expires_ms = $3, attempts = attempts + 1, \
-                 started_at = COALESCE(started_at, $4), updated_ms = $2 \
-                 WHERE id = (SELECT id FROM jobs WHERE ((state = 'queued' AND not_before_ms <= $2) \
-                 OR (state = 'running' AND lease_expires_ms < $2 AND attempts < max_attempts)) \
-                 ORDER BY priority DESC, id ASC LIMIT 1 FOR UPDATE SKIP LOCKED) RETURNING ",
+                "UPDATE jobs SET state = 'running', lease_owner = $1, lease_expires_ms = ",
+                postgres_now!(),
+                " + $2, attempts = attempts + 1, started_at = COALESCE(started_at, $3), updated_ms = ",
+                postgres_now!(),
+                " WHERE id = (SELECT id FROM jobs WHERE ((state = 'queued' AND not_before_ms <= ",
+                postgres_now!(),
+                ") OR (state = 'running' AND lease_expires_ms < ",
+                postgres_now!(),
+                " AND attempts < max_attempts)) ORDER BY priority DESC, id ASC LIMIT 1 FOR UPDATE SKIP LOCKED) RETURNING ",
                 job_cols!()
             ),
         };
         let mut tx = self.begin_write().await?;
         let r = sqlx::query(q)
             .bind(owner)
-            .bind(now_ms)
-            .bind(now_ms + lease_ms)
+            .bind(lease_ms)
             .bind(at)
             .fetch_optional(&mut *tx)
             .await?;
@@ -309,18 +334,30 @@ impl Db {
 
     /// Extends a lease. `None` when this worker no longer holds the job (lease lost);
     /// otherwise whether cancellation was requested.
-    pub async fn heartbeat(&self, claim: &Claim, now_ms: i64, lease_ms: i64) -> Result<Option<bool>, StoreError> {
-        let r = sqlx::query(
-            "UPDATE jobs SET lease_expires_ms = $4, updated_ms = $5 \
-             WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' RETURNING cancel_requested",
-        )
-        .bind(&claim.job_id)
-        .bind(&claim.owner)
-        .bind(claim.attempt)
-        .bind(now_ms + lease_ms)
-        .bind(now_ms)
-        .fetch_optional(&self.pool)
-        .await?;
+    pub async fn heartbeat(&self, claim: &Claim, lease_ms: i64) -> Result<Option<bool>, StoreError> {
+        let q = match self.backend {
+            Backend::Sqlite => concat!(
+                "UPDATE jobs SET lease_expires_ms = ",
+                sqlite_now!(),
+                " + $4, updated_ms = ",
+                sqlite_now!(),
+                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' RETURNING cancel_requested"
+            ),
+            Backend::Postgres => concat!(
+                "UPDATE jobs SET lease_expires_ms = ",
+                postgres_now!(),
+                " + $4, updated_ms = ",
+                postgres_now!(),
+                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' RETURNING cancel_requested"
+            ),
+        };
+        let r = sqlx::query(q)
+            .bind(&claim.job_id)
+            .bind(&claim.owner)
+            .bind(claim.attempt)
+            .bind(lease_ms)
+            .fetch_optional(&self.pool)
+            .await?;
         Ok(r.map(|r| r.try_get::<i64, _>("cancel_requested").map(|c| c != 0))
             .transpose()?)
     }
@@ -379,31 +416,52 @@ impl Db {
         Ok(changed)
     }
 
-    /// Puts a failed attempt back in the queue after `not_before_ms`.
+    /// Puts a failed attempt back in the queue, runnable `backoff_ms` from now (the database's
+    /// clock).
     pub async fn retry_job(
         &self,
         claim: &Claim,
         error: &str,
-        not_before_ms: i64,
-        now_ms: i64,
+        backoff_ms: i64,
         event: &str,
     ) -> Result<bool, StoreError> {
+        let q = match self.backend {
+            Backend::Sqlite => concat!(
+                "UPDATE jobs SET state = 'queued', error = $4, not_before_ms = ",
+                sqlite_now!(),
+                " + $5, lease_owner = NULL, lease_expires_ms = NULL, updated_ms = ",
+                sqlite_now!(),
+                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'"
+            ),
+            Backend::Postgres => concat!(
+                "UPDATE jobs SET state = 'queued', error = $4, not_before_ms = ",
+                postgres_now!(),
+                " + $5, lease_owner = NULL, lease_expires_ms = NULL, updated_ms = ",
+                postgres_now!(),
+                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'"
+            ),
+        };
         let mut tx = self.begin_write().await?;
-        let res = sqlx::query(
-            "UPDATE jobs SET state = 'queued', error = $4, not_before_ms = $5, lease_owner = NULL, lease_expires_ms = NULL, \
-             updated_ms = $6 WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'",
-        )
-        .bind(&claim.job_id)
-        .bind(&claim.owner)
-        .bind(claim.attempt)
-        .bind(error)
-        .bind(not_before_ms)
-        .bind(now_ms)
-        .execute(&mut *tx)
-        .await?;
+        let res = sqlx::query(q)
+            .bind(&claim.job_id)
+            .bind(&claim.owner)
+            .bind(claim.attempt)
+            .bind(error)
+            .bind(backoff_ms)
+            .execute(&mut *tx)
+            .await?;
         let changed = state_event_tx(&mut tx, &claim.job_id, res.rows_affected(), event).await?;
         self.commit(tx).await?;
         Ok(changed)
+    }
+
+    /// The database's clock (epoch milliseconds): what leases and backoffs are measured by.
+    pub async fn clock_ms(&self) -> Result<i64, StoreError> {
+        let q = match self.backend {
+            Backend::Sqlite => concat!("SELECT ", sqlite_now!()),
+            Backend::Postgres => concat!("SELECT ", postgres_now!()),
+        };
+        Ok(sqlx::query_scalar::<_, i64>(q).fetch_one(&self.pool).await?)
     }
 
     /// Gives a job back on shutdown without spending an attempt.
