@@ -56,7 +56,7 @@ async fn sigkilled_worker_resumes_elsewhere_with_identical_weights() {
     let db_url = server.warden().config.database_url();
     let ds = upload_generated(&server, "hazard-nav", 4, 7).await;
     let body = json!({"algorithm": "bc-all", "dataset": ds, "seed": 11,
-                      "config": {"preset": "tiny", "steps": 2400, "checkpoint_every": 300, "report_every": 10}});
+                      "config": {"preset": "tiny", "steps": 20000, "checkpoint_every": 300, "report_every": 10}});
     let (_, a) = server.submit(body.clone()).await;
     let a = a["id"].as_str().unwrap().to_string();
 
@@ -171,6 +171,13 @@ async fn two_workers_on_postgres_never_run_a_job_twice() {
     assert!(!workers.is_empty());
 }
 
+/// Follows a job to its end; a hang fails the test instead of stalling CI.
+async fn finished(server: &TestServer, id: &str) -> (Vec<(String, serde_json::Value)>, serde_json::Value) {
+    tokio::time::timeout(std::time::Duration::from_secs(300), server.follow(id))
+        .await
+        .unwrap_or_else(|_| panic!("job {id} did not end within 300 s"))
+}
+
 /// What the database holds of a job: its row, every event, checkpoint and metric point.
 async fn job_snapshot(server: &TestServer, id: &str) -> String {
     let db = &server.warden().db;
@@ -214,8 +221,15 @@ fn signal(child: &Child, sig: &str) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_paused_past_its_lease_writes_nothing_when_it_resumes() {
-    let server = TestServer::start_with(|c| c.jobs.workers = 0).await;
-    let db_url = server.warden().config.database_url();
+    // PostgreSQL, the queue for several worker processes: a process stopped inside a SQLite
+    // write transaction would hold the database's one write lock and stall every writer.
+    // PostgreSQL ends a session idle in a transaction (10 s), so the takeover can happen.
+    let db_url = postgres_url().await;
+    let server = TestServer::start_with(|c| {
+        c.storage.database_url = db_url.clone();
+        c.jobs.workers = 0;
+    })
+    .await;
     let ds = upload_generated(&server, "hazard-nav", 4, 7).await;
     let body = json!({"algorithm": "bc-all", "dataset": ds, "seed": 13,
                       "config": {"preset": "tiny", "steps": 20000, "checkpoint_every": 500, "report_every": 10}});
@@ -247,7 +261,7 @@ async fn a_worker_paused_past_its_lease_writes_nothing_when_it_resumes() {
     }
     // A second worker takes the job over once the lease lapses and finishes it.
     let second = spawn_worker(server.dir.path(), &db_url);
-    let (_, job_a) = server.follow(&a).await;
+    let (_, job_a) = finished(&server, &a).await;
     assert_eq!(job_a["state"], "succeeded", "{job_a}");
     assert_eq!(job_a["attempts"], 2, "{job_a}");
     let before = job_snapshot(&server, &a).await;
@@ -319,7 +333,7 @@ async fn ten_sigkills_at_seeded_points_still_give_the_uninterrupted_weights() {
         drop(worker); // SIGKILL, wherever the trainer is
     }
     let last = spawn_worker(server.dir.path(), &db_url);
-    let (_, job_a) = server.follow(&a).await;
+    let (_, job_a) = finished(&server, &a).await;
     assert_eq!(job_a["state"], "succeeded", "{job_a}");
     assert_eq!(
         job_a["attempts"], 11,

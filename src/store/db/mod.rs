@@ -72,6 +72,11 @@ impl Db {
                         conn.execute("PRAGMA synchronous = FULL").await?;
                         conn.execute("PRAGMA busy_timeout = 10000").await?;
                         conn.execute("PRAGMA foreign_keys = ON").await?;
+                    } else {
+                        // No transaction of ours waits on its client; one left open by a worker
+                        // that was paused or cut off must not keep the job row locked (a
+                        // takeover skips locked rows), so the server ends such a session.
+                        conn.execute("SET idle_in_transaction_session_timeout = '10s'").await?;
                     }
                     Ok(())
                 })
