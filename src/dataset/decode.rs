@@ -68,13 +68,23 @@ impl Limits {
         max_discrete_n: u64::MAX,
     };
 
-    /// Refuses a declared space above the dimension limits.
-    fn check_space(&self, key: &'static str, space: &Space) -> Result<(), DecodeError> {
-        let (max_dim, dim_key) = if key == "observation_space" {
-            (self.max_observation_dim, "datasets.max_observation_dim")
-        } else {
-            (self.max_action_dim, "datasets.max_action_dim")
-        };
+    /// Refuses the declared spaces above the dimension limits.
+    fn check_spaces(&self, d: &Declared) -> Result<(), DecodeError> {
+        self.check_space(
+            "observation_space",
+            &d.observation_space,
+            self.max_observation_dim,
+            "datasets.max_observation_dim",
+        )?;
+        self.check_space(
+            "action_space",
+            &d.action_space,
+            self.max_action_dim,
+            "datasets.max_action_dim",
+        )
+    }
+
+    fn check_space(&self, key: &str, space: &Space, max_dim: usize, dim_key: &str) -> Result<(), DecodeError> {
         if space.dim() > max_dim {
             return Err(DecodeError::Limit(format!(
                 "`{key}` has {} dimensions; the limit is {max_dim} ({dim_key})",
@@ -222,9 +232,7 @@ impl<'t> Decoder<'t> {
                     )));
                 }
                 let declared = parse_metadata(m.metadata)?;
-                self.limits
-                    .check_space("observation_space", &declared.observation_space)?;
-                self.limits.check_space("action_space", &declared.action_space)?;
+                self.limits.check_spaces(&declared)?;
                 self.declared = Some(declared);
             }
             Record::Message { header, data } => {

@@ -168,15 +168,9 @@ impl TrainContext for JobContext {
             });
         }
         let db = &self.warden.db;
-        let res = self.rt.block_on(async {
-            Ok::<_, crate::store::StoreError>(
-                db.set_progress(&self.claim, &progress.to_string(), ms).await?
-                    && db.insert_metrics(&self.claim, &rows).await?
-                    && db
-                        .insert_event(&self.claim, &now_rfc3339(), "progress", &progress.to_string())
-                        .await?,
-            )
-        });
+        let res = self
+            .rt
+            .block_on(db.record_progress(&self.claim, &progress.to_string(), &rows, ms, &now_rfc3339()));
         match res {
             Ok(true) => {}
             Ok(false) => {

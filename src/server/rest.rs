@@ -76,9 +76,12 @@ async fn observe(req: Request, next: Next) -> Response {
     resp
 }
 
+fn auth_header(headers: &HeaderMap) -> Option<&str> {
+    headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok())
+}
+
 async fn authorize(state: &Warden, headers: &HeaderMap, scope: Scope) -> ApiResult<Caller> {
-    let h = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
-    state.authorize(h, scope).await
+    state.authorize(auth_header(headers), scope).await
 }
 
 fn query<T: DeserializeOwned + Default>(raw: Option<String>) -> ApiResult<T> {
@@ -386,10 +389,7 @@ async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Pat
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse().ok())
         .unwrap_or(0);
-    let header = headers
-        .get(axum::http::header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .map(str::to_string);
+    let header = auth_header(&headers).map(str::to_string);
     let stream = s.while_authorized(header, Scope::Read, Box::pin(s.watch_job(id, after)?));
     let stream = stream.map(|item| {
         Ok::<_, std::convert::Infallible>(match item {

@@ -218,20 +218,21 @@ impl Warden {
         drop(file);
         let sha256 = hex::encode(hasher.finalize());
 
-        // Decoding is CPU work: keep it off the async runtime.
+        // Decoding, hashing and the statistics are CPU work over every column: keep them off
+        // the async runtime.
         let topic = self.config.datasets.transitions_topic.clone();
         let limits = self.config.datasets.decode_limits();
         let path = tmp.path().to_path_buf();
-        let (decoded, content_hash) = tokio::task::spawn_blocking(move || {
+        let (decoded, inspection) = tokio::task::spawn_blocking(move || {
             let decoded = inspect_file(&path, &topic, &limits)?;
-            let hash = decoded.dataset.content_hash();
-            Ok::<_, ApiError>((decoded, hash))
+            let inspection = Inspection::of(&decoded);
+            Ok::<_, ApiError>((decoded, inspection))
         })
         .await
         .map_err(|e| ApiError::internal(format!("decoder task failed: {e}")))??;
+        let content_hash = inspection.content_hash.clone();
 
         let id = new_id("ds_");
-        let inspection = Inspection::of(&decoded);
         let record = DatasetRecord {
             id: id.clone(),
             name: name.to_string(),

@@ -362,21 +362,6 @@ impl Db {
             .transpose()?)
     }
 
-    pub async fn set_progress(&self, claim: &Claim, progress: &str, now_ms: i64) -> Result<bool, StoreError> {
-        let res = sqlx::query(
-            "UPDATE jobs SET progress = $4, updated_ms = $5 \
-             WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'",
-        )
-        .bind(&claim.job_id)
-        .bind(&claim.owner)
-        .bind(claim.attempt)
-        .bind(progress)
-        .bind(now_ms)
-        .execute(&self.pool)
-        .await?;
-        Ok(res.rows_affected() > 0)
-    }
-
     /// Ends a job this worker holds: `succeeded` (registering its policy in the same
     /// transaction), `failed` or `cancelled`. `false` when the claim is not held: nothing is
     /// written, the policy row included.
@@ -567,11 +552,25 @@ impl Db {
             .map_err(Into::into)
     }
 
-    /// Stores metric points under `claim`; `false` (nothing written) when it is not held.
-    pub async fn insert_metrics(&self, claim: &Claim, rows: &[MetricRow]) -> Result<bool, StoreError> {
+    /// A progress report under `claim`, in one transaction: the job's progress, its metric
+    /// points and a `progress` event. `false` (nothing written) when the claim is not held.
+    pub async fn record_progress(
+        &self,
+        claim: &Claim,
+        progress: &str,
+        rows: &[MetricRow],
+        now_ms: i64,
+        at: &str,
+    ) -> Result<bool, StoreError> {
         let Some(mut tx) = self.fenced(claim).await? else {
             return Ok(false);
         };
+        sqlx::query("UPDATE jobs SET progress = $2, updated_ms = $3 WHERE id = $1")
+            .bind(&claim.job_id)
+            .bind(progress)
+            .bind(now_ms)
+            .execute(&mut *tx)
+            .await?;
         for m in rows {
             sqlx::query(
                 "INSERT INTO job_metrics (job_id, phase, step, name, value, at_ms) VALUES ($1, $2, $3, $4, $5, $6)",
@@ -585,7 +584,13 @@ impl Db {
             .execute(&mut *tx)
             .await?;
         }
-        tx.commit().await?;
+        sqlx::query("INSERT INTO job_events (job_id, at, kind, data) VALUES ($1, $2, 'progress', $3)")
+            .bind(&claim.job_id)
+            .bind(at)
+            .bind(progress)
+            .execute(&mut *tx)
+            .await?;
+        self.commit(tx).await?;
         Ok(true)
     }
 
