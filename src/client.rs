@@ -17,7 +17,12 @@ impl Client {
         Self {
             base: base.trim_end_matches('/').to_string(),
             token,
-            http: reqwest::Client::new(),
+            http: reqwest::Client::builder()
+                // Below the server's default keep-alive (`server.header_read_timeout_secs`,
+                // 10 s), so a pooled connection is not reused just as the server closes it.
+                .pool_idle_timeout(std::time::Duration::from_secs(5))
+                .build()
+                .unwrap_or_default(),
         }
     }
 

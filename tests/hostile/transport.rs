@@ -52,7 +52,10 @@ async fn half_open_requests_are_closed_while_others_are_served() {
             "half-open connection {i} was not closed by the server"
         );
     }
-    let (status, _) = server.get_json("/livez").await;
+    // A new connection: the pooled one from the first request sat idle past the same 1 s
+    // timeout, and the server may close it just as the client reuses it.
+    let fresh = reqwest::Client::builder().pool_max_idle_per_host(0).build().unwrap();
+    let status = fresh.get(server.url("/livez")).send().await.unwrap().status();
     assert_eq!(status, 200);
 }
 
