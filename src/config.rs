@@ -64,6 +64,41 @@ pub struct JobsConfig {
     pub keep_checkpoints: u32,
     pub progress_interval_ms: u64,
     pub default_max_attempts: u32,
+    /// A job whose estimated memory exceeds this is refused at submission; 0: half of the
+    /// machine's RAM. Also the trainer process's address-space limit (plus headroom).
+    pub max_job_memory_bytes: u64,
+    /// Where a trainer runs: `process` (a child process of the worker; a crash fails the
+    /// attempt, not the server) or `thread` (inside the worker, for tests and debugging).
+    pub isolation: Isolation,
+    /// Trainer process deaths (signal, abort, non-zero exit) after which a job fails for good.
+    pub max_crashes: u32,
+    /// The `warden` executable trainer processes run; empty: this executable.
+    pub trainer_program: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Isolation {
+    Process,
+    Thread,
+}
+
+/// The machine's RAM, from /proc/meminfo (None where it cannot be read).
+pub fn machine_ram_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+impl JobsConfig {
+    /// `max_job_memory_bytes` resolved (0: half the RAM; 8 GiB where RAM is unknown).
+    pub fn job_memory_limit(&self) -> u64 {
+        match self.max_job_memory_bytes {
+            0 => machine_ram_bytes().map_or(8 << 30, |r| r / 2),
+            n => n,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -75,6 +75,9 @@ enum Command {
         #[arg(long)]
         episodes: Option<usize>,
     },
+    /// Internal: a worker's trainer process (the job arrives on stdin).
+    #[command(name = "__trainer", hide = true)]
+    Trainer,
     /// Run job workers only (no API), against the configured database and data directory.
     Worker {
         /// Worker tasks in this process [default: jobs.workers, at least 1].
@@ -478,6 +481,17 @@ enum TokenCmd {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Trainer) {
+        // A worker's trainer process: synchronous, no runtime, no config of its own.
+        warden::telemetry::init_trainer_logging();
+        return match warden::jobs::child::run() {
+            Ok(()) => std::process::ExitCode::SUCCESS,
+            Err(e) => {
+                tracing::error!("trainer process: {e}");
+                std::process::ExitCode::FAILURE
+            }
+        };
+    }
     let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {
@@ -567,6 +581,8 @@ async fn run(cli: Cli) -> Result<()> {
             train(&cfg, &algorithm, &dataset, &out, &algo_config, seed).await
         }
         Command::Token(cmd) => token(cmd, cfg).await,
+        // Handled in `main` before the runtime starts.
+        Command::Trainer => Ok(()),
         Command::Env(EnvCmd::List) => env_list(),
         Command::Policy(cmd) => {
             let warden = Warden::open(cfg)

@@ -20,6 +20,19 @@ pub fn init_logging(format: LogFormat, filter: &str) {
     };
 }
 
+/// A trainer process's logs: plain lines on stderr, which its worker forwards to its own log
+/// and quotes (the last lines) when the process dies.
+pub fn init_trainer_logging() {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(false)
+        .without_time()
+        .with_target(false)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
 static PROMETHEUS: OnceLock<PrometheusHandle> = OnceLock::new();
 
 /// The process-wide Prometheus recorder (installed on first use).

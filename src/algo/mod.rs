@@ -12,6 +12,7 @@ pub mod copo;
 pub mod episode_bc;
 pub mod fisor;
 pub mod iql;
+pub mod memory;
 pub mod nn;
 pub mod registry;
 pub mod sdqc;
@@ -19,12 +20,12 @@ pub mod stats;
 
 use std::collections::BTreeMap;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub use backend::ComputeBackend;
 
 /// Why a trainer stopped early.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Stop {
     /// The user cancelled the job.
@@ -35,7 +36,8 @@ pub enum Stop {
     LeaseLost,
 }
 
-#[derive(Debug, Clone, thiserror::Error)]
+// Serde: a trainer process sends its error to the worker.
+#[derive(Debug, Clone, thiserror::Error, Serialize, Deserialize)]
 pub enum TrainError {
     #[error("config: {0}")]
     Config(String),
@@ -50,10 +52,13 @@ pub enum TrainError {
     /// A failure injected through the config (`fail_at_step`), for testing retries.
     #[error("injected failure at step {0}")]
     Injected(u64),
+    /// The trainer process died (signal, abort, non-zero exit) without an answer.
+    #[error("trainer process died: {0}")]
+    Crashed(String),
 }
 
 /// One progress report.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Progress {
     pub phase: String,
     pub step: u64,

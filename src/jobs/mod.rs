@@ -1,10 +1,13 @@
 //! Running jobs: worker tasks that claim jobs from the database queue with a lease, run the
-//! trainer on a blocking thread, heartbeat, checkpoint, retry and register the policy; and the
+//! trainer in a child process (or on a blocking thread), heartbeat, checkpoint, retry and register the policy; and the
 //! same trainers run locally by `warden train`.
 
+pub mod child;
 pub mod context;
 pub mod eval;
+pub mod isolated;
 pub mod local;
+pub mod pipe;
 pub mod replay;
 pub mod worker;
 

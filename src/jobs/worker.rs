@@ -1,4 +1,5 @@
-//! Worker tasks: claim → run on a blocking thread (with heartbeats) → finish, retry or release.
+//! Worker tasks: claim → run the trainer in a child process or on a blocking thread (with
+//! heartbeats) → finish, retry or release.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -9,7 +10,11 @@ use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
 
 use super::context::{JobContext, new_stop, stop_code};
-use crate::algo::{Stop, TrainError, registry};
+use super::isolated;
+use super::pipe::StartSpec;
+use crate::algo::{Stop, TrainError, TrainOutcome, memory, registry};
+use crate::config::Isolation;
+use crate::dataset::Space;
 use crate::policy::artifact;
 use crate::service::Warden;
 use crate::service::jobs::now_ms;
@@ -170,19 +175,13 @@ async fn run_trainer(
         Ok(c) => c,
         Err(e) => return Outcome::Error(TrainError::Config(e.to_string())),
     };
+    // Built here in both modes: a config the registry refuses fails before anything starts.
     let trainer = match registry::trainer(&job.algorithm, &config, job.seed as u64) {
         Ok(t) => t,
         Err(e) => return Outcome::Error(TrainError::Config(e)),
     };
-    let (dataset, dataset_hash) = match &job.dataset_id {
-        Some(id) => match warden.load_dataset(id).await {
-            Ok(d) => {
-                let h = d.content_hash();
-                (d, h)
-            }
-            Err(e) => return Outcome::Error(TrainError::Data(e.message)),
-        },
-        None => return Outcome::Error(TrainError::Data("this job has no dataset".into())),
+    let Some(dataset_id) = job.dataset_id.clone() else {
+        return Outcome::Error(TrainError::Data("this job has no dataset".into()));
     };
     let ctx = JobContext::new(
         warden.clone(),
@@ -192,16 +191,13 @@ async fn run_trainer(
         job.attempts as u32,
         stop,
     );
-    // Training is CPU work: run it on a blocking thread, never on the async workers.
-    let joined = tokio::task::spawn_blocking(move || {
-        let mut ctx = ctx;
-        let res = trainer.run(&dataset, &mut ctx);
-        (res, dataset.observation_space.clone(), dataset.action_space.clone())
-    })
-    .await;
-    let (res, obs_space, act_space) = match joined {
-        Ok(r) => r,
-        Err(e) => return Outcome::Error(TrainError::Compute(format!("trainer thread panicked: {e}"))),
+    let trained = match warden.config.jobs.isolation {
+        Isolation::Process => train_in_process(warden, job, &dataset_id, &config, ctx).await,
+        Isolation::Thread => train_in_thread(warden, &dataset_id, trainer, ctx).await,
+    };
+    let (res, dataset_hash, (obs_space, act_space)) = match trained {
+        Ok(t) => t,
+        Err(e) => return Outcome::Error(e),
     };
     let outcome = match res {
         Ok(o) => o,
@@ -243,6 +239,95 @@ async fn run_trainer(
     }
 }
 
+/// What a trainer run gives the worker: its outcome, the dataset's content hash and spaces.
+type Trained = (Result<TrainOutcome, TrainError>, String, (Space, Space));
+
+/// Trains on a blocking thread of this process (`jobs.isolation = "thread"`).
+async fn train_in_thread(
+    warden: &Arc<Warden>,
+    dataset_id: &str,
+    trainer: Box<dyn crate::algo::Trainer>,
+    ctx: JobContext,
+) -> Result<Trained, TrainError> {
+    let dataset = warden
+        .load_dataset(dataset_id)
+        .await
+        .map_err(|e| TrainError::Data(e.message))?;
+    let hash = dataset.content_hash();
+    // Training is CPU work: run it on a blocking thread, never on the async workers.
+    let joined = tokio::task::spawn_blocking(move || {
+        let mut ctx = ctx;
+        let res = trainer.run(&dataset, &mut ctx);
+        (res, (dataset.observation_space.clone(), dataset.action_space.clone()))
+    })
+    .await;
+    match joined {
+        Ok((res, spaces)) => Ok((res, hash, spaces)),
+        Err(e) => Err(TrainError::Compute(format!("trainer thread panicked: {e}"))),
+    }
+}
+
+/// Trains in a child process (`jobs.isolation = "process"`): the dataset is loaded there, and
+/// the worker serves its context calls from a blocking thread.
+async fn train_in_process(
+    warden: &Arc<Warden>,
+    job: &JobRow,
+    dataset_id: &str,
+    config: &serde_json::Value,
+    ctx: JobContext,
+) -> Result<Trained, TrainError> {
+    let record = warden
+        .get_dataset(dataset_id)
+        .await
+        .map_err(|e| TrainError::Data(e.message))?;
+    let cfg = &warden.config.jobs;
+    let program = if cfg.trainer_program.is_empty() {
+        std::env::current_exe()
+            .map_err(|e| TrainError::Compute(format!("locating this executable for the trainer process: {e}")))?
+            .display()
+            .to_string()
+    } else {
+        cfg.trainer_program.clone()
+    };
+    let spec = StartSpec {
+        job_id: job.id.clone(),
+        algorithm: job.algorithm.clone(),
+        config: config.clone(),
+        seed: job.seed as u64,
+        attempt: job.attempts as u32,
+        backend: warden.config.compute.backend,
+        dataset: warden.blobs.columns_path(dataset_id),
+        address_space_limit: Some(cfg.job_memory_limit().saturating_add(isolated::ADDRESS_SPACE_HEADROOM)),
+    };
+    let joined = tokio::task::spawn_blocking(move || {
+        let mut ctx = ctx;
+        isolated::run(&program, spec, &mut ctx)
+    })
+    .await;
+    // What the submission check estimated, beside what the process used (`trainer_peak_rss_bytes`).
+    let shape = memory::Shape {
+        transitions: record.transitions,
+        observation_space: record.observation_space.clone(),
+        action_space: record.action_space.clone(),
+    };
+    let estimate = memory::estimate(&job.algorithm, config, &shape).map(|e| e.total()).ok();
+    let res = match joined {
+        Ok(Ok(mut o)) => {
+            if let (Some(r), Some(e)) = (o.result.as_object_mut(), estimate) {
+                r.insert("memory_estimate_bytes".into(), e.into());
+            }
+            Ok(o)
+        }
+        Ok(Err(e)) => Err(e),
+        Err(e) => return Err(TrainError::Compute(format!("trainer relay thread panicked: {e}"))),
+    };
+    Ok((
+        res,
+        record.content_hash,
+        (record.observation_space, record.action_space),
+    ))
+}
+
 /// An `eval` job: the policy is loaded through the serving cache and every action goes
 /// through `LoadedPolicy::act`, exactly the endpoint's code path.
 async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std::sync::atomic::AtomicU8>) -> Outcome {
@@ -281,6 +366,22 @@ async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std
         }
         Ok(Err(e)) => Outcome::Error(e),
         Err(e) => Outcome::Error(TrainError::Compute(format!("evaluation thread panicked: {e}"))),
+    }
+}
+
+/// Records a trainer process death as a `trainer_crashed` event; returns the job's count of
+/// them (deaths of every attempt count, so a job cannot crash-loop through its retries).
+async fn record_crash(warden: &Arc<Warden>, claim: &Claim, msg: &str, at: &str) -> i64 {
+    let data = serde_json::json!({"attempt": claim.attempt, "error": msg}).to_string();
+    if let Err(e) = warden.db.insert_event(claim, at, "trainer_crashed", &data).await {
+        tracing::warn!(error = %e, "could not record the trainer's death");
+    }
+    match warden.db.count_events(&claim.job_id, "trainer_crashed").await {
+        Ok(n) => n,
+        Err(e) => {
+            tracing::warn!(error = %e, "could not count the trainer's deaths");
+            1
+        }
     }
 }
 
@@ -345,8 +446,16 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, claim: &Claim, outcome: Outc
         }
         Outcome::Error(e) => {
             // Config and data errors are deterministic: retrying cannot help.
-            let retryable = !matches!(e, TrainError::Config(_) | TrainError::Data(_));
-            let msg = e.to_string();
+            let mut retryable = !matches!(e, TrainError::Config(_) | TrainError::Data(_));
+            let mut msg = e.to_string();
+            if matches!(e, TrainError::Crashed(_)) {
+                let crashes = record_crash(warden, claim, &msg, &at).await;
+                let max = warden.config.jobs.max_crashes;
+                if crashes >= i64::from(max) {
+                    retryable = false;
+                    msg = format!("{msg} (trainer process death {crashes}; jobs.max_crashes is {max})");
+                }
+            }
             if retryable && job.attempts < job.max_attempts {
                 record("retried");
                 let backoff = warden

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::Warden;
-use crate::algo::registry;
+use crate::algo::{memory, registry};
 use crate::error::{ApiError, Code};
 use crate::store::{JobFilter, JobRow, new_id, now_rfc3339};
 
@@ -101,6 +101,33 @@ pub fn now_ms() -> i64 {
 impl Warden {
     /// Validates and queues a job. Returns the record and whether it is new (false: the
     /// idempotency key matched an earlier submission, whose record is returned).
+    /// Refuses a job whose estimated memory exceeds `jobs.max_job_memory_bytes`.
+    fn check_memory(
+        &self,
+        algorithm: &str,
+        config: &Value,
+        d: &super::datasets::DatasetRecord,
+    ) -> Result<(), ApiError> {
+        let shape = memory::Shape {
+            transitions: d.transitions,
+            observation_space: d.observation_space.clone(),
+            action_space: d.action_space.clone(),
+        };
+        let estimate =
+            memory::estimate(algorithm, config, &shape).map_err(|e| ApiError::invalid(format!("config: {e}")))?;
+        let limit = self.config.jobs.job_memory_limit();
+        if estimate.total() > limit {
+            return Err(ApiError::invalid(format!(
+                "this job would need about {} of memory on dataset {} ({} transitions), above the limit of {} (jobs.max_job_memory_bytes); use a smaller model, batch or dataset",
+                estimate.describe(),
+                d.id,
+                d.transitions,
+                memory::human(limit)
+            )));
+        }
+        Ok(())
+    }
+
     pub async fn submit_job(&self, s: JobSubmission) -> Result<(JobRecord, bool), ApiError> {
         let mut config =
             registry::validate(&s.algorithm, &s.config).map_err(|e| ApiError::invalid(format!("config: {e}")))?;
@@ -127,10 +154,8 @@ impl Warden {
                 .dataset
                 .as_deref()
                 .ok_or_else(|| ApiError::invalid(format!("`dataset` is required for `{}`", s.algorithm)))?;
-            self.db
-                .dataset(id)
-                .await?
-                .ok_or_else(|| ApiError::not_found(format!("no dataset with id `{id}`")))?;
+            let dataset = self.get_dataset(id).await?;
+            self.check_memory(&s.algorithm, &config, &dataset)?;
         }
         let max_attempts = s.max_attempts.unwrap_or(self.config.jobs.default_max_attempts);
         if !(1..=100).contains(&max_attempts) {

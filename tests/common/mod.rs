@@ -34,6 +34,9 @@ pub fn test_config(dir: &Path) -> Config {
     cfg.jobs.lease_ms = 5000;
     cfg.jobs.progress_interval_ms = 20;
     cfg.jobs.retry_backoff_ms = 100;
+    // Trainers on the worker's threads (tests that exercise trainer processes switch back).
+    cfg.jobs.isolation = warden::config::Isolation::Thread;
+    cfg.jobs.trainer_program = env!("CARGO_BIN_EXE_warden").to_string();
     cfg
 }
 

@@ -9,5 +9,6 @@ mod common;
 mod artifacts;
 mod inference;
 mod ingest;
+mod isolation;
 mod streams;
 mod transport;

@@ -41,6 +41,9 @@ pub struct BcConfig {
     /// Testing aid: fail at this step on the first `fail_attempts` attempts.
     pub fail_at_step: Option<u64>,
     pub fail_attempts: u32,
+    /// Testing aid: allocate (and touch) this many bytes before training — a trainer whose
+    /// memory outgrows its estimate (with a process limit, its allocation fails and it aborts).
+    pub fail_alloc_bytes: Option<u64>,
 }
 
 fn defaults(p: Preset) -> Value {
@@ -52,7 +55,7 @@ fn defaults(p: Preset) -> Value {
     json!({
         "hidden": hidden, "layers": layers, "activation": "relu", "batch_size": batch, "steps": steps,
         "lr": 1e-3, "checkpoint_every": every, "report_every": 20.min(every), "cost_threshold": null,
-        "fail_at_step": null, "fail_attempts": 1,
+        "fail_at_step": null, "fail_attempts": 1, "fail_alloc_bytes": null,
     })
 }
 
@@ -230,6 +233,10 @@ pub(crate) fn encoding_for(d: &Dataset, idx: &[usize]) -> Encoding {
 impl Trainer for Bc {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
+        if let Some(n) = c.fail_alloc_bytes {
+            let block = vec![1u8; usize::try_from(n).unwrap_or(usize::MAX)];
+            std::hint::black_box(&block);
+        }
         let (idx, episodes_used) = self.selection(d)?;
         let enc = encoding_for(d, &idx);
         let device: Device = ctx.device().autodiff();

@@ -528,6 +528,16 @@ impl Db {
         Ok(true)
     }
 
+    /// How many events of `kind` the job has (trainer crashes are counted this way).
+    pub async fn count_events(&self, job_id: &str, kind: &str) -> Result<i64, StoreError> {
+        let row = sqlx::query("SELECT COUNT(*) AS n FROM job_events WHERE job_id = $1 AND kind = $2")
+            .bind(job_id)
+            .bind(kind)
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(row.try_get::<i64, _>("n")?)
+    }
+
     /// At most [`EVENT_PAGE`] events after `after` (callers page on).
     pub async fn events_after(&self, job_id: &str, after: i64) -> Result<Vec<EventRow>, StoreError> {
         let rows = sqlx::query(
