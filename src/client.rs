@@ -12,17 +12,30 @@ pub struct Client {
     http: reqwest::Client,
 }
 
+/// HTTPS trusts the system's roots (or `SSL_CERT_FILE`); a store that cannot be read leaves
+/// plain HTTP working instead of failing every command.
+fn http_client() -> reqwest::Client {
+    // Below the server's default keep-alive (`server.header_read_timeout_secs`, 10 s), so a
+    // pooled connection is not reused just as the server closes it.
+    let idle = std::time::Duration::from_secs(5);
+    reqwest::Client::builder()
+        .pool_idle_timeout(idle)
+        .build()
+        .or_else(|_| {
+            reqwest::Client::builder()
+                .pool_idle_timeout(idle)
+                .tls_built_in_native_certs(false)
+                .build()
+        })
+        .unwrap_or_default()
+}
+
 impl Client {
     pub fn new(base: &str, token: Option<String>) -> Self {
         Self {
             base: base.trim_end_matches('/').to_string(),
             token,
-            http: reqwest::Client::builder()
-                // Below the server's default keep-alive (`server.header_read_timeout_secs`,
-                // 10 s), so a pooled connection is not reused just as the server closes it.
-                .pool_idle_timeout(std::time::Duration::from_secs(5))
-                .build()
-                .unwrap_or_default(),
+            http: http_client(),
         }
     }
 

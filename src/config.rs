@@ -121,6 +121,9 @@ pub struct ServerConfig {
     pub max_connections: usize,
     /// Job watchers (WatchJob, SSE events) open at once; more are refused with 429.
     pub max_watchers: usize,
+    /// PEM certificate chain and private key; both empty: plain TCP on both listeners.
+    pub tls_cert: std::path::PathBuf,
+    pub tls_key: std::path::PathBuf,
     pub grpc: GrpcLimits,
 }
 

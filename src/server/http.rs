@@ -1,8 +1,8 @@
 //! The REST listener's connection loop (hyper, not `axum::serve`, for the transport limits):
 //! at most `server.max_connections` connections; a client that does not finish its request
 //! headers within `server.header_read_timeout_secs`, or leaves a request body idle for
-//! `server.request_idle_timeout_secs`, is cut off; graceful shutdown lets requests in flight
-//! finish.
+//! `server.request_idle_timeout_secs`, is cut off; with TLS the handshake shares the header
+//! timeout; graceful shutdown lets requests in flight finish.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -11,19 +11,25 @@ use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::server::graceful::GracefulShutdown;
 use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
+use tokio_rustls::TlsAcceptor;
 use tokio_util::sync::CancellationToken;
 use tower_http::timeout::RequestBodyTimeout;
 
 use crate::config::ServerConfig;
 
 /// Serves `app` on `listener` until `stop`, then waits for open requests to finish.
-pub async fn serve(listener: TcpListener, app: axum::Router, cfg: ServerConfig, stop: CancellationToken) {
+pub async fn serve(
+    listener: TcpListener,
+    app: axum::Router,
+    cfg: ServerConfig,
+    tls: Option<TlsAcceptor>,
+    stop: CancellationToken,
+) {
     let slots = Arc::new(tokio::sync::Semaphore::new(cfg.max_connections.max(1)));
     let app = RequestBodyTimeout::new(app, Duration::from_secs(cfg.request_idle_timeout_secs));
+    let header_timeout = Duration::from_secs(cfg.header_read_timeout_secs);
     let mut builder = hyper::server::conn::http1::Builder::new();
-    builder
-        .timer(TokioTimer::new())
-        .header_read_timeout(Duration::from_secs(cfg.header_read_timeout_secs));
+    builder.timer(TokioTimer::new()).header_read_timeout(header_timeout);
     let graceful = GracefulShutdown::new();
     loop {
         // Past the limit, connections wait in the listen backlog until one closes.
@@ -47,14 +53,36 @@ pub async fn serve(listener: TcpListener, app: axum::Router, cfg: ServerConfig, 
             () = stop.cancelled() => break,
         };
         let _ = stream.set_nodelay(true);
-        let conn = builder.serve_connection(TokioIo::new(stream), TowerToHyperService::new(app.clone()));
-        let conn = graceful.watch(conn);
-        tokio::spawn(async move {
-            if let Err(e) = conn.await {
-                tracing::debug!(error = %e, "REST connection closed with an error");
+        let service = TowerToHyperService::new(app.clone());
+        match &tls {
+            None => {
+                let conn = graceful.watch(builder.serve_connection(TokioIo::new(stream), service));
+                tokio::spawn(async move {
+                    if let Err(e) = conn.await {
+                        tracing::debug!(error = %e, "REST connection closed with an error");
+                    }
+                    drop(permit);
+                });
             }
-            drop(permit);
-        });
+            Some(acceptor) => {
+                // The handshake is part of the request head: the same timeout bounds it.
+                let handshake = tokio::time::timeout(header_timeout, acceptor.accept(stream));
+                let (builder, watcher) = (builder.clone(), graceful.watcher());
+                tokio::spawn(async move {
+                    match handshake.await {
+                        Ok(Ok(tls_stream)) => {
+                            let conn = watcher.watch(builder.serve_connection(TokioIo::new(tls_stream), service));
+                            if let Err(e) = conn.await {
+                                tracing::debug!(error = %e, "REST connection closed with an error");
+                            }
+                        }
+                        Ok(Err(e)) => tracing::debug!(error = %e, "TLS handshake failed"),
+                        Err(_) => tracing::debug!("TLS handshake timed out"),
+                    }
+                    drop(permit);
+                });
+            }
+        }
     }
     graceful.shutdown().await;
 }

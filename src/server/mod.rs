@@ -3,6 +3,7 @@
 pub mod grpc;
 mod http;
 pub mod rest;
+mod tls;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -41,6 +42,8 @@ pub enum ServeError {
         "refusing to listen on {addr} ({what}) with auth.enabled = false: anyone who can reach it could act, train and delete; enable auth, bind a loopback address, or set auth.allow_insecure_remote = true"
     )]
     InsecureRemote { addr: SocketAddr, what: &'static str },
+    #[error("TLS: {0}")]
+    Tls(String),
 }
 
 /// Without auth, only loopback listeners (unless the operator says otherwise).
@@ -59,6 +62,7 @@ fn check_exposure(cfg: &crate::config::Config, rest: SocketAddr, grpc: SocketAdd
 /// Binds both listeners and starts serving. Returns once both accept connections.
 pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: SocketAddr) -> Result<Running, ServeError> {
     check_exposure(&warden.config, rest_addr, grpc_addr)?;
+    let tls = tls::load(&warden.config.server)?;
     // Install the metrics recorder before the first request is counted.
     crate::telemetry::prometheus();
     warden.recover().await?;
@@ -90,8 +94,9 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
     let app = rest::router(warden.clone());
     let stop = shutdown.clone();
     let server_cfg = warden.config.server.clone();
+    let rest_tls = tls.as_ref().map(|t| t.rest.clone());
     let rest_task = tokio::spawn(async move {
-        http::serve(rest, app, server_cfg, stop).await;
+        http::serve(rest, app, server_cfg, rest_tls, stop).await;
         Ok(())
     });
 
@@ -118,8 +123,14 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
     let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
     let grpc_limits = warden.config.server.grpc.clone();
     let stop = shutdown.clone();
+    let mut grpc_server = tonic::transport::Server::builder();
+    if let Some(t) = &tls {
+        grpc_server = grpc_server
+            .tls_config(t.grpc.clone())
+            .map_err(|e| ServeError::Tls(format!("gRPC: {e}")))?;
+    }
     let grpc_task = tokio::spawn(async move {
-        tonic::transport::Server::builder()
+        grpc_server
             .max_concurrent_streams(grpc_limits.max_concurrent_streams)
             .http2_keepalive_interval(Some(Duration::from_secs(grpc_limits.keepalive_secs)))
             .http2_keepalive_timeout(Some(Duration::from_secs(grpc_limits.keepalive_timeout_secs)))
@@ -137,7 +148,7 @@ pub async fn start(warden: Arc<Warden>, rest_addr: SocketAddr, grpc_addr: Socket
             .await
             .map_err(|e| e.to_string())
     });
-    tracing::info!(rest = %rest_addr, grpc = %grpc_addr, data_dir = %warden.config.storage.data_dir.display(), "warden serving");
+    tracing::info!(rest = %rest_addr, grpc = %grpc_addr, tls = tls.is_some(), data_dir = %warden.config.storage.data_dir.display(), "warden serving");
     Ok(Running {
         rest_addr,
         grpc_addr,

@@ -107,3 +107,83 @@ async fn an_idle_upload_is_cut_off_and_releases_its_slot() {
     assert_eq!(status, 201, "{v}");
     assert_eq!(server.stored_entries(), (1, 0), "the stalled upload left nothing");
 }
+
+/// A self-signed identity for 127.0.0.1 / localhost, written to `dir`: (cert PEM, cert path,
+/// key path).
+fn self_signed(dir: &std::path::Path) -> (String, std::path::PathBuf, std::path::PathBuf) {
+    let ck = rcgen::generate_simple_self_signed(vec!["localhost".to_string(), "127.0.0.1".to_string()]).unwrap();
+    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert, ck.cert.pem()).unwrap();
+    std::fs::write(&key, ck.signing_key.serialize_pem()).unwrap();
+    (ck.cert.pem(), cert, key)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_serves_both_listeners_and_refuses_plain_text() {
+    let certs = tempfile::tempdir().unwrap();
+    let (pem, cert, key) = self_signed(certs.path());
+    let (c, k) = (cert.clone(), key.clone());
+    let server = TestServer::start_with(move |cfg| {
+        cfg.server.tls_cert = c;
+        cfg.server.tls_key = k;
+    })
+    .await;
+    let rest = rest_addr(&server);
+    let trusting = reqwest::Client::builder()
+        .add_root_certificate(reqwest::Certificate::from_pem(pem.as_bytes()).unwrap())
+        .build()
+        .unwrap();
+    let resp = trusting
+        .get(format!("https://{rest}/v1/datasets"))
+        .bearer_auth(&server.admin)
+        .send()
+        .await
+        .expect("an HTTPS request to a trusted certificate");
+    assert_eq!(resp.status(), 200);
+    // Plain HTTP on the TLS port gets no HTTP answer.
+    let plain = reqwest::Client::new().get(format!("http://{rest}/livez")).send().await;
+    assert!(plain.is_err(), "plain HTTP was answered: {plain:?}");
+    // A client that does not trust the certificate is refused in the handshake.
+    let untrusting = reqwest::Client::new().get(format!("https://{rest}/livez")).send().await;
+    assert!(untrusting.is_err(), "{untrusting:?}");
+
+    let grpc = server.grpc.trim_start_matches("http://").to_string();
+    let tls = tonic::transport::ClientTlsConfig::new()
+        .ca_certificate(tonic::transport::Certificate::from_pem(&pem))
+        .domain_name("localhost");
+    let channel = tonic::transport::Channel::from_shared(format!("https://{grpc}"))
+        .unwrap()
+        .tls_config(tls)
+        .unwrap()
+        .connect()
+        .await
+        .expect("a gRPC channel over TLS");
+    let reply = tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest { service: String::new() })
+        .await
+        .expect("health over TLS");
+    assert_eq!(
+        reply.into_inner().status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    let plain = tonic::transport::Channel::from_shared(format!("http://{grpc}"))
+        .unwrap()
+        .connect()
+        .await;
+    if let Ok(channel) = plain {
+        let r = tonic_health::pb::health_client::HealthClient::new(channel)
+            .check(tonic_health::pb::HealthCheckRequest { service: String::new() })
+            .await;
+        assert!(r.is_err(), "plain-text gRPC was answered");
+    }
+
+    // Half a configuration is refused at start, naming the missing key.
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config(dir.path());
+    cfg.server.tls_cert = cert;
+    let warden = warden::service::Warden::open(cfg).await.unwrap();
+    let any: std::net::SocketAddr = "127.0.0.1:0".parse().unwrap();
+    let err = warden::server::start(warden, any, any).await.err().expect("refused");
+    assert!(err.to_string().contains("server.tls_key"), "{err}");
+    let _ = key;
+}
