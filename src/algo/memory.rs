@@ -68,7 +68,7 @@ impl Estimate {
         self.add(name, mlp_bytes(net).saturating_mul(copies));
     }
 
-    /// "1.2 GiB (dataset columns ×2 0.8 GiB, …)".
+    /// "1.2 GiB (dataset columns ×3 0.8 GiB, …)".
     pub fn describe(&self) -> String {
         let mut parts = self.parts.clone();
         parts.sort_by_key(|p| std::cmp::Reverse(p.1));
@@ -112,8 +112,10 @@ pub fn human(bytes: u64) -> String {
 pub fn estimate(algorithm: &str, config: &Value, shape: &Shape) -> Result<Estimate, String> {
     let mut e = Estimate::default();
     e.add("runtime", RUNTIME_BYTES);
-    // The dataset, and the trainer's tensors of it (normalized observations, next observations).
-    e.add("dataset columns ×2", shape.column_bytes().saturating_mul(2));
+    // The dataset, and the trainer's copies of it (normalized observations and next
+    // observations, tensors of them): a BC trainer on 600k transitions peaked at 2.4× the
+    // columns (docs/experiments/2026-12-24-job-memory.md).
+    e.add("dataset columns ×3", shape.column_bytes().saturating_mul(3));
     let (n, obs, act) = (shape.transitions, shape.obs(), shape.act());
     match algorithm {
         "bc-all" | "bc-safe" => {
@@ -183,12 +185,10 @@ pub fn estimate(algorithm: &str, config: &Value, shape: &Shape) -> Result<Estima
             let (p1, p2, p3) = (&c.phase1, &c.phase2, &c.phase3);
             let z = p2.encoder.shape(obs as usize).z_dim as u64;
             e.mlp("behaviour cloner", 1, eps_net(act, obs, &p1.net, p1.batch as u64));
-            // Phase 1's K behaviour actions for every dataset state (and next state).
-            e.add(
-                "behaviour action sets",
-                n.saturating_mul(p1.behaviour_actions as u64)
-                    .saturating_mul(act * 4 * 2),
-            );
+            // Phase 1's K behaviour actions for every dataset state: live, and twice more while
+            // a checkpoint holds them (its encoding, the frame to the worker).
+            let k = p1.behaviour_actions as u64;
+            e.add("behaviour action sets", n.saturating_mul(k).saturating_mul(act * 4 * 3));
             let eh = p2.encoder.hidden as u64;
             e.mlp("encoders ×2", 2, [obs, eh, 2, z, p2.batch as u64]);
             e.mlp(
@@ -196,8 +196,11 @@ pub fn estimate(algorithm: &str, config: &Value, shape: &Shape) -> Result<Estima
                 8,
                 [z + act, p2.critic_hidden as u64, 2, 1, p2.batch as u64],
             );
-            // Per-state representations and values kept for phase 3.
-            e.add("per-state representations", n.saturating_mul((2 * z + 8) * 4 * 2));
+            // Per-state representations (z_r, z_h of states and next states) and the frozen
+            // phase-2 values, weights and diagnostics of phase 3; sized on a measured run
+            // (docs/experiments/2026-12-24-job-memory.md).
+            let per_state = (4 * z + 48) * 4 * 2;
+            e.add("per-state representations and values", n.saturating_mul(per_state));
             let cond: u64 = p3
                 .condition
                 .dims(obs as usize, z as usize)
@@ -269,7 +272,7 @@ mod tests {
     }
 
     #[test]
-    fn the_dataset_counts_twice_and_every_algorithm_has_an_estimate() {
+    fn the_dataset_counts_three_times_and_every_algorithm_has_an_estimate() {
         let shape = Shape {
             transitions: 100_000,
             observation_space: boxed(10),
@@ -277,7 +280,7 @@ mod tests {
         };
         for a in super::super::registry::TRAINING {
             let e = estimate(a, &serde_json::json!({}), &shape).unwrap();
-            assert!(e.total() > 2 * shape.column_bytes(), "{a}: {}", e.describe());
+            assert!(e.total() > 3 * shape.column_bytes(), "{a}: {}", e.describe());
         }
     }
 }
