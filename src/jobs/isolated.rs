@@ -214,3 +214,26 @@ fn signal_meaning(sig: i32) -> &'static str {
         _ => "see signal(7)",
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_killed_process_is_described_by_its_signal_and_last_lines() {
+        let mut child = Command::new("sleep").arg("30").spawn().unwrap();
+        child.kill().unwrap();
+        let status = child.wait().unwrap();
+        let text = describe_death(status, &["loading".into(), "step 3".into()]);
+        assert!(
+            text.starts_with("killed by signal 9 (SIGKILL: the kernel's OOM killer"),
+            "{text}"
+        );
+        assert!(text.ends_with("its last log lines: loading | step 3"), "{text}");
+        let status = Command::new("sh").args(["-c", "exit 7"]).status().unwrap();
+        assert_eq!(
+            describe_death(status, &[]),
+            "exited with status 7 before answering; it logged nothing"
+        );
+    }
+}

@@ -1,7 +1,8 @@
 //! Jobs cannot take the server down: a job whose estimate is above the limit is refused at
 //! submission, and a trainer that allocates past its process limit dies alone — its job fails
 //! with the reason after `jobs.max_crashes` deaths, the API answers throughout, and the job
-//! queued behind it trains (in a trainer process too) and succeeds.
+//! queued behind it trains (in a trainer process too) and succeeds; a cancel reaches a trainer
+//! process.
 
 use std::time::Duration;
 
@@ -95,6 +96,32 @@ async fn a_trainer_that_outgrows_its_limit_dies_alone() {
         .expect("estimate reported");
     assert!(peak > 8 * MIB, "a trainer process of {peak} bytes did not load burn");
     assert!(peak <= estimate, "used {peak} bytes, estimated {estimate}");
+
+    // A cancel reaches a trainer process through its pipe; it stops within a step or so.
+    let (status, long) = server
+        .submit(json!({"algorithm": "bc-all", "dataset": dataset,
+            "config": {"preset": "tiny", "steps": 10_000_000, "report_every": 10}}))
+        .await;
+    assert_eq!(status, 201, "{long}");
+    let long_id = long["id"].as_str().unwrap().to_string();
+    let (mut events, watcher) = server.watch(&long_id);
+    while let Some((kind, _)) = events.recv().await {
+        if kind == "progress" {
+            break;
+        }
+    }
+    watcher.abort();
+    let resp = server
+        .http
+        .post(server.url(&format!("/v1/jobs/{long_id}/cancel")))
+        .bearer_auth(&server.admin)
+        .send()
+        .await
+        .unwrap();
+    assert!(resp.status().is_success(), "{}", resp.status());
+    let (_, ended) = server.follow(&long_id).await;
+    assert_eq!(ended["state"], "cancelled", "{ended}");
+    assert_eq!(ended["attempts"], 1, "{ended}");
     let (status, _) = server.get_json("/livez").await;
     assert_eq!(status, 200);
 }
