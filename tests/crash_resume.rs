@@ -1,7 +1,8 @@
 //! A worker process is SIGKILLed mid-training; another worker takes the job over when the
 //! lease expires and resumes from the latest checkpoint. With a fixed seed the final weights
-//! equal those of an uninterrupted run, bit for bit. Also: two workers sharing one PostgreSQL
-//! queue never run the same job twice.
+//! equal those of an uninterrupted run, bit for bit — also after ten SIGKILLs of a whole
+//! `warden serve` process. Also: two workers sharing one PostgreSQL queue never run the same
+//! job twice.
 
 mod common;
 
@@ -24,8 +25,14 @@ impl Drop for Worker {
 
 /// `warden worker` on the test's data directory and database, with short lease timings.
 fn worker_command(data: &std::path::Path, db_url: &str) -> Command {
+    warden_command(&["worker", "--workers", "1"], data, db_url)
+}
+
+/// `warden <args>` on the test's data directory and database, with short lease timings.
+fn warden_command(args: &[&str], data: &std::path::Path, db_url: &str) -> Command {
     let mut c = Command::new(BIN);
-    c.args(["worker", "--workers", "1", "--data-dir"])
+    c.args(args)
+        .arg("--data-dir")
         .arg(data)
         .env("WARDEN__STORAGE__DATABASE_URL", db_url)
         .env("WARDEN__JOBS__LEASE_MS", "3000")
@@ -35,6 +42,17 @@ fn worker_command(data: &std::path::Path, db_url: &str) -> Command {
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null());
     c
+}
+
+/// `warden serve`: the API and one worker in one process, on free ports.
+fn spawn_server(data: &std::path::Path, db_url: &str) -> Worker {
+    let args = ["serve", "--rest-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"];
+    let child = warden_command(&args, data, db_url)
+        .env("WARDEN__JOBS__WORKERS", "1")
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn warden serve");
+    Worker(child)
 }
 
 fn spawn_worker(data: &std::path::Path, db_url: &str) -> Worker {
@@ -298,7 +316,7 @@ async fn a_worker_paused_past_its_lease_writes_nothing_when_it_resumes() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn ten_sigkills_at_seeded_points_still_give_the_uninterrupted_weights() {
+async fn ten_sigkills_of_the_server_at_seeded_points_still_give_the_uninterrupted_weights() {
     use rand::RngExt;
     const SEED: u64 = 0x0C0FFEE;
     const STEPS: u64 = 20_000;
@@ -319,7 +337,8 @@ async fn ten_sigkills_at_seeded_points_still_give_the_uninterrupted_weights() {
 
     let (mut rx, _follower) = server.watch(&a);
     for (k, point) in points.iter().enumerate() {
-        let worker = spawn_worker(server.dir.path(), &db_url);
+        // A whole server (API, worker, trainer process), killed and started again each time.
+        let worker = spawn_server(server.dir.path(), &db_url);
         // Count only this attempt's reports: the killed one's may still be in flight.
         let mut claimed = false;
         while let Some((kind, data)) = rx.recv().await {
@@ -332,7 +351,7 @@ async fn ten_sigkills_at_seeded_points_still_give_the_uninterrupted_weights() {
         }
         drop(worker); // SIGKILL, wherever the trainer is
     }
-    let last = spawn_worker(server.dir.path(), &db_url);
+    let last = spawn_server(server.dir.path(), &db_url);
     let (_, job_a) = finished(&server, &a).await;
     assert_eq!(job_a["state"], "succeeded", "{job_a}");
     assert_eq!(
