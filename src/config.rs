@@ -22,6 +22,14 @@ pub struct Config {
     pub jobs: JobsConfig,
     pub compute: ComputeConfig,
     pub inference: InferenceConfig,
+    pub telemetry: TelemetryConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TelemetryConfig {
+    /// Distinct `policy` label values of the act metrics; beyond it calls count as `other`.
+    pub max_policy_labels: usize,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -54,15 +54,18 @@ pub fn prometheus() -> &'static PrometheusHandle {
 /// Records one request's count and latency when dropped.
 pub struct RequestTimer {
     protocol: &'static str,
+    /// HTTP method (`GET`, …); gRPC calls are all `POST`.
+    method: String,
     route: String,
     start: Instant,
     status: String,
 }
 
 impl RequestTimer {
-    pub fn start(protocol: &'static str, route: impl Into<String>) -> Self {
+    pub fn start(protocol: &'static str, method: impl Into<String>, route: impl Into<String>) -> Self {
         Self {
             protocol,
+            method: method.into(),
             route: route.into(),
             start: Instant::now(),
             status: "ok".into(),
@@ -76,10 +79,15 @@ impl RequestTimer {
 
 impl Drop for RequestTimer {
     fn drop(&mut self) {
-        let labels = [("protocol", self.protocol.to_string()), ("route", self.route.clone())];
+        let labels = [
+            ("protocol", self.protocol.to_string()),
+            ("method", self.method.clone()),
+            ("route", self.route.clone()),
+        ];
         metrics::histogram!("warden_request_duration_seconds", &labels).record(self.start.elapsed().as_secs_f64());
         let labels = [
             ("protocol", self.protocol.to_string()),
+            ("method", self.method.clone()),
             ("route", self.route.clone()),
             ("status", self.status.clone()),
         ];

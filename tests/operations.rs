@@ -80,7 +80,8 @@ async fn metrics_count_requests_per_route_and_responses_carry_request_ids() {
         .lines()
         .find(|l| {
             l.starts_with("warden_requests_total")
-                && l.contains("route=\"GET /v1/datasets\"")
+                && l.contains("method=\"GET\"")
+                && l.contains("route=\"/v1/datasets\"")
                 && l.contains("status=\"200\"")
         })
         .unwrap_or_else(|| panic!("no request counter in:\n{text}"));

@@ -460,7 +460,8 @@ async fn startup_aliases_gate_readiness_and_overload_is_refused_at_once() {
     assert_eq!(e.code(), tonic::Code::ResourceExhausted);
     drop(held);
     assert_eq!(act().await.unwrap().status().as_u16(), 200);
-    // Queue and compute time per policy, and the rejections, are exported.
+    // Queue and compute time per policy, and the rejections, are exported — labelled by the
+    // alias the calls named, not the id behind it.
     let m = server
         .http
         .get(server.url("/metrics"))
@@ -477,8 +478,9 @@ async fn startup_aliases_gate_readiness_and_overload_is_refused_at_once() {
         "warden_act_compute_seconds",
     ] {
         assert!(
-            m.lines().any(|l| l.starts_with(name) && l.contains(&policy)),
-            "{name} for {policy} missing"
+            m.lines()
+                .any(|l| l.starts_with(name) && l.contains("policy=\"production\"")),
+            "{name} for the alias `production` missing"
         );
     }
 }

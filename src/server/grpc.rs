@@ -34,7 +34,7 @@ fn auth_header<T>(req: &Request<T>) -> Option<String> {
 async fn observed<T>(method: &'static str, fut: impl Future<Output = Result<T, Status>>) -> Result<T, Status> {
     let request_id = uuid::Uuid::now_v7().to_string();
     let span = tracing::info_span!("grpc", request_id = %request_id, method);
-    let mut timer = RequestTimer::start("grpc", method);
+    let mut timer = RequestTimer::start("grpc", "POST", method);
     let res = fut.instrument(span.clone()).await;
     let code = match &res {
         Ok(_) => tonic::Code::Ok,
@@ -341,7 +341,10 @@ impl pb::policy_service_server::PolicyService for PolicyApi {
             let r = req.into_inner();
             let policy = self.warden.policy_runtime(&r.policy).await?;
             let obs: Vec<Vec<f32>> = r.observations.into_iter().map(|o| o.values).collect();
-            let served = self.warden.act_with(policy, obs, &act_options(r.options)).await?;
+            let served = self
+                .warden
+                .act_with(&r.policy, policy, obs, &act_options(r.options))
+                .await?;
             Ok(Response::new(pb::ActBatchReply {
                 replies: served.iter().map(act_reply).collect(),
             }))
@@ -376,6 +379,8 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActS
         w: Arc<Warden>,
         input: Streaming<pb::ActRequest>,
         pinned: Option<(Arc<crate::policy::runtime::LoadedPolicy>, Option<u64>)>,
+        /// What the stream's first request named (the metrics' label for the whole stream).
+        named: String,
         served: u64,
         done: bool,
     }
@@ -389,6 +394,7 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActS
         w: warden,
         input,
         pinned: None,
+        named: String::new(),
         served: 0,
         done: false,
     };
@@ -418,7 +424,10 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActS
         let (policy, sticky) = match ep.pinned.take() {
             Some(p) => p,
             None => match ep.w.policy_runtime(&req.policy).await {
-                Ok(p) => (p, None),
+                Ok(p) => {
+                    ep.named = req.policy.clone();
+                    (p, None)
+                }
                 Err(e) => return ep.end(Status::from(e)),
             },
         };
@@ -426,7 +435,9 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>) -> ActS
         if options.seed.is_none() {
             options.seed = sticky;
         }
-        let res = ep.w.act_with(policy.clone(), vec![req.observation], &options).await;
+        let res =
+            ep.w.act_with(&ep.named, policy.clone(), vec![req.observation], &options)
+                .await;
         let sticky = match (&res, sticky) {
             (Ok(v), None) if policy.seed_per_episode() => v.first().map(|s| s.output.seed),
             (_, s) => s,

@@ -64,7 +64,7 @@ async fn observe(req: Request, next: Next) -> Response {
         .map(str::to_string)
         .unwrap_or_else(|| uuid::Uuid::now_v7().to_string());
     let span = tracing::info_span!("http", request_id = %request_id, method = %req.method(), route = %route, status = tracing::field::Empty);
-    let mut timer = RequestTimer::start("http", format!("{} {route}", req.method()));
+    let mut timer = RequestTimer::start("http", req.method().as_str(), route.clone());
     let mut resp = next.run(req).instrument(span.clone()).await;
     let status = resp.status();
     timer.status(status.as_u16().to_string());

@@ -3,6 +3,7 @@
 
 pub mod datasets;
 pub mod jobs;
+pub mod metric_labels;
 pub mod policies;
 pub mod policy_cache;
 pub mod revocation;
@@ -32,6 +33,8 @@ pub struct Warden {
     pub infer_slots: Arc<tokio::sync::Semaphore>,
     /// Loaded policies by id (bounded, single-flight loads).
     pub policy_cache: policy_cache::PolicyCache,
+    /// The act metrics' `policy` label values (`telemetry.max_policy_labels`).
+    pub policy_labels: metric_labels::PolicyLabels,
     /// Wakes idle workers of this process when a job is queued.
     pub job_notify: tokio::sync::Notify,
     /// Startup aliases not yet loaded and warm, with the latest problem (see `/readyz`).
@@ -67,6 +70,7 @@ impl Warden {
             infer_slots,
             watch_slots,
             policy_cache: policy_cache::PolicyCache::new(config.inference.max_loaded_policies),
+            policy_labels: metric_labels::PolicyLabels::new(config.telemetry.max_policy_labels),
             job_notify: tokio::sync::Notify::new(),
             startup_pending: std::sync::Mutex::new(
                 config

@@ -166,8 +166,10 @@ impl Warden {
     }
 
     /// Computes one action per observation on a blocking thread.
+    /// `requested` is what the call named (an alias or an id): the metrics' `policy` label.
     pub async fn act_with(
         &self,
+        requested: &str,
         policy: Arc<LoadedPolicy>,
         observations: Vec<Vec<f32>>,
         options: &ActRequestOptions,
@@ -184,13 +186,14 @@ impl Warden {
                 })
             })?;
         }
-        let _slot = self.infer_slot(&policy.manifest.id)?;
         let id = policy.manifest.id.clone();
+        let label = self.policy_labels.label(requested, &id);
+        let _slot = self.infer_slot(&label)?;
         // Queue time: admission to the start of compute on a blocking thread.
         let queued = Instant::now();
-        let queue_id = id.clone();
+        let queue_label = label.clone();
         let out = tokio::task::spawn_blocking(move || {
-            metrics::histogram!("warden_act_queue_seconds", "policy" => queue_id)
+            metrics::histogram!("warden_act_queue_seconds", "policy" => queue_label)
                 .record(queued.elapsed().as_secs_f64());
             observations
                 .iter()
@@ -209,9 +212,9 @@ impl Warden {
         .await
         .map_err(|e| ApiError::internal(e.to_string()))?;
         for (o, us) in &out {
-            metrics::histogram!("warden_act_compute_seconds", "policy" => id.clone()).record(*us as f64 / 1e6);
+            metrics::histogram!("warden_act_compute_seconds", "policy" => label.clone()).record(*us as f64 / 1e6);
             if let Some(b) = o.branch {
-                metrics::counter!("warden_act_branch_total", "policy" => id.clone(), "branch" => b.as_str())
+                metrics::counter!("warden_act_branch_total", "policy" => label.clone(), "branch" => b.as_str())
                     .increment(1);
             }
         }
@@ -268,7 +271,7 @@ impl Warden {
         options: &ActRequestOptions,
     ) -> Result<Served, ApiError> {
         let p = self.policy_runtime(policy).await?;
-        let mut v = self.act_with(p, vec![observation], options).await?;
+        let mut v = self.act_with(policy, p, vec![observation], options).await?;
         v.pop().ok_or_else(|| ApiError::internal("no action computed"))
     }
 }
