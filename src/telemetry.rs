@@ -3,7 +3,7 @@
 use std::sync::OnceLock;
 use std::time::Instant;
 
-use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use tracing_subscriber::EnvFilter;
 
 use crate::config::LogFormat;
@@ -38,15 +38,27 @@ static PROMETHEUS: OnceLock<PrometheusHandle> = OnceLock::new();
 /// The process-wide Prometheus recorder (installed on first use).
 pub fn prometheus() -> &'static PrometheusHandle {
     PROMETHEUS.get_or_init(|| {
+        let latency = [
+            0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+        ];
+        // V_h is negative where the state is feasible, up to the cost scale where it is not.
+        let safety = [-1.0, -0.5, -0.25, -0.1, 0.0, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0];
+        // Phases run for seconds to hours.
+        let phases = [1.0, 5.0, 15.0, 60.0, 300.0, 900.0, 1800.0, 3600.0, 7200.0, 21600.0];
         let builder = PrometheusBuilder::new()
-            .set_buckets(&[
-                0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
-            ])
+            .set_buckets(&latency)
+            .and_then(|b| b.set_buckets_for_metric(Matcher::Prefix("warden_act_v_h".into()), &safety))
+            .and_then(|b| b.set_buckets_for_metric(Matcher::Full("warden_job_phase_seconds".into()), &phases))
             .unwrap_or_else(|_| PrometheusBuilder::new());
         let recorder = builder.build_recorder();
         let handle = recorder.handle();
         // Another recorder may already be installed (tests); then this handle renders ours only.
         let _ = metrics::set_global_recorder(recorder);
+        // Counters an operator alerts on are exported from the start, at 0, not only after
+        // their first event (a dashboard would show "no data").
+        metrics::counter!("warden_leases_lost_total").increment(0);
+        metrics::counter!("warden_dataset_upload_bytes_total").increment(0);
+        metrics::gauge!("warden_worker_busy").increment(0.0);
         handle
     })
 }

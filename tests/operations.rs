@@ -161,3 +161,72 @@ async fn interrupted_upload_leaves_nothing() {
         Some(0)
     );
 }
+
+/// The value of the first sample of `name` whose labels contain every one of `labels`.
+fn sample(text: &str, name: &str, labels: &[&str]) -> Option<f64> {
+    text.lines()
+        .filter(|l| l.starts_with(name) && !l.starts_with('#'))
+        .filter(|l| l[name.len()..].starts_with(['{', ' ']))
+        .find(|l| labels.iter().all(|want| l.contains(want)))
+        .and_then(|l| l.rsplit(' ').next()?.parse().ok())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn operator_metrics_are_exported_after_a_short_workload() {
+    let server = TestServer::start().await;
+    let metrics = || async {
+        server
+            .http
+            .get(server.url("/metrics"))
+            .bearer_auth(&server.admin)
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    };
+    let before = metrics().await;
+    // Alerting counters are there before their first event.
+    for name in [
+        "warden_leases_lost_total",
+        "warden_dataset_upload_bytes_total",
+        "warden_worker_busy",
+    ] {
+        assert!(
+            sample(&before, name, &[]).is_some(),
+            "{name} missing at start:\n{before}"
+        );
+    }
+    let uploaded_before = sample(&before, "warden_dataset_upload_bytes_total", &[]).unwrap();
+    let bytes = mcap_bytes(
+        &transitions(4, 30, 3, 2),
+        &declared(box_space(3), box_space(2)),
+        Layout::default(),
+    );
+    let size = bytes.len() as f64;
+    let (status, v) = server.upload("ops", bytes, Some(&server.admin)).await;
+    assert_eq!(status, 201, "{v}");
+    let (status, job) = server
+        .submit(serde_json::json!({"algorithm": "bc-all", "dataset": v["id"], "config": {"preset": "tiny"}}))
+        .await;
+    assert_eq!(status, 201, "{job}");
+    let (_, done) = server.follow(job["id"].as_str().unwrap()).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+
+    let after = metrics().await;
+    let uploaded = sample(&after, "warden_dataset_upload_bytes_total", &[]).unwrap();
+    assert!(
+        uploaded - uploaded_before >= size,
+        "{uploaded_before} → {uploaded}, file {size}"
+    );
+    let phases = sample(
+        &after,
+        "warden_job_phase_seconds_count",
+        &["algorithm=\"bc-all\"", "phase=\"train\""],
+    );
+    assert!(phases.is_some_and(|n| n >= 1.0), "no phase duration:\n{after}");
+    // Tiny BC checkpoints every 100 of its 300 steps.
+    let writes = sample(&after, "warden_checkpoint_write_seconds_count", &[]);
+    assert!(writes.is_some_and(|n| n >= 3.0), "{writes:?}");
+}

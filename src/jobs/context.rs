@@ -43,6 +43,9 @@ pub struct JobContext {
     last_phase: String,
     /// (time, step) of the first report of this attempt and phase: throughput baseline.
     rate_start: Option<(Instant, u64)>,
+    /// The job's algorithm (a metrics label) and when the current phase was first reported.
+    algorithm: String,
+    phase_started: Option<Instant>,
 }
 
 impl JobContext {
@@ -53,6 +56,7 @@ impl JobContext {
         owner: String,
         attempt: u32,
         stop: Arc<AtomicU8>,
+        algorithm: &str,
     ) -> Self {
         let device = warden.config.compute.backend.device();
         let claim = Claim {
@@ -71,6 +75,19 @@ impl JobContext {
             last_flush: None,
             last_phase: String::new(),
             rate_start: None,
+            algorithm: algorithm.to_string(),
+            phase_started: None,
+        }
+    }
+
+    /// Records how long the phase that just ended (or this attempt's last one) ran.
+    fn end_phase(&mut self) {
+        if let Some(t) = self.phase_started.take() {
+            let labels = [
+                ("algorithm", self.algorithm.clone()),
+                ("phase", self.last_phase.clone()),
+            ];
+            metrics::histogram!("warden_job_phase_seconds", &labels).record(t.elapsed().as_secs_f64());
         }
     }
 
@@ -119,6 +136,8 @@ impl TrainContext for JobContext {
         let now = Instant::now();
         if p.phase != self.last_phase {
             self.rate_start = None;
+            self.end_phase();
+            self.phase_started = Some(now);
         }
         let (t0, s0) = *self.rate_start.get_or_insert((now, p.step));
         let secs = now.duration_since(t0).as_secs_f64();
@@ -185,6 +204,7 @@ impl TrainContext for JobContext {
     }
 
     fn save_checkpoint(&mut self, phase: &str, step: u64, data: Vec<u8>, is_final: bool) -> Result<(), TrainError> {
+        let started = Instant::now();
         let (path, sha256) = self
             .warden
             .blobs
@@ -205,6 +225,7 @@ impl TrainContext for JobContext {
             .rt
             .block_on(self.warden.db.insert_checkpoint(&self.claim, &row))
             .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+        metrics::histogram!("warden_checkpoint_write_seconds").record(started.elapsed().as_secs_f64());
         if !held {
             // Another attempt owns the job: its checkpoints are the ones that count.
             self.warden.blobs.remove_file(&path);
@@ -247,6 +268,12 @@ impl TrainContext for JobContext {
             }
         }
         Ok(None)
+    }
+}
+
+impl Drop for JobContext {
+    fn drop(&mut self) {
+        self.end_phase();
     }
 }
 

@@ -80,6 +80,7 @@ async fn run_worker(warden: Arc<Warden>, owner: String, shutdown: CancellationTo
 
 async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &CancellationToken) {
     let started = Instant::now();
+    metrics::gauge!("warden_worker_busy").increment(1.0);
     tracing::info!("job claimed");
     let stop = new_stop();
     warden.register_running(&job.id, stop.clone());
@@ -153,6 +154,7 @@ async fn execute(warden: &Arc<Warden>, job: JobRow, owner: &str, shutdown: &Canc
     warden.unregister_running(&job.id);
     let secs = started.elapsed().as_secs_f64();
     finish(warden, &job, &claim, outcome, secs).await;
+    metrics::gauge!("warden_worker_busy").decrement(1.0);
 }
 
 enum Outcome {
@@ -190,6 +192,7 @@ async fn run_trainer(
         owner.to_string(),
         job.attempts as u32,
         stop,
+        &job.algorithm,
     );
     let trained = match warden.config.jobs.isolation {
         Isolation::Process => train_in_process(warden, job, &dataset_id, &config, ctx).await,
@@ -350,6 +353,7 @@ async fn run_eval(warden: &Arc<Warden>, job: &JobRow, owner: &str, stop: Arc<std
         owner.to_string(),
         job.attempts as u32,
         stop,
+        &job.algorithm,
     );
     let (mcap, write_mcap) = (warden.blobs.rollouts_path(&job.id), spec.write_mcap);
     let joined = tokio::task::spawn_blocking(move || {
@@ -441,6 +445,7 @@ async fn finish(warden: &Arc<Warden>, job: &JobRow, claim: &Claim, outcome: Outc
         }
         Outcome::Error(TrainError::Stopped(Stop::LeaseLost)) => {
             record("lease_lost");
+            metrics::counter!("warden_leases_lost_total").increment(1);
             tracing::warn!("lease lost: another worker owns the job now");
             Ok(true)
         }

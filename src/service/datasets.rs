@@ -203,6 +203,7 @@ impl Warden {
                 }
             }
             hasher.update(&chunk);
+            metrics::counter!("warden_dataset_upload_bytes_total").increment(chunk.len() as u64);
             file.write_all(&chunk)
                 .await
                 .map_err(|e| ApiError::internal(format!("writing upload: {e}")))?;

@@ -213,6 +213,13 @@ impl Warden {
         .map_err(|e| ApiError::internal(e.to_string()))?;
         for (o, us) in &out {
             metrics::histogram!("warden_act_compute_seconds", "policy" => label.clone()).record(*us as f64 / 1e6);
+            // How close the served states are to the safety boundary (SDQC, FISOR).
+            if let Some(v) = o.v_h_low {
+                metrics::histogram!("warden_act_v_h_low", "policy" => label.clone()).record(f64::from(v));
+            }
+            if let Some(v) = o.v_h_up {
+                metrics::histogram!("warden_act_v_h_up", "policy" => label.clone()).record(f64::from(v));
+            }
             if let Some(b) = o.branch {
                 metrics::counter!("warden_act_branch_total", "policy" => label.clone(), "branch" => b.as_str())
                     .increment(1);
