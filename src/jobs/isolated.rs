@@ -49,7 +49,11 @@ pub fn run(program: &str, spec: StartSpec, ctx: &mut JobContext) -> Result<Train
     let stdin = Arc::new(Mutex::new(BufWriter::new(stdin)));
     let child = Arc::new(Mutex::new(child));
     let done = Arc::new(AtomicBool::new(false));
-    send(&stdin, &ToChild::Start(spec), &[])?;
+    // A child that cannot take its job has died: reading its stdout below ends at once, and
+    // its exit status says why.
+    if let Err(e) = send(&stdin, &ToChild::Start(spec), &[]) {
+        tracing::warn!(error = %e, "the trainer process did not take its job");
+    }
     let stopper = spawn_stop_relay(ctx.stop.clone(), stdin.clone(), child.clone(), done.clone());
 
     let answer = serve(&mut BufReader::new(stdout), &stdin, ctx);
