@@ -66,16 +66,7 @@ async fn metrics_count_requests_per_route_and_responses_carry_request_ids() {
     let resp = server.http.get(server.url("/livez")).send().await.unwrap();
     assert!(!resp.headers()["x-request-id"].is_empty());
 
-    let text = server
-        .http
-        .get(server.url("/metrics"))
-        .bearer_auth(&server.admin)
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = server.metrics_text().await;
     let line = text
         .lines()
         .find(|l| {
@@ -174,19 +165,7 @@ fn sample(text: &str, name: &str, labels: &[&str]) -> Option<f64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn operator_metrics_are_exported_after_a_short_workload() {
     let server = TestServer::start().await;
-    let metrics = || async {
-        server
-            .http
-            .get(server.url("/metrics"))
-            .bearer_auth(&server.admin)
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap()
-    };
-    let before = metrics().await;
+    let before = server.metrics_text().await;
     // Alerting counters are there before their first event.
     for name in [
         "warden_leases_lost_total",
@@ -214,7 +193,7 @@ async fn operator_metrics_are_exported_after_a_short_workload() {
     let (_, done) = server.follow(job["id"].as_str().unwrap()).await;
     assert_eq!(done["state"], "succeeded", "{done}");
 
-    let after = metrics().await;
+    let after = server.metrics_text().await;
     let uploaded = sample(&after, "warden_dataset_upload_bytes_total", &[]).unwrap();
     assert!(
         uploaded - uploaded_before >= size,

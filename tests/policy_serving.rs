@@ -462,16 +462,7 @@ async fn startup_aliases_gate_readiness_and_overload_is_refused_at_once() {
     assert_eq!(act().await.unwrap().status().as_u16(), 200);
     // Queue and compute time per policy, and the rejections, are exported — labelled by the
     // alias the calls named, not the id behind it.
-    let m = server
-        .http
-        .get(server.url("/metrics"))
-        .bearer_auth(&server.admin)
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let m = server.metrics_text().await;
     for name in [
         "warden_act_rejected_total",
         "warden_act_queue_seconds",
