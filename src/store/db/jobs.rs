@@ -17,17 +17,10 @@ pub struct Claim {
 }
 
 /// The database's clock in epoch milliseconds, as SQL: lease and backoff times are read from it,
-/// never from a worker host's clock (hosts disagree; the database is the one judge).
-macro_rules! sqlite_now {
-    () => {
-        "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)"
-    };
-}
-macro_rules! postgres_now {
-    () => {
-        "CAST(EXTRACT(EPOCH FROM clock_timestamp()) * 1000 AS BIGINT)"
-    };
-}
+/// never from a worker host's clock (hosts disagree; the database is the one judge). Statements
+/// write `{now}` where they read it; [`Db::clocked`] fills in the backend's expression.
+const SQLITE_NOW: &str = "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)";
+const POSTGRES_NOW: &str = "CAST(EXTRACT(EPOCH FROM clock_timestamp()) * 1000 AS BIGINT)";
 
 const HOLDS: &str = "SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'";
 const HOLDS_LOCKED: &str =
@@ -253,24 +246,11 @@ impl Db {
     /// Fails running jobs whose lease expired (by the database's clock) and that have no
     /// attempts left.
     pub async fn fail_exhausted(&self, at: &str) -> Result<Vec<String>, StoreError> {
-        let q = match self.backend {
-            Backend::Sqlite => concat!(
-                "UPDATE jobs SET state = 'failed', lease_owner = NULL, finished_at = $1, updated_ms = ",
-                sqlite_now!(),
-                ", error = 'the worker vanished (lease expired) on the last attempt' \
-                 WHERE state = 'running' AND lease_expires_ms < ",
-                sqlite_now!(),
-                " AND attempts >= max_attempts RETURNING id"
-            ),
-            Backend::Postgres => concat!(
-                "UPDATE jobs SET state = 'failed', lease_owner = NULL, finished_at = $1, updated_ms = ",
-                postgres_now!(),
-                ", error = 'the worker vanished (lease expired) on the last attempt' \
-                 WHERE state = 'running' AND lease_expires_ms < ",
-                postgres_now!(),
-                " AND attempts >= max_attempts RETURNING id"
-            ),
-        };
+        let q = self.clocked(
+            "UPDATE jobs SET state = 'failed', lease_owner = NULL, finished_at = $1, updated_ms = {now}, \
+             error = 'the worker vanished (lease expired) on the last attempt' \
+             WHERE state = 'running' AND lease_expires_ms < {now} AND attempts >= max_attempts RETURNING id",
+        );
         let mut tx = self.begin_write().await?;
         let rows = sqlx::query(q).bind(at).fetch_all(&mut *tx).await?;
         let ids: Vec<String> = rows
@@ -290,32 +270,20 @@ impl Db {
     /// claim the same job: SQLite serializes writers; PostgreSQL skips rows another
     /// transaction has locked.
     pub async fn claim_job(&self, owner: &str, lease_ms: i64, at: &str) -> Result<Option<JobRow>, StoreError> {
-        let q = match self.backend {
-            Backend::Sqlite => concat!(
-                "UPDATE jobs SET state = 'running', lease_owner = $1, lease_expires_ms = ",
-                sqlite_now!(),
-                " + $2, attempts = attempts + 1, started_at = COALESCE(started_at, $3), updated_ms = ",
-                sqlite_now!(),
-                " WHERE id = (SELECT id FROM jobs WHERE ((state = 'queued' AND not_before_ms <= ",
-                sqlite_now!(),
-                ") OR (state = 'running' AND lease_expires_ms < ",
-                sqlite_now!(),
-                " AND attempts < max_attempts)) ORDER BY priority DESC, id ASC LIMIT 1) RETURNING ",
-                job_cols!()
-            ),
-            Backend::Postgres => concat!(
-                "UPDATE jobs SET state = 'running', lease_owner = $1, lease_expires_ms = ",
-                postgres_now!(),
-                " + $2, attempts = attempts + 1, started_at = COALESCE(started_at, $3), updated_ms = ",
-                postgres_now!(),
-                " WHERE id = (SELECT id FROM jobs WHERE ((state = 'queued' AND not_before_ms <= ",
-                postgres_now!(),
-                ") OR (state = 'running' AND lease_expires_ms < ",
-                postgres_now!(),
-                " AND attempts < max_attempts)) ORDER BY priority DESC, id ASC LIMIT 1 FOR UPDATE SKIP LOCKED) RETURNING ",
-                job_cols!()
-            ),
+        let template = concat!(
+            "UPDATE jobs SET state = 'running', lease_owner = $1, lease_expires_ms = {now} + $2, \
+             attempts = attempts + 1, started_at = COALESCE(started_at, $3), updated_ms = {now} \
+             WHERE id = (SELECT id FROM jobs WHERE ((state = 'queued' AND not_before_ms <= {now}) \
+             OR (state = 'running' AND lease_expires_ms < {now} AND attempts < max_attempts)) \
+             ORDER BY priority DESC, id ASC LIMIT 1{skip_locked}) RETURNING ",
+            job_cols!()
+        );
+        // PostgreSQL skips rows another claim holds; SQLite serializes writers anyway.
+        let skip_locked = match self.backend {
+            Backend::Sqlite => "",
+            Backend::Postgres => " FOR UPDATE SKIP LOCKED",
         };
+        let q = self.clocked(&template.replace("{skip_locked}", skip_locked));
         let mut tx = self.begin_write().await?;
         let r = sqlx::query(q)
             .bind(owner)
@@ -335,22 +303,10 @@ impl Db {
     /// Extends a lease. `None` when this worker no longer holds the job (lease lost);
     /// otherwise whether cancellation was requested.
     pub async fn heartbeat(&self, claim: &Claim, lease_ms: i64) -> Result<Option<bool>, StoreError> {
-        let q = match self.backend {
-            Backend::Sqlite => concat!(
-                "UPDATE jobs SET lease_expires_ms = ",
-                sqlite_now!(),
-                " + $4, updated_ms = ",
-                sqlite_now!(),
-                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' RETURNING cancel_requested"
-            ),
-            Backend::Postgres => concat!(
-                "UPDATE jobs SET lease_expires_ms = ",
-                postgres_now!(),
-                " + $4, updated_ms = ",
-                postgres_now!(),
-                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' RETURNING cancel_requested"
-            ),
-        };
+        let q = self.clocked(
+            "UPDATE jobs SET lease_expires_ms = {now} + $4, updated_ms = {now} \
+             WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running' RETURNING cancel_requested",
+        );
         let r = sqlx::query(q)
             .bind(&claim.job_id)
             .bind(&claim.owner)
@@ -410,22 +366,11 @@ impl Db {
         backoff_ms: i64,
         event: &str,
     ) -> Result<bool, StoreError> {
-        let q = match self.backend {
-            Backend::Sqlite => concat!(
-                "UPDATE jobs SET state = 'queued', error = $4, not_before_ms = ",
-                sqlite_now!(),
-                " + $5, lease_owner = NULL, lease_expires_ms = NULL, updated_ms = ",
-                sqlite_now!(),
-                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'"
-            ),
-            Backend::Postgres => concat!(
-                "UPDATE jobs SET state = 'queued', error = $4, not_before_ms = ",
-                postgres_now!(),
-                " + $5, lease_owner = NULL, lease_expires_ms = NULL, updated_ms = ",
-                postgres_now!(),
-                " WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'"
-            ),
-        };
+        let q = self.clocked(
+            "UPDATE jobs SET state = 'queued', error = $4, not_before_ms = {now} + $5, lease_owner = NULL, \
+             lease_expires_ms = NULL, updated_ms = {now} \
+             WHERE id = $1 AND lease_owner = $2 AND attempts = $3 AND state = 'running'",
+        );
         let mut tx = self.begin_write().await?;
         let res = sqlx::query(q)
             .bind(&claim.job_id)
@@ -442,10 +387,7 @@ impl Db {
 
     /// The database's clock (epoch milliseconds): what leases and backoffs are measured by.
     pub async fn clock_ms(&self) -> Result<i64, StoreError> {
-        let q = match self.backend {
-            Backend::Sqlite => concat!("SELECT ", sqlite_now!()),
-            Backend::Postgres => concat!("SELECT ", postgres_now!()),
-        };
+        let q = self.clocked("SELECT {now}");
         Ok(sqlx::query_scalar::<_, i64>(q).fetch_one(&self.pool).await?)
     }
 
@@ -491,6 +433,16 @@ impl Db {
 
     /// A write transaction in which `claim` is held (PostgreSQL: the job row is share-locked
     /// until commit, so a concurrent claim waits); `None` when it is not held any more.
+    /// `sql` with the backend's clock expression in place of every `{now}`. Safe to run: both
+    /// the statements and the expressions are constants of this module.
+    fn clocked(&self, sql: &str) -> sqlx::AssertSqlSafe<String> {
+        let now = match self.backend {
+            Backend::Sqlite => SQLITE_NOW,
+            Backend::Postgres => POSTGRES_NOW,
+        };
+        sqlx::AssertSqlSafe(sql.replace("{now}", now))
+    }
+
     async fn fenced(&self, claim: &Claim) -> Result<Option<sqlx::Transaction<'static, sqlx::Any>>, StoreError> {
         let mut tx = self.begin_write().await?;
         let q = match self.backend {
