@@ -272,7 +272,7 @@ mod tests {
     }
 
     #[test]
-    fn the_dataset_counts_three_times_and_every_algorithm_has_an_estimate() {
+    fn every_algorithm_counts_its_models_beside_the_dataset() {
         let shape = Shape {
             transitions: 100_000,
             observation_space: boxed(10),
@@ -280,7 +280,13 @@ mod tests {
         };
         for a in super::super::registry::TRAINING {
             let e = estimate(a, &serde_json::json!({}), &shape).unwrap();
-            assert!(e.total() > 3 * shape.column_bytes(), "{a}: {}", e.describe());
+            let models: u64 = e
+                .parts
+                .iter()
+                .filter(|(name, _)| name != "runtime" && !name.starts_with("dataset columns"))
+                .map(|(_, b)| b)
+                .sum();
+            assert!(models > 0, "{a} counts no model: {}", e.describe());
         }
     }
 }

@@ -7,8 +7,9 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use hyper::server::conn::http1::Builder;
 use hyper_util::rt::{TokioIo, TokioTimer};
-use hyper_util::server::graceful::GracefulShutdown;
+use hyper_util::server::graceful::{GracefulShutdown, Watcher};
 use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
 use tokio_rustls::TlsAcceptor;
@@ -16,6 +17,9 @@ use tokio_util::sync::CancellationToken;
 use tower_http::timeout::RequestBodyTimeout;
 
 use crate::config::ServerConfig;
+
+/// The REST app as hyper serves it.
+type Service = TowerToHyperService<RequestBodyTimeout<axum::Router>>;
 
 /// Serves `app` on `listener` until `stop`, then waits for open requests to finish.
 pub async fn serve(
@@ -28,7 +32,7 @@ pub async fn serve(
     let slots = Arc::new(tokio::sync::Semaphore::new(cfg.max_connections.max(1)));
     let app = RequestBodyTimeout::new(app, Duration::from_secs(cfg.request_idle_timeout_secs));
     let header_timeout = Duration::from_secs(cfg.header_read_timeout_secs);
-    let mut builder = hyper::server::conn::http1::Builder::new();
+    let mut builder = Builder::new();
     builder.timer(TokioTimer::new()).header_read_timeout(header_timeout);
     let graceful = GracefulShutdown::new();
     loop {
@@ -54,35 +58,29 @@ pub async fn serve(
         };
         let _ = stream.set_nodelay(true);
         let service = TowerToHyperService::new(app.clone());
-        match &tls {
-            None => {
-                let conn = graceful.watch(builder.serve_connection(TokioIo::new(stream), service));
-                tokio::spawn(async move {
-                    if let Err(e) = conn.await {
-                        tracing::debug!(error = %e, "REST connection closed with an error");
-                    }
-                    drop(permit);
-                });
-            }
-            Some(acceptor) => {
+        let (builder, watcher, tls) = (builder.clone(), graceful.watcher(), tls.clone());
+        tokio::spawn(async move {
+            match tls {
+                None => serve_io(&builder, watcher, stream, service).await,
                 // The handshake is part of the request head: the same timeout bounds it.
-                let handshake = tokio::time::timeout(header_timeout, acceptor.accept(stream));
-                let (builder, watcher) = (builder.clone(), graceful.watcher());
-                tokio::spawn(async move {
-                    match handshake.await {
-                        Ok(Ok(tls_stream)) => {
-                            let conn = watcher.watch(builder.serve_connection(TokioIo::new(tls_stream), service));
-                            if let Err(e) = conn.await {
-                                tracing::debug!(error = %e, "REST connection closed with an error");
-                            }
-                        }
-                        Ok(Err(e)) => tracing::debug!(error = %e, "TLS handshake failed"),
-                        Err(_) => tracing::debug!("TLS handshake timed out"),
-                    }
-                    drop(permit);
-                });
+                Some(acceptor) => match tokio::time::timeout(header_timeout, acceptor.accept(stream)).await {
+                    Ok(Ok(tls_stream)) => serve_io(&builder, watcher, tls_stream, service).await,
+                    Ok(Err(e)) => tracing::debug!(error = %e, "TLS handshake failed"),
+                    Err(_) => tracing::debug!("TLS handshake timed out"),
+                },
             }
-        }
+            drop(permit);
+        });
     }
     graceful.shutdown().await;
+}
+
+/// Serves one connection (plain or TLS) until it closes or the graceful shutdown ends it.
+async fn serve_io<I>(builder: &Builder, watcher: Watcher, io: I, service: Service)
+where
+    I: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    if let Err(e) = watcher.watch(builder.serve_connection(TokioIo::new(io), service)).await {
+        tracing::debug!(error = %e, "REST connection closed with an error");
+    }
 }
