@@ -308,12 +308,9 @@ async fn train_in_process(
     })
     .await;
     // What the submission check estimated, beside what the process used (`trainer_peak_rss_bytes`).
-    let shape = memory::Shape {
-        transitions: record.transitions,
-        observation_space: record.observation_space.clone(),
-        action_space: record.action_space.clone(),
-    };
-    let estimate = memory::estimate(&job.algorithm, config, &shape).map(|e| e.total()).ok();
+    let estimate = memory::estimate(&job.algorithm, config, &record.shape())
+        .map(|e| e.total())
+        .ok();
     let res = match joined {
         Ok(Ok(mut o)) => {
             if let (Some(r), Some(e)) = (o.result.as_object_mut(), estimate) {

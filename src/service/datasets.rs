@@ -96,6 +96,17 @@ pub fn inspect_file(
     dataset::decode_within(BufReader::with_capacity(1 << 20, f), topic, limits)
 }
 
+impl DatasetRecord {
+    /// What a job's memory estimate needs to know of the dataset.
+    pub fn shape(&self) -> crate::algo::memory::Shape {
+        crate::algo::memory::Shape {
+            transitions: self.transitions,
+            observation_space: self.observation_space.clone(),
+            action_space: self.action_space.clone(),
+        }
+    }
+}
+
 fn record_of(row: &DatasetRow) -> Result<DatasetRecord, ApiError> {
     serde_json::from_str(&row.record)
         .map_err(|e| ApiError::internal(format!("stored record of {} is unreadable: {e}", row.id)))

@@ -99,8 +99,6 @@ pub fn now_ms() -> i64 {
 }
 
 impl Warden {
-    /// Validates and queues a job. Returns the record and whether it is new (false: the
-    /// idempotency key matched an earlier submission, whose record is returned).
     /// Refuses a job whose estimated memory exceeds `jobs.max_job_memory_bytes`.
     fn check_memory(
         &self,
@@ -108,13 +106,8 @@ impl Warden {
         config: &Value,
         d: &super::datasets::DatasetRecord,
     ) -> Result<(), ApiError> {
-        let shape = memory::Shape {
-            transitions: d.transitions,
-            observation_space: d.observation_space.clone(),
-            action_space: d.action_space.clone(),
-        };
         let estimate =
-            memory::estimate(algorithm, config, &shape).map_err(|e| ApiError::invalid(format!("config: {e}")))?;
+            memory::estimate(algorithm, config, &d.shape()).map_err(|e| ApiError::invalid(format!("config: {e}")))?;
         let limit = self.config.jobs.job_memory_limit();
         if estimate.total() > limit {
             return Err(ApiError::invalid(format!(
@@ -128,6 +121,8 @@ impl Warden {
         Ok(())
     }
 
+    /// Validates and queues a job. Returns the record and whether it is new (false: the
+    /// idempotency key matched an earlier submission, whose record is returned).
     pub async fn submit_job(&self, s: JobSubmission) -> Result<(JobRecord, bool), ApiError> {
         let mut config =
             registry::validate(&s.algorithm, &s.config).map_err(|e| ApiError::invalid(format!("config: {e}")))?;
