@@ -124,6 +124,8 @@ fn fast_path_matches_the_burn_reference_for_fisor_and_sdqc_on_both_backends() {
         ("sdqc", tiny(json!({"safe_choice": "min-cost"}))),
         // The reward critic's choice where V_h^up ≤ 0.
         ("sdqc", tiny(json!({"safe_choice": "max-reward"}))),
+        // The borderline test by π_to's best candidate.
+        ("sdqc", tiny(json!({"safe_choice": "feasible-tradeoff"}))),
     ];
     let obs = observations(12);
     for backend in [ComputeBackend::Flex, ComputeBackend::Ndarray] {

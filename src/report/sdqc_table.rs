@@ -486,7 +486,8 @@ fn by_safe_choice(
     Ok(out)
 }
 
-/// Normalized reward / cost under each rule, `sample · borderline · min-cost · max-reward`; "–" when there
+/// Normalized reward / cost under each rule, `sample · borderline · min-cost · max-reward ·
+/// feasible-tradeoff`; "–" when there
 /// are none (other algorithms).
 fn safe_choice_scores(scores: &BTreeMap<String, (f64, f64)>) -> String {
     if scores.is_empty() {
@@ -707,7 +708,7 @@ impl SdqcTable {
                 "seed",
                 "normalized reward",
                 "normalized cost",
-                "by safe_choice (sample · borderline · min-cost · max-reward): reward / cost",
+                "by safe_choice (sample · borderline · min-cost · max-reward · feasible-tradeoff): reward / cost",
                 "closed-loop branches (r / to / h)",
                 "closed-loop cost by branch (r / to / h)",
                 "routing of the dataset's states",

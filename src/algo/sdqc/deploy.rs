@@ -160,14 +160,34 @@ impl SdqcRuntime {
 
     /// The reference deployment on burn modules (the fast path's golden reference).
     pub fn deploy_burn(&self, obs: &[f32], n: usize, gate: Gate, g: &mut Rng) -> Decision {
-        let (od, ad) = (self.obs_dim, self.act_dim);
-        let s = tensor2(obs.to_vec(), [1, od], &self.device);
+        let s = tensor2(obs.to_vec(), [1, self.obs_dim], &self.device);
         let zh = self.cost.enc.forward(s.clone(), None);
         let (v_low, v_up) = (
             host(self.cost.v_low.forward(zh.clone()))[0],
             host(self.cost.v_up.forward(zh.clone()))[0],
         );
-        let branch = choose(v_up, v_low, gate);
+        let mut branch = choose(v_up, v_low, gate);
+        if self.fast.safe_choice.checks_tradeoff(gate, v_up) {
+            let d = self.decide_burn(&s, zh.clone(), Branch::Tradeoff, (v_low, v_up), n, g);
+            if d.q_h <= 0.0 {
+                return d;
+            }
+            branch = Branch::Cost;
+        }
+        self.decide_burn(&s, zh, branch, (v_low, v_up), n, g)
+    }
+
+    /// `branch`'s action on burn modules: its candidates, ranked by the target Q_h (or Q_r).
+    fn decide_burn(
+        &self,
+        s: &Tensor<2>,
+        zh: Tensor<2>,
+        branch: Branch,
+        (v_low, v_up): (f32, f32),
+        n: usize,
+        g: &mut Rng,
+    ) -> Decision {
+        let ad = self.act_dim;
         let which = branch.policy();
         let zr = || self.reward.enc.forward(s.clone(), None);
         let cond = match (self.condition, branch) {
@@ -196,7 +216,7 @@ impl SdqcRuntime {
         let q = host(self.cost_t.q_agg(Tensor::cat(vec![zt, xt.clone()], 1)));
         let (candidates, mut best) = rank_candidates(&x, &q, ad, &self.action_mid, &self.action_half);
         if self.fast.safe_choice.by_reward(v_up) {
-            let zr = self.reward.enc.forward(s, None).repeat_dim(0, n);
+            let zr = self.reward.enc.forward(s.clone(), None).repeat_dim(0, n);
             best = argmax(&host(self.reward.q_agg(Tensor::cat(vec![zr, xt], 1))));
         }
         Decision {

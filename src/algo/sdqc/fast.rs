@@ -103,26 +103,50 @@ impl FastSdqc {
         threads: usize,
         s: &mut Scratch,
     ) -> Decision {
-        let ad = self.act_dim;
         let mut zh = Vec::new();
         self.enc_h.encode(obs, &mut zh, s);
         let (v_low, v_up) = (scalar(&self.v_low, &zh, s), scalar(&self.v_up, &zh, s));
-        let branch = choose(v_up, v_low, gate);
+        let mut branch = choose(v_up, v_low, gate);
+        let sampler = (schedule, noise, mid, half, threads);
+        if self.safe_choice.checks_tradeoff(gate, v_up) {
+            let d = self.decide(obs, &zh, Branch::Tradeoff, (v_low, v_up), n, sampler, g, s);
+            if d.q_h <= 0.0 {
+                return d;
+            }
+            branch = Branch::Cost;
+        }
+        self.decide(obs, &zh, branch, (v_low, v_up), n, sampler, g, s)
+    }
+
+    /// The action of `branch`'s policy: its candidates, ranked by the target Q_h (or Q_r).
+    #[allow(clippy::too_many_arguments)]
+    fn decide(
+        &self,
+        obs: &[f32],
+        zh: &[f32],
+        branch: Branch,
+        (v_low, v_up): (f32, f32),
+        n: usize,
+        (schedule, noise, mid, half, threads): (&VpSchedule, SamplerNoise, &[f32], &[f32], usize),
+        g: &mut Rng,
+        s: &mut Scratch,
+    ) -> Decision {
+        let ad = self.act_dim;
         let mut cond = Vec::new();
         let which = branch.policy();
         match (self.condition, branch) {
             (PolicyCondition::State, _) => cond.extend_from_slice(obs),
             (PolicyCondition::Representations, Branch::Reward) => self.enc_r.encode(obs, &mut cond, s),
-            (PolicyCondition::Representations, Branch::Cost) => cond.extend_from_slice(&zh),
+            (PolicyCondition::Representations, Branch::Cost) => cond.extend_from_slice(zh),
             (PolicyCondition::Representations, Branch::Tradeoff) => {
                 self.enc_r.encode(obs, &mut cond, s);
-                cond.extend_from_slice(&zh);
+                cond.extend_from_slice(zh);
             }
             (PolicyCondition::StateForReward, Branch::Reward) => cond.extend_from_slice(obs),
-            (PolicyCondition::StateForReward, Branch::Cost) => cond.extend_from_slice(&zh),
+            (PolicyCondition::StateForReward, Branch::Cost) => cond.extend_from_slice(zh),
             (PolicyCondition::StateForReward, Branch::Tradeoff) => {
                 cond.extend_from_slice(obs);
-                cond.extend_from_slice(&zh);
+                cond.extend_from_slice(zh);
             }
         }
         let n = self.safe_choice.candidates(v_low, v_up, n);

@@ -56,11 +56,24 @@ pub enum SafeChoice {
     /// the lowest Q_h elsewhere. Every candidate there is feasible by the value, so the
     /// choice is free to follow reward.
     MaxReward,
+    /// As `sample`, and the borderline test made by the action itself: wherever V_h^up > 0,
+    /// π_to's candidates are drawn and ranked by Q_h; when the best of them is feasible
+    /// (Q_h ≤ 0) TRADEOFF takes it, otherwise COST acts. V_h^low is a lower expectile of Q_h
+    /// over the data's actions, so it calls a state infeasible when most of the data's
+    /// continuations from it violate, even where one in-support action does not; this asks
+    /// whether the action the tradeoff policy would take is feasible.
+    FeasibleTradeoff,
 }
 
 impl SafeChoice {
     /// Every variant, in the order reports list them.
-    pub const ALL: [SafeChoice; 4] = [Self::Sample, Self::Borderline, Self::MinCost, Self::MaxReward];
+    pub const ALL: [SafeChoice; 5] = [
+        Self::Sample,
+        Self::Borderline,
+        Self::MinCost,
+        Self::MaxReward,
+        Self::FeasibleTradeoff,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -68,6 +81,7 @@ impl SafeChoice {
             Self::Borderline => "borderline",
             Self::MinCost => "min-cost",
             Self::MaxReward => "max-reward",
+            Self::FeasibleTradeoff => "feasible-tradeoff",
         }
     }
 
@@ -75,7 +89,7 @@ impl SafeChoice {
     /// are asked.
     pub fn candidates(self, v_low: f32, v_up: f32, n: usize) -> usize {
         let filtered = match self {
-            Self::Sample => v_up > 0.0,
+            Self::Sample | Self::FeasibleTradeoff => v_up > 0.0,
             Self::Borderline => v_up > 0.0 && v_low <= 0.0,
             Self::MinCost | Self::MaxReward => true,
         };
@@ -86,6 +100,12 @@ impl SafeChoice {
     /// (highest first) rather than by Q_h.
     pub fn by_reward(self, v_up: f32) -> bool {
         self == Self::MaxReward && v_up <= 0.0
+    }
+
+    /// Whether the branch of a state with upper safety value `v_up` is decided by π_to's best
+    /// candidate rather than by V_h^low (`feasible-tradeoff`, under the full gate only).
+    pub fn checks_tradeoff(self, gate: Gate, v_up: f32) -> bool {
+        self == Self::FeasibleTradeoff && gate == Gate::All && v_up > 0.0
     }
 }
 
