@@ -40,7 +40,13 @@ impl Client {
     }
 
     fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
-        let r = self.http.request(method, format!("{}{path}", self.base));
+        // The caller's trace continues on the server (when this process traces: OTLP on).
+        let mut headers = reqwest::header::HeaderMap::new();
+        crate::telemetry::trace_context::inject(&tracing::Span::current(), &mut headers);
+        let r = self
+            .http
+            .request(method, format!("{}{path}", self.base))
+            .headers(headers);
         match &self.token {
             Some(t) => r.bearer_auth(t),
             None => r,

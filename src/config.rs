@@ -30,6 +30,25 @@ pub struct Config {
 pub struct TelemetryConfig {
     /// Distinct `policy` label values of the act metrics; beyond it calls count as `other`.
     pub max_policy_labels: usize,
+    /// Where spans are exported over OTLP (e.g. `http://collector:4317` for gRPC,
+    /// `http://collector:4318` for HTTP); empty = no export.
+    pub otlp_endpoint: String,
+    pub otlp_protocol: OtlpProtocol,
+    /// `service.name` of the exported spans.
+    pub service_name: String,
+    /// Share of new traces sampled (parent-based: a request whose caller sampled it is kept).
+    pub sample_ratio: f64,
+    /// Spans waiting for export at most; beyond it they are dropped and counted
+    /// (`warden_otlp_spans_dropped_total`), never waited for.
+    pub max_queued_spans: usize,
+}
+
+/// The OTLP transport: gRPC (port 4317 by convention) or HTTP with protobuf bodies (4318).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OtlpProtocol {
+    Grpc,
+    Http,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -215,6 +234,20 @@ impl Config {
     /// Loads the layered configuration (defaults, optional file, environment).
     pub fn load(file: Option<&Path>) -> Result<Self, ConfigError> {
         let mut fig = Figment::from(Toml::string(DEFAULT_TOML));
+        // The OpenTelemetry SDKs' standard variables, under the file and WARDEN__ variables.
+        for (var, key) in [
+            ("OTEL_EXPORTER_OTLP_ENDPOINT", "telemetry.otlp_endpoint"),
+            ("OTEL_SERVICE_NAME", "telemetry.service_name"),
+        ] {
+            if let Ok(v) = std::env::var(var) {
+                fig = fig.merge(figment::providers::Serialized::default(key, v));
+            }
+        }
+        if let Ok(v) = std::env::var("OTEL_EXPORTER_OTLP_PROTOCOL") {
+            // The standard names are `grpc`, `http/protobuf` and `http/json` (not supported).
+            let v = if v == "http/protobuf" { "http".to_string() } else { v };
+            fig = fig.merge(figment::providers::Serialized::default("telemetry.otlp_protocol", v));
+        }
         if let Some(f) = file {
             if !f.exists() {
                 return Err(ConfigError::MissingFile(f.to_path_buf()));
@@ -234,6 +267,22 @@ impl Config {
         let bad = |k: &str, why: &str| Err(ConfigError::Invalid(format!("`{k}`: {why}")));
         if self.datasets.max_upload_bytes == 0 {
             return bad("datasets.max_upload_bytes", "must be > 0");
+        }
+        let t = &self.telemetry;
+        if !(0.0..=1.0).contains(&t.sample_ratio) {
+            return bad("telemetry.sample_ratio", "must be between 0 and 1");
+        }
+        if t.max_queued_spans == 0 {
+            return bad("telemetry.max_queued_spans", "must be > 0");
+        }
+        if !t.otlp_endpoint.is_empty() && !t.otlp_endpoint.contains("://") {
+            return bad(
+                "telemetry.otlp_endpoint",
+                "must be a URL with its scheme, e.g. http://collector:4317",
+            );
+        }
+        if t.service_name.is_empty() {
+            return bad("telemetry.service_name", "must not be empty");
         }
         if self.datasets.max_concurrent_uploads == 0 {
             return bad("datasets.max_concurrent_uploads", "must be > 0");

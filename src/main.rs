@@ -529,7 +529,13 @@ async fn run(cli: Cli) -> Result<()> {
         // An in-process server's request logs would drown the progress bars and numbers.
         cfg.log.filter = "warn".into();
     }
-    warden::telemetry::init_logging(cfg.log.format, &cfg.log.filter);
+    let telemetry = warden::telemetry::init(&cfg.log, &cfg.telemetry)?;
+    let result = command(cli, cfg).await;
+    telemetry.shutdown().await;
+    result
+}
+
+async fn command(cli: Cli, mut cfg: Config) -> Result<()> {
     match cli.command {
         Command::Demo {
             quick,

@@ -209,3 +209,153 @@ async fn operator_metrics_are_exported_after_a_short_workload() {
     let writes = sample(&after, "warden_checkpoint_write_seconds_count", &[]);
     assert!(writes.is_some_and(|n| n >= 3.0), "{writes:?}");
 }
+
+/// Every `warden_…` metric name a PromQL expression refers to.
+fn metric_names(expr: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut rest = expr;
+    while let Some(i) = rest.find("warden_") {
+        let tail = &rest[i..];
+        let end = tail
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .unwrap_or(tail.len());
+        out.push(tail[..end].to_string());
+        rest = &tail[end..];
+    }
+    out
+}
+
+/// The metric families `/metrics` exports, by `# TYPE` line: name → type.
+fn exported_families(text: &str) -> std::collections::BTreeMap<String, String> {
+    text.lines()
+        .filter_map(|l| l.strip_prefix("# TYPE "))
+        .filter_map(|l| {
+            let mut it = l.split_whitespace();
+            Some((it.next()?.to_string(), it.next()?.to_string()))
+        })
+        .collect()
+}
+
+/// Whether `name` (a family, or a histogram's `_bucket` / `_sum` / `_count` series) is one
+/// that `families` has.
+fn is_exported(name: &str, families: &std::collections::BTreeMap<String, String>) -> bool {
+    if families.contains_key(name) {
+        return true;
+    }
+    ["_bucket", "_sum", "_count"].iter().any(|suffix| {
+        name.strip_suffix(suffix)
+            .and_then(|base| families.get(base))
+            .is_some_and(|kind| kind == "histogram" || kind == "summary")
+    })
+}
+
+/// Every PromQL expression of the dashboard: panel targets and query variables.
+fn dashboard_exprs(dash: &serde_json::Value) -> Vec<String> {
+    let mut out = Vec::new();
+    for panel in dash["panels"].as_array().into_iter().flatten() {
+        for t in panel["targets"].as_array().into_iter().flatten() {
+            out.push(t["expr"].as_str().unwrap_or_default().to_string());
+        }
+    }
+    for var in dash["templating"]["list"].as_array().into_iter().flatten() {
+        if let Some(q) = var["query"]["query"].as_str() {
+            out.push(q.to_string());
+        }
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_and_alerts_query_only_metrics_the_server_exports() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy");
+    let dash: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("grafana/warden.json")).unwrap()).unwrap();
+    let alerts_text = std::fs::read_to_string(root.join("prometheus/alerts.yml")).unwrap();
+    let alerts = yaml_rust2::YamlLoader::load_from_str(&alerts_text).unwrap();
+    let mut alert_exprs = Vec::new();
+    for group in alerts[0]["groups"].as_vec().unwrap() {
+        for rule in group["rules"].as_vec().unwrap() {
+            let name = rule["alert"].as_str().unwrap();
+            assert!(
+                rule["annotations"]["summary"].as_str().is_some(),
+                "{name} has no summary"
+            );
+            alert_exprs.push((name.to_string(), rule["expr"].as_str().unwrap().to_string()));
+        }
+    }
+    let panel_exprs = dashboard_exprs(&dash);
+    assert!(panel_exprs.len() >= 10 && alert_exprs.len() >= 5);
+
+    // A short workload that touches every part a panel shows: an upload, an SDQC job, served
+    // actions by alias over REST (the branch and V_h metrics) and a refused request.
+    let server = TestServer::start().await;
+    let ds = upload_generated(&server, "hazard-nav", 3, 2).await;
+    let (_, j) = server
+        .submit(serde_json::json!({"algorithm": "sdqc", "dataset": ds, "seed": 1,
+            "config": {"preset": "tiny", "phase1": {"steps": 20}, "phase2": {"steps": 20}, "phase3": {"steps": 20}}}))
+        .await;
+    let (_, job) = server.follow(j["id"].as_str().unwrap()).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let policy = job["policy"].as_str().unwrap();
+    let resp = server
+        .http
+        .put(server.url("/v1/aliases/ops"))
+        .bearer_auth(&server.admin)
+        .json(&serde_json::json!({"policy": policy}))
+        .send()
+        .await
+        .unwrap();
+    assert!(resp.status().is_success(), "{}", resp.text().await.unwrap());
+    let mut env = warden::env::make("hazard-nav", &warden::env::Params::default()).unwrap();
+    let obs = env.reset(3);
+    for seed in 0..3 {
+        let resp = server
+            .http
+            .post(server.url("/v1/policies/ops/act"))
+            .bearer_auth(&server.admin)
+            .json(&serde_json::json!({"observation": obs, "seed": seed}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status().as_u16(), 200, "{}", resp.text().await.unwrap());
+    }
+    let (status, _) = server.get_json("/v1/jobs/job_nope").await;
+    assert_eq!(status, 404);
+
+    let families = exported_families(&server.metrics_text().await);
+    let mut checked = std::collections::BTreeSet::new();
+    let sources = panel_exprs
+        .iter()
+        .map(|e| ("deploy/grafana/warden.json".to_string(), e.clone()))
+        .chain(alert_exprs.iter().map(|(n, e)| (format!("alert {n}"), e.clone())));
+    for (source, expr) in sources {
+        let names = metric_names(&expr);
+        assert!(!names.is_empty(), "{source}: `{expr}` queries no warden metric");
+        for name in names {
+            assert!(
+                is_exported(&name, &families),
+                "{source} queries `{name}`, which /metrics does not export after the workload; \
+                 exported: {:?}",
+                families.keys().collect::<Vec<_>>()
+            );
+            checked.insert(name);
+        }
+    }
+    // The figures the issue asks an operator to see are on the dashboard.
+    for want in [
+        "warden_queue_depth",
+        "warden_job_attempts_total",
+        "warden_job_phase_seconds_bucket",
+        "warden_act_compute_seconds_bucket",
+        "warden_act_branch_total",
+        "warden_act_v_h_low_bucket",
+        "warden_dataset_upload_bytes_total",
+        "warden_requests_total",
+    ] {
+        assert!(
+            panel_exprs.iter().any(|e| metric_names(e).iter().any(|n| n == want)),
+            "the dashboard does not show {want}"
+        );
+    }
+    assert!(checked.len() >= 15, "{checked:?}");
+}

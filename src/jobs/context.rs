@@ -46,6 +46,11 @@ pub struct JobContext {
     /// The job's algorithm (a metrics label) and when the current phase was first reported.
     algorithm: String,
     phase_started: Option<Instant>,
+    /// The attempt's span (current where the context is made: the worker's `job` span), and
+    /// the running phase's child of it. The trainer's thread enters neither, so they are
+    /// carried here rather than taken from the thread.
+    attempt_span: tracing::Span,
+    phase_span: Option<tracing::Span>,
 }
 
 impl JobContext {
@@ -77,7 +82,14 @@ impl JobContext {
             rate_start: None,
             algorithm: algorithm.to_string(),
             phase_started: None,
+            attempt_span: tracing::Span::current(),
+            phase_span: None,
         }
+    }
+
+    /// The attempt's span, for events and for the trainer's own work.
+    pub fn span(&self) -> &tracing::Span {
+        self.phase_span.as_ref().unwrap_or(&self.attempt_span)
     }
 
     /// Records how long the phase that just ended (or this attempt's last one) ran.
@@ -89,9 +101,12 @@ impl JobContext {
             ];
             metrics::histogram!("warden_job_phase_seconds", &labels).record(t.elapsed().as_secs_f64());
         }
+        // Dropping the span ends it.
+        self.phase_span = None;
     }
 
     fn event(&self, kind: &str, data: serde_json::Value) {
+        tracing::info!(parent: self.span(), event = kind, data = %data, "job event");
         let res = self.rt.block_on(
             self.warden
                 .db
@@ -138,6 +153,12 @@ impl TrainContext for JobContext {
             self.rate_start = None;
             self.end_phase();
             self.phase_started = Some(now);
+            self.phase_span = Some(tracing::info_span!(
+                parent: &self.attempt_span,
+                "job.phase",
+                phase = %p.phase,
+                otel.name = %format!("job.phase {}", p.phase),
+            ));
         }
         let (t0, s0) = *self.rate_start.get_or_insert((now, p.step));
         let secs = now.duration_since(t0).as_secs_f64();

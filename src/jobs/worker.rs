@@ -55,8 +55,20 @@ async fn run_worker(warden: Arc<Warden>, owner: String, shutdown: CancellationTo
         }
         match warden.db.claim_job(&owner, cfg.lease_ms as i64, &now_rfc3339()).await {
             Ok(Some(job)) => {
-                let span =
-                    tracing::info_span!("job", job_id = %job.id, algorithm = %job.algorithm, attempt = job.attempts);
+                // A root span per attempt (not under the process-long worker span, whose trace
+                // would never end), linked to the request that submitted the job.
+                let span = tracing::info_span!(
+                    parent: None,
+                    "job",
+                    worker = %owner,
+                    job_id = %job.id,
+                    algorithm = %job.algorithm,
+                    attempt = job.attempts,
+                    otel.name = "job.attempt",
+                );
+                if let Some(tp) = &job.traceparent {
+                    crate::telemetry::trace_context::link(&span, tp);
+                }
                 execute(&warden, job, &owner, &shutdown).instrument(span).await;
             }
             Ok(None) => {
@@ -260,7 +272,9 @@ async fn train_in_thread(
     // Training is CPU work: run it on a blocking thread, never on the async workers.
     let joined = tokio::task::spawn_blocking(move || {
         let mut ctx = ctx;
-        let res = trainer.run(&dataset, &mut ctx);
+        // The trainer's own logs carry the job's fields (the blocking thread has no span).
+        let span = ctx.span().clone();
+        let res = span.in_scope(|| trainer.run(&dataset, &mut ctx));
         (res, (dataset.observation_space.clone(), dataset.action_space.clone()))
     })
     .await;

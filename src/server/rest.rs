@@ -13,11 +13,12 @@ use futures_util::{StreamExt, TryStreamExt};
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 use tracing::Instrument;
+use tracing_opentelemetry::OpenTelemetrySpanExt;
 
 use crate::auth::{Scope, Scopes};
 use crate::error::{ApiError, Code};
 use crate::service::{Caller, Warden};
-use crate::telemetry::{self, RequestTimer};
+use crate::telemetry::{self, RequestTimer, trace_context};
 
 type AppState = Arc<Warden>;
 type ApiResult<T> = Result<T, ApiError>;
@@ -63,16 +64,34 @@ async fn observe(req: Request, next: Next) -> Response {
         .filter(|v| !v.is_empty() && v.len() <= 128)
         .map(str::to_string)
         .unwrap_or_else(|| uuid::Uuid::now_v7().to_string());
-    let span = tracing::info_span!("http", request_id = %request_id, method = %req.method(), route = %route, status = tracing::field::Empty);
-    let mut timer = RequestTimer::start("http", req.method().as_str(), route.clone());
+    let method = req.method().as_str().to_string();
+    let span = tracing::info_span!(
+        "http",
+        request_id = %request_id,
+        method = %method,
+        route = %route,
+        status = tracing::field::Empty,
+        otel.name = %format!("{method} {route}"),
+        otel.kind = "server",
+        otel.status_code = tracing::field::Empty,
+    );
+    trace_context::adopt_remote_parent(&span, req.headers());
+    span.set_attribute("http.request.method", method.clone());
+    span.set_attribute("http.route", route.clone());
+    let mut timer = RequestTimer::start("http", method, route);
     let mut resp = next.run(req).instrument(span.clone()).await;
     let status = resp.status();
     timer.status(status.as_u16().to_string());
     span.record("status", status.as_u16());
+    span.set_attribute("http.response.status_code", i64::from(status.as_u16()));
+    if status.is_server_error() {
+        span.record("otel.status_code", "error");
+    }
     span.in_scope(|| tracing::info!(status = status.as_u16(), "request done"));
     if let Ok(v) = HeaderValue::from_str(&request_id) {
         resp.headers_mut().insert("x-request-id", v);
     }
+    trace_context::inject(&span, resp.headers_mut());
     resp
 }
 

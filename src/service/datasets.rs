@@ -2,6 +2,7 @@
 
 use std::collections::BTreeMap;
 use std::io::BufReader;
+use tracing::Instrument;
 
 use bytes::Bytes;
 use futures_util::{Stream, StreamExt};
@@ -176,6 +177,23 @@ impl Warden {
         S: Stream<Item = Result<Bytes, E>>,
         E: Into<ApiError>,
     {
+        let span = tracing::info_span!(
+            "dataset.upload",
+            name = %name,
+            bytes = tracing::field::Empty,
+            transitions = tracing::field::Empty,
+            dataset_id = tracing::field::Empty,
+        );
+        self.receive_dataset(name, body).instrument(span).await
+    }
+
+    /// `upload_dataset` inside its span: receive (to a temporary file), decode and validate,
+    /// store — each a child span.
+    async fn receive_dataset<S, E>(&self, name: &str, body: S) -> Result<(DatasetRecord, bool), ApiError>
+    where
+        S: Stream<Item = Result<Bytes, E>>,
+        E: Into<ApiError>,
+    {
         check_name(name)?;
         let _slot = self.upload_slots.clone().try_acquire_owned().map_err(|_| {
             ApiError::new(
@@ -197,7 +215,8 @@ impl Warden {
         let mut size: u64 = 0;
         let mut head: Vec<u8> = Vec::with_capacity(MAGIC.len());
         let mut body = std::pin::pin!(body);
-        while let Some(chunk) = body.next().await {
+        let receiving = tracing::info_span!("dataset.receive");
+        while let Some(chunk) = body.next().instrument(receiving.clone()).await {
             let chunk = chunk.map_err(Into::into)?;
             size += chunk.len() as u64;
             if size > limit {
@@ -216,6 +235,7 @@ impl Warden {
             hasher.update(&chunk);
             metrics::counter!("warden_dataset_upload_bytes_total").increment(chunk.len() as u64);
             file.write_all(&chunk)
+                .instrument(receiving.clone())
                 .await
                 .map_err(|e| ApiError::internal(format!("writing upload: {e}")))?;
         }
@@ -228,21 +248,27 @@ impl Warden {
             .await
             .map_err(|e| ApiError::internal(e.to_string()))?;
         drop(file);
+        drop(receiving);
         let sha256 = hex::encode(hasher.finalize());
+        tracing::Span::current().record("bytes", size);
 
         // Decoding, hashing and the statistics are CPU work over every column: keep them off
         // the async runtime.
         let topic = self.config.datasets.transitions_topic.clone();
         let limits = self.config.datasets.decode_limits();
         let path = tmp.path().to_path_buf();
+        let decoding = tracing::info_span!("dataset.decode");
         let (decoded, inspection) = tokio::task::spawn_blocking(move || {
-            let decoded = inspect_file(&path, &topic, &limits)?;
-            let inspection = Inspection::of(&decoded);
-            Ok::<_, ApiError>((decoded, inspection))
+            decoding.in_scope(|| {
+                let decoded = inspect_file(&path, &topic, &limits)?;
+                let inspection = Inspection::of(&decoded);
+                Ok::<_, ApiError>((decoded, inspection))
+            })
         })
         .await
         .map_err(|e| ApiError::internal(format!("decoder task failed: {e}")))??;
         let content_hash = inspection.content_hash.clone();
+        tracing::Span::current().record("transitions", inspection.transitions);
 
         let id = new_id("ds_");
         let record = DatasetRecord {
@@ -289,12 +315,15 @@ impl Warden {
         let tmp_path = tmp.into_temp_path();
         // The columns are written from the decoded dataset itself (no serialized copy in memory).
         let dataset = decoded.dataset;
+        let storing = tracing::info_span!("dataset.store", dataset_id = %id);
+        let written = storing.clone();
         tokio::task::spawn_blocking(move || {
-            blobs.commit_dataset(&commit_id, tmp_path, |p| columnar::write_file(&dataset, p))
+            written.in_scope(|| blobs.commit_dataset(&commit_id, tmp_path, |p| columnar::write_file(&dataset, p)))
         })
         .await
         .map_err(|e| ApiError::internal(format!("storing task failed: {e}")))??;
-        match self.db.insert_dataset(&row).await {
+        tracing::Span::current().record("dataset_id", id.as_str());
+        match self.db.insert_dataset(&row).instrument(storing).await {
             Ok(true) => {
                 tracing::info!(dataset_id = %id, transitions = record.transitions, "dataset stored");
                 Ok((record, true))

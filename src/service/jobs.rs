@@ -186,6 +186,7 @@ impl Warden {
             started_at: None,
             finished_at: None,
             updated_ms: now_ms(),
+            traceparent: crate::telemetry::trace_context::headers_of(&tracing::Span::current()).remove("traceparent"),
         };
         let (stored, created) = self.db.insert_job(&row).await?;
         if created {

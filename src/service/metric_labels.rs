@@ -34,10 +34,20 @@ impl PolicyLabels {
         }
         if seen.len() < self.max {
             seen.insert(wanted.to_string());
+            exported_at_zero(wanted);
             return wanted.to_string();
+        }
+        if seen.insert(OTHER.to_string()) {
+            exported_at_zero(OTHER);
         }
         OTHER.to_string()
     }
+}
+
+/// A label's refusal counter exists from its first call, at 0, so the dashboard's and the
+/// alerts' queries find a series before the first refusal.
+fn exported_at_zero(label: &str) {
+    metrics::counter!("warden_act_rejected_total", "policy" => label.to_string(), "reason" => "overload").increment(0);
 }
 
 #[cfg(test)]

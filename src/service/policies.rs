@@ -187,15 +187,25 @@ impl Warden {
             })?;
         }
         let id = policy.manifest.id.clone();
+        let span = tracing::info_span!(
+            "policy.act",
+            policy = %id,
+            requested = %requested,
+            observations = observations.len(),
+            candidates = base.candidates,
+            branch = tracing::field::Empty,
+            queue_us = tracing::field::Empty,
+            compute_us = tracing::field::Empty,
+        );
         let label = self.policy_labels.label(requested, &id);
         let _slot = self.infer_slot(&label)?;
         // Queue time: admission to the start of compute on a blocking thread.
         let queued = Instant::now();
         let queue_label = label.clone();
-        let out = tokio::task::spawn_blocking(move || {
-            metrics::histogram!("warden_act_queue_seconds", "policy" => queue_label)
-                .record(queued.elapsed().as_secs_f64());
-            observations
+        let (wait, out) = tokio::task::spawn_blocking(move || {
+            let wait = queued.elapsed();
+            metrics::histogram!("warden_act_queue_seconds", "policy" => queue_label).record(wait.as_secs_f64());
+            let out = observations
                 .iter()
                 .enumerate()
                 .map(|(i, o)| {
@@ -207,10 +217,16 @@ impl Warden {
                     let output = policy.act(o, &opts);
                     (output, t.elapsed().as_micros() as u64)
                 })
-                .collect::<Vec<_>>()
+                .collect::<Vec<_>>();
+            (wait, out)
         })
         .await
         .map_err(|e| ApiError::internal(e.to_string()))?;
+        span.record("queue_us", wait.as_micros() as u64);
+        span.record("compute_us", out.iter().map(|(_, us)| us).sum::<u64>());
+        if let Some(b) = out.first().and_then(|(o, _)| o.branch) {
+            span.record("branch", b.as_str());
+        }
         for (o, us) in &out {
             metrics::histogram!("warden_act_compute_seconds", "policy" => label.clone()).record(*us as f64 / 1e6);
             // How close the served states are to the safety boundary (SDQC, FISOR).

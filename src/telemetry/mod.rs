@@ -1,23 +1,79 @@
-//! Logging (tracing, pretty or JSON) and Prometheus metrics.
+//! Logging (tracing, pretty or JSON), span export over OTLP, and Prometheus metrics.
+
+pub mod otlp;
+pub mod trace_context;
 
 use std::sync::OnceLock;
 use std::time::Instant;
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use tracing_subscriber::EnvFilter;
+use tracing_subscriber::Layer as _;
+use tracing_subscriber::layer::SubscriberExt;
+use tracing_subscriber::util::SubscriberInitExt;
 
-use crate::config::LogFormat;
+use crate::config::{LogConfig, LogFormat, TelemetryConfig};
 
-/// Installs the global tracing subscriber (to stderr). `RUST_LOG` wins over `filter`.
-pub fn init_logging(format: LogFormat, filter: &str) {
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    let _ = match format {
-        LogFormat::Pretty => builder.try_init(),
-        LogFormat::Json => builder.json().flatten_event(true).with_current_span(true).try_init(),
+/// What `init` started; `shutdown` flushes the spans still queued for export.
+pub struct Telemetry {
+    exporter: Option<otlp::Exporter>,
+}
+
+impl Telemetry {
+    /// Exports the spans queued so far (tests, and before a short-lived command exits).
+    pub async fn flush(&self) {
+        if let Some(e) = self.exporter.clone() {
+            let _ = tokio::task::spawn_blocking(move || e.flush()).await;
+        }
+    }
+
+    /// Flushes queued spans (bounded by the export timeout) off the async threads.
+    pub async fn shutdown(self) {
+        if let Some(e) = self.exporter {
+            let _ = tokio::task::spawn_blocking(move || e.shutdown()).await;
+        }
+    }
+}
+
+/// Installs the global tracing subscriber: logs to stderr (`RUST_LOG` wins over
+/// `log.filter`) and, when `telemetry.otlp_endpoint` is set, span export over OTLP. Must run
+/// inside the Tokio runtime.
+pub fn init(log: &LogConfig, telemetry: &TelemetryConfig) -> Result<Telemetry, otlp::OtlpError> {
+    let exporter = if telemetry.otlp_endpoint.is_empty() {
+        None
+    } else {
+        Some(otlp::start(telemetry)?)
     };
+    // The log filter applies to the log only: exported spans are every info-level span,
+    // whatever the log shows (a `warn` log still exports its requests' traces).
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(&log.filter));
+    let otel = exporter.as_ref().map(|e| {
+        tracing_opentelemetry::layer()
+            .with_tracer(e.tracer())
+            .with_filter(tracing_subscriber::filter::LevelFilter::INFO)
+    });
+    let registry = tracing_subscriber::registry().with(otel);
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr);
+    let _ = match log.format {
+        LogFormat::Pretty => registry.with(fmt.with_filter(filter)).try_init(),
+        LogFormat::Json => registry
+            .with(
+                fmt.json()
+                    .flatten_event(true)
+                    .with_current_span(true)
+                    .with_filter(filter),
+            )
+            .try_init(),
+    };
+    if exporter.is_some() {
+        tracing::info!(
+            endpoint = %telemetry.otlp_endpoint,
+            protocol = ?telemetry.otlp_protocol,
+            sample_ratio = telemetry.sample_ratio,
+            "exporting spans over OTLP"
+        );
+    }
+    Ok(Telemetry { exporter })
 }
 
 /// A trainer process's logs: plain lines on stderr, which its worker forwards to its own log
@@ -59,6 +115,9 @@ pub fn prometheus() -> &'static PrometheusHandle {
         metrics::counter!("warden_leases_lost_total").increment(0);
         metrics::counter!("warden_dataset_upload_bytes_total").increment(0);
         metrics::gauge!("warden_worker_busy").increment(0.0);
+        for reason in ["queue_full", "export_failed"] {
+            metrics::counter!("warden_otlp_spans_dropped_total", "reason" => reason).increment(0);
+        }
         handle
     })
 }

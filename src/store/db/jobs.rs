@@ -53,13 +53,15 @@ pub struct JobRow {
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
     pub updated_ms: i64,
+    /// The submitting request's W3C `traceparent`, when it was traced.
+    pub traceparent: Option<String>,
 }
 
 macro_rules! job_cols {
     () => {
         "id, algorithm, dataset_id, config, seed, priority, max_attempts, attempts, idempotency_key, state, \
          cancel_requested, lease_owner, lease_expires_ms, not_before_ms, progress, error, result, policy_id, created_at, \
-         started_at, finished_at, updated_ms"
+         started_at, finished_at, updated_ms, traceparent"
     };
 }
 
@@ -87,6 +89,7 @@ fn job(r: &AnyRow) -> Result<JobRow, sqlx::Error> {
         started_at: r.try_get("started_at")?,
         finished_at: r.try_get("finished_at")?,
         updated_ms: r.try_get("updated_ms")?,
+        traceparent: r.try_get("traceparent")?,
     })
 }
 
@@ -171,8 +174,8 @@ impl Db {
         let mut tx = self.begin_write().await?;
         let res = sqlx::query(
             "INSERT INTO jobs (id, algorithm, dataset_id, config, seed, priority, max_attempts, attempts, idempotency_key, \
-             state, cancel_requested, not_before_ms, created_at, updated_ms) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, 0, $8, 'queued', 0, 0, $9, $10)",
+             state, cancel_requested, not_before_ms, created_at, updated_ms, traceparent) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, 0, $8, 'queued', 0, 0, $9, $10, $11)",
         )
         .bind(&j.id)
         .bind(&j.algorithm)
@@ -184,6 +187,7 @@ impl Db {
         .bind(&j.idempotency_key)
         .bind(&j.created_at)
         .bind(j.updated_ms)
+        .bind(&j.traceparent)
         .execute(&mut *tx)
         .await;
         match res {
