@@ -423,3 +423,86 @@ async fn http_protobuf_export_arrives_and_an_unreachable_collector_costs_spans_n
     assert!(full + failed <= 200.0);
     tokio::task::spawn_blocking(move || exporter.shutdown()).await.unwrap();
 }
+
+/// A free loopback port (bound, then released for the server to take).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn log_lines_of_a_traced_request_name_its_trace() {
+    use std::io::BufRead;
+    let (endpoint, received) = grpc_receiver().await;
+    let dir = tempfile::tempdir().unwrap();
+    let (rest, grpc) = (free_port(), free_port());
+    /// Kills the server when the test ends, passing or not.
+    struct Server(std::process::Child);
+    impl Drop for Server {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_warden"))
+        .args(["serve", "--rest-addr", &format!("127.0.0.1:{rest}"), "--grpc-addr"])
+        .arg(format!("127.0.0.1:{grpc}"))
+        .arg("--data-dir")
+        .arg(dir.path())
+        .env("WARDEN__LOG__FORMAT", "json")
+        .env("WARDEN__JOBS__WORKERS", "0")
+        .env("OTEL_EXPORTER_OTLP_ENDPOINT", &endpoint)
+        .env("OTEL_SERVICE_NAME", "warden-logs")
+        .env_remove("RUST_LOG")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let _server = Server(child);
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let http = reqwest::Client::new();
+    let base = format!("http://127.0.0.1:{rest}");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while http.get(format!("{base}/readyz")).send().await.is_err() {
+        assert!(Instant::now() < deadline, "warden serve did not start");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let token = std::fs::read_to_string(dir.path().join("admin.token")).unwrap();
+    let resp = http
+        .get(format!("{base}/v1/datasets"))
+        .bearer_auth(token.trim())
+        .header("traceparent", traceparent(CLIENT_TRACE, CLIENT_SPAN))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    // The request's log line (JSON) carries the caller's trace id in its span fields.
+    let line = loop {
+        let line = tokio::time::timeout_at(deadline.into(), rx.recv())
+            .await
+            .expect("no log line of the request within 30 s")
+            .expect("the server's log ended");
+        if line.contains("request done") && line.contains("/v1/datasets") {
+            break line;
+        }
+    };
+    let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+    assert_eq!(v["span"]["trace_id"], CLIENT_TRACE, "{line}");
+    assert_eq!(v["span"]["span_id"].as_str().map(str::len), Some(16), "{line}");
+    // The standard variables configured the export: the span arrives under that service name.
+    received
+        .until("the request span of `warden serve`", |s| {
+            s.iter().any(|s| s.name == "GET /v1/datasets")
+        })
+        .await;
+    assert!(received.0.lock().unwrap().iter().any(|(svc, _)| svc == "warden-logs"));
+}

@@ -65,10 +65,13 @@ async fn run_worker(warden: Arc<Warden>, owner: String, shutdown: CancellationTo
                     algorithm = %job.algorithm,
                     attempt = job.attempts,
                     otel.name = "job.attempt",
+                    trace_id = tracing::field::Empty,
+                    span_id = tracing::field::Empty,
                 );
                 if let Some(tp) = &job.traceparent {
                     crate::telemetry::trace_context::link(&span, tp);
                 }
+                crate::telemetry::trace_context::record_ids(&span);
                 execute(&warden, job, &owner, &shutdown).instrument(span).await;
             }
             Ok(None) => {

@@ -47,8 +47,11 @@ async fn observed<T>(
         otel.name = %format!("warden.v1.{method}"),
         otel.kind = "server",
         otel.status_code = tracing::field::Empty,
+    trace_id = tracing::field::Empty,
+    span_id = tracing::field::Empty,
     );
     trace_context::adopt(&span, caller);
+    trace_context::record_ids(&span);
     let (service, rpc) = method.split_once('/').unwrap_or(("", method));
     span.set_attribute("rpc.system", "grpc");
     span.set_attribute("rpc.service", format!("warden.v1.{service}"));
@@ -445,8 +448,11 @@ impl pb::policy_service_server::PolicyService for PolicyApi {
             method = "PolicyService/ActStream",
             otel.name = "warden.v1.PolicyService/ActStream",
             otel.kind = "server",
+            trace_id = tracing::field::Empty,
+            span_id = tracing::field::Empty,
         );
         trace_context::adopt(&span, trace_context::remote(req.metadata().as_ref()));
+        trace_context::record_ids(&span);
         span.set_attribute("rpc.system", "grpc");
         span.set_attribute("rpc.service", "warden.v1.PolicyService");
         span.set_attribute("rpc.method", "ActStream");

@@ -61,3 +61,14 @@ pub fn link(span: &tracing::Span, traceparent: &str) {
         span.add_link(sc);
     }
 }
+
+/// Records the span's trace and span ids in its `trace_id` / `span_id` fields (declared
+/// empty), so the log lines inside it name the trace they belong to. Nothing without export.
+pub fn record_ids(span: &tracing::Span) {
+    let cx = span.context();
+    let sc = cx.span().span_context().clone();
+    if sc.is_valid() {
+        span.record("trace_id", sc.trace_id().to_string());
+        span.record("span_id", sc.span_id().to_string());
+    }
+}
