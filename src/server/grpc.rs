@@ -31,6 +31,11 @@ fn auth_header<T>(req: &Request<T>) -> Option<String> {
         .map(str::to_string)
 }
 
+/// The caller's trace context, from the request's metadata.
+fn caller<T>(req: &Request<T>) -> Option<opentelemetry::Context> {
+    trace_context::remote(req.metadata().as_ref())
+}
+
 /// Runs one RPC inside a span with a request id (a child of the caller's trace when its
 /// metadata carries `traceparent`), recording its count and latency; the reply's metadata
 /// names the trace.
@@ -134,75 +139,60 @@ pub fn dataset_pb(r: &DatasetRecord) -> pb::Dataset {
 #[tonic::async_trait]
 impl DatasetService for DatasetApi {
     async fn upload(&self, req: Request<Streaming<pb::UploadChunk>>) -> Result<Response<pb::UploadReply>, Status> {
-        observed(
-            "DatasetService/Upload",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Write).await?;
-                let mut stream = req.into_inner();
-                let first = stream.message().await?.ok_or_else(|| {
-                    Status::invalid_argument("empty upload stream: the first chunk must carry `name`")
-                })?;
-                if first.name.is_empty() {
-                    return Err(Status::invalid_argument("the first UploadChunk must set `name`"));
-                }
-                let name = first.name.clone();
-                let body = futures_util::stream::once(async move { Ok::<_, ApiError>(bytes::Bytes::from(first.data)) })
-                    .chain(stream.map(|c| {
-                        c.map(|c| bytes::Bytes::from(c.data))
-                            .map_err(|s| ApiError::invalid(format!("upload stream: {}", s.message())))
-                    }));
-                let (record, created) = self.warden.upload_dataset(&name, body).await?;
-                Ok(Response::new(pb::UploadReply {
-                    dataset: Some(dataset_pb(&record)),
-                    created,
-                }))
-            },
-        )
+        observed("DatasetService/Upload", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Write).await?;
+            let mut stream = req.into_inner();
+            let first = stream
+                .message()
+                .await?
+                .ok_or_else(|| Status::invalid_argument("empty upload stream: the first chunk must carry `name`"))?;
+            if first.name.is_empty() {
+                return Err(Status::invalid_argument("the first UploadChunk must set `name`"));
+            }
+            let name = first.name.clone();
+            let body = futures_util::stream::once(async move { Ok::<_, ApiError>(bytes::Bytes::from(first.data)) })
+                .chain(stream.map(|c| {
+                    c.map(|c| bytes::Bytes::from(c.data))
+                        .map_err(|s| ApiError::invalid(format!("upload stream: {}", s.message())))
+                }));
+            let (record, created) = self.warden.upload_dataset(&name, body).await?;
+            Ok(Response::new(pb::UploadReply {
+                dataset: Some(dataset_pb(&record)),
+                created,
+            }))
+        })
         .await
     }
 
     async fn get(&self, req: Request<pb::GetDatasetRequest>) -> Result<Response<pb::Dataset>, Status> {
-        observed(
-            "DatasetService/Get",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Read).await?;
-                let r = self.warden.get_dataset(&req.get_ref().id).await?;
-                Ok(Response::new(dataset_pb(&r)))
-            },
-        )
+        observed("DatasetService/Get", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            let r = self.warden.get_dataset(&req.get_ref().id).await?;
+            Ok(Response::new(dataset_pb(&r)))
+        })
         .await
     }
 
     async fn list(&self, req: Request<pb::ListDatasetsRequest>) -> Result<Response<pb::ListDatasetsReply>, Status> {
-        observed(
-            "DatasetService/List",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Read).await?;
-                let r = req.get_ref();
-                let limit = (r.limit > 0).then_some(r.limit);
-                let (records, next) = self.warden.list_datasets(limit, Some(&r.cursor)).await?;
-                Ok(Response::new(pb::ListDatasetsReply {
-                    datasets: records.iter().map(dataset_pb).collect(),
-                    next_cursor: next.unwrap_or_default(),
-                }))
-            },
-        )
+        observed("DatasetService/List", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            let r = req.get_ref();
+            let limit = (r.limit > 0).then_some(r.limit);
+            let (records, next) = self.warden.list_datasets(limit, Some(&r.cursor)).await?;
+            Ok(Response::new(pb::ListDatasetsReply {
+                datasets: records.iter().map(dataset_pb).collect(),
+                next_cursor: next.unwrap_or_default(),
+            }))
+        })
         .await
     }
 
     async fn delete(&self, req: Request<pb::DeleteDatasetRequest>) -> Result<Response<pb::DeleteDatasetReply>, Status> {
-        observed(
-            "DatasetService/Delete",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Admin).await?;
-                self.warden.delete_dataset(&req.get_ref().id).await?;
-                Ok(Response::new(pb::DeleteDatasetReply {}))
-            },
-        )
+        observed("DatasetService/Delete", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Admin).await?;
+            self.warden.delete_dataset(&req.get_ref().id).await?;
+            Ok(Response::new(pb::DeleteDatasetReply {}))
+        })
         .await
     }
 }
@@ -234,87 +224,71 @@ type JobEventStream = std::pin::Pin<Box<dyn futures_util::Stream<Item = Result<p
 #[tonic::async_trait]
 impl pb::job_service_server::JobService for JobApi {
     async fn submit(&self, req: Request<pb::SubmitJobRequest>) -> Result<Response<pb::Job>, Status> {
-        observed(
-            "JobService/Submit",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Write).await?;
-                let r = req.into_inner();
-                let config = if r.config_json.trim().is_empty() {
-                    serde_json::Value::Null
-                } else {
-                    serde_json::from_str(&r.config_json)
-                        .map_err(|e| Status::invalid_argument(format!("config_json: {e}")))?
-                };
-                let sub = crate::service::jobs::JobSubmission {
-                    algorithm: r.algorithm,
-                    dataset: r.dataset,
-                    config,
-                    seed: r.seed,
-                    priority: r.priority,
-                    max_attempts: r.max_attempts,
-                    idempotency_key: r.idempotency_key,
-                };
-                let (job, created) = self.warden.submit_job(sub).await?;
-                Ok(Response::new(job_pb(&job, created)))
-            },
-        )
+        observed("JobService/Submit", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Write).await?;
+            let r = req.into_inner();
+            let config = if r.config_json.trim().is_empty() {
+                serde_json::Value::Null
+            } else {
+                serde_json::from_str(&r.config_json)
+                    .map_err(|e| Status::invalid_argument(format!("config_json: {e}")))?
+            };
+            let sub = crate::service::jobs::JobSubmission {
+                algorithm: r.algorithm,
+                dataset: r.dataset,
+                config,
+                seed: r.seed,
+                priority: r.priority,
+                max_attempts: r.max_attempts,
+                idempotency_key: r.idempotency_key,
+            };
+            let (job, created) = self.warden.submit_job(sub).await?;
+            Ok(Response::new(job_pb(&job, created)))
+        })
         .await
     }
 
     async fn get(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
-        observed(
-            "JobService/Get",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Read).await?;
-                Ok(Response::new(job_pb(
-                    &self.warden.get_job(&req.get_ref().id).await?,
-                    false,
-                )))
-            },
-        )
+        observed("JobService/Get", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            Ok(Response::new(job_pb(
+                &self.warden.get_job(&req.get_ref().id).await?,
+                false,
+            )))
+        })
         .await
     }
 
     async fn list(&self, req: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsReply>, Status> {
-        observed(
-            "JobService/List",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Read).await?;
-                let r = req.into_inner();
-                let nonempty = |s: String| (!s.is_empty()).then_some(s);
-                let (jobs, next) = self
-                    .warden
-                    .list_jobs(
-                        nonempty(r.state),
-                        nonempty(r.algorithm),
-                        (r.limit > 0).then_some(r.limit),
-                        nonempty(r.cursor),
-                    )
-                    .await?;
-                Ok(Response::new(pb::ListJobsReply {
-                    jobs: jobs.iter().map(|j| job_pb(j, false)).collect(),
-                    next_cursor: next.unwrap_or_default(),
-                }))
-            },
-        )
+        observed("JobService/List", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            let r = req.into_inner();
+            let nonempty = |s: String| (!s.is_empty()).then_some(s);
+            let (jobs, next) = self
+                .warden
+                .list_jobs(
+                    nonempty(r.state),
+                    nonempty(r.algorithm),
+                    (r.limit > 0).then_some(r.limit),
+                    nonempty(r.cursor),
+                )
+                .await?;
+            Ok(Response::new(pb::ListJobsReply {
+                jobs: jobs.iter().map(|j| job_pb(j, false)).collect(),
+                next_cursor: next.unwrap_or_default(),
+            }))
+        })
         .await
     }
 
     async fn cancel(&self, req: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {
-        observed(
-            "JobService/Cancel",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Write).await?;
-                Ok(Response::new(job_pb(
-                    &self.warden.cancel_job(&req.get_ref().id).await?,
-                    false,
-                )))
-            },
-        )
+        observed("JobService/Cancel", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Write).await?;
+            Ok(Response::new(job_pb(
+                &self.warden.cancel_job(&req.get_ref().id).await?,
+                false,
+            )))
+        })
         .await
     }
 
@@ -322,34 +296,30 @@ impl pb::job_service_server::JobService for JobApi {
 
     async fn watch_job(&self, req: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {
         use crate::service::jobs::WatchItem;
-        observed(
-            "JobService/WatchJob",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Read).await?;
-                let header = auth_header(&req);
-                let r = req.into_inner();
-                self.warden.get_job(&r.id).await?;
-                let events = Box::pin(self.warden.watch_job(r.id, r.after_event)?);
-                let guarded = self.warden.while_authorized(header, Scope::Read, events);
-                let stream = guarded.map(|item| match item {
-                    Ok(WatchItem::Event(e)) => Ok(pb::JobEvent {
-                        id: e.id,
-                        kind: e.kind,
-                        data_json: e.data,
-                        at: e.at,
-                    }),
-                    Ok(WatchItem::End(j)) => Ok(pb::JobEvent {
-                        id: 0,
-                        kind: "end".into(),
-                        data_json: serde_json::to_string(&j).unwrap_or_default(),
-                        at: crate::store::now_rfc3339(),
-                    }),
-                    Err(e) => Err(Status::from(e)),
-                });
-                Ok(Response::new(Box::pin(stream) as JobEventStream))
-            },
-        )
+        observed("JobService/WatchJob", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Read).await?;
+            let header = auth_header(&req);
+            let r = req.into_inner();
+            self.warden.get_job(&r.id).await?;
+            let events = Box::pin(self.warden.watch_job(r.id, r.after_event)?);
+            let guarded = self.warden.while_authorized(header, Scope::Read, events);
+            let stream = guarded.map(|item| match item {
+                Ok(WatchItem::Event(e)) => Ok(pb::JobEvent {
+                    id: e.id,
+                    kind: e.kind,
+                    data_json: e.data,
+                    at: e.at,
+                }),
+                Ok(WatchItem::End(j)) => Ok(pb::JobEvent {
+                    id: 0,
+                    kind: "end".into(),
+                    data_json: serde_json::to_string(&j).unwrap_or_default(),
+                    at: crate::store::now_rfc3339(),
+                }),
+                Err(e) => Err(Status::from(e)),
+            });
+            Ok(Response::new(Box::pin(stream) as JobEventStream))
+        })
         .await
     }
 }
@@ -399,40 +369,32 @@ type ActStreamOut = std::pin::Pin<Box<dyn futures_util::Stream<Item = Result<pb:
 #[tonic::async_trait]
 impl pb::policy_service_server::PolicyService for PolicyApi {
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActReply>, Status> {
-        observed(
-            "PolicyService/Act",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Infer).await?;
-                let r = req.into_inner();
-                let served = self
-                    .warden
-                    .act(&r.policy, r.observation, &act_options(r.options))
-                    .await?;
-                Ok(Response::new(act_reply(&served)))
-            },
-        )
+        observed("PolicyService/Act", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Infer).await?;
+            let r = req.into_inner();
+            let served = self
+                .warden
+                .act(&r.policy, r.observation, &act_options(r.options))
+                .await?;
+            Ok(Response::new(act_reply(&served)))
+        })
         .await
     }
 
     async fn act_batch(&self, req: Request<pb::ActBatchRequest>) -> Result<Response<pb::ActBatchReply>, Status> {
-        observed(
-            "PolicyService/ActBatch",
-            trace_context::remote(req.metadata().as_ref()),
-            async {
-                authorize(&self.warden, &req, Scope::Infer).await?;
-                let r = req.into_inner();
-                let policy = self.warden.policy_runtime(&r.policy).await?;
-                let obs: Vec<Vec<f32>> = r.observations.into_iter().map(|o| o.values).collect();
-                let served = self
-                    .warden
-                    .act_with(&r.policy, policy, obs, &act_options(r.options))
-                    .await?;
-                Ok(Response::new(pb::ActBatchReply {
-                    replies: served.iter().map(act_reply).collect(),
-                }))
-            },
-        )
+        observed("PolicyService/ActBatch", caller(&req), async {
+            authorize(&self.warden, &req, Scope::Infer).await?;
+            let r = req.into_inner();
+            let policy = self.warden.policy_runtime(&r.policy).await?;
+            let obs: Vec<Vec<f32>> = r.observations.into_iter().map(|o| o.values).collect();
+            let served = self
+                .warden
+                .act_with(&r.policy, policy, obs, &act_options(r.options))
+                .await?;
+            Ok(Response::new(pb::ActBatchReply {
+                replies: served.iter().map(act_reply).collect(),
+            }))
+        })
         .await
     }
 
@@ -451,7 +413,7 @@ impl pb::policy_service_server::PolicyService for PolicyApi {
             trace_id = tracing::field::Empty,
             span_id = tracing::field::Empty,
         );
-        trace_context::adopt(&span, trace_context::remote(req.metadata().as_ref()));
+        trace_context::adopt(&span, caller(&req));
         trace_context::record_ids(&span);
         span.set_attribute("rpc.system", "grpc");
         span.set_attribute("rpc.service", "warden.v1.PolicyService");
