@@ -229,7 +229,11 @@ fn sdqc_table_report_takes_algorithms_and_config_overrides() {
         // evaluation.
         let rules = r["safe_choices"].as_object().unwrap();
         let names: Vec<&str> = rules.keys().map(String::as_str).collect();
-        assert_eq!(names, ["borderline", "max-reward", "min-cost", "sample"], "{r}");
+        assert_eq!(
+            names,
+            ["borderline", "feasible-tradeoff", "max-reward", "min-cost", "sample"],
+            "{r}"
+        );
         assert_eq!(rules["sample"][1], r["normalized_cost"], "{r}");
         assert_eq!(rules["min-cost"], r["min_cost_filter"], "{r}");
         // The training's representation probe rides along: hazard-nav's 34 observation dims.
