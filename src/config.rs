@@ -268,22 +268,6 @@ impl Config {
         if self.datasets.max_upload_bytes == 0 {
             return bad("datasets.max_upload_bytes", "must be > 0");
         }
-        let t = &self.telemetry;
-        if !(0.0..=1.0).contains(&t.sample_ratio) {
-            return bad("telemetry.sample_ratio", "must be between 0 and 1");
-        }
-        if t.max_queued_spans == 0 {
-            return bad("telemetry.max_queued_spans", "must be > 0");
-        }
-        if !t.otlp_endpoint.is_empty() && !t.otlp_endpoint.contains("://") {
-            return bad(
-                "telemetry.otlp_endpoint",
-                "must be a URL with its scheme, e.g. http://collector:4317",
-            );
-        }
-        if t.service_name.is_empty() {
-            return bad("telemetry.service_name", "must not be empty");
-        }
         if self.datasets.max_concurrent_uploads == 0 {
             return bad("datasets.max_concurrent_uploads", "must be > 0");
         }
@@ -328,6 +312,22 @@ impl Config {
         }
         if tracing_subscriber::EnvFilter::try_new(&self.log.filter).is_err() {
             return bad("log.filter", "not a valid tracing filter (RUST_LOG syntax)");
+        }
+        let t = &self.telemetry;
+        if !(0.0..=1.0).contains(&t.sample_ratio) {
+            return bad("telemetry.sample_ratio", "must be between 0 and 1");
+        }
+        if t.max_queued_spans == 0 {
+            return bad("telemetry.max_queued_spans", "must be > 0");
+        }
+        if !t.otlp_endpoint.is_empty() && !t.otlp_endpoint.contains("://") {
+            return bad(
+                "telemetry.otlp_endpoint",
+                "must be a URL with its scheme, e.g. http://collector:4317",
+            );
+        }
+        if t.service_name.is_empty() {
+            return bad("telemetry.service_name", "must not be empty");
         }
         Ok(())
     }

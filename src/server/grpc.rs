@@ -36,6 +36,28 @@ fn caller<T>(req: &Request<T>) -> Option<opentelemetry::Context> {
     trace_context::remote(req.metadata().as_ref())
 }
 
+/// The server span of one RPC (`method` is `Service/Method`): a request id, the semantic
+/// convention attributes, and the caller's trace as parent.
+fn rpc_span(method: &'static str, caller: Option<opentelemetry::Context>) -> tracing::Span {
+    let span = tracing::info_span!(
+        "grpc",
+        request_id = %uuid::Uuid::now_v7(),
+        method,
+        otel.name = %format!("warden.v1.{method}"),
+        otel.kind = "server",
+        otel.status_code = tracing::field::Empty,
+        trace_id = tracing::field::Empty,
+        span_id = tracing::field::Empty,
+    );
+    trace_context::adopt(&span, caller);
+    trace_context::record_ids(&span);
+    let (service, rpc) = method.split_once('/').unwrap_or(("", method));
+    span.set_attribute("rpc.system", "grpc");
+    span.set_attribute("rpc.service", format!("warden.v1.{service}"));
+    span.set_attribute("rpc.method", rpc.to_string());
+    span
+}
+
 /// Runs one RPC inside a span with a request id (a child of the caller's trace when its
 /// metadata carries `traceparent`), recording its count and latency; the reply's metadata
 /// names the trace.
@@ -44,23 +66,7 @@ async fn observed<T>(
     caller: Option<opentelemetry::Context>,
     fut: impl Future<Output = Result<Response<T>, Status>>,
 ) -> Result<Response<T>, Status> {
-    let request_id = uuid::Uuid::now_v7().to_string();
-    let span = tracing::info_span!(
-        "grpc",
-        request_id = %request_id,
-        method,
-        otel.name = %format!("warden.v1.{method}"),
-        otel.kind = "server",
-        otel.status_code = tracing::field::Empty,
-    trace_id = tracing::field::Empty,
-    span_id = tracing::field::Empty,
-    );
-    trace_context::adopt(&span, caller);
-    trace_context::record_ids(&span);
-    let (service, rpc) = method.split_once('/').unwrap_or(("", method));
-    span.set_attribute("rpc.system", "grpc");
-    span.set_attribute("rpc.service", format!("warden.v1.{service}"));
-    span.set_attribute("rpc.method", rpc.to_string());
+    let span = rpc_span(method, caller);
     let mut timer = RequestTimer::start("grpc", "POST", method);
     let mut res = fut.instrument(span.clone()).await;
     let code = match &res {
@@ -404,20 +410,7 @@ impl pb::policy_service_server::PolicyService for PolicyApi {
         &self,
         req: Request<Streaming<pb::ActRequest>>,
     ) -> Result<Response<Self::ActStreamStream>, Status> {
-        let span = tracing::info_span!(
-            "grpc",
-            request_id = %uuid::Uuid::now_v7(),
-            method = "PolicyService/ActStream",
-            otel.name = "warden.v1.PolicyService/ActStream",
-            otel.kind = "server",
-            trace_id = tracing::field::Empty,
-            span_id = tracing::field::Empty,
-        );
-        trace_context::adopt(&span, caller(&req));
-        trace_context::record_ids(&span);
-        span.set_attribute("rpc.system", "grpc");
-        span.set_attribute("rpc.service", "warden.v1.PolicyService");
-        span.set_attribute("rpc.method", "ActStream");
+        let span = rpc_span("PolicyService/ActStream", caller(&req));
         authorize(&self.warden, &req, Scope::Infer)
             .instrument(span.clone())
             .await?;

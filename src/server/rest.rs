@@ -74,10 +74,10 @@ async fn observe(req: Request, next: Next) -> Response {
         otel.name = %format!("{method} {route}"),
         otel.kind = "server",
         otel.status_code = tracing::field::Empty,
-    trace_id = tracing::field::Empty,
-    span_id = tracing::field::Empty,
+        trace_id = tracing::field::Empty,
+        span_id = tracing::field::Empty,
     );
-    trace_context::adopt_remote_parent(&span, req.headers());
+    trace_context::adopt(&span, trace_context::remote(req.headers()));
     trace_context::record_ids(&span);
     span.set_attribute("http.request.method", method.clone());
     span.set_attribute("http.route", route.clone());

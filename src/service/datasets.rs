@@ -2,13 +2,13 @@
 
 use std::collections::BTreeMap;
 use std::io::BufReader;
-use tracing::Instrument;
 
 use bytes::Bytes;
 use futures_util::{Stream, StreamExt};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
+use tracing::Instrument;
 
 use super::Warden;
 use crate::dataset::{self, Dataset, Space, Summary, columnar, decode::MAGIC};

@@ -20,7 +20,7 @@ pub struct Telemetry {
 }
 
 impl Telemetry {
-    /// Exports the spans queued so far (tests, and before a short-lived command exits).
+    /// Exports the spans queued so far (the tests wait on it; `shutdown` flushes at exit).
     pub async fn flush(&self) {
         if let Some(e) = self.exporter.clone() {
             let _ = tokio::task::spawn_blocking(move || e.flush()).await;

@@ -26,11 +26,6 @@ pub fn adopt(span: &tracing::Span, remote: Option<opentelemetry::Context>) {
     }
 }
 
-/// `adopt` with the context read from `headers`.
-pub fn adopt_remote_parent(span: &tracing::Span, headers: &http::HeaderMap) {
-    adopt(span, remote(headers));
-}
-
 /// The `traceparent` (and `tracestate`) of `span`, as headers; empty when the span is not
 /// traced (export off).
 pub fn headers_of(span: &tracing::Span) -> HashMap<String, String> {
