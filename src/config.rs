@@ -41,6 +41,9 @@ pub struct TelemetryConfig {
     /// Spans waiting for export at most; beyond it they are dropped and counted
     /// (`warden_otlp_spans_dropped_total`), never waited for.
     pub max_queued_spans: usize,
+    /// Share of an ActStream's steps traced as `policy.act` children of the stream's span (the
+    /// first step always); the stream span counts every step.
+    pub stream_step_ratio: f64,
 }
 
 /// The OTLP transport: gRPC (port 4317 by convention) or HTTP with protobuf bodies (4318).
@@ -316,6 +319,9 @@ impl Config {
         let t = &self.telemetry;
         if !(0.0..=1.0).contains(&t.sample_ratio) {
             return bad("telemetry.sample_ratio", "must be between 0 and 1");
+        }
+        if !(0.0..=1.0).contains(&t.stream_step_ratio) {
+            return bad("telemetry.stream_step_ratio", "must be between 0 and 1");
         }
         if t.max_queued_spans == 0 {
             return bad("telemetry.max_queued_spans", "must be > 0");

@@ -482,11 +482,13 @@ enum TokenCmd {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     if matches!(cli.command, Command::Trainer) {
-        // A worker's trainer process: synchronous, no runtime, no config of its own.
-        warden::telemetry::init_trainer_logging();
+        // A worker's trainer process: synchronous, no config of its own (its job says where
+        // its spans go, and it installs its logging once it has read it).
         return match warden::jobs::child::run() {
             Ok(()) => std::process::ExitCode::SUCCESS,
             Err(e) => {
+                // Logging is not installed yet when the job itself could not be read.
+                drop(warden::telemetry::init_trainer(None));
                 tracing::error!("trainer process: {e}");
                 std::process::ExitCode::FAILURE
             }

@@ -79,6 +79,7 @@ fn tree(spans: &[Span]) -> String {
             "http.response.status_code",
             "branch",
             "rpc.grpc.status_code",
+            "steps",
         ];
         let shown: Vec<String> = keys
             .iter()
@@ -198,8 +199,15 @@ async fn spans_reach_the_collector_with_the_callers_trace_and_the_job_phases() {
     let (endpoint, received) = grpc_receiver().await;
     let mut log = warden::config::Config::load(None).unwrap().log;
     log.filter = "info".into();
-    let telemetry = warden::telemetry::init(&log, &telemetry(&endpoint, OtlpProtocol::Grpc, "warden-test")).unwrap();
-    let server = TestServer::start().await;
+    let exported = telemetry(&endpoint, OtlpProtocol::Grpc, "warden-test");
+    let telemetry = warden::telemetry::init(&log, &exported).unwrap();
+    // The trainer in a process of its own, with a stream step traced in two.
+    let server = TestServer::start_with(move |c| {
+        c.jobs.isolation = warden::config::Isolation::Process;
+        c.telemetry = exported;
+        c.telemetry.stream_step_ratio = 0.5;
+    })
+    .await;
 
     // An upload and a job submission, both carrying the client's trace.
     let parent = traceparent(CLIENT_TRACE, CLIENT_SPAN);
@@ -254,7 +262,7 @@ async fn spans_reach_the_collector_with_the_callers_trace_and_the_job_phases() {
     // One ActStream episode under another client trace.
     let mut env = warden::env::make("hazard-nav", &warden::env::Params::default()).unwrap();
     let obs = env.reset(5);
-    let steps: Vec<pb::ActRequest> = (0..3)
+    let steps: Vec<pb::ActRequest> = (0..5)
         .map(|_| pb::ActRequest {
             policy: policy.clone(),
             observation: obs.clone(),
@@ -275,7 +283,7 @@ async fn spans_reach_the_collector_with_the_callers_trace_and_the_job_phases() {
         assert!(!r.branch.is_empty());
         n += 1;
     }
-    assert_eq!(n, 3);
+    assert_eq!(n, 5);
     drop(replies);
     telemetry.flush().await;
 
@@ -287,6 +295,7 @@ async fn spans_reach_the_collector_with_the_callers_trace_and_the_job_phases() {
                 && names.contains(&"job.attempt")
                 && names.iter().filter(|n| n.starts_with("job.phase")).count() >= 4
                 && names.iter().filter(|n| **n == "policy.act").count() >= 3
+                && names.contains(&"trainer.process")
                 && names.contains(&"warden.v1.PolicyService/ActStream")
         })
         .await;
@@ -344,6 +353,19 @@ async fn spans_reach_the_collector_with_the_callers_trace_and_the_job_phases() {
     for want in ["behaviour", "behaviour-actions", "critics", "policies"] {
         assert!(phases.iter().any(|p| p == want), "{want} in {phases:?}");
     }
+    // The trainer process's own spans, exported by that process, under the attempt.
+    let process = named("trainer.process")
+        .into_iter()
+        .find(|s| s.trace_id == attempt.trace_id)
+        .expect("the trainer process exports its span into the attempt's trace");
+    assert_eq!(hex(&process.parent_span_id), hex(&attempt.span_id));
+    assert_eq!(attr(process, "job_id").as_deref(), Some(job_id.as_str()));
+    assert!(attr(process, "process.pid").is_some() && attr(process, "peak_rss_bytes").is_some());
+    let load = named("trainer.load_dataset")
+        .into_iter()
+        .find(|s| s.trace_id == attempt.trace_id)
+        .expect("loading the dataset in the trainer process is a span");
+    assert_eq!(hex(&load.parent_span_id), hex(&process.span_id));
     assert!(
         spans
             .iter()
@@ -358,11 +380,12 @@ async fn spans_reach_the_collector_with_the_callers_trace_and_the_job_phases() {
     assert_eq!(hex(&stream.trace_id), STREAM_TRACE);
     assert_eq!(hex(&stream.parent_span_id), STREAM_SPAN);
     assert_eq!(attr(stream, "rpc.system").as_deref(), Some("grpc"));
+    assert_eq!(attr(stream, "steps").as_deref(), Some("5"));
     let acts: Vec<&Span> = named("policy.act")
         .into_iter()
         .filter(|s| s.parent_span_id == stream.span_id)
         .collect();
-    assert_eq!(acts.len(), 3);
+    assert_eq!(acts.len(), 3, "steps 0, 2 and 4 of 5 at stream_step_ratio 0.5");
     for a in acts {
         assert_eq!(attr(a, "policy").as_deref(), Some(policy.as_str()));
         assert!(

@@ -5,7 +5,7 @@
 
 use std::io::{BufReader, BufWriter, Stdout};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::mpsc;
 
 use super::context::stop_of;
@@ -81,18 +81,34 @@ impl TrainContext for PipeContext {
 pub fn run() -> Result<(), String> {
     let mut input = BufReader::new(std::io::stdin());
     let spec: StartSpec = match read_frame(&mut input) {
-        Ok(Some((ToChild::Start(spec), _))) => spec,
+        Ok(Some((ToChild::Start(spec), _))) => *spec,
         Ok(other) => return Err(format!("expected the job first, got {other:?}")),
         Err(e) => return Err(format!("reading the job: {e}")),
     };
+    let telemetry = crate::telemetry::init_trainer(spec.trace.as_ref().map(|t| &t.telemetry));
+    let result = run_job(spec, input, &telemetry);
+    // Spans are flushed before the process exits (an orphaned trainer exits without them).
+    telemetry.shutdown();
+    result
+}
+
+fn run_job(
+    spec: StartSpec,
+    mut input: BufReader<std::io::Stdin>,
+    telemetry: &crate::telemetry::TrainerTelemetry,
+) -> Result<(), String> {
     if let Some(limit) = spec.address_space_limit {
         // Past this, allocations fail here (and abort this process), not on the worker's host.
         rlimit::setrlimit(rlimit::Resource::AS, limit, limit).map_err(|e| format!("setting the memory limit: {e}"))?;
     }
     let stop = Arc::new(AtomicU8::new(0));
+    // Set once the outcome is sent: the worker then closes the pipe, and this process still
+    // has its spans to flush.
+    let answered = Arc::new(AtomicBool::new(false));
     let (tx, replies) = mpsc::channel();
     {
         let stop = stop.clone();
+        let answered = answered.clone();
         std::thread::spawn(move || {
             loop {
                 match read_frame::<ToChild>(&mut input) {
@@ -102,13 +118,28 @@ pub fn run() -> Result<(), String> {
                             return;
                         }
                     }
+                    Ok(None) | Err(_) if answered.load(Ordering::SeqCst) => return,
                     // The worker is gone: nothing this process computes can be stored.
                     Ok(None) | Err(_) => std::process::exit(ORPHANED),
                 }
             }
         });
     }
-    let _span = tracing::info_span!("trainer", job_id = %spec.job_id, algorithm = %spec.algorithm).entered();
+    // Under the worker's attempt span when it is traced: the process's own share of the attempt.
+    let span = tracing::info_span!(
+        "trainer",
+        job_id = %spec.job_id,
+        algorithm = %spec.algorithm,
+        attempt = spec.attempt,
+        otel.name = "trainer.process",
+        process.pid = std::process::id(),
+        peak_rss_bytes = tracing::field::Empty,
+        otel.status_code = tracing::field::Empty,
+    );
+    if let Some(t) = &spec.trace {
+        telemetry.adopt(&span, &t.context);
+    }
+    let _span = span.enter();
     let mut ctx = PipeContext {
         out: BufWriter::new(std::io::stdout()),
         replies,
@@ -117,6 +148,15 @@ pub fn run() -> Result<(), String> {
         attempt: spec.attempt,
     };
     let outcome = train(&spec, &mut ctx);
+    if let Some(rss) = peak_rss_bytes() {
+        span.record("peak_rss_bytes", rss);
+    }
+    if let Err(e) = &outcome {
+        span.record("otel.status_code", "error");
+        tracing::warn!(error = %e, "training failed");
+    }
+    // Before the last frame: the worker closes the pipe as soon as it has it.
+    answered.store(true, Ordering::SeqCst);
     let sent = match outcome {
         Ok(o) => o
             .artifact
@@ -140,7 +180,9 @@ pub fn run() -> Result<(), String> {
 
 fn train(spec: &StartSpec, ctx: &mut PipeContext) -> Result<crate::algo::TrainOutcome, TrainError> {
     let trainer = registry::trainer(&spec.algorithm, &spec.config, spec.seed).map_err(TrainError::Config)?;
-    let dataset = columnar::load(&spec.dataset).map_err(|e| TrainError::Data(e.to_string()))?;
+    let dataset = tracing::info_span!("trainer.load_dataset")
+        .in_scope(|| columnar::load(&spec.dataset))
+        .map_err(|e| TrainError::Data(e.to_string()))?;
     trainer.run(&dataset, ctx)
 }
 

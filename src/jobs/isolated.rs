@@ -51,7 +51,7 @@ pub fn run(program: &str, spec: StartSpec, ctx: &mut JobContext) -> Result<Train
     let done = Arc::new(AtomicBool::new(false));
     // A child that cannot take its job has died: reading its stdout below ends at once, and
     // its exit status says why.
-    if let Err(e) = send(&stdin, &ToChild::Start(spec), &[]) {
+    if let Err(e) = send(&stdin, &ToChild::Start(Box::new(spec)), &[]) {
         tracing::warn!(error = %e, "the trainer process did not take its job");
     }
     let stopper = spawn_stop_relay(ctx.stop.clone(), stdin.clone(), child.clone(), done.clone());

@@ -26,13 +26,24 @@ pub struct StartSpec {
     pub dataset: PathBuf,
     /// The process's address-space limit (bytes), set before the dataset is loaded.
     pub address_space_limit: Option<u64>,
+    /// Span export for the trainer process, when its worker exports spans.
+    #[serde(default)]
+    pub trace: Option<ChildTrace>,
+}
+
+/// Where the trainer process exports its spans, and the attempt span they belong under.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ChildTrace {
+    pub telemetry: crate::config::TelemetryConfig,
+    /// The attempt span's `traceparent` / `tracestate`.
+    pub context: std::collections::HashMap<String, String>,
 }
 
 /// Worker → trainer.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "msg", rename_all = "snake_case")]
 pub enum ToChild {
-    Start(StartSpec),
+    Start(Box<StartSpec>),
     /// A stop code (`context::stop_code`).
     Stop {
         code: u8,

@@ -11,7 +11,7 @@ use tracing::Instrument;
 
 use super::context::{JobContext, new_stop, stop_code};
 use super::isolated;
-use super::pipe::StartSpec;
+use super::pipe::{ChildTrace, StartSpec};
 use crate::algo::{Stop, TrainError, TrainOutcome, memory, registry};
 use crate::config::Isolation;
 use crate::dataset::Space;
@@ -287,6 +287,15 @@ async fn train_in_thread(
     }
 }
 
+/// The trainer process's span export: under the current (attempt) span, when it is traced.
+fn child_trace(telemetry: &crate::config::TelemetryConfig) -> Option<ChildTrace> {
+    let context = crate::telemetry::trace_context::headers_of(&tracing::Span::current());
+    (!telemetry.otlp_endpoint.is_empty() && !context.is_empty()).then(|| ChildTrace {
+        telemetry: telemetry.clone(),
+        context,
+    })
+}
+
 /// Trains in a child process (`jobs.isolation = "process"`): the dataset is loaded there, and
 /// the worker serves its context calls from a blocking thread.
 async fn train_in_process(
@@ -318,6 +327,7 @@ async fn train_in_process(
         backend: warden.config.compute.backend,
         dataset: warden.blobs.columns_path(dataset_id),
         address_space_limit: Some(cfg.job_memory_limit().saturating_add(isolated::ADDRESS_SPACE_HEADROOM)),
+        trace: child_trace(&warden.config.telemetry),
     };
     let joined = tokio::task::spawn_blocking(move || {
         let mut ctx = ctx;

@@ -46,6 +46,8 @@ fn rpc_span(method: &'static str, caller: Option<opentelemetry::Context>) -> tra
         otel.name = %format!("warden.v1.{method}"),
         otel.kind = "server",
         otel.status_code = tracing::field::Empty,
+        // ActStream: the requests it carried (only some have a span of their own).
+        steps = tracing::field::Empty,
         trace_id = tracing::field::Empty,
         span_id = tracing::field::Empty,
     );
@@ -395,7 +397,7 @@ impl pb::policy_service_server::PolicyService for PolicyApi {
             let obs: Vec<Vec<f32>> = r.observations.into_iter().map(|o| o.values).collect();
             let served = self
                 .warden
-                .act_with(&r.policy, policy, obs, &act_options(r.options))
+                .act_with(&r.policy, policy, obs, &act_options(r.options), true)
                 .await?;
             Ok(Response::new(pb::ActBatchReply {
                 replies: served.iter().map(act_reply).collect(),
@@ -438,6 +440,14 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>, span: t
         named: String,
         served: u64,
         done: bool,
+        span: tracing::Span,
+    }
+    // Recorded once, when the stream ends however it ends (a field recorded per step would
+    // reach the collector as one attribute per step).
+    impl Drop for Episode {
+        fn drop(&mut self) {
+            self.span.record("steps", self.served);
+        }
     }
     impl Episode {
         fn end(mut self, e: Status) -> Option<(Result<pb::ActReply, Status>, Self)> {
@@ -452,8 +462,9 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>, span: t
         named: String::new(),
         served: 0,
         done: false,
+        span: span.clone(),
     };
-    // Every step runs in the stream's span: one `policy.act` child per request.
+    // Every step runs in the stream's span: a `policy.act` child for the sampled requests.
     let s = futures_util::stream::unfold(start, move |ep: Episode| step(ep).instrument(span.clone()));
     async fn step(mut ep: Episode) -> Option<(Result<pb::ActReply, Status>, Episode)> {
         if ep.done {
@@ -492,8 +503,9 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>, span: t
         if options.seed.is_none() {
             options.seed = sticky;
         }
+        let traced = step_traced(ep.served, ep.w.config.telemetry.stream_step_ratio);
         let res =
-            ep.w.act_with(&ep.named, policy.clone(), vec![req.observation], &options)
+            ep.w.act_with(&ep.named, policy.clone(), vec![req.observation], &options, traced)
                 .await;
         let sticky = match (&res, sticky) {
             (Ok(v), None) if policy.seed_per_episode() => v.first().map(|s| s.output.seed),
@@ -505,4 +517,32 @@ fn stream_replies(warden: Arc<Warden>, input: Streaming<pb::ActRequest>, span: t
         Some((item, ep))
     }
     Box::pin(s)
+}
+
+/// Whether step `i` (from 0) of a stream gets its own span: the first always, then an even
+/// `ratio` share of the steps (0.1: steps 0, 10, 20, …).
+fn step_traced(i: u64, ratio: f64) -> bool {
+    if ratio <= 0.0 {
+        return false;
+    }
+    i == 0 || (i as f64 * ratio).floor() > ((i - 1) as f64 * ratio).floor()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::step_traced;
+
+    fn traced(n: u64, ratio: f64) -> Vec<u64> {
+        (0..n).filter(|&i| step_traced(i, ratio)).collect()
+    }
+
+    #[test]
+    fn stream_steps_are_sampled_evenly_from_the_first() {
+        assert_eq!(traced(25, 0.1), vec![0, 10, 20]);
+        assert_eq!(traced(5, 0.5), vec![0, 2, 4]);
+        assert_eq!(traced(4, 1.0), vec![0, 1, 2, 3]);
+        assert!(traced(100, 0.0).is_empty());
+        // A share that does not divide evenly still traces that share of the steps.
+        assert_eq!(traced(1000, 0.3).len(), 300);
+    }
 }

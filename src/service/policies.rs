@@ -173,6 +173,7 @@ impl Warden {
         policy: Arc<LoadedPolicy>,
         observations: Vec<Vec<f32>>,
         options: &ActRequestOptions,
+        traced: bool,
     ) -> Result<Vec<Served>, ApiError> {
         let base = options.resolve()?;
         self.check_call_size(&policy, observations.len(), base.candidates)?;
@@ -187,7 +188,11 @@ impl Warden {
             })?;
         }
         let id = policy.manifest.id.clone();
-        let span = tracing::info_span!(
+        // An untraced step (ActStream's sampling) still counts in the metrics below.
+        let span = if !traced {
+            tracing::Span::none()
+        } else {
+            tracing::info_span!(
             "policy.act",
             policy = %id,
             requested = %requested,
@@ -196,7 +201,8 @@ impl Warden {
             branch = tracing::field::Empty,
             queue_us = tracing::field::Empty,
             compute_us = tracing::field::Empty,
-        );
+            )
+        };
         let label = self.policy_labels.label(requested, &id);
         let _slot = self.infer_slot(&label)?;
         // Queue time: admission to the start of compute on a blocking thread.
@@ -294,7 +300,7 @@ impl Warden {
         options: &ActRequestOptions,
     ) -> Result<Served, ApiError> {
         let p = self.policy_runtime(policy).await?;
-        let mut v = self.act_with(policy, p, vec![observation], options).await?;
+        let mut v = self.act_with(policy, p, vec![observation], options, true).await?;
         v.pop().ok_or_else(|| ApiError::internal("no action computed"))
     }
 }

@@ -76,17 +76,66 @@ pub fn init(log: &LogConfig, telemetry: &TelemetryConfig) -> Result<Telemetry, o
     Ok(Telemetry { exporter })
 }
 
+/// A trainer process's span export: the runtime its gRPC channel runs on, and the provider
+/// to flush before the process exits.
+pub struct TrainerTelemetry {
+    exporter: Option<(otlp::Exporter, tokio::runtime::Runtime)>,
+}
+
+impl TrainerTelemetry {
+    /// Makes `span` the child of the worker's attempt span (nothing without export).
+    pub fn adopt(&self, span: &tracing::Span, context: &std::collections::HashMap<String, String>) {
+        if self.exporter.is_some() {
+            trace_context::adopt(span, trace_context::from_map(context));
+        }
+    }
+
+    /// Exports what the process's spans left queued. Its worker waits for the process to exit
+    /// before it finishes the job, so an unreachable collector may hold it 2 s at most.
+    pub fn shutdown(self) {
+        if let Some((e, rt)) = self.exporter {
+            e.shutdown_within(std::time::Duration::from_secs(2));
+            rt.shutdown_background();
+        }
+    }
+}
+
 /// A trainer process's logs: plain lines on stderr, which its worker forwards to its own log
-/// and quotes (the last lines) when the process dies.
-pub fn init_trainer_logging() {
+/// and quotes (the last lines) when the process dies. With `telemetry` (its worker exports
+/// spans), its spans are exported too; an exporter that cannot start is logged, not fatal.
+pub fn init_trainer(telemetry: Option<&TelemetryConfig>) -> TrainerTelemetry {
+    let mut failed = None;
+    let exporter = telemetry.filter(|t| !t.otlp_endpoint.is_empty()).and_then(|t| {
+        // The gRPC channel's connection task needs a runtime; one thread, idle but for export.
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .map_err(|e| failed = Some(e.to_string()))
+            .ok()?;
+        let started = {
+            let _in = rt.enter();
+            otlp::start(t)
+        };
+        started.map(|e| (e, rt)).map_err(|e| failed = Some(e.to_string())).ok()
+    });
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    let otel = exporter.as_ref().map(|(e, _)| {
+        tracing_opentelemetry::layer()
+            .with_tracer(e.tracer())
+            .with_filter(tracing_subscriber::filter::LevelFilter::INFO)
+    });
+    let fmt = tracing_subscriber::fmt::layer()
         .with_ansi(false)
         .without_time()
         .with_target(false)
         .with_writer(std::io::stderr)
-        .try_init();
+        .with_filter(filter);
+    let _ = tracing_subscriber::registry().with(otel).with(fmt).try_init();
+    if let Some(e) = failed {
+        tracing::warn!("trainer process: no span export: {e}");
+    }
+    TrainerTelemetry { exporter }
 }
 
 static PROMETHEUS: OnceLock<PrometheusHandle> = OnceLock::new();

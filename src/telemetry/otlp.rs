@@ -51,7 +51,12 @@ impl Exporter {
 
     /// Flushes and stops the export thread; call from a blocking context.
     pub fn shutdown(&self) {
-        if let Err(e) = self.provider.shutdown_with_timeout(EXPORT_TIMEOUT * 2) {
+        self.shutdown_within(EXPORT_TIMEOUT * 2);
+    }
+
+    /// `shutdown`, waiting at most `limit` for the last export.
+    pub fn shutdown_within(&self, limit: Duration) {
+        if let Err(e) = self.provider.shutdown_with_timeout(limit) {
             tracing::warn!("OTLP export shutdown: {e}");
         }
     }

@@ -45,6 +45,12 @@ pub fn inject(span: &tracing::Span, headers: &mut http::HeaderMap) {
     }
 }
 
+/// The trace context carried by a `traceparent` / `tracestate` map, if valid.
+pub fn from_map(carrier: &HashMap<String, String>) -> Option<opentelemetry::Context> {
+    let cx = TraceContextPropagator::new().extract(carrier);
+    cx.span().span_context().is_valid().then_some(cx)
+}
+
 /// Links `span` to the span named by a stored `traceparent` (a job's attempt to the request
 /// that submitted it, which ended long before).
 pub fn link(span: &tracing::Span, traceparent: &str) {
