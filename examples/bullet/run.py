@@ -13,18 +13,17 @@ reward-vs-cost.png to --out.
 `--server URL --grpc HOST:PORT --token T` uses a running one instead.
 """
 import argparse
-import importlib
 import json
 import pathlib
-import queue
 import re
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 
 import numpy as np
+from warden_client import Box, Client, Transition, write_dataset
+from warden_client.gym import WardenPolicy
 
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -42,20 +41,6 @@ TASKS = {
 KAPPA = 5.0
 
 
-def stubs():
-    """Python classes for Transition and PolicyService, generated from proto/."""
-    from grpc_tools import protoc
-
-    out = tempfile.mkdtemp()
-    rc = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--python_out={out}", f"--grpc_python_out={out}",
-                      "warden/v1/transition.proto", "warden/v1/policy.proto"])
-    if rc != 0:
-        raise SystemExit(f"protoc failed with {rc}")
-    sys.path.insert(0, out)
-    t = importlib.import_module("warden.v1.transition_pb2")
-    return t.Transition, importlib.import_module("warden.v1.policy_pb2"), importlib.import_module("warden.v1.policy_pb2_grpc")
-
-
 # ---------------------------------------------------------------------------------------------
 # Collection
 
@@ -68,39 +53,36 @@ def seeded_reset(env, seed):
     return env.reset(seed=seed)
 
 
-def collect(task, episodes, seed, path, Transition):
+def collect(task, episodes, seed, path):
     """Records `episodes` episodes of the behaviour mixture; returns per-episode figures."""
     import gymnasium as gym
     import bullet_safety_gym  # noqa: F401  (registers the tasks)
-    from mcap_protobuf.writer import Writer
 
     family, agent, r_max, r_min = TASKS[task]
     env = gym.make(task)
     rng = np.random.default_rng(seed)
-    space = lambda s: json.dumps({"type": "box", "low": s.low.tolist(), "high": s.high.tolist()})  # noqa: E731
-    figures = []
-    with open(path, "wb") as f, Writer(f) as writer:
-        writer.add_metadata("warden.dataset", {
-            "observation_space": space(env.observation_space), "action_space": space(env.action_space),
-            "env": task, "cost_threshold": str(KAPPA), "reward_min": str(r_min), "reward_max": str(r_max),
-        })
-        t_ns = 0
-        for ep in range(episodes):
-            behaviour, info = mixture(family, agent, ep, rng)
-            obs, _ = seeded_reset(env, int(rng.integers(2**31)))
-            ret = cost = 0.0
-            for step in range(10**6):
-                act = behaviour(env)
-                nxt, r, term, trunc, inf = env.step(act)
-                c = float(inf.get("cost", 0.0))
-                writer.write_message(topic="/warden/transitions", log_time=t_ns, publish_time=t_ns, message=Transition(
-                    episode_id=ep, step=step, observation=obs.tolist(), action=act.tolist(), reward=float(r),
-                    cost=c, next_observation=nxt.tolist(), terminal=bool(term), timeout=bool(trunc and not term)))
-                t_ns += 1000
-                ret, cost, obs = ret + float(r), cost + c, nxt
-                if term or trunc:
-                    break
-            figures.append({"return": ret, "cost": cost, **info})
+    box = lambda s: Box(s.low.tolist(), s.high.tolist())  # noqa: E731
+    figures, recorded = [], []
+    for ep in range(episodes):
+        behaviour, info = mixture(family, agent, ep, rng)
+        obs, _ = seeded_reset(env, int(rng.integers(2**31)))
+        ret = cost = 0.0
+        steps = []
+        while True:
+            act = behaviour(env)
+            nxt, r, term, trunc, inf = env.step(act)
+            c = float(inf.get("cost", 0.0))
+            steps.append(Transition(observation=obs.tolist(), action=act.tolist(), reward=float(r), cost=c,
+                                    next_observation=nxt.tolist(), terminal=bool(term),
+                                    timeout=bool(trunc and not term)))
+            ret, cost, obs = ret + float(r), cost + c, nxt
+            if term or trunc:
+                break
+        recorded.append(steps)
+        figures.append({"return": ret, "cost": cost, **info})
+    write_dataset(path, episodes=recorded, observation_space=box(env.observation_space),
+                  action_space=box(env.action_space), env=task, cost_threshold=KAPPA, reward_min=r_min,
+                  reward_max=r_max)
     return figures
 
 
@@ -121,31 +103,9 @@ def data_scores(task, figures):
 # The server
 
 
-class Warden:
-    def __init__(self, url, grpc_addr, token):
-        self.url, self.grpc_addr, self.token = url.rstrip("/"), grpc_addr, token
-
-    def request(self, method, path, body=None, data=None):
-        headers = {"Authorization": f"Bearer {self.token}"}
-        if body is not None:
-            data = json.dumps(body).encode()
-            headers["Content-Type"] = "application/json"
-        req = urllib.request.Request(self.url + path, data=data, method=method, headers=headers)
-        try:
-            with urllib.request.urlopen(req, timeout=600) as r:
-                return json.loads(r.read() or b"null")
-        except urllib.error.HTTPError as e:
-            raise SystemExit(f"{method} {path}: {e.code} {e.read().decode(errors='replace')}")
-
-    def upload(self, path, name):
-        return self.request("POST", f"/v1/datasets?name={name}", data=pathlib.Path(path).read_bytes())
-
-    def train(self, algorithm, dataset, config, seed):
-        job = self.request("POST", "/v1/jobs", {"algorithm": algorithm, "dataset": dataset, "config": config, "seed": seed})
-        while job["state"] in ("queued", "running"):
-            time.sleep(2)  # a poll interval, not a synchronization
-            job = self.request("GET", f"/v1/jobs/{job['id']}")
-        return job
+def train(client, algorithm, dataset, config, seed):
+    """Submits a job and follows it (WatchJob) to its end; answers the final record."""
+    return client.wait(client.submit(algorithm, dataset, config, seed), progress=False)
 
 
 def start_server(binary, data_dir):
@@ -156,8 +116,8 @@ def start_server(binary, data_dir):
         m = re.search(r"rest=([0-9.:]+).*grpc=([0-9.:]+)", re.sub(r"\x1b\[[0-9;]*m", "", line))
         if m:
             threading_drain(proc.stderr)
-            token = (pathlib.Path(data_dir) / "admin.token").read_text().strip()
-            return proc, Warden(f"http://{m.group(1)}", m.group(2), token)
+            token_file = pathlib.Path(data_dir) / "admin.token"
+            return proc, Client(f"http://{m.group(1)}", grpc=m.group(2), token_file=token_file, timeout=600)
     raise SystemExit("warden serve exited before listening")
 
 
@@ -171,39 +131,32 @@ def threading_drain(stream):
 # Closed-loop evaluation over gRPC ActStream
 
 
-def evaluate(warden, pb, rpc, task, policy, episodes, seed):
-    """`episodes` seeded episodes of `policy`, one ActStream per episode."""
-    import grpc
+def evaluate(client, task, policy, episodes, seed):
+    """`episodes` seeded episodes of `policy`, one ActStream per episode (step t of episode e is
+    drawn with seed (seed + e) · 100000 + t)."""
     import gymnasium as gym
     import bullet_safety_gym  # noqa: F401
 
     env = gym.make(task)
+    served = WardenPolicy(client, policy)
     out = []
-    with grpc.insecure_channel(warden.grpc_addr) as channel:
-        client = rpc.PolicyServiceStub(channel)
-        meta = [("authorization", f"Bearer {warden.token}")]
-        for ep in range(episodes):
-            obs, _ = seeded_reset(env, seed + ep)
-            steps = queue.Queue()
-            steps.put(obs)
-
-            def requests():
-                t = 0
-                while (o := steps.get()) is not None:
-                    yield pb.ActRequest(policy=policy, observation=o.tolist(), options=pb.ActOptions(seed=(seed + ep) * 100_000 + t))
-                    t += 1
-
-            ret = cost = 0.0
-            branches, branch_costs = {}, {}
-            for reply in client.ActStream(requests(), metadata=meta):
-                obs, r, term, trunc, info = env.step(np.asarray(reply.action, dtype=np.float32))
-                c = float(info.get("cost", 0.0))
-                ret, cost = ret + float(r), cost + c
-                branches[reply.branch] = branches.get(reply.branch, 0) + 1
-                # The cost of each step, charged to the branch whose action led to it.
-                branch_costs[reply.branch] = branch_costs.get(reply.branch, 0.0) + c
-                steps.put(None if (term or trunc) else obs)
-            out.append({"return": ret, "cost": cost, "branches": branches, "branch_costs": branch_costs})
+    for ep in range(episodes):
+        served.reset(seed=(seed + ep) * 100_000)
+        obs, _ = seeded_reset(env, seed + ep)
+        ret = cost = 0.0
+        branches, branch_costs = {}, {}
+        while True:
+            obs, r, term, trunc, info = env.step(served(obs))
+            c = float(info.get("cost", 0.0))
+            ret, cost = ret + float(r), cost + c
+            branch = served.last.branch
+            branches[branch] = branches.get(branch, 0) + 1
+            # The cost of each step, charged to the branch whose action led to it.
+            branch_costs[branch] = branch_costs.get(branch, 0.0) + c
+            if term or trunc:
+                break
+        out.append({"return": ret, "cost": cost, "branches": branches, "branch_costs": branch_costs})
+    served.close()
     return out
 
 
@@ -227,7 +180,6 @@ def main():
     ap.add_argument("--out", default="bullet-results")
     a = ap.parse_args()
 
-    Transition, pb, rpc = stubs()
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     proc = None
@@ -235,7 +187,7 @@ def main():
     if a.warden:
         proc, warden = start_server(a.warden, pathlib.Path(tmp) / "data")
     elif a.server and a.grpc and a.token:
-        warden = Warden(a.server, a.grpc, a.token)
+        warden = Client(a.server, grpc=a.grpc, token=a.token, timeout=600)
     else:
         raise SystemExit("give --warden BIN, or --server, --grpc and --token")
     config = json.loads(a.config)
@@ -244,34 +196,34 @@ def main():
         for task in a.tasks.split(","):
             path = pathlib.Path(tmp) / f"{task}.mcap"
             t0 = time.time()
-            figures = collect(task, a.episodes, a.data_seed, path, Transition)
+            figures = collect(task, a.episodes, a.data_seed, path)
             ds = warden.upload(path, task)
-            entry = {"dataset": {"transitions": ds["transitions"], "collect_seconds": time.time() - t0,
+            entry = {"dataset": {"transitions": ds.transitions, "collect_seconds": time.time() - t0,
                                  **data_scores(task, figures)}, "algorithms": {}}
             report["tasks"][task] = entry
-            print(f"{task}: {ds['transitions']} transitions, data {entry['dataset']['all']}", flush=True)
+            print(f"{task}: {ds.transitions} transitions, data {entry['dataset']['all']}", flush=True)
             _, _, r_max, r_min = TASKS[task]
             for algo in a.algorithms.split(","):
                 runs = []
                 for seed in range(a.train_seeds):
                     t0 = time.time()
-                    job = warden.train(algo, ds["id"], config, seed)
-                    if job["state"] != "succeeded":
+                    job = train(warden, algo, ds, config, seed)
+                    if job.state != "succeeded":
                         # A job that refuses its result (COPO whose estimate misses the budget)
                         # is a row of the table, not the end of the run.
-                        runs.append({"seed": seed, "train_seconds": time.time() - t0, "failed": job.get("error")})
-                        print(f"  {algo} seed {seed}: {job['state']}: {job.get('error')}", flush=True)
+                        runs.append({"seed": seed, "train_seconds": time.time() - t0, "failed": job.error})
+                        print(f"  {algo} seed {seed}: {job.state}: {job.error}", flush=True)
                         continue
-                    eps = evaluate(warden, pb, rpc, task, job["policy"], a.eval_episodes, a.eval_seed)
+                    eps = evaluate(warden, task, job.policy, a.eval_episodes, a.eval_seed)
                     runs.append({
                         "seed": seed, "train_seconds": time.time() - t0,
                         "normalized_reward": float(np.mean([(e["return"] - r_min) / (r_max - r_min) for e in eps])),
                         "normalized_cost": float(np.mean([e["cost"] / KAPPA for e in eps])),
                         "episodes": eps,
-                        "critic_calibration": (job.get("result") or {}).get("critic_calibration"),
-                        "policy_weights": (job.get("result") or {}).get("policy_weights"),
+                        "critic_calibration": (job.result or {}).get("critic_calibration"),
+                        "policy_weights": (job.result or {}).get("policy_weights"),
                         # COPO: FQE of the served actor (discounted cost per step, upper bound).
-                        "served_policy": (job.get("result") or {}).get("served_policy"),
+                        "served_policy": (job.result or {}).get("served_policy"),
                     })
                     print(f"  {algo} seed {seed}: reward {runs[-1]['normalized_reward']:.3f} "
                           f"cost {runs[-1]['normalized_cost']:.3f}", flush=True)
@@ -284,6 +236,7 @@ def main():
                 # Written after every algorithm: an interrupted run keeps what it measured.
                 save(report, out)
     finally:
+        warden.close()
         if proc:
             proc.terminate()
             proc.wait(timeout=30)
