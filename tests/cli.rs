@@ -316,3 +316,40 @@ fn dataset_generate_writes_a_valid_deterministic_file() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("`hazard`"));
     assert!(!dir.path().join("c.mcap").exists());
 }
+
+#[test]
+fn closed_choices_are_listed_and_checked_and_completions_print() {
+    // A misspelt algorithm is refused by the parser, which names the choices (from the
+    // trainer registry, so a new algorithm appears here by itself).
+    let bad = Command::new(BIN)
+        .args(["train", "--algorithm", "sdqx", "--dataset", "d.mcap", "--out", "o"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    for name in warden::algo::registry::TRAINING {
+        assert!(err.contains(name), "{name} missing from: {err}");
+    }
+    let help = Command::new(BIN).args(["job", "list", "--help"]).output().unwrap();
+    let help = String::from_utf8_lossy(&help.stdout);
+    assert!(
+        help.contains("queued") && help.contains("cancelled") && help.contains("eval"),
+        "{help}"
+    );
+    let bench = Command::new(BIN)
+        .args(["bench", "train", "--algorithm", "sdqc", "--backend", "gpu"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&bench.stderr).contains("both"));
+
+    for shell in ["bash", "zsh", "fish"] {
+        let c = Command::new(BIN).args(["completions", shell]).output().unwrap();
+        assert!(c.status.success(), "{shell}");
+        let script = String::from_utf8_lossy(&c.stdout);
+        // The script completes the subcommands and a value set.
+        assert!(
+            script.contains("dataset") && script.contains("hazard-nav"),
+            "{shell}: {script:.300}"
+        );
+    }
+}

@@ -19,6 +19,11 @@ pub enum Preset {
     Paper,
 }
 
+impl Preset {
+    /// The presets' names in job configs (`"preset"`), smallest first.
+    pub const NAMES: [&str; 3] = ["tiny", "cpu-small", "paper"];
+}
+
 /// Resolves `overrides` (a JSON object, possibly with `"preset"`) against `defaults(preset)`.
 pub fn resolve<T: DeserializeOwned + Serialize>(
     overrides: &Value,
@@ -75,4 +80,18 @@ pub fn check_range<T: PartialOrd + std::fmt::Display>(key: &str, v: T, lo: T, hi
         return Err(format!("`{key}`: {v} is outside [{lo}, {hi}]"));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod preset_tests {
+    use super::Preset;
+
+    #[test]
+    fn preset_names_are_the_config_names() {
+        let parsed: Vec<Preset> = Preset::NAMES
+            .iter()
+            .map(|n| serde_json::from_value(serde_json::json!(n)).expect("a preset name"))
+            .collect();
+        assert_eq!(parsed, vec![Preset::Tiny, Preset::CpuSmall, Preset::Paper]);
+    }
 }

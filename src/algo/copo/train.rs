@@ -51,7 +51,7 @@ pub enum EntropyBase {
     Data,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyMode {
     /// Sample from π(·|s) with the request's seed (what achieves the projected cost).

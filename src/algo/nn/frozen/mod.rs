@@ -22,7 +22,7 @@ use super::host;
 use kernels::{broadcast_rows, matmul, mish};
 
 /// Which implementation computes served actions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Engine {
     /// Frozen f32 networks, GEMM kernels, reused buffers (default).

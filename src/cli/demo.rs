@@ -26,15 +26,34 @@ use warden::report::table::percentile;
 use warden::report::{plot, table};
 use warden::rng::derive;
 
+#[derive(clap::Args)]
 pub struct DemoArgs {
-    /// The in-process server's data directory (default: inside the report folder).
+    /// The in-process server's data directory (the global --data-dir; default: inside the
+    /// report folder).
+    #[arg(skip)]
     pub data_dir: Option<PathBuf>,
+    /// Tiny presets and datasets: a smoke test of under a minute (the default, cpu-small
+    /// presets, took about 12 minutes on 2 cores).
+    #[arg(long)]
     pub quick: bool,
+    /// Use this server (REST URL) instead of starting one in-process.
+    #[arg(long, env = "WARDEN_SERVER")]
     pub server: Option<String>,
+    /// gRPC URL of --server [default: its host, port 50051].
+    #[arg(long)]
     pub grpc: Option<String>,
+    /// API token for --server (write and infer scopes).
+    #[arg(long, env = "WARDEN_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Folder under which the report folder (demo-<time>) is created. The in-process
+    /// server keeps its data in <report folder>/server-data unless --data-dir is given.
+    #[arg(long, default_value = "warden-demo")]
     pub out: PathBuf,
+    /// Seed of the datasets, the training jobs and the evaluation episodes.
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Closed-loop evaluation episodes per policy [default: 3 with --quick, else 10].
+    #[arg(long)]
     pub episodes: Option<usize>,
 }
 
