@@ -222,3 +222,54 @@ async fn grpc_wrong_scope_is_permission_denied() {
         tonic::Code::PermissionDenied
     );
 }
+
+#[tokio::test]
+async fn every_route_refuses_a_caller_without_its_scope() {
+    let server = TestServer::start().await;
+    let all_but = |s: Scope| {
+        [Scope::Read, Scope::Write, Scope::Infer]
+            .into_iter()
+            .filter(move |x| *x != s)
+            .collect::<Vec<_>>()
+    };
+    use reqwest::Method as M;
+    // Every REST route that takes a token, with the scope it needs; ids need not exist,
+    // since the scope is checked before anything is looked up or read.
+    let routes = [
+        (M::GET, "/metrics", Scope::Read),
+        (M::GET, "/v1/datasets", Scope::Read),
+        (M::POST, "/v1/datasets?name=x", Scope::Write),
+        (M::GET, "/v1/datasets/ds_x", Scope::Read),
+        (M::DELETE, "/v1/datasets/ds_x", Scope::Admin),
+        (M::GET, "/v1/jobs", Scope::Read),
+        (M::POST, "/v1/jobs", Scope::Write),
+        (M::GET, "/v1/jobs/job_x", Scope::Read),
+        (M::POST, "/v1/jobs/job_x/cancel", Scope::Write),
+        (M::GET, "/v1/jobs/job_x/events", Scope::Read),
+        (M::GET, "/v1/jobs/job_x/metrics", Scope::Read),
+        (M::GET, "/v1/jobs/job_x/checkpoints", Scope::Read),
+        (M::GET, "/v1/jobs/job_x/rollouts", Scope::Read),
+        (M::GET, "/v1/policies", Scope::Read),
+        (M::GET, "/v1/policies/pol_x", Scope::Read),
+        (M::POST, "/v1/policies/pol_x/act", Scope::Infer),
+        (M::GET, "/v1/aliases", Scope::Read),
+        (M::GET, "/v1/aliases/a", Scope::Read),
+        (M::PUT, "/v1/aliases/a", Scope::Write),
+        (M::POST, "/v1/aliases/a/rollback", Scope::Write),
+        (M::GET, "/v1/tokens", Scope::Admin),
+        (M::POST, "/v1/tokens", Scope::Admin),
+        (M::DELETE, "/v1/tokens/tok_x", Scope::Admin),
+    ];
+    for (method, path, needs) in routes {
+        let (s, v) = status(&server, method.clone(), path, None, vec![]).await;
+        assert_eq!(s, 401, "{method} {path} without a token: {v}");
+        let others = token(&server, &all_but(needs)).await;
+        let (s, v) = status(&server, method.clone(), path, Some(&others), vec![]).await;
+        assert_eq!(s, 403, "{method} {path} without {needs:?}: {v}");
+        assert_eq!(v["error"]["code"], "permission_denied");
+        // With the scope, the call gets past authorization (404, 400, … but not 401/403).
+        let holder = token(&server, &[needs]).await;
+        let (s, v) = status(&server, method.clone(), path, Some(&holder), vec![]).await;
+        assert!(s != 401 && s != 403, "{method} {path} with {needs:?}: {s} {v}");
+    }
+}

@@ -1,10 +1,12 @@
-//! REST API (axum). Thin: parse, authorize, call `Warden`, map errors.
+//! REST API (axum). Thin: authorize (the `Authorized` extractor), parse, call `Warden`, map errors.
 
+use std::marker::PhantomData;
 use std::sync::Arc;
 
 use axum::Json;
 use axum::body::Body;
-use axum::extract::{MatchedPath, Path, RawQuery, Request, State};
+use axum::extract::{FromRequestParts, MatchedPath, Path, RawQuery, Request, State};
+use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -102,8 +104,36 @@ fn auth_header(headers: &HeaderMap) -> Option<&str> {
     headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok())
 }
 
-async fn authorize(state: &Warden, headers: &HeaderMap, scope: Scope) -> ApiResult<Caller> {
-    state.authorize(auth_header(headers), scope).await
+/// A request whose token holds the scope `S` (`need::Read`, …). As a handler's first
+/// extractor after the state it runs before anything else of the request is read, so a
+/// caller without a valid token cannot make the server parse a query or buffer a body.
+pub struct Authorized<S>(pub Caller, PhantomData<S>);
+
+/// The scopes a handler can require, as types (`Authorized<need::Write>`).
+pub mod need {
+    use crate::auth::Scope;
+
+    pub trait Required {
+        const SCOPE: Scope;
+    }
+    macro_rules! scopes {
+        ($($name:ident),*) => {$(
+            pub struct $name;
+            impl Required for $name {
+                const SCOPE: Scope = Scope::$name;
+            }
+        )*};
+    }
+    scopes!(Read, Write, Infer, Admin);
+}
+
+impl<S: need::Required> FromRequestParts<AppState> for Authorized<S> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> ApiResult<Self> {
+        let caller = state.authorize(auth_header(&parts.headers), S::SCOPE).await?;
+        Ok(Self(caller, PhantomData))
+    }
 }
 
 fn query<T: DeserializeOwned + Default>(raw: Option<String>) -> ApiResult<T> {
@@ -116,8 +146,8 @@ fn query<T: DeserializeOwned + Default>(raw: Option<String>) -> ApiResult<T> {
 /// Largest JSON request body (job submissions, act calls, aliases, tokens).
 const JSON_BODY_LIMIT: usize = 2 << 20;
 
-/// Reads and parses a JSON body. Handlers call it after `authorize`, so a client without a
-/// valid token cannot make the server buffer a body.
+/// Reads and parses a JSON body. Handlers call it after their `Authorized` extractor, so a
+/// client without a valid token cannot make the server buffer a body.
 async fn json_body<T: DeserializeOwned>(body: Body) -> ApiResult<T> {
     let bytes = axum::body::to_bytes(body, JSON_BODY_LIMIT)
         .await
@@ -174,8 +204,7 @@ async fn readyz(State(s): State<AppState>) -> Response {
     Json(serde_json::json!({"status": "ready"})).into_response()
 }
 
-async fn metrics(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Read).await?;
+async fn metrics(State(s): State<AppState>, _: Authorized<need::Read>) -> ApiResult<Response> {
     // Queue gauges are read from the database, so they are right whichever process runs the jobs.
     if let Ok(counts) = s.db.job_counts().await {
         for state in crate::service::jobs::STATES {
@@ -197,11 +226,11 @@ struct UploadQuery {
 
 async fn upload_dataset(
     State(s): State<AppState>,
+    _: Authorized<need::Write>,
     headers: HeaderMap,
     RawQuery(raw): RawQuery,
     body: Body,
 ) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Write).await?;
     let q: UploadQuery = query(raw)?;
     let name = q
         .name
@@ -238,26 +267,27 @@ struct ListQuery {
 
 async fn list_datasets(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Read>,
     RawQuery(raw): RawQuery,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
     let q: ListQuery = query(raw)?;
     let (datasets, next) = s.list_datasets(q.limit, q.cursor.as_deref()).await?;
     Ok(Json(serde_json::json!({"datasets": datasets, "next_cursor": next})))
 }
 
-async fn get_dataset(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Read).await?;
+async fn get_dataset(
+    State(s): State<AppState>,
+    _: Authorized<need::Read>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     Ok(Json(s.get_dataset(&id).await?).into_response())
 }
 
 async fn delete_dataset(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Admin>,
     Path(id): Path<String>,
 ) -> ApiResult<StatusCode> {
-    authorize(&s, &headers, Scope::Admin).await?;
     s.delete_dataset(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
@@ -269,8 +299,7 @@ struct CreateToken {
     scopes: Vec<Scope>,
 }
 
-async fn create_token(State(s): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Admin).await?;
+async fn create_token(State(s): State<AppState>, _: Authorized<need::Admin>, body: Body) -> ApiResult<Response> {
     let req: CreateToken = json_body(body).await?;
     if req.scopes.is_empty() {
         return Err(ApiError::invalid(
@@ -281,19 +310,20 @@ async fn create_token(State(s): State<AppState>, headers: HeaderMap, body: Body)
     Ok((StatusCode::CREATED, Json(token)).into_response())
 }
 
-async fn list_tokens(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Admin).await?;
+async fn list_tokens(State(s): State<AppState>, _: Authorized<need::Admin>) -> ApiResult<Json<serde_json::Value>> {
     Ok(Json(serde_json::json!({"tokens": s.list_tokens().await?})))
 }
 
-async fn revoke_token(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<StatusCode> {
-    authorize(&s, &headers, Scope::Admin).await?;
+async fn revoke_token(
+    State(s): State<AppState>,
+    _: Authorized<need::Admin>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
     s.revoke_token(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
-async fn submit_job(State(s): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Write).await?;
+async fn submit_job(State(s): State<AppState>, _: Authorized<need::Write>, body: Body) -> ApiResult<Response> {
     let sub: crate::service::jobs::JobSubmission = json_body(body).await?;
     let (job, created) = s.submit_job(sub).await?;
     let status = if created { StatusCode::CREATED } else { StatusCode::OK };
@@ -311,31 +341,31 @@ struct JobListQuery {
 
 async fn list_jobs(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Read>,
     RawQuery(raw): RawQuery,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
     let q: JobListQuery = query(raw)?;
     let (jobs, next) = s.list_jobs(q.state, q.algorithm, q.limit, q.cursor).await?;
     Ok(Json(serde_json::json!({"jobs": jobs, "next_cursor": next})))
 }
 
-async fn get_job(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Read).await?;
+async fn get_job(State(s): State<AppState>, _: Authorized<need::Read>, Path(id): Path<String>) -> ApiResult<Response> {
     Ok(Json(s.get_job(&id).await?).into_response())
 }
 
-async fn cancel_job(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Write).await?;
+async fn cancel_job(
+    State(s): State<AppState>,
+    _: Authorized<need::Write>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     Ok(Json(s.cancel_job(&id).await?).into_response())
 }
 
 async fn job_metrics(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Read>,
     Path(id): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
     Ok(Json(
         serde_json::json!({"job": id, "metrics": s.job_metrics(&id).await?}),
     ))
@@ -343,18 +373,20 @@ async fn job_metrics(
 
 async fn job_checkpoints(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Read>,
     Path(id): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
     Ok(Json(
         serde_json::json!({"job": id, "checkpoints": s.job_checkpoints(&id).await?}),
     ))
 }
 
 /// An evaluation job's rollouts as MCAP (`write_mcap: true`).
-async fn job_rollouts(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
-    authorize(&s, &headers, Scope::Read).await?;
+async fn job_rollouts(
+    State(s): State<AppState>,
+    _: Authorized<need::Read>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     s.get_job(&id).await?;
     let path = s.blobs.rollouts_path(&id);
     let bytes = tokio::fs::read(&path).await.map_err(|_| {
@@ -380,10 +412,9 @@ async fn job_rollouts(State(s): State<AppState>, headers: HeaderMap, Path(id): P
 
 async fn list_policies(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Read>,
     RawQuery(raw): RawQuery,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
     let q: ListQuery = query(raw)?;
     let (policies, next) = s.list_policies(q.limit, q.cursor).await?;
     Ok(Json(serde_json::json!({"policies": policies, "next_cursor": next})))
@@ -391,20 +422,23 @@ async fn list_policies(
 
 async fn get_policy(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Read>,
     Path(id): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
     Ok(Json(s.get_policy(&id).await?))
 }
 
 /// Server-Sent Events: every stored event of the job (state changes, progress, checkpoints)
 /// from the beginning (or after `Last-Event-ID`), then new ones, then `end` with the final
 /// record once the job is final.
-async fn job_events(State(s): State<AppState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
+async fn job_events(
+    State(s): State<AppState>,
+    _: Authorized<need::Read>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     use crate::service::jobs::WatchItem;
     use axum::response::sse::{Event, KeepAlive, Sse};
-    authorize(&s, &headers, Scope::Read).await?;
     s.get_job(&id).await?;
     let after: i64 = headers
         .get("last-event-id")
@@ -456,11 +490,10 @@ pub fn served_json(s: &crate::service::policies::Served) -> serde_json::Value {
 
 async fn act(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Infer>,
     Path(id): Path<String>,
     body: Body,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Infer).await?;
     let b: ActBody = json_body(body).await?;
     let opts = crate::service::policies::ActRequestOptions {
         seed: b.seed,
@@ -481,34 +514,30 @@ struct AliasBody {
 
 async fn put_alias(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Write>,
     Path(name): Path<String>,
     body: Body,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Write).await?;
     let b: AliasBody = json_body(body).await?;
     Ok(Json(s.move_alias(&name, &b.policy).await?))
 }
 
 async fn rollback_alias(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Write>,
     Path(name): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Write).await?;
     Ok(Json(s.rollback_alias(&name).await?))
 }
 
 async fn get_alias(
     State(s): State<AppState>,
-    headers: HeaderMap,
+    _: Authorized<need::Read>,
     Path(name): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
     Ok(Json(s.alias_info(&name).await?))
 }
 
-async fn list_aliases(State(s): State<AppState>, headers: HeaderMap) -> ApiResult<Json<serde_json::Value>> {
-    authorize(&s, &headers, Scope::Read).await?;
+async fn list_aliases(State(s): State<AppState>, _: Authorized<need::Read>) -> ApiResult<Json<serde_json::Value>> {
     Ok(Json(s.list_aliases().await?))
 }
