@@ -148,7 +148,8 @@ fn run_job(
         attempt: spec.attempt,
     };
     let outcome = train(&spec, &mut ctx);
-    if let Some(rss) = peak_rss_bytes() {
+    let peak_rss = peak_rss_bytes();
+    if let Some(rss) = peak_rss {
         span.record("peak_rss_bytes", rss);
     }
     if let Err(e) = &outcome {
@@ -168,7 +169,7 @@ fn run_job(
                     &FromChild::Done {
                         result: o.result,
                         serving: o.artifact.serving,
-                        peak_rss_bytes: peak_rss_bytes(),
+                        peak_rss_bytes: peak_rss,
                     },
                     &[],
                 )

@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 
 use axum::http;
-use opentelemetry::propagation::TextMapPropagator;
+use opentelemetry::propagation::{Extractor, TextMapPropagator};
 use opentelemetry::trace::TraceContextExt;
 use opentelemetry_http::{HeaderExtractor, HeaderInjector};
 use opentelemetry_sdk::propagation::TraceContextPropagator;
@@ -13,7 +13,16 @@ use tracing_opentelemetry::OpenTelemetrySpanExt;
 
 /// The caller's trace context in `headers`, if they carry a valid one.
 pub fn remote(headers: &http::HeaderMap) -> Option<opentelemetry::Context> {
-    let cx = TraceContextPropagator::new().extract(&HeaderExtractor(headers));
+    extract(&HeaderExtractor(headers))
+}
+
+/// The trace context carried by a `traceparent` / `tracestate` map, if valid.
+pub fn from_map(carrier: &HashMap<String, String>) -> Option<opentelemetry::Context> {
+    extract(carrier)
+}
+
+fn extract(carrier: &dyn Extractor) -> Option<opentelemetry::Context> {
+    let cx = TraceContextPropagator::new().extract(carrier);
     cx.span().span_context().is_valid().then_some(cx)
 }
 
@@ -45,21 +54,12 @@ pub fn inject(span: &tracing::Span, headers: &mut http::HeaderMap) {
     }
 }
 
-/// The trace context carried by a `traceparent` / `tracestate` map, if valid.
-pub fn from_map(carrier: &HashMap<String, String>) -> Option<opentelemetry::Context> {
-    let cx = TraceContextPropagator::new().extract(carrier);
-    cx.span().span_context().is_valid().then_some(cx)
-}
-
 /// Links `span` to the span named by a stored `traceparent` (a job's attempt to the request
 /// that submitted it, which ended long before).
 pub fn link(span: &tracing::Span, traceparent: &str) {
-    let mut carrier = HashMap::new();
-    carrier.insert("traceparent".to_string(), traceparent.to_string());
-    let cx = TraceContextPropagator::new().extract(&carrier);
-    let sc = cx.span().span_context().clone();
-    if sc.is_valid() {
-        span.add_link(sc);
+    let carrier = HashMap::from([("traceparent".to_string(), traceparent.to_string())]);
+    if let Some(cx) = extract(&carrier) {
+        span.add_link(cx.span().span_context().clone());
     }
 }
 
