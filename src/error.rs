@@ -7,7 +7,8 @@ use axum::response::{IntoResponse, Response};
 use crate::dataset::DecodeError;
 
 /// Error codes as they appear in `{"error": {"code": …}}`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
 pub enum Code {
     InvalidArgument,
     Unauthenticated,
@@ -119,10 +120,28 @@ impl From<crate::auth::AuthError> for ApiError {
     }
 }
 
+/// The body of every REST error response.
+#[derive(Debug, serde::Serialize, utoipa::ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+#[derive(Debug, serde::Serialize, utoipa::ToSchema)]
+pub struct ErrorDetail {
+    pub code: Code,
+    /// What was wrong, for a person: which record, which field, what was expected.
+    pub message: String,
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let (status, _) = self.code.statuses();
-        let body = serde_json::json!({"error": {"code": self.code.as_str(), "message": self.message}});
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: self.code,
+                message: self.message,
+            },
+        };
         (status, axum::Json(body)).into_response()
     }
 }
@@ -131,5 +150,28 @@ impl From<ApiError> for tonic::Status {
     fn from(e: ApiError) -> Self {
         let (_, code) = e.code.statuses();
         tonic::Status::new(code, e.message)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Code;
+
+    #[test]
+    fn the_serialized_code_is_its_name() {
+        for c in [
+            Code::InvalidArgument,
+            Code::Unauthenticated,
+            Code::PermissionDenied,
+            Code::NotFound,
+            Code::Conflict,
+            Code::PayloadTooLarge,
+            Code::UnsupportedMediaType,
+            Code::ResourceExhausted,
+            Code::Unavailable,
+            Code::Internal,
+        ] {
+            assert_eq!(serde_json::to_value(c).ok(), Some(c.as_str().into()), "{c:?}");
+        }
     }
 }

@@ -233,34 +233,71 @@ async fn every_route_refuses_a_caller_without_its_scope() {
             .collect::<Vec<_>>()
     };
     use reqwest::Method as M;
-    // Every REST route that takes a token, with the scope it needs; ids need not exist,
-    // since the scope is checked before anything is looked up or read.
+    // Every REST route that takes a token, as the OpenAPI document names it, with the scope it
+    // needs; ids need not exist, since the scope is checked before anything is looked up or read.
     let routes = [
         (M::GET, "/metrics", Scope::Read),
         (M::GET, "/v1/datasets", Scope::Read),
-        (M::POST, "/v1/datasets?name=x", Scope::Write),
-        (M::GET, "/v1/datasets/ds_x", Scope::Read),
-        (M::DELETE, "/v1/datasets/ds_x", Scope::Admin),
+        (M::POST, "/v1/datasets", Scope::Write),
+        (M::GET, "/v1/datasets/{id}", Scope::Read),
+        (M::DELETE, "/v1/datasets/{id}", Scope::Admin),
         (M::GET, "/v1/jobs", Scope::Read),
         (M::POST, "/v1/jobs", Scope::Write),
-        (M::GET, "/v1/jobs/job_x", Scope::Read),
-        (M::POST, "/v1/jobs/job_x/cancel", Scope::Write),
-        (M::GET, "/v1/jobs/job_x/events", Scope::Read),
-        (M::GET, "/v1/jobs/job_x/metrics", Scope::Read),
-        (M::GET, "/v1/jobs/job_x/checkpoints", Scope::Read),
-        (M::GET, "/v1/jobs/job_x/rollouts", Scope::Read),
+        (M::GET, "/v1/jobs/{id}", Scope::Read),
+        (M::POST, "/v1/jobs/{id}/cancel", Scope::Write),
+        (M::GET, "/v1/jobs/{id}/events", Scope::Read),
+        (M::GET, "/v1/jobs/{id}/metrics", Scope::Read),
+        (M::GET, "/v1/jobs/{id}/checkpoints", Scope::Read),
+        (M::GET, "/v1/jobs/{id}/rollouts", Scope::Read),
         (M::GET, "/v1/policies", Scope::Read),
-        (M::GET, "/v1/policies/pol_x", Scope::Read),
-        (M::POST, "/v1/policies/pol_x/act", Scope::Infer),
+        (M::GET, "/v1/policies/{id}", Scope::Read),
+        (M::POST, "/v1/policies/{id}/act", Scope::Infer),
         (M::GET, "/v1/aliases", Scope::Read),
-        (M::GET, "/v1/aliases/a", Scope::Read),
-        (M::PUT, "/v1/aliases/a", Scope::Write),
-        (M::POST, "/v1/aliases/a/rollback", Scope::Write),
+        (M::GET, "/v1/aliases/{name}", Scope::Read),
+        (M::PUT, "/v1/aliases/{name}", Scope::Write),
+        (M::POST, "/v1/aliases/{name}/rollback", Scope::Write),
         (M::GET, "/v1/tokens", Scope::Admin),
         (M::POST, "/v1/tokens", Scope::Admin),
-        (M::DELETE, "/v1/tokens/tok_x", Scope::Admin),
+        (M::DELETE, "/v1/tokens/{id}", Scope::Admin),
     ];
-    for (method, path, needs) in routes {
+    // The served document lists exactly these, each with its scope.
+    let doc: serde_json::Value = server
+        .http
+        .get(server.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let mut documented = Vec::new();
+    for (path, item) in doc["paths"].as_object().expect("paths") {
+        for (method, op) in item.as_object().expect("path item") {
+            if let Some(req) = op["security"].as_array() {
+                let scopes = req[0]["bearer"].clone();
+                documented.push((method.to_uppercase(), path.clone(), scopes));
+            }
+        }
+    }
+    let scope_name = |s: Scope| serde_json::to_value(s).unwrap();
+    let mut expected: Vec<_> = routes
+        .iter()
+        .map(|(m, p, s)| (m.to_string(), p.to_string(), serde_json::json!([scope_name(*s)])))
+        .collect();
+    documented.sort_by(|a, b| (&a.0, &a.1).cmp(&(&b.0, &b.1)));
+    expected.sort_by(|a, b| (&a.0, &a.1).cmp(&(&b.0, &b.1)));
+    assert_eq!(documented, expected, "the OpenAPI document's secured routes and scopes");
+    let routes = routes.map(|(m, p, s)| {
+        let path = p.replace("{id}", "x_x").replace("{name}", "a");
+        let path = if p == "/v1/datasets" && m == M::POST {
+            format!("{path}?name=x")
+        } else {
+            path
+        };
+        (m, path, s)
+    });
+    for (method, path, needs) in &routes {
+        let (method, path, needs) = (method.clone(), path.as_str(), *needs);
         let (s, v) = status(&server, method.clone(), path, None, vec![]).await;
         assert_eq!(s, 401, "{method} {path} without a token: {v}");
         let others = token(&server, &all_but(needs)).await;
@@ -272,4 +309,22 @@ async fn every_route_refuses_a_caller_without_its_scope() {
         let (s, v) = status(&server, method.clone(), path, Some(&holder), vec![]).await;
         assert!(s != 401 && s != 403, "{method} {path} with {needs:?}: {s} {v}");
     }
+}
+
+/// The document a client generator reads: `GET /openapi.json` needs no token and is what
+/// `docs/openapi.json` holds (regenerate: `warden openapi > docs/openapi.json`).
+#[tokio::test]
+async fn the_served_api_document_is_the_committed_one() {
+    let server = TestServer::start().await;
+    let resp = server.http.get(server.url("/openapi.json")).send().await.unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    let served: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(served["openapi"], "3.1.0");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/openapi.json");
+    let committed: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).expect("docs/openapi.json is JSON");
+    assert!(
+        served == committed,
+        "docs/openapi.json differs from the served document; regenerate it: warden openapi > docs/openapi.json"
+    );
 }

@@ -80,6 +80,9 @@ enum Command {
     Token(token::TokenCmd),
     /// Print a shell completion script, e.g. `warden completions bash > /etc/bash_completion.d/warden`.
     Completions { shell: clap_complete::Shell },
+    /// Print the REST API's OpenAPI 3.1 document (what `GET /openapi.json` serves), e.g. to
+    /// generate a client.
+    Openapi,
 }
 
 /// Where a client command finds its server.
@@ -99,6 +102,10 @@ pub fn main() -> std::process::ExitCode {
         Command::Trainer => return trainer(),
         Command::Completions { shell } => {
             clap_complete::generate(*shell, &mut Cli::command(), "warden", &mut std::io::stdout());
+            return std::process::ExitCode::SUCCESS;
+        }
+        Command::Openapi => {
+            print!("{}", warden::server::rest::openapi::document_text());
             return std::process::ExitCode::SUCCESS;
         }
         _ => {}
@@ -175,7 +182,7 @@ async fn command(cli: Cli, cfg: Config) -> Result<()> {
         Command::Report(cmd) => report::run(cmd).await,
         Command::Bench(cmd) => bench::run(cmd).await,
         // Handled in `main` before the runtime starts.
-        Command::Trainer | Command::Completions { .. } => Ok(()),
+        Command::Trainer | Command::Completions { .. } | Command::Openapi => Ok(()),
     }
 }
 

@@ -91,7 +91,7 @@ pub struct Declared {
 }
 
 /// Mean / min / max of a per-episode quantity.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Summary {
     pub mean: f64,
     pub min: f64,

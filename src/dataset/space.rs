@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 /// `{"type":"box","low":[…],"high":[…]}` or `{"type":"discrete","n":N}`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
 pub enum Space {
     Box { low: Vec<f64>, high: Vec<f64> },

@@ -15,19 +15,21 @@ use crate::dataset::Space;
 pub const FORMAT: &str = "warden.policy.v1";
 pub const MANIFEST: &str = "manifest.json";
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct FileEntry {
     pub name: String,
     pub sha256: String,
     pub size_bytes: u64,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A policy artifact's `manifest.json` (docs/jobs.md, "Policy artifacts").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Manifest {
     pub format: String,
     pub id: String,
     pub algorithm: String,
     /// The config the policy was trained with (every default filled in).
+    #[schema(value_type = Object)]
     pub config: Value,
     pub seed: u64,
     pub job_id: Option<String>,
@@ -36,10 +38,13 @@ pub struct Manifest {
     pub observation_space: Space,
     pub action_space: Space,
     /// Observation normalization applied before the network (mean / std per dimension).
+    #[schema(value_type = Object)]
     pub normalization: Value,
     /// Algorithm-specific serving parameters (network shape, encodings, gate settings).
+    #[schema(value_type = Object)]
     pub serving: Value,
     /// The algorithm's result summary at the end of training.
+    #[schema(value_type = Object)]
     pub result: Value,
     pub compute_backend: String,
     pub warden_version: String,

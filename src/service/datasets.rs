@@ -16,7 +16,7 @@ use crate::error::{ApiError, Code};
 use crate::store::{DatasetRow, new_id, now_rfc3339};
 
 /// The dataset record every API returns.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct DatasetRecord {
     pub id: String,
     pub name: String,

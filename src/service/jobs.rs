@@ -1,5 +1,7 @@
 //! Job submission and inspection (the queue itself is `store::db`, the runner `jobs::worker`).
 
+use std::collections::BTreeMap;
+
 use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -10,12 +12,16 @@ use crate::error::{ApiError, Code};
 use crate::store::{JobFilter, JobRow, new_id, now_rfc3339};
 
 /// `POST /v1/jobs` body.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct JobSubmission {
+    /// `sdqc`, `fisor`, `copo`, `bc`, `bc-safe`, … or `eval` (docs/jobs.md).
     pub algorithm: String,
+    /// The dataset to train on (every algorithm but `eval`).
     pub dataset: Option<String>,
+    /// The algorithm's config; omitted keys take their defaults (docs/algorithms/).
     #[serde(default)]
+    #[schema(value_type = Object)]
     pub config: Value,
     #[serde(default)]
     pub seed: u64,
@@ -26,7 +32,7 @@ pub struct JobSubmission {
 }
 
 /// A job as the API reports it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct JobRecord {
     pub id: String,
     pub algorithm: String,
@@ -34,14 +40,18 @@ pub struct JobRecord {
     /// `queued`, `running`, `succeeded`, `failed` or `cancelled`.
     pub state: String,
     /// Latest progress: phase, step, total, scalars, steps_per_sec, eta_secs.
+    #[schema(value_type = Option<Object>)]
     pub progress: Option<Value>,
     pub attempts: i64,
     pub max_attempts: i64,
     pub error: Option<String>,
     /// The policy artifact this job produced (once succeeded).
     pub policy: Option<String>,
+    /// The algorithm's result summary (docs/algorithms/).
+    #[schema(value_type = Option<Object>)]
     pub result: Option<Value>,
     /// The config with every default filled in.
+    #[schema(value_type = Object)]
     pub config: Value,
     pub seed: u64,
     pub priority: i64,
@@ -52,6 +62,30 @@ pub struct JobRecord {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+}
+
+/// One point of a job's metric series.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct MetricPoint {
+    pub phase: String,
+    pub step: i64,
+    pub value: f64,
+    /// Unix time in milliseconds.
+    pub at_ms: i64,
+}
+
+/// A stored checkpoint of a job.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct CheckpointInfo {
+    pub id: String,
+    pub phase: String,
+    pub step: i64,
+    pub sha256: String,
+    pub size_bytes: i64,
+    /// The job's last checkpoint (kept whatever `jobs.keep_checkpoints` says).
+    #[serde(rename = "final")]
+    pub is_final: bool,
+    pub created_at: String,
 }
 
 pub const STATES: [&str; 5] = ["queued", "running", "succeeded", "failed", "cancelled"];
@@ -282,29 +316,35 @@ impl Warden {
     }
 
     /// The stored metric series of a job, grouped by name.
-    pub async fn job_metrics(&self, id: &str) -> Result<Value, ApiError> {
+    pub async fn job_metrics(&self, id: &str) -> Result<BTreeMap<String, Vec<MetricPoint>>, ApiError> {
         self.get_job(id).await?;
-        let mut out = serde_json::Map::new();
+        let mut out: BTreeMap<String, Vec<MetricPoint>> = BTreeMap::new();
         for m in self.db.metrics(id).await? {
-            let entry = out.entry(m.name.clone()).or_insert_with(|| Value::Array(Vec::new()));
-            if let Value::Array(a) = entry {
-                a.push(serde_json::json!({"phase": m.phase, "step": m.step, "value": m.value, "at_ms": m.at_ms}));
-            }
+            out.entry(m.name).or_default().push(MetricPoint {
+                phase: m.phase,
+                step: m.step,
+                value: m.value,
+                at_ms: m.at_ms,
+            });
         }
-        Ok(Value::Object(out))
+        Ok(out)
     }
 
-    pub async fn job_checkpoints(&self, id: &str) -> Result<Value, ApiError> {
+    pub async fn job_checkpoints(&self, id: &str) -> Result<Vec<CheckpointInfo>, ApiError> {
         self.get_job(id).await?;
         let rows = self.db.checkpoints(id).await?;
-        Ok(Value::Array(
-            rows.iter()
-                .map(|c| {
-                    serde_json::json!({"id": c.id, "phase": c.phase, "step": c.step, "sha256": c.sha256,
-                        "size_bytes": c.size_bytes, "final": c.is_final, "created_at": c.created_at})
-                })
-                .collect(),
-        ))
+        Ok(rows
+            .into_iter()
+            .map(|c| CheckpointInfo {
+                id: c.id,
+                phase: c.phase,
+                step: c.step,
+                sha256: c.sha256,
+                size_bytes: c.size_bytes,
+                is_final: c.is_final,
+                created_at: c.created_at,
+            })
+            .collect())
     }
 
     pub async fn list_policies(

@@ -20,6 +20,45 @@ pub struct ActRequestOptions {
     pub return_candidates: bool,
 }
 
+/// An alias after a move or a rollback.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct AliasMoved {
+    pub name: String,
+    /// The policy it points at now.
+    pub policy: String,
+    /// The policy it pointed at before (null for a new alias).
+    pub previous: Option<String>,
+}
+
+/// An alias and its moves, newest first.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct AliasInfo {
+    pub name: String,
+    pub policy: String,
+    pub history: Vec<AliasChange>,
+}
+
+/// One move of an alias.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct AliasChange {
+    pub policy: String,
+    pub previous: Option<String>,
+    pub at: String,
+}
+
+/// Every alias.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct AliasList {
+    pub aliases: Vec<AliasEntry>,
+}
+
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct AliasEntry {
+    pub name: String,
+    pub policy: String,
+    pub updated_at: String,
+}
+
 /// A computed action with its policy and server-side compute time.
 #[derive(Debug, Clone)]
 pub struct Served {
@@ -356,14 +395,18 @@ impl Warden {
     /// Points an alias at a policy: loads and warms it first (a few forward passes), then
     /// switches in one transaction. If loading fails the alias does not move. Requests already
     /// running finish on the policy they resolved.
-    pub async fn move_alias(&self, name: &str, policy_id: &str) -> Result<serde_json::Value, ApiError> {
+    pub async fn move_alias(&self, name: &str, policy_id: &str) -> Result<AliasMoved, ApiError> {
         check_alias_name(name)?;
         let id = self.resolve_policy(policy_id).await?;
         self.load_and_warm(&id).await?;
         let previous = self.db.move_alias(name, &id, &crate::store::now_rfc3339()).await?;
         self.pin_alias_targets().await?;
         tracing::info!(alias = %name, policy = %id, previous = ?previous, "alias moved");
-        Ok(serde_json::json!({"name": name, "policy": id, "previous": previous}))
+        Ok(AliasMoved {
+            name: name.to_string(),
+            policy: id,
+            previous,
+        })
     }
 
     /// Keeps every alias's target loaded whatever `inference.max_loaded_policies` says.
@@ -434,7 +477,7 @@ impl Warden {
     }
 
     /// Moves an alias back to where it pointed before its latest move.
-    pub async fn rollback_alias(&self, name: &str) -> Result<serde_json::Value, ApiError> {
+    pub async fn rollback_alias(&self, name: &str) -> Result<AliasMoved, ApiError> {
         let history = self.db.alias_history(name).await?;
         let latest = history
             .first()
@@ -448,31 +491,43 @@ impl Warden {
         self.move_alias(name, &previous).await
     }
 
-    pub async fn alias_info(&self, name: &str) -> Result<serde_json::Value, ApiError> {
-        let current = self
+    pub async fn alias_info(&self, name: &str) -> Result<AliasInfo, ApiError> {
+        let policy = self
             .db
             .alias(name)
             .await?
             .ok_or_else(|| ApiError::not_found(format!("no alias named `{name}`")))?;
-        let history: Vec<serde_json::Value> = self
+        let history = self
             .db
             .alias_history(name)
             .await?
             .into_iter()
-            .map(|m| serde_json::json!({"policy": m.policy_id, "previous": m.previous, "at": m.at}))
+            .map(|m| AliasChange {
+                policy: m.policy_id,
+                previous: m.previous,
+                at: m.at,
+            })
             .collect();
-        Ok(serde_json::json!({"name": name, "policy": current, "history": history}))
+        Ok(AliasInfo {
+            name: name.to_string(),
+            policy,
+            history,
+        })
     }
 
-    pub async fn list_aliases(&self) -> Result<serde_json::Value, ApiError> {
-        let items: Vec<serde_json::Value> = self
+    pub async fn list_aliases(&self) -> Result<AliasList, ApiError> {
+        let aliases = self
             .db
             .aliases()
             .await?
             .into_iter()
-            .map(|(n, p, at)| serde_json::json!({"name": n, "policy": p, "updated_at": at}))
+            .map(|(name, policy, updated_at)| AliasEntry {
+                name,
+                policy,
+                updated_at,
+            })
             .collect();
-        Ok(serde_json::json!({"aliases": items}))
+        Ok(AliasList { aliases })
     }
 }
 

@@ -8,7 +8,7 @@ use crate::error::ApiError;
 use crate::store::{TokenRow, new_id, now_rfc3339};
 
 /// A token as listed (never the secret).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct TokenInfo {
     pub id: String,
     pub name: String,
@@ -18,7 +18,7 @@ pub struct TokenInfo {
 }
 
 /// A freshly created token: the only time its secret is visible.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct NewToken {
     #[serde(flatten)]
     pub info: TokenInfo,
