@@ -3,6 +3,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
+use crate::algo::TrainError;
 use crate::algo::iql::feasibility_signal;
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::dataset::{Dataset, Space};
@@ -70,7 +71,8 @@ pub struct Prepared {
 }
 
 impl Prepared {
-    pub fn new(d: &Dataset, cost_scale: f32, normalize_rewards: bool) -> Result<Self, String> {
+    /// `algorithm` names the trainer in the error a discrete action space gets.
+    pub fn new(d: &Dataset, algorithm: &str, cost_scale: f32, normalize_rewards: bool) -> Result<Self, TrainError> {
         let (mid, half): (Vec<f32>, Vec<f32>) = match &d.action_space {
             Space::Box { low, high } => low
                 .iter()
@@ -83,7 +85,11 @@ impl Prepared {
                     }
                 })
                 .unzip(),
-            Space::Discrete { .. } => return Err("fisor needs a box (continuous) action space".into()),
+            Space::Discrete { n } => {
+                return Err(TrainError::Config(format!(
+                    "{algorithm} needs a box (continuous) action space; this dataset's is discrete (n = {n})"
+                )));
+            }
         };
         let lim = 1.0 - 1e-5;
         let ad = d.act_dim();

@@ -183,7 +183,7 @@ fn feasible_on_data(v_h: &crate::algo::nn::mlp::Mlp, obs: &[f32], od: usize, dev
 impl Trainer for Fisor {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
-        let p = Prepared::new(d, c.cost_scale as f32, c.normalize_rewards).map_err(TrainError::Config)?;
+        let p = Prepared::new(d, "fisor", c.cost_scale as f32, c.normalize_rewards)?;
         let plain = ctx.device();
         let dev = plain.clone().autodiff();
         let (od, ad, n) = (p.obs_dim, p.act_dim, p.len());
