@@ -170,26 +170,6 @@ pub struct Phase3 {
     /// Train each policy on its conditioning standardized over the dataset (per dimension mean
     /// 0, spread 1), folded into the exported network; `false` feeds it raw.
     pub standardize_condition: bool,
-    /// Which transitions π_h imitates: `all` (the papers), `budget-keeping` (those of episodes
-    /// whose total cost is within κ) or `budget-keeping-continuations` (those from which the rest
-    /// of the episode costs at most κ); docs/algorithms/sdqc.md, "The cost policy's data".
-    #[serde(default)]
-    pub cost_policy_data: CostPolicyData,
-}
-
-/// The transitions the cost policy π_h is fitted to.
-#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
-#[serde(rename_all = "kebab-case")]
-pub enum CostPolicyData {
-    /// Every transition, weighted by its cost advantage (the papers).
-    #[default]
-    All,
-    /// Only transitions of episodes whose total cost is at most κ (`cost_threshold`, else the
-    /// dataset's `cost_threshold`, else 0: violation-free episodes).
-    BudgetKeeping,
-    /// Only transitions from which the rest of their episode costs at most κ: also the
-    /// recoveries of episodes that overran earlier.
-    BudgetKeepingContinuations,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -207,9 +187,6 @@ pub struct SdqcConfig {
     pub diffusion_steps: usize,
     pub sampler_noise: SamplerNoise,
     pub candidates: usize,
-    /// κ for `phase3.cost_policy_data: "budget-keeping"` (default: the dataset's `cost_threshold`).
-    #[serde(default)]
-    pub cost_threshold: Option<f64>,
     /// How the action is chosen among the candidates: `sample` (default: the lowest Q_h where
     /// V_h^up > 0, the policy's own sample elsewhere), `borderline` (the lowest Q_h only where
     /// V_h^low ≤ 0 < V_h^up), `min-cost` (the papers: the lowest Q_h everywhere) or
@@ -306,8 +283,8 @@ fn defaults(p: Preset) -> Value {
                    "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta, "cost_ensemble": "mean"},
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
-                   "state_masks": false, "condition": condition, "standardize_condition": false, "cost_policy_data": "all"},
-        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "cost_threshold": null, "safe_choice": "sample", "train_engine": "fast",
+                   "state_masks": false, "condition": condition, "standardize_condition": false},
+        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "safe_choice": "sample", "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
 }
@@ -379,11 +356,6 @@ impl SdqcConfig {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(format!("`{k}`: {v} must be a finite number >= 0"));
             }
-        }
-        if let Some(k) = c.cost_threshold
-            && !(k >= 0.0 && k.is_finite())
-        {
-            return Err(format!("`cost_threshold`: {k} must be a finite number >= 0"));
         }
         Ok((c, echo))
     }

@@ -13,10 +13,10 @@ use rand::RngExt;
 use rand::seq::index::sample;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
+use serde_json::json;
 
 use super::condition;
-use super::config::{CostPolicyData, PolicyCondition, SdqcConfig};
+use super::config::{PolicyCondition, SdqcConfig};
 use super::critic_losses::{StackBatch, cost_loss, reward_loss};
 use super::fast_critics::{CriticBatch, FastStack, Hyper};
 use super::nets::{CostStack, RewardStack};
@@ -296,32 +296,6 @@ impl PolicyUpdate<'_> {
         self.pi.ema_update(tau);
         Ok(l)
     }
-}
-
-/// Per transition, whether π_h may imitate it (None: every one), and the result's account of
-/// the choice (κ, where it came from, how many episodes kept it).
-fn cost_policy_data(c: &SdqcConfig, d: &Dataset) -> Result<(Option<Vec<bool>>, Value), TrainError> {
-    if c.phase3.cost_policy_data == CostPolicyData::All {
-        return Ok((None, json!({"mode": "all"})));
-    }
-    let (kappa, source) = match (c.cost_threshold, d.metadata.cost_threshold) {
-        (Some(k), _) => (k, "config"),
-        (None, Some(k)) => (k, "dataset"),
-        (None, None) => (0.0, "violation-free"),
-    };
-    let mode = c.phase3.cost_policy_data;
-    let (keeps, episodes) = super::weights::budget_keeping(d, mode, kappa);
-    let transitions = keeps.iter().filter(|k| **k).count();
-    if transitions == 0 {
-        return Err(TrainError::Data(format!(
-            "phase3.cost_policy_data {}: no transition is within the budget {kappa} ({source}); \
-             set `cost_threshold` or phase3.cost_policy_data \"all\"",
-            json!(mode)
-        )));
-    }
-    let info = json!({"mode": mode, "kappa": kappa, "kappa_source": source,
-                      "episodes": episodes, "transitions": transitions});
-    Ok((Some(keeps), info))
 }
 
 fn phase_name(p: u32) -> &'static str {
@@ -605,13 +579,11 @@ impl Trainer for Sdqc {
                 r.apply(&mut cond_obs);
             }
         }
-        let (keeps, cost_policy_data) = cost_policy_data(c, d)?;
         let sample_values = |i: usize| SampleValues {
             q_r: table.q_r[i],
             v_r: table.v_r[i],
             q_h: table.q_h[i],
             v_low: table.v_low[i],
-            budget_keeping: keeps.as_ref().is_none_or(|k| k[i]),
         };
         let [wr, wh, wto] = super::weights::spread((0..n).map(sample_values), p3);
         let policy_weights_summary = json!({"pi_r": wr, "pi_h": wh, "pi_to": wto});
@@ -729,8 +701,7 @@ impl Trainer for Sdqc {
             },
             result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
                            "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal,
-                           "policy_inputs": policy_inputs, "policy_weights": policy_weights_summary,
-                           "cost_policy_data": cost_policy_data}),
+                           "policy_inputs": policy_inputs, "policy_weights": policy_weights_summary}),
         })
     }
 }

@@ -2,9 +2,8 @@
 //! of one (s, a): π_r imitates reward-advantageous actions everywhere, π_h actions that lower
 //! the cost value, and π_to reward-advantageous actions among the feasible ones only.
 
-use super::config::{CostPolicyData, Phase3};
+use super::config::Phase3;
 use crate::algo::iql::clipped_exp;
-use crate::dataset::Dataset;
 
 /// The frozen values one weight needs.
 #[derive(Debug, Clone, Copy)]
@@ -13,8 +12,6 @@ pub struct SampleValues {
     pub v_r: f32,
     pub q_h: f32,
     pub v_low: f32,
-    /// Whether the transition's episode kept its budget (`phase3.cost_policy_data`).
-    pub budget_keeping: bool,
 }
 
 /// [w_r, w_h, w_to] for one sample.
@@ -24,8 +21,7 @@ pub struct SampleValues {
 /// - w_to = exp(ι_to (Q_r − V_r)) ≤ reward clip where Q_h ≤ 0, else 0.
 ///
 /// With `state_masks`, π_h trains only on infeasible states (V_h^low > 0) and π_to only on
-/// feasible ones; with `cost_policy_data: "budget-keeping"`, π_h only on transitions of
-/// budget-keeping episodes.
+/// feasible ones.
 pub fn policy_weights(v: SampleValues, p3: &Phase3) -> [f32; 3] {
     let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
     let (a_r, a_h) = (v.q_r - v.v_r, v.q_h - v.v_low);
@@ -36,9 +32,6 @@ pub fn policy_weights(v: SampleValues, p3: &Phase3) -> [f32; 3] {
     } else {
         0.0
     };
-    if p3.cost_policy_data != CostPolicyData::All && !v.budget_keeping {
-        wh = 0.0;
-    }
     if p3.state_masks {
         if v.v_low > 0.0 {
             wto = 0.0;
@@ -47,37 +40,6 @@ pub fn policy_weights(v: SampleValues, p3: &Phase3) -> [f32; 3] {
         }
     }
     [wr, wh, wto]
-}
-
-/// Per transition, whether π_h may imitate it under `mode` with budget κ, and how many episodes
-/// hold at least one such transition.
-pub fn budget_keeping(d: &Dataset, mode: CostPolicyData, kappa: f64) -> (Vec<bool>, usize) {
-    let keep: Vec<bool> = match mode {
-        CostPolicyData::All => vec![true; d.len()],
-        CostPolicyData::BudgetKeeping => {
-            let keeps: Vec<bool> = d.episodes.iter().map(|e| e.cost <= kappa).collect();
-            d.episode_index.iter().map(|&e| keeps[e as usize]).collect()
-        }
-        CostPolicyData::BudgetKeepingContinuations => {
-            // The cost still to come from each step: a backward sum along each episode.
-            let mut keep = vec![false; d.len()];
-            let (mut to_go, mut episode) = (0.0f64, u32::MAX);
-            for &i in d.by_episode_and_step().iter().rev() {
-                let i = i as usize;
-                if d.episode_index[i] != episode {
-                    (to_go, episode) = (0.0, d.episode_index[i]);
-                }
-                to_go += f64::from(d.costs[i]);
-                keep[i] = to_go <= kappa;
-            }
-            keep
-        }
-    };
-    let mut episodes = vec![false; d.episodes.len()];
-    for (i, &k) in keep.iter().enumerate() {
-        episodes[d.episode_index[i] as usize] |= k;
-    }
-    (keep, episodes.iter().filter(|e| **e).count())
 }
 
 /// How one policy's weights spread over the dataset (the job result's `policy_weights`).
@@ -137,13 +99,7 @@ mod tests {
     }
 
     fn sv(q_r: f32, v_r: f32, q_h: f32, v_low: f32) -> SampleValues {
-        SampleValues {
-            q_r,
-            v_r,
-            q_h,
-            v_low,
-            budget_keeping: true,
-        }
+        SampleValues { q_r, v_r, q_h, v_low }
     }
 
     fn close(a: f32, b: f32) -> bool {
@@ -218,85 +174,5 @@ mod tests {
         // Without masks π_h trains on the feasible state too.
         let [_, wh, _] = policy_weights(sv(1.0, 0.0, -0.5, -0.4), &p3(json!({})));
         assert!(wh > 0.0);
-    }
-
-    #[test]
-    fn budget_keeping_data_leaves_the_other_episodes_out_of_the_cost_policy() {
-        let over = SampleValues {
-            budget_keeping: false,
-            ..sv(1.0, 0.0, -0.5, 0.4)
-        };
-        let [wr, wh, wto] = policy_weights(over, &p3(json!({"cost_policy_data": "budget-keeping"})));
-        assert_eq!(wh, 0.0, "an episode over budget does not train π_h");
-        assert!(wr > 0.0 && wto > 0.0, "π_r and π_to still see it");
-        let [_, wh, _] = policy_weights(
-            sv(1.0, 0.0, -0.5, 0.4),
-            &p3(json!({"cost_policy_data": "budget-keeping"})),
-        );
-        assert!(close(wh, (5.0f32 * 0.9).exp()), "w_h {wh}");
-        let [_, wh, _] = policy_weights(over, &p3(json!({})));
-        assert!(wh > 0.0, "the papers' weights ignore the episode");
-    }
-
-    /// Two episodes of 4 steps, the first costing 1 at steps 0 and 1 (total 2), the second 1 at
-    /// step 3; stored with the episodes interleaved, as a file may hold them.
-    fn two_episodes() -> Dataset {
-        use crate::dataset::{Columns, Declared, Space};
-        let order: Vec<(u64, u32)> = (0..4).flat_map(|t| [(7, t), (9, t)]).collect();
-        let cost = |e: u64, t: u32| f32::from(u8::from((e == 7 && t < 2) || (e == 9 && t == 3)));
-        let n = order.len();
-        let declared = Declared {
-            observation_space: Space::Box {
-                low: vec![-1.0],
-                high: vec![1.0],
-            },
-            action_space: Space::Box {
-                low: vec![-1.0],
-                high: vec![1.0],
-            },
-            env: None,
-            cost_threshold: Some(1.0),
-            reward_min: None,
-            reward_max: None,
-            extra: Default::default(),
-        };
-        let c = Columns {
-            episode_ids: order.iter().map(|o| o.0).collect(),
-            steps: order.iter().map(|o| o.1).collect(),
-            observations: vec![0.0; n],
-            actions: vec![0.0; n],
-            rewards: vec![0.0; n],
-            costs: order.iter().map(|&(e, t)| cost(e, t)).collect(),
-            next_observations: vec![0.0; n],
-            terminals: vec![false; n],
-            timeouts: order.iter().map(|o| o.1 == 3).collect(),
-        };
-        Dataset::from_columns(declared, c)
-    }
-
-    #[test]
-    fn budget_keeping_selects_episodes_or_continuations() {
-        let d = two_episodes();
-        let rows = |keep: &[bool]| -> Vec<(u64, u32)> {
-            (0..d.len())
-                .filter(|&i| keep[i])
-                .map(|i| (d.episode_ids[i], d.steps[i]))
-                .collect()
-        };
-        let (keep, episodes) = budget_keeping(&d, CostPolicyData::BudgetKeeping, 1.0);
-        assert_eq!(episodes, 1);
-        let mut kept = rows(&keep);
-        kept.sort();
-        assert_eq!(kept, vec![(9, 0), (9, 1), (9, 2), (9, 3)], "episode 7 costs 2 > κ");
-        // From step 1 on, episode 7 has 1 left to pay: its recovery counts.
-        let (keep, episodes) = budget_keeping(&d, CostPolicyData::BudgetKeepingContinuations, 1.0);
-        assert_eq!(episodes, 2);
-        let mut kept = rows(&keep);
-        kept.sort();
-        assert_eq!(kept, vec![(7, 1), (7, 2), (7, 3), (9, 0), (9, 1), (9, 2), (9, 3)]);
-        let (keep, _) = budget_keeping(&d, CostPolicyData::BudgetKeepingContinuations, 0.0);
-        let mut kept = rows(&keep);
-        kept.sort();
-        assert_eq!(kept, vec![(7, 2), (7, 3)], "κ = 0: only violation-free remainders");
     }
 }
