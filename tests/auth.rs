@@ -261,15 +261,8 @@ async fn every_route_refuses_a_caller_without_its_scope() {
         (M::DELETE, "/v1/tokens/{id}", Scope::Admin),
     ];
     // The served document lists exactly these, each with its scope.
-    let doc: serde_json::Value = server
-        .http
-        .get(server.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (s, doc) = server.get_json("/openapi.json").await;
+    assert_eq!(s, 200, "{doc}");
     let mut documented = Vec::new();
     for (path, item) in doc["paths"].as_object().expect("paths") {
         for (method, op) in item.as_object().expect("path item") {

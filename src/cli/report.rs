@@ -260,15 +260,11 @@ async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<
     let dir = report_dir(out, "copo-table")?;
     let total = (s.trials * s.budgets.len()) as u64;
     let bar = progress_bar(total, "copo-table [{bar:40}] {pos}/{len} trials {elapsed}");
-    let started = std::time::Instant::now();
     let b = bar.clone();
-    let table = tokio::task::spawn_blocking(move || {
+    let (table, secs) = timed_off_runtime(&bar, move || {
         warden::report::copo_table::run(&s, &|done, _| b.set_position(done as u64))
     })
-    .await?
-    .map_err(|e| anyhow::anyhow!(e))?;
-    bar.finish_and_clear();
-    let secs = started.elapsed().as_secs_f64();
+    .await?;
     let md_table = table.markdown();
     let md = format!(
         "# COPO Table 1 (gridworld)\n\n{}{md_table}\nCosts and rewards are exact average-reward rates of each trial's policy on the true model, from the centre. Satisfied: mean cost ≤ β (in parentheses the fraction of trials with cost ≤ β). Cost spread: 2 × standard error over trials (the paper's definition). The exact projection uses COPO's distance on the true model. COPO's projection meets β with its cost's upper confidence bound (`constrain_upper_bound`, the default): the margin is β less the budget the projection met; the exact projection at that margin is where the learned solver should land.\n\n![cost vs budget](cost-vs-budget.png)\n",
@@ -281,19 +277,31 @@ async fn report_copo_table(s: warden::report::copo_table::Settings, out: Option<
 async fn report_copo_neural(s: warden::report::copo_neural::Settings, out: Option<PathBuf>, json: bool) -> Result<()> {
     let dir = report_dir(out, "copo-neural")?;
     let bar = progress_bar(s.seeds, "copo-neural [{bar:40}] {pos}/{len} seeds {elapsed}");
-    let started = std::time::Instant::now();
     let b = bar.clone();
-    let table = tokio::task::spawn_blocking(move || warden::report::copo_neural::run(&s, &|done| b.set_position(done)))
-        .await?
-        .map_err(|e| anyhow::anyhow!(e))?;
-    bar.finish_and_clear();
-    let secs = started.elapsed().as_secs_f64();
+    let (table, secs) = timed_off_runtime(&bar, move || {
+        warden::report::copo_neural::run(&s, &|done| b.set_position(done))
+    })
+    .await?;
     let md_table = table.markdown();
     let md = format!(
         "# Neural COPO on velocity-runner\n\n{}{md_table}\nPer seed: a fresh dataset (noisy full throttle + uniform-random episodes; w_R ≡ 1) and training seed; λ and E_d*[c] are the trainer's result; closed-loop numbers are the served policy in the settings' `policy_mode` (deterministic: tanh μ; stochastic: sampled with each episode's seed) over the evaluation episodes; `copo_config` (if any) was merged over the COPO job config. Cost UB: the trainer's upper confidence bound on E_d*[c] (empirical likelihood over the per-sample ratios, `confidence` 0.95, no control variate). Served est. / UB: FQE of the served actor on the dataset (`result.served_policy`: expected episode cost ÷ the 200-step horizon, bootstrapped over episodes, bound at 95 %), on whose bound `feasible` is decided. BPLC: the fitted game (3 action levels, support rule 0.3, γ 0.95) on the same dataset with the same seed; its estimate is the mixture's FQE cost from the episode start, its closed-loop numbers the served mixture (one member per episode) over the same evaluation episodes.\n",
         provenance(&table.settings, secs)?
     );
     publish(&dir, &md, &serde_json::to_string_pretty(&table)?, &md_table, json, secs)
+}
+
+/// Runs a report's computation on a blocking thread (never on the runtime's), clears its
+/// progress bar, and returns the result with its wall time in seconds.
+async fn timed_off_runtime<T: Send + 'static>(
+    bar: &ProgressBar,
+    work: impl FnOnce() -> Result<T, String> + Send + 'static,
+) -> Result<(T, f64)> {
+    let started = std::time::Instant::now();
+    let out = tokio::task::spawn_blocking(work)
+        .await?
+        .map_err(|e| anyhow::anyhow!(e))?;
+    bar.finish_and_clear();
+    Ok((out, started.elapsed().as_secs_f64()))
 }
 
 /// Writes a report's `table.md` and `table.json`, then prints the JSON (`--json`) or the
@@ -312,15 +320,12 @@ fn publish(dir: &std::path::Path, md: &str, body: &str, tables: &str, json: bool
 
 async fn report_sdqc_table(s: warden::report::sdqc_table::Settings, out: Option<PathBuf>, json: bool) -> Result<()> {
     let dir = report_dir(out, "sdqc-table")?;
-    let started = std::time::Instant::now();
     let bar = ProgressBar::new_spinner();
     let b = bar.clone();
-    let table =
-        tokio::task::spawn_blocking(move || warden::report::sdqc_table::run(&s, &|m| b.set_message(m.to_string())))
-            .await?
-            .map_err(|e| anyhow::anyhow!(e))?;
-    bar.finish_and_clear();
-    let secs = started.elapsed().as_secs_f64();
+    let (table, secs) = timed_off_runtime(&bar, move || {
+        warden::report::sdqc_table::run(&s, &|m| b.set_message(m.to_string()))
+    })
+    .await?;
     let tables = table.markdown();
     let md = format!(
         "# SDQC table (built-in environments)\n\n{}{tables}\nNormalized reward (R − R_min)/(R_max − R_min) and cost C/κ per environment reference (DSRL); mean ± std over training seeds of the per-seed means over evaluation episodes. Safe: normalized cost ≤ 1.\n\n![reward vs cost](reward-vs-cost.png)\n",

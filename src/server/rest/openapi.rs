@@ -1,7 +1,6 @@
 //! The REST API's OpenAPI 3.1 document, generated from the handlers' annotations and the
 //! wire types; served at `/openapi.json` and committed as `docs/openapi.json`.
 
-use axum::Json;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::openapi::{ContentBuilder, Ref, RefOr, ResponseBuilder};
 use utoipa::{Modify, OpenApi, PartialSchema};
@@ -95,6 +94,9 @@ pub fn document_text() -> String {
 
 #[utoipa::path(get, path = "/openapi.json", tag = "health",
     responses((status = 200, description = "This document", content_type = "application/json")))]
-pub(super) async fn document() -> Json<utoipa::openapi::OpenApi> {
-    Json(ApiDoc::openapi())
+pub(super) async fn document() -> impl axum::response::IntoResponse {
+    // Built once: the document is fixed at compile time.
+    static TEXT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    let text = TEXT.get_or_init(|| ApiDoc::openapi().to_json().unwrap_or_default());
+    ([(axum::http::header::CONTENT_TYPE, "application/json")], text.as_str())
 }
