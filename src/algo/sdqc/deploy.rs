@@ -13,6 +13,7 @@ use super::nets::{CostStack, RewardStack};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::encoder::EncoderShape;
 use crate::algo::nn::frozen::Engine;
+use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
 use crate::algo::nn::sampling::{argmax, rank_candidates, sample_candidates};
 use crate::algo::nn::{host, tensor2};
@@ -34,6 +35,8 @@ pub struct SdqcRuntime {
     action_half: Vec<f32>,
     pub candidates: usize,
     pub gate: Gate,
+    /// Trial (issue 28): Q_h^{π_h} on [z_h, x] (`shield.rs`), when the artifact has one.
+    shield: Option<Mlp>,
     fast: FastSdqc,
     pub engine: Engine,
     /// Fast engine: threads one action's candidates may be split across (large networks).
@@ -96,8 +99,16 @@ impl SdqcRuntime {
             None => SafeChoice::MinCost,
             Some(_) => field(serving, "safe_choice")?,
         };
+        let shield = match serving.get("shield").and_then(Value::as_bool) {
+            Some(true) => Some(
+                Mlp::new(enc.z_dim + ad, hidden, 2, 1, Activation::Mish, &mut g, device)
+                    .load_record(record(files, "shield.bpk")?),
+            ),
+            _ => None,
+        };
         let mut fast = FastSdqc::new(&reward, &cost, &cost_t, &pi, condition, schedule.steps());
         fast.safe_choice = safe_choice;
+        fast.shield = shield.as_ref().map(Mlp::to_frozen);
         Ok(Self {
             device: device.clone(),
             fast,
@@ -116,6 +127,7 @@ impl SdqcRuntime {
             action_half: field(serving, "action_half")?,
             candidates: field(serving, "candidates")?,
             gate: Gate::All,
+            shield,
         })
     }
 
@@ -166,6 +178,17 @@ impl SdqcRuntime {
             host(self.cost.v_low.forward(zh.clone()))[0],
             host(self.cost.v_up.forward(zh.clone()))[0],
         );
+        if let (Some(q), Gate::All) = (&self.shield, gate) {
+            for branch in [Branch::Reward, Branch::Tradeoff] {
+                let d = self.decide_burn(&s, zh.clone(), branch, (v_low, v_up), 1, g);
+                let x = scaled(&d.action, &self.action_mid, &self.action_half);
+                let xa = tensor2(x, [1, self.act_dim], &self.device);
+                if host(q.forward(Tensor::cat(vec![zh.clone(), xa], 1)))[0] <= 0.0 {
+                    return d;
+                }
+            }
+            return self.decide_burn(&s, zh, Branch::Cost, (v_low, v_up), n, g);
+        }
         let mut branch = choose(v_up, v_low, gate);
         if self.fast.safe_choice.checks_tradeoff(gate, v_up) {
             let d = self.decide_burn(&s, zh.clone(), Branch::Tradeoff, (v_low, v_up), n, g);
@@ -228,6 +251,16 @@ impl SdqcRuntime {
             candidates,
         }
     }
+}
+
+/// An action in the environment's units back on the networks' [−1, 1] scale.
+pub(super) fn scaled(action: &[f32], mid: &[f32], half: &[f32]) -> Vec<f32> {
+    action
+        .iter()
+        .zip(mid)
+        .zip(half)
+        .map(|((a, m), h)| (a - m) / h)
+        .collect()
 }
 
 impl Policy for SdqcRuntime {

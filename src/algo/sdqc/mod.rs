@@ -13,6 +13,7 @@ pub mod gate;
 mod nets;
 mod on_data;
 mod phase3_values;
+mod shield;
 mod train;
 mod weights;
 
