@@ -3,6 +3,7 @@
 //! restore a checkpoint, check for cancellation), so the same trainer runs in a job worker and
 //! from `warden train` on the command line.
 
+pub mod artifact;
 pub mod backend;
 pub mod baselines;
 pub mod calibration;

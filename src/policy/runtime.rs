@@ -149,10 +149,10 @@ impl LoadedPolicy {
                 BcRuntime::from_serving(&manifest.serving, &files, device).map_err(load_err)?,
             )),
             "fisor" => Runtime::Fisor(Box::new(
-                FisorRuntime::load(&manifest.serving, &files, device).map_err(load_err)?,
+                FisorRuntime::load(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
             )),
             "sdqc" => Runtime::Sdqc(Box::new(
-                SdqcRuntime::load(&manifest.serving, &files, device).map_err(load_err)?,
+                SdqcRuntime::load(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
             )),
             other => return Err(load_err(format!("algorithm `{other}` cannot be served"))),
         };

@@ -6,12 +6,13 @@ use burn::tensor::{Device, Tensor};
 use serde_json::Value;
 
 use super::nets::Critics;
+use super::serving::FisorServing;
+use crate::algo::artifact::{self, ArtifactError};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::frozen::eps::FrozenEps;
 use crate::algo::nn::frozen::sample::sample_candidates as sample_fast;
 use crate::algo::nn::frozen::{Engine, FrozenMlp, with_scratch};
-use crate::algo::nn::mlp::Activation;
-use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
+use crate::algo::nn::resnet::EpsNet;
 pub use crate::algo::nn::sampling::argmin;
 use crate::algo::nn::sampling::{rank_candidates, sample_candidates};
 use crate::algo::nn::{host, tensor2};
@@ -52,41 +53,25 @@ pub struct Deployed {
     pub candidates: Vec<(Vec<f32>, f32)>,
 }
 
-fn field<T: serde::de::DeserializeOwned>(serving: &Value, key: &str) -> Result<T, String> {
-    serde_json::from_value(serving.get(key).cloned().unwrap_or(Value::Null)).map_err(|e| format!("serving.{key}: {e}"))
-}
-
 impl FisorRuntime {
     /// Builds the runtime from an artifact's `serving` section and its weight files.
-    pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
-        let file = |name: &str| {
-            files
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|f| f.1.clone())
-                .ok_or(format!("missing {name}"))
-        };
-        let (od, ad): (usize, usize) = (field(serving, "obs_dim")?, field(serving, "act_dim")?);
-        let shape: EpsNetShape = field(serving, "actor")?;
-        let act_fn: Activation = field(serving, "critic_activation")?;
+    pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, ArtifactError> {
+        let spec: FisorServing = artifact::serving(serving)?;
+        let (od, ad) = (spec.obs_dim, spec.act_dim);
         let mut g = rng(0); // shapes only; the weights come from the records
-        let actor = EpsNet::new(ad, od, &shape, &mut g, device);
+        let actor = EpsNet::new(ad, od, &spec.actor, &mut g, device);
         let critics = Critics::new(
             od,
             ad,
-            field(serving, "critic_hidden")?,
-            field(serving, "critic_layers")?,
-            act_fn,
+            spec.critic_hidden,
+            spec.critic_layers,
+            spec.critic_activation,
             &mut g,
             device,
         );
-        let rec = |b: Vec<u8>| {
-            burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(b)).map_err(|e| e.to_string())
-        };
-        use burn::module::Module;
-        let actor = actor.load_record(rec(file("actor.bpk")?)?);
-        let critics = critics.load_record(rec(file("target_critics.bpk")?)?);
-        let schedule = VpSchedule::new(field(serving, "diffusion_steps")?);
+        let actor = artifact::load(files, "actor.bpk", actor)?;
+        let critics = artifact::load(files, "target_critics.bpk", critics)?;
+        let schedule = VpSchedule::new(spec.diffusion_steps);
         Ok(Self {
             device: device.clone(),
             fast: FrozenActor {
@@ -98,12 +83,12 @@ impl FisorRuntime {
             actor,
             critics,
             schedule,
-            noise: field(serving, "sampler_noise")?,
+            noise: spec.sampler_noise,
             obs_dim: od,
             act_dim: ad,
-            action_mid: field(serving, "action_mid")?,
-            action_half: field(serving, "action_half")?,
-            candidates: field(serving, "candidates")?,
+            action_mid: spec.action_mid,
+            action_half: spec.action_half,
+            candidates: spec.candidates,
         })
     }
 

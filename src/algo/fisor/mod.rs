@@ -12,9 +12,11 @@ mod config;
 mod deploy;
 mod fast_critics;
 mod nets;
+mod serving;
 mod train;
 
 pub use config::FisorConfig;
 pub use deploy::{Deployed, FisorRuntime, argmin};
 pub use nets::{Critics, Prepared};
+pub use serving::FisorServing;
 pub use train::Fisor;

@@ -12,6 +12,7 @@ use serde_json::json;
 use super::config::FisorConfig;
 use super::fast_critics::{Batch as CriticBatch, FastCritics, Hyper};
 use super::nets::{Critics, Prepared};
+use super::serving::FisorServing;
 use crate::algo::calibration::{self, BehaviourReturns, Calibration, CriticValues, CurvePoint};
 use crate::algo::iql::{expectile_loss, fisor_weight, hj_target_tensor, safe_expectile_loss};
 use crate::algo::nn::diffusion::VpSchedule;
@@ -404,13 +405,21 @@ impl Trainer for Fisor {
                     ("target_critics.bpk".into(), critics),
                     ("critics.bpk".into(), values),
                 ],
-                serving: json!({
-                    "obs_dim": od, "act_dim": ad,
-                    "actor": c.actor, "critic_hidden": c.critic_hidden, "critic_layers": c.critic_layers,
-                    "critic_activation": c.critic_activation, "diffusion_steps": c.diffusion_steps,
-                    "sampler_noise": c.sampler_noise, "candidates": c.candidates,
-                    "action_mid": p.action_mid, "action_half": p.action_half, "reward_scale": p.reward_scale,
-                }),
+                serving: serde_json::to_value(FisorServing {
+                    obs_dim: od,
+                    act_dim: ad,
+                    actor: c.actor,
+                    critic_hidden: c.critic_hidden,
+                    critic_layers: c.critic_layers,
+                    critic_activation: c.critic_activation,
+                    diffusion_steps: c.diffusion_steps,
+                    sampler_noise: c.sampler_noise,
+                    candidates: c.candidates,
+                    action_mid: p.action_mid.clone(),
+                    action_half: p.action_half.clone(),
+                    reward_scale: p.reward_scale,
+                })
+                .map_err(|e| TrainError::Compute(e.to_string()))?,
             },
             result: json!({"steps": state.step, "actor_updates": state.actor_updates, "final": state.scalars, "transitions": n,
                            "feasible_on_data": feasible_on_data, "critic_calibration": cal}),

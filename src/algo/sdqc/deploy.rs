@@ -2,7 +2,6 @@
 //! if V_low ≤ 0 < V_up, COST otherwise); N candidates from that branch's EMA policy (DDPM,
 //! dropout off) in one batch; return the candidate with the lowest target Q_h.
 
-use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use serde_json::Value;
 
@@ -10,11 +9,12 @@ use super::config::PolicyCondition;
 use super::fast::FastSdqc;
 use super::gate::{Branch, Gate, SafeChoice, choose};
 use super::nets::{CostStack, RewardStack};
+use super::serving::SdqcServing;
+use crate::algo::artifact::{self, ArtifactError};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
-use crate::algo::nn::encoder::EncoderShape;
 use crate::algo::nn::frozen::Engine;
 use crate::algo::nn::mlp::{Activation, Mlp};
-use crate::algo::nn::resnet::{EpsNet, EpsNetShape};
+use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::sampling::{argmax, rank_candidates, sample_candidates};
 use crate::algo::nn::{host, tensor2};
 use crate::env::eval::{Act, Policy};
@@ -55,59 +55,39 @@ pub struct Decision {
     pub candidates: Vec<(Vec<f32>, f32)>,
 }
 
-fn field<T: serde::de::DeserializeOwned>(serving: &Value, key: &str) -> Result<T, String> {
-    serde_json::from_value(serving.get(key).cloned().unwrap_or(Value::Null)).map_err(|e| format!("serving.{key}: {e}"))
-}
-
-fn record(files: &[(String, Vec<u8>)], name: &str) -> Result<burn::store::ModuleRecord, String> {
-    let bytes = files
-        .iter()
-        .find(|(n, _)| n == name)
-        .map(|f| f.1.clone())
-        .ok_or(format!("missing {name}"))?;
-    burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes)).map_err(|e| e.to_string())
-}
-
 impl SdqcRuntime {
-    pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
-        let (od, ad): (usize, usize) = (field(serving, "obs_dim")?, field(serving, "act_dim")?);
-        let enc: EncoderShape = field(serving, "encoder")?;
-        let hidden: usize = field(serving, "critic_hidden")?;
-        let net: EpsNetShape = field(serving, "policy_net")?;
+    pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, ArtifactError> {
+        let spec: SdqcServing = artifact::serving(serving)?;
+        let (od, ad, enc, hidden) = (spec.obs_dim, spec.act_dim, spec.encoder, spec.critic_hidden);
         let mut g = rng(0); // shapes only; weights come from the records
-        // Artifacts from before `phase3.condition` existed carry no such field.
-        let condition: PolicyCondition = match serving.get("policy_condition") {
-            None => PolicyCondition::Representations,
-            Some(_) => field(serving, "policy_condition")?,
-        };
-        let pi = condition
+        let condition = spec.policy_condition;
+        let [p0, p1, p2] = condition
             .dims(od, enc.z_dim)
-            .map(|cd| EpsNet::new(ad, cd, &net, &mut g, device));
-        let [p0, p1, p2] = pi;
-        let reward = RewardStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "reward.bpk")?);
-        let cost = CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost.bpk")?);
-        let cost_t =
-            CostStack::new(od, ad, &enc, hidden, &mut g, device).load_record(record(files, "cost_target.bpk")?);
+            .map(|cd| EpsNet::new(ad, cd, &spec.policy_net, &mut g, device));
+        let stack = |g: &mut Rng| CostStack::new(od, ad, &enc, hidden, g, device);
+        let reward = artifact::load(
+            files,
+            "reward.bpk",
+            RewardStack::new(od, ad, &enc, hidden, &mut g, device),
+        )?;
+        let cost = artifact::load(files, "cost.bpk", stack(&mut g))?;
+        let cost_t = artifact::load(files, "cost_target.bpk", stack(&mut g))?;
         let pi = [
-            p0.load_record(record(files, "pi_r.bpk")?),
-            p1.load_record(record(files, "pi_h.bpk")?),
-            p2.load_record(record(files, "pi_to.bpk")?),
+            artifact::load(files, "pi_r.bpk", p0)?,
+            artifact::load(files, "pi_h.bpk", p1)?,
+            artifact::load(files, "pi_to.bpk", p2)?,
         ];
-        let schedule = VpSchedule::new(field(serving, "diffusion_steps")?);
-        // Artifacts from before `safe_choice` existed filtered every branch.
-        let safe_choice: SafeChoice = match serving.get("safe_choice") {
-            None => SafeChoice::MinCost,
-            Some(_) => field(serving, "safe_choice")?,
-        };
-        let shield = match serving.get("shield").and_then(Value::as_bool) {
-            Some(true) => Some(
-                Mlp::new(enc.z_dim + ad, hidden, 2, 1, Activation::Mish, &mut g, device)
-                    .load_record(record(files, "shield.bpk")?),
-            ),
-            _ => None,
+        let schedule = VpSchedule::new(spec.diffusion_steps);
+        let shield = match spec.shield {
+            true => Some(artifact::load(
+                files,
+                "shield.bpk",
+                Mlp::new(enc.z_dim + ad, hidden, 2, 1, Activation::Mish, &mut g, device),
+            )?),
+            false => None,
         };
         let mut fast = FastSdqc::new(&reward, &cost, &cost_t, &pi, condition, schedule.steps());
-        fast.safe_choice = safe_choice;
+        fast.safe_choice = spec.safe_choice;
         fast.shield = shield.as_ref().map(Mlp::to_frozen);
         Ok(Self {
             device: device.clone(),
@@ -120,12 +100,12 @@ impl SdqcRuntime {
             pi,
             condition,
             schedule,
-            noise: field(serving, "sampler_noise")?,
+            noise: spec.sampler_noise,
             obs_dim: od,
             act_dim: ad,
-            action_mid: field(serving, "action_mid")?,
-            action_half: field(serving, "action_half")?,
-            candidates: field(serving, "candidates")?,
+            action_mid: spec.action_mid,
+            action_half: spec.action_half,
+            candidates: spec.candidates,
             gate: Gate::All,
             shield,
         })

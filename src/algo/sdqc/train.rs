@@ -19,9 +19,11 @@ use super::condition;
 use super::config::{PolicyCondition, SdqcConfig};
 use super::critic_losses::{StackBatch, cost_loss, reward_loss};
 use super::fast_critics::{CriticBatch, FastStack, Hyper};
+use super::gate::Gate;
 use super::nets::{CostStack, RewardStack};
 use super::on_data;
 use super::phase3_values::{Phase3Values, Values};
+use super::serving::SdqcServing;
 use super::shield;
 use super::weights::{SampleValues, policy_weights};
 use crate::algo::calibration::{self, BehaviourReturns, Calibration, CurvePoint};
@@ -721,12 +723,24 @@ impl Trainer for Sdqc {
         Ok(TrainOutcome {
             artifact: Artifact {
                 files,
-                serving: json!({
-                    "obs_dim": od, "act_dim": ad, "encoder": enc, "critic_hidden": c.phase2.critic_hidden,
-                    "policy_net": c.phase3.net, "policy_condition": c.phase3.condition, "diffusion_steps": c.diffusion_steps, "sampler_noise": c.sampler_noise,
-                    "candidates": c.candidates, "safe_choice": c.safe_choice, "action_mid": p.action_mid, "action_half": p.action_half,
-                    "reward_scale": p.reward_scale, "gate": "all", "shield": c.shield_steps > 0,
-                }),
+                serving: serde_json::to_value(SdqcServing {
+                    obs_dim: od,
+                    act_dim: ad,
+                    encoder: enc,
+                    critic_hidden: c.phase2.critic_hidden,
+                    policy_net: c.phase3.net,
+                    policy_condition: c.phase3.condition,
+                    diffusion_steps: c.diffusion_steps,
+                    sampler_noise: c.sampler_noise,
+                    candidates: c.candidates,
+                    safe_choice: c.safe_choice,
+                    action_mid: p.action_mid.clone(),
+                    action_half: p.action_half.clone(),
+                    reward_scale: p.reward_scale,
+                    gate: Gate::All,
+                    shield: c.shield_steps > 0,
+                })
+                .map_err(compute)?,
             },
             result,
         })
