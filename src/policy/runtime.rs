@@ -136,7 +136,7 @@ impl LoadedPolicy {
         };
         let runtime = match manifest.algorithm.as_str() {
             "bc-all" | "bc-safe" => Runtime::Bc(Box::new(
-                BcRuntime::from_serving(&manifest.serving, &files, device).map_err(load_err)?,
+                BcRuntime::from_serving(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
             )),
             "bplc" if manifest.serving.get("q_mixture").is_some() => Runtime::QMixture(Box::new(
                 QMixtureRuntime::load(&manifest, &files, device).map_err(load_err)?,
@@ -146,7 +146,7 @@ impl LoadedPolicy {
             }
             // Neural COPO and episode-bc: an actor network served like a BC one.
             "copo" | "episode-bc" => Runtime::Bc(Box::new(
-                BcRuntime::from_serving(&manifest.serving, &files, device).map_err(load_err)?,
+                BcRuntime::from_serving(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
             )),
             "fisor" => Runtime::Fisor(Box::new(
                 FisorRuntime::load(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,

@@ -15,6 +15,7 @@ use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
+use super::mlp_serving::{MlpServing, NetworkSpec};
 use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range, resolve};
 use crate::algo::nn::mlp::{Activation, Mlp};
@@ -343,10 +344,17 @@ impl Trainer for Bc {
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![("policy.bpk".into(), weights.to_vec())],
-                serving: json!({
-                    "encoding": enc,
-                    "network": {"hidden": c.hidden, "layers": c.layers, "activation": c.activation},
-                }),
+                serving: serde_json::to_value(MlpServing {
+                    encoding: enc,
+                    network: NetworkSpec {
+                        hidden: c.hidden,
+                        layers: c.layers,
+                        activation: c.activation,
+                        gaussian: None,
+                    },
+                    cost_gate: None,
+                })
+                .map_err(compute)?,
             },
             result: json!({
                 "final_loss": last_loss,

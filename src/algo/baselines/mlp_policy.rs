@@ -7,7 +7,8 @@ use serde_json::Value;
 
 use super::bc::Encoding;
 use super::fqi::argmax;
-use crate::algo::checkpoint::named_record;
+use super::mlp_serving::{GaussianMode, MlpServing, Squash};
+use crate::algo::artifact::{self, ArtifactError};
 use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, component_log_densities};
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::{host, tensor2};
@@ -80,95 +81,68 @@ impl Gaussian {
 impl BcRuntime {
     /// The runtime of an artifact's serving block and weight files (before it is written: the
     /// trainer evaluates the policy it is about to hand over).
-    pub fn from_serving(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
-        let encoding: Encoding = serde_json::from_value(serving["encoding"].clone()).map_err(|e| e.to_string())?;
-        let net = &serving["network"];
-        let get = |k: &str| {
-            net[k]
-                .as_u64()
-                .map(|v| v as usize)
-                .ok_or(format!("serving.network.{k} missing"))
-        };
-        let act: Activation = serde_json::from_value(net["activation"].clone()).map_err(|e| e.to_string())?;
-        let gaussian = match &net["gaussian"] {
-            Value::Null => None,
-            g => Some(Gaussian {
-                stochastic: match g["mode"].as_str() {
-                    Some("stochastic") => true,
-                    Some("deterministic") => false,
-                    other => {
-                        return Err(format!(
-                            "serving.network.gaussian.mode: {other:?} is not stochastic|deterministic"
-                        ));
-                    }
-                },
-                log_std_min: g["log_std_min"]
-                    .as_f64()
-                    .ok_or("serving.network.gaussian.log_std_min missing")? as f32,
-                log_std_max: g["log_std_max"]
-                    .as_f64()
-                    .ok_or("serving.network.gaussian.log_std_max missing")? as f32,
-                // Absent in artifacts from before the clipped Gaussian: tanh.
-                clip: match g["squash"].as_str() {
-                    None | Some("tanh") => false,
-                    Some("clip") => true,
-                    Some(other) => return Err(format!("serving.network.gaussian.squash: {other:?} is not tanh|clip")),
-                },
-                // Absent in artifacts from before mixture actors: one Gaussian.
-                components: match g["components"].as_u64() {
-                    None => 1,
-                    Some(k) if (1..=MAX_COMPONENTS as u64).contains(&k) => k as usize,
-                    Some(k) => {
-                        return Err(format!(
-                            "serving.network.gaussian.components: {k} is outside 1..={MAX_COMPONENTS}"
-                        ));
-                    }
-                },
+    pub fn from_serving(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, ArtifactError> {
+        let spec: MlpServing = artifact::serving(serving)?;
+        let invalid = |m: String| Err(ArtifactError::Serving(m));
+        let gaussian = match spec.network.gaussian {
+            None => None,
+            Some(g) if !(1..=MAX_COMPONENTS).contains(&g.components) => {
+                return invalid(format!(
+                    "`network.gaussian.components`: {} is outside 1..={MAX_COMPONENTS}",
+                    g.components
+                ));
+            }
+            Some(g) => Some(Gaussian {
+                stochastic: g.mode == GaussianMode::Stochastic,
+                log_std_min: g.log_std_min,
+                log_std_max: g.log_std_max,
+                clip: g.squash == Squash::Clip,
+                components: g.components,
             }),
         };
+        let encoding = spec.encoding;
         if gaussian.is_some() && !matches!(encoding.action_space, Space::Box { .. }) {
-            return Err("a Gaussian actor needs a box action space".into());
+            return invalid("a Gaussian actor needs a box action space".into());
         }
         let outputs = match gaussian {
             Some(gs) => actor_outputs(encoding.output_dim(), gs.components),
             None => encoding.output_dim(),
         };
+        let net = &spec.network;
         let mlp = Mlp::new(
             encoding.input_dim(),
-            get("hidden")?,
-            get("layers")?,
+            net.hidden,
+            net.layers,
             outputs,
-            act,
+            net.activation,
             &mut rng(0),
             device,
         );
-        let cost_gate = match &serving["cost_gate"] {
-            Value::Null => None,
-            cg => {
-                if gaussian.is_none_or(|g| g.components <= 1) {
-                    return Err("serving.cost_gate needs a mixture actor (gaussian.components >= 2)".into());
-                }
-                let field = |k: &str| cg[k].as_u64().ok_or(format!("serving.cost_gate.{k} missing"));
+        let cost_gate = match spec.cost_gate {
+            None => None,
+            Some(_) if gaussian.is_none_or(|g| g.components <= 1) => {
+                return invalid("`cost_gate` needs a mixture actor (gaussian.components >= 2)".into());
+            }
+            Some(cg) if !(cg.eta.is_finite() && cg.eta >= 0.0) => {
+                return invalid(format!("`cost_gate.eta`: {} must be a number >= 0", cg.eta));
+            }
+            Some(cg) => {
                 let q = Mlp::new(
                     encoding.input_dim() + encoding.output_dim(),
-                    field("hidden")? as usize,
-                    field("layers")? as usize,
+                    cg.hidden,
+                    cg.layers,
                     1,
                     Activation::Relu,
                     &mut rng(0),
                     device,
                 );
-                let eta = cg["eta"]
-                    .as_f64()
-                    .filter(|e| e.is_finite() && *e >= 0.0)
-                    .ok_or("serving.cost_gate.eta must be a number >= 0")?;
-                Some((eta, named_record(files, "cost_q.bpk", q)?))
+                Some((cg.eta, artifact::load(files, "cost_q.bpk", q)?))
             }
         };
         Ok(Self {
             cost_gate,
             device: device.clone(),
-            net: named_record(files, "policy.bpk", mlp)?,
+            net: artifact::load(files, "policy.bpk", mlp)?,
             encoding,
             gaussian,
         })

@@ -7,3 +7,4 @@ pub mod bplc;
 pub mod bplc_neural;
 pub mod fqi;
 pub mod mlp_policy;
+pub mod mlp_serving;

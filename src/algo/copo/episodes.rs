@@ -42,6 +42,7 @@ use super::neural::{
     fit_loss, heads, mass_figures, sample,
 };
 use super::tabular::Distance;
+use crate::algo::baselines::mlp_serving::CostGateSpec;
 use crate::algo::checkpoint;
 use crate::algo::config::deep_merge;
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
@@ -418,7 +419,12 @@ pub(super) fn train(
         artifact
             .files
             .push(("cost_q.bpk".into(), checkpoint::module_bytes(&gate.q)?.to_vec()));
-        artifact.serving["cost_gate"] = json!({"eta": c.cost_gate, "hidden": c.hidden, "layers": c.layers});
+        let gate = CostGateSpec {
+            eta: c.cost_gate,
+            hidden: c.hidden,
+            layers: c.layers,
+        };
+        artifact.serving["cost_gate"] = serde_json::to_value(gate).map_err(compute)?;
     }
     Ok(Outcome {
         artifact,

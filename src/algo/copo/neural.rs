@@ -27,6 +27,7 @@ use serde_json::{Value, json};
 
 use super::tabular::Distance;
 use crate::algo::baselines::bc::{Encoding, encoding_for};
+use crate::algo::baselines::mlp_serving::{GaussianMode, GaussianSpec, MlpServing, NetworkSpec, Squash};
 use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range, deep_merge};
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
@@ -170,10 +171,10 @@ pub enum ActorFit {
 
 impl ActorDistribution {
     /// The serving manifest's name of the map from u to the box.
-    pub fn squash(self) -> &'static str {
+    pub fn squash(self) -> Squash {
         match self {
-            ActorDistribution::TanhGaussian => "tanh",
-            ActorDistribution::ClippedGaussian => "clip",
+            ActorDistribution::TanhGaussian => Squash::Tanh,
+            ActorDistribution::ClippedGaussian => Squash::Clip,
         }
     }
 }
@@ -991,17 +992,34 @@ pub(super) fn actor_artifact(
     cost_estimate: f64,
 ) -> Result<Artifact, TrainError> {
     let weights = actor.into_record().into_bytes().map_err(compute)?;
-    let mode = if stochastic { "stochastic" } else { "deterministic" };
+    let mode = if stochastic {
+        GaussianMode::Stochastic
+    } else {
+        GaussianMode::Deterministic
+    };
+    let spec = MlpServing {
+        encoding: p.enc.clone(),
+        network: NetworkSpec {
+            hidden: c.hidden,
+            layers: c.layers,
+            activation: Activation::Relu,
+            gaussian: Some(GaussianSpec {
+                mode,
+                log_std_min: -5.0,
+                log_std_max: 2.0,
+                squash: c.actor_distribution.squash(),
+                components: c.actor_components,
+            }),
+        },
+        cost_gate: None,
+    };
+    let mut serving = serde_json::to_value(spec).map_err(compute)?;
+    if let Some(m) = serving.as_object_mut() {
+        m.insert("cost_estimate".into(), json!(cost_estimate));
+    }
     Ok(Artifact {
         files: vec![("policy.bpk".into(), weights.to_vec())],
-        serving: json!({
-            "encoding": p.enc,
-            "network": {"hidden": c.hidden, "layers": c.layers, "activation": "relu",
-                        "gaussian": {"mode": mode, "log_std_min": -5.0, "log_std_max": 2.0,
-                                     "squash": c.actor_distribution.squash(),
-                                     "components": c.actor_components}},
-            "cost_estimate": cost_estimate,
-        }),
+        serving,
     })
 }
 
