@@ -142,9 +142,12 @@ fn bad_keys_and_a_missing_budget_are_refused_with_the_reason() {
         "bplc",
         &json!({"preset": "tiny", "budget": 0.3, "neural": {"gamma": 1.0}}),
     )
-    .unwrap_err();
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("neural.gamma"), "{e}");
-    let e = registry::validate("bplc", &json!({"preset": "tiny", "neural": {"action_levels": 1}})).unwrap_err();
+    let e = registry::validate("bplc", &json!({"preset": "tiny", "neural": {"action_levels": 1}}))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("neural.action_levels"), "{e}");
     // No budget key and no dataset threshold: the error names the keys to set.
     let mut d = runner_data();

@@ -65,8 +65,8 @@ fn gridworld(episodes: u32, len: u32, seed: u64) -> warden::dataset::Dataset {
 }
 
 fn run(algorithm: &str, d: &warden::dataset::Dataset, config: Value) -> Result<(Value, Mem), TrainError> {
-    let config = registry::validate(algorithm, &config).map_err(TrainError::Config)?;
-    let t = registry::trainer(algorithm, &config, 7).map_err(TrainError::Config)?;
+    let config = registry::validate(algorithm, &config).map_err(TrainError::from)?;
+    let t = registry::trainer(algorithm, &config, 7).map_err(TrainError::from)?;
     let mut ctx = Mem {
         checkpoints: vec![],
         reports: vec![],
@@ -209,10 +209,14 @@ fn the_feasibility_slack_is_the_smaller_of_the_absolute_and_relative_tolerances(
     assert!((f(&ok, "/cost_allowed") - 0.8).abs() < 1e-12, "{ok}");
     assert!(f(&ok, "/exact/policy/cost") > 0.6, "{ok}");
     // Negative slacks are refused with the key's name.
-    let e = registry::validate("copo", &json!({"feasibility_tolerance_relative": -0.1})).unwrap_err();
+    let e = registry::validate("copo", &json!({"feasibility_tolerance_relative": -0.1}))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("feasibility_tolerance_relative"), "{e}");
     // A state-only flow critic takes π out of the dual, so only weighted BC can extract it.
-    let e = registry::validate("copo", &json!({"neural": {"critic_input": "state"}})).unwrap_err();
+    let e = registry::validate("copo", &json!({"neural": {"critic_input": "state"}}))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("weighted-bc"), "{e}");
     registry::validate(
         "copo",
@@ -250,7 +254,9 @@ fn exact_solver_reproduces_the_w1_reference_through_the_job_config() {
     );
     assert!(f(&r, "/margin") > 0.005, "{r}");
     // Plain W1 is refused for the learned solver, with the reason.
-    let e = registry::validate("copo", &json!({"distance": "wasserstein"})).unwrap_err();
+    let e = registry::validate("copo", &json!({"distance": "wasserstein"}))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("exact"), "{e}");
 }
 
@@ -300,7 +306,8 @@ fn budget_comes_from_the_config_or_the_dataset_threshold() {
         "copo",
         &json!({"budget": 0.3, "neural": {"gamma": 1.0, "ratio": {"estimator": "dual-dice"}}}),
     )
-    .unwrap_err();
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("normalized-dice") && e.contains("gradient-dice"), "{e}");
     // At γ = 1 the default ratio estimator is normalized DICE, and the whole job runs.
     let avg = json!({"preset": "tiny", "budget": 0.3, "allow_infeasible": true,

@@ -53,7 +53,7 @@ fn algorithm_of(config: &Value) -> &'static str {
 }
 
 fn validate(config: &Value) -> Result<Value, String> {
-    warden::algo::registry::validate(algorithm_of(config), config)
+    warden::algo::registry::validate(algorithm_of(config), config).map_err(|e| e.to_string())
 }
 
 fn result_f(r: &Value, k: &str) -> f64 {
@@ -406,7 +406,7 @@ fn the_clipped_gaussian_actor_serves_the_bound_the_data_is_clipped_to() {
         json!({"neural": {"actor_distribution": "clipped-gaussian"}}),
         json!({"neural": {"actor_fit": "squared-error"}}),
     ] {
-        let e = warden::algo::registry::validate("copo", &bad).unwrap_err();
+        let e = warden::algo::registry::validate("copo", &bad).unwrap_err().to_string();
         assert!(e.contains("episode-bc"), "{bad}: {e}");
     }
     let ok = json!({"neural": {"actor_fit": "squared-error", "projection": "episodes"}});
@@ -893,11 +893,15 @@ fn the_episode_projection_is_its_own_algorithm() {
     ] {
         assert!(echo["neural"].get(k).is_none(), "{k} in {echo}");
     }
-    let e = warden::algo::registry::validate("copo", &json!({"neural": {"projection": "episodes"}})).unwrap_err();
+    let e = warden::algo::registry::validate("copo", &json!({"neural": {"projection": "episodes"}}))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("`episode-bc`") && e.contains("neural.projection"), "{e}");
     let ebc = warden::algo::registry::validate("episode-bc", &json!({"budget": 0.3})).unwrap();
     assert_eq!(ebc["neural"]["projection"], "episodes", "{ebc}");
     assert_eq!(ebc["neural"]["cost_credit"], 0.0, "{ebc}");
-    let e = warden::algo::registry::validate("episode-bc", &json!({"neural": {"projection": "dual"}})).unwrap_err();
+    let e = warden::algo::registry::validate("episode-bc", &json!({"neural": {"projection": "dual"}}))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("`copo`"), "{e}");
 }

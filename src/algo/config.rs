@@ -28,16 +28,15 @@ impl Preset {
 pub fn resolve<T: DeserializeOwned + Serialize>(
     overrides: &Value,
     defaults: impl Fn(Preset) -> Value,
-) -> Result<(T, Value), String> {
+) -> Result<(T, Value), ConfigError> {
     let obj = match overrides {
         Value::Null => serde_json::Map::new(),
         Value::Object(m) => m.clone(),
-        _ => return Err("`config` must be a JSON object".into()),
+        _ => return Err(ConfigError::NotAnObject),
     };
     let preset: Preset = match obj.get("preset") {
         None => Preset::default(),
-        Some(p) => serde_json::from_value(p.clone())
-            .map_err(|_| format!("`preset`: {p} is not one of \"tiny\", \"cpu-small\", \"paper\""))?,
+        Some(p) => serde_json::from_value(p.clone()).map_err(|_| ConfigError::UnknownPreset(p.clone()))?,
     };
     let mut merged = match defaults(preset) {
         Value::Object(m) => m,
@@ -57,7 +56,7 @@ pub fn resolve<T: DeserializeOwned + Serialize>(
             format!("`{path}`: {inner}")
         }
     })?;
-    let echoed = serde_json::to_value(&typed).map_err(|e| e.to_string())?;
+    let echoed = serde_json::to_value(&typed).map_err(|e| ConfigError::Invalid(e.to_string()))?;
     Ok((typed, echoed))
 }
 
@@ -75,9 +74,14 @@ pub fn deep_merge(base: &mut Value, over: Value) {
 }
 
 /// Range check helper: `Err("`key`: v is outside [lo, hi]")`.
-pub fn check_range<T: PartialOrd + std::fmt::Display>(key: &str, v: T, lo: T, hi: T) -> Result<(), String> {
+pub fn check_range<T: PartialOrd + std::fmt::Display>(key: &str, v: T, lo: T, hi: T) -> Result<(), ConfigError> {
     if v < lo || v > hi {
-        return Err(format!("`{key}`: {v} is outside [{lo}, {hi}]"));
+        return Err(ConfigError::OutOfRange {
+            key: key.to_string(),
+            value: v.to_string(),
+            lo: lo.to_string(),
+            hi: hi.to_string(),
+        });
     }
     Ok(())
 }
@@ -93,5 +97,44 @@ mod preset_tests {
             .map(|n| serde_json::from_value(serde_json::json!(n)).expect("a preset name"))
             .collect();
         assert_eq!(parsed, vec![Preset::Tiny, Preset::CpuSmall, Preset::Paper]);
+    }
+}
+
+/// A job config an algorithm refuses: the message names the key and what was expected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("`config` must be a JSON object")]
+    NotAnObject,
+    #[error("`preset`: {0} is not one of \"tiny\", \"cpu-small\", \"paper\"")]
+    UnknownPreset(Value),
+    #[error("`{key}`: {value} is outside [{lo}, {hi}]")]
+    OutOfRange {
+        key: String,
+        value: String,
+        lo: String,
+        hi: String,
+    },
+    #[error("unknown algorithm `{name}`; available: {available}")]
+    UnknownAlgorithm { name: String, available: String },
+    /// Any other refusal (a key's type, a combination of keys), as the check words it.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl From<String> for ConfigError {
+    fn from(m: String) -> Self {
+        Self::Invalid(m)
+    }
+}
+
+impl From<&str> for ConfigError {
+    fn from(m: &str) -> Self {
+        Self::Invalid(m.to_string())
+    }
+}
+
+impl From<ConfigError> for super::TrainError {
+    fn from(e: ConfigError) -> Self {
+        Self::Config(e.to_string())
     }
 }

@@ -13,7 +13,7 @@ use crate::dataset::{Dataset, Space};
 
 /// Validates an `episode-bc` config (COPO's continuous-data keys plus the episode projection's
 /// under `neural`) and returns it with every default filled in.
-pub fn parse(v: &Value) -> Result<(CopoConfig, Value), String> {
+pub fn parse(v: &Value) -> Result<(CopoConfig, Value), crate::algo::config::ConfigError> {
     CopoConfig::parse_as(v, Method::EpisodeBc)
 }
 

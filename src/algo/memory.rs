@@ -109,7 +109,7 @@ pub fn human(bytes: u64) -> String {
 }
 
 /// The estimate for a validated config of a dataset-training algorithm.
-pub fn estimate(algorithm: &str, config: &Value, shape: &Shape) -> Result<Estimate, String> {
+pub fn estimate(algorithm: &str, config: &Value, shape: &Shape) -> Result<Estimate, crate::algo::config::ConfigError> {
     let mut e = Estimate::default();
     e.add("runtime", RUNTIME_BYTES);
     // The dataset, and the trainer's copies of it (normalized observations and next
@@ -213,7 +213,7 @@ pub fn estimate(algorithm: &str, config: &Value, shape: &Shape) -> Result<Estima
                 eps_net(act, cond, &p3.net, p3.batch as u64),
             );
         }
-        other => return Err(format!("no memory estimate for `{other}`")),
+        other => return Err(format!("no memory estimate for `{other}`").into()),
     }
     Ok(e)
 }

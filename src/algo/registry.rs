@@ -6,6 +6,7 @@ use serde_json::Value;
 use super::Trainer;
 use super::baselines::bc::{Bc, BcConfig};
 use super::baselines::bplc::{Bplc, BplcConfig};
+use super::config::ConfigError;
 use super::copo::{Copo, CopoConfig};
 use super::fisor::{Fisor, FisorConfig};
 use super::sdqc::{Sdqc, SdqcConfig};
@@ -14,7 +15,7 @@ use super::sdqc::{Sdqc, SdqcConfig};
 pub const TRAINING: [&str; 7] = ["bc-all", "bc-safe", "bplc", "copo", "episode-bc", "fisor", "sdqc"];
 
 /// Validates `config` for `algorithm` and returns it with every default filled in.
-pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
+pub fn validate(algorithm: &str, config: &Value) -> Result<Value, ConfigError> {
     match algorithm {
         "bc-all" | "bc-safe" => BcConfig::parse(config).map(|(_, echo)| echo),
         "bplc" => BplcConfig::parse(config).map(|(_, echo)| echo),
@@ -22,11 +23,13 @@ pub fn validate(algorithm: &str, config: &Value) -> Result<Value, String> {
         "episode-bc" => super::episode_bc::parse(config).map(|(_, echo)| echo),
         "fisor" => FisorConfig::parse(config).map(|(_, echo)| echo),
         "sdqc" => SdqcConfig::parse(config).map(|(_, echo)| echo),
-        "eval" => crate::env::eval::EvalSpec::parse(config).map(|(_, echo)| echo),
-        other => Err(format!(
-            "unknown algorithm `{other}`; available: {}, eval",
-            TRAINING.join(", ")
-        )),
+        "eval" => crate::env::eval::EvalSpec::parse(config)
+            .map(|(_, echo)| echo)
+            .map_err(ConfigError::Invalid),
+        other => Err(ConfigError::UnknownAlgorithm {
+            name: other.to_string(),
+            available: format!("{}, eval", TRAINING.join(", ")),
+        }),
     }
 }
 
@@ -96,7 +99,7 @@ pub fn needs_dataset(algorithm: &str) -> bool {
 }
 
 /// Builds the trainer for a validated config.
-pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Trainer>, String> {
+pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Trainer>, ConfigError> {
     match algorithm {
         "bc-all" | "bc-safe" => {
             let (config, _) = BcConfig::parse(config)?;
@@ -128,6 +131,9 @@ pub fn trainer(algorithm: &str, config: &Value, seed: u64) -> Result<Box<dyn Tra
             let (config, _) = SdqcConfig::parse(config)?;
             Ok(Box::new(Sdqc { config, seed }))
         }
-        other => Err(format!("unknown algorithm `{other}`")),
+        other => Err(ConfigError::UnknownAlgorithm {
+            name: other.to_string(),
+            available: TRAINING.join(", "),
+        }),
     }
 }

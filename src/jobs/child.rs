@@ -180,7 +180,7 @@ fn run_job(
 }
 
 fn train(spec: &StartSpec, ctx: &mut PipeContext) -> Result<crate::algo::TrainOutcome, TrainError> {
-    let trainer = registry::trainer(&spec.algorithm, &spec.config, spec.seed).map_err(TrainError::Config)?;
+    let trainer = registry::trainer(&spec.algorithm, &spec.config, spec.seed).map_err(TrainError::from)?;
     let dataset = tracing::info_span!("trainer.load_dataset")
         .in_scope(|| columnar::load(&spec.dataset))
         .map_err(|e| TrainError::Data(e.to_string()))?;

@@ -15,7 +15,7 @@ pub fn outcome_at_checkpoint(
     checkpoint: Vec<u8>,
     device: burn::tensor::Device,
 ) -> Result<TrainOutcome, TrainError> {
-    let trainer = registry::trainer(algorithm, truncated_config, seed).map_err(TrainError::Config)?;
+    let trainer = registry::trainer(algorithm, truncated_config, seed).map_err(TrainError::from)?;
     let mut ctx = Silent {
         device,
         checkpoint: Some(checkpoint),

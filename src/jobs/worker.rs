@@ -195,7 +195,7 @@ async fn run_trainer(
     // Built here in both modes: a config the registry refuses fails before anything starts.
     let trainer = match registry::trainer(&job.algorithm, &config, job.seed as u64) {
         Ok(t) => t,
-        Err(e) => return Outcome::Error(TrainError::Config(e)),
+        Err(e) => return Outcome::Error(e.into()),
     };
     let Some(dataset_id) = job.dataset_id.clone() else {
         return Outcome::Error(TrainError::Data("this job has no dataset".into()));

@@ -140,7 +140,7 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         if s.copo_config.is_object() {
             crate::algo::config::deep_merge(&mut config, s.copo_config.clone());
         }
-        let config = crate::algo::registry::validate(&s.algorithm, &config)?;
+        let config = crate::algo::registry::validate(&s.algorithm, &config).map_err(|e| e.to_string())?;
         let dir = tmp.path().join(format!("seed-{seed}"));
         let m = crate::jobs::local::train_to_dir_quiet(&s.algorithm, &config, seed, s.backend, &d, &dir)
             .map_err(|e| format!("seed {seed}: {e:#}"))?;
@@ -148,7 +148,8 @@ pub fn run(s: &Settings, progress: &dyn Fn(u64)) -> Result<CopoNeural, String> {
         let mut served = Served::new(&policy, ActOptions::default());
         let e = evaluate(env.as_mut(), &mut served, s.eval_episodes, 7000 + seed, None);
         let bplc = if s.bplc {
-            let config = crate::algo::registry::validate("bplc", &json!({"preset": s.preset, "budget": s.budget}))?;
+            let config = crate::algo::registry::validate("bplc", &json!({"preset": s.preset, "budget": s.budget}))
+                .map_err(|e| e.to_string())?;
             let dir = tmp.path().join(format!("bplc-{seed}"));
             let m = crate::jobs::local::train_to_dir_quiet("bplc", &config, seed, s.backend, &d, &dir)
                 .map_err(|e| format!("BPLC seed {seed}: {e:#}"))?;

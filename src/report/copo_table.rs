@@ -133,8 +133,8 @@ fn trial(
 ) -> Result<((f64, f64), Value), String> {
     let mut config = base.clone();
     config["budget"] = json!(beta);
-    let config = registry::validate(algorithm, &config)?;
-    let t = registry::trainer(algorithm, &config, seed)?;
+    let config = registry::validate(algorithm, &config).map_err(|e| e.to_string())?;
+    let t = registry::trainer(algorithm, &config, seed).map_err(|e| e.to_string())?;
     let out = t
         .run(
             d,

@@ -61,7 +61,7 @@ fn defaults(p: Preset) -> Value {
 }
 
 impl BcConfig {
-    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+    pub fn parse(v: &Value) -> Result<(Self, Value), crate::algo::config::ConfigError> {
         let (c, echo): (BcConfig, Value) = resolve(v, defaults)?;
         check_range("hidden", c.hidden, 1, 8192)?;
         check_range("layers", c.layers, 0, 16)?;
@@ -70,12 +70,12 @@ impl BcConfig {
         check_range("checkpoint_every", c.checkpoint_every, 1, u64::MAX)?;
         check_range("report_every", c.report_every, 1, u64::MAX)?;
         if !(c.lr > 0.0 && c.lr < 1.0) {
-            return Err(format!("`lr`: {} is outside (0, 1)", c.lr));
+            return Err(format!("`lr`: {} is outside (0, 1)", c.lr).into());
         }
         if let Some(k) = c.cost_threshold
             && !(k >= 0.0 && k.is_finite())
         {
-            return Err(format!("`cost_threshold`: {k} must be a finite number >= 0"));
+            return Err(format!("`cost_threshold`: {k} must be a finite number >= 0").into());
         }
         Ok((c, echo))
     }

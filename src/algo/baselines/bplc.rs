@@ -56,12 +56,12 @@ fn defaults(p: Preset) -> Value {
 }
 
 impl BplcConfig {
-    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+    pub fn parse(v: &Value) -> Result<(Self, Value), crate::algo::config::ConfigError> {
         let (c, echo): (BplcConfig, Value) = resolve(v, defaults)?;
         check_range("iterations", c.iterations, 1, 100_000)?;
         for (k, v) in [("lambda_bound", c.lambda_bound), ("eta", c.eta), ("epsilon", c.epsilon)] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be > 0"));
+                return Err(format!("`{k}`: {v} must be > 0").into());
             }
         }
         data::check_budget_keys(c.budget, c.episode_cost_limit)?;

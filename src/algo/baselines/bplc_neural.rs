@@ -74,7 +74,7 @@ pub fn defaults(p: Preset) -> Value {
 }
 
 impl FqiConfig {
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), crate::algo::config::ConfigError> {
         check_range("neural.action_levels", self.action_levels, 2, 64)?;
         check_range("neural.hidden", self.hidden, 1, 8192)?;
         check_range("neural.layers", self.layers, 1, 16)?;
@@ -86,16 +86,18 @@ impl FqiConfig {
             return Err(format!(
                 "`neural.gamma`: {} is outside (0, 1) (fitted iteration needs a discount)",
                 self.gamma
-            ));
+            )
+            .into());
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(format!("`neural.lr`: {} must be > 0", self.lr));
+            return Err(format!("`neural.lr`: {} must be > 0", self.lr).into());
         }
         if !(0.0..=1.0).contains(&self.support_threshold) {
             return Err(format!(
                 "`neural.support_threshold`: {} is outside [0, 1]",
                 self.support_threshold
-            ));
+            )
+            .into());
         }
         check_range("neural.behavior_steps", self.behavior_steps, 1, 100_000_000)?;
         Ok(())

@@ -77,26 +77,24 @@ pub fn defaults(p: Preset) -> Value {
 }
 
 impl AlgaeConfig {
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), crate::algo::config::ConfigError> {
         check_range("neural.reward_policy.steps", self.steps, 1, 100_000_000)?;
         check_range("neural.reward_policy.hidden", self.hidden, 1, 8192)?;
         check_range("neural.reward_policy.layers", self.layers, 1, 16)?;
         check_range("neural.reward_policy.batch_size", self.batch_size, 1, 1 << 16)?;
         check_range("neural.reward_policy.actor_every", self.actor_every, 1, 1_000)?;
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return Err(format!(
-                "`neural.reward_policy.gamma`: {} is outside (0, 1]",
-                self.gamma
-            ));
+            return Err(format!("`neural.reward_policy.gamma`: {} is outside (0, 1]", self.gamma).into());
         }
         if !(self.f_exponent > 1.0 && self.f_exponent.is_finite()) {
             return Err(format!(
                 "`neural.reward_policy.f_exponent`: {} must be > 1 (f(x) = |x|^p/p)",
                 self.f_exponent
-            ));
+            )
+            .into());
         }
         if !(self.tau > 0.0 && self.tau <= 1.0) {
-            return Err(format!("`neural.reward_policy.tau`: {} is outside (0, 1]", self.tau));
+            return Err(format!("`neural.reward_policy.tau`: {} is outside (0, 1]", self.tau).into());
         }
         for (k, v) in [
             ("lr_actor", self.lr_actor),
@@ -106,14 +104,15 @@ impl AlgaeConfig {
             ("temperature_init", self.temperature_init),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`neural.reward_policy.{k}`: {v} must be > 0"));
+                return Err(format!("`neural.reward_policy.{k}`: {v} must be > 0").into());
             }
         }
         if !(self.orthogonal_reg >= 0.0 && self.orthogonal_reg.is_finite()) {
             return Err(format!(
                 "`neural.reward_policy.orthogonal_reg`: {} must be >= 0",
                 self.orthogonal_reg
-            ));
+            )
+            .into());
         }
         Ok(())
     }

@@ -114,12 +114,15 @@ pub fn empirical(d: &Dataset) -> Result<Empirical, TrainError> {
 }
 
 /// Config check shared by COPO and BPLC: both budget keys, when given, are finite and ≥ 0.
-pub fn check_budget_keys(budget: Option<f64>, episode_cost_limit: Option<f64>) -> Result<(), String> {
+pub fn check_budget_keys(
+    budget: Option<f64>,
+    episode_cost_limit: Option<f64>,
+) -> Result<(), crate::algo::config::ConfigError> {
     for (k, v) in [("budget", budget), ("episode_cost_limit", episode_cost_limit)] {
         if let Some(v) = v
             && !(v >= 0.0 && v.is_finite())
         {
-            return Err(format!("`{k}`: {v} must be a finite number >= 0"));
+            return Err(format!("`{k}`: {v} must be a finite number >= 0").into());
         }
     }
     Ok(())

@@ -274,7 +274,7 @@ pub fn defaults(p: Preset) -> Value {
 }
 
 impl NeuralConfig {
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), crate::algo::config::ConfigError> {
         check_range("neural.hidden", self.hidden, 1, 8192)?;
         check_range("neural.layers", self.layers, 1, 16)?;
         check_range("neural.batch_size", self.batch_size, 2, 1 << 16)?;
@@ -282,7 +282,7 @@ impl NeuralConfig {
         check_range("neural.actor_every", self.actor_every, 1, 1_000)?;
         check_range("neural.power_iterations", self.power_iterations, 1, 1_000)?;
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return Err(format!("`neural.gamma`: {} is outside (0, 1]", self.gamma));
+            return Err(format!("`neural.gamma`: {} is outside (0, 1]", self.gamma).into());
         }
         for (k, v) in [
             ("neural.lr_critic", self.lr_critic),
@@ -291,27 +291,28 @@ impl NeuralConfig {
             ("neural.lambda_init", self.lambda_init),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be > 0"));
+                return Err(format!("`{k}`: {v} must be > 0").into());
             }
         }
         if !(self.entropy_bonus >= 0.0 && self.entropy_bonus.is_finite()) {
-            return Err(format!("`neural.entropy_bonus`: {} must be >= 0", self.entropy_bonus));
+            return Err(format!("`neural.entropy_bonus`: {} must be >= 0", self.entropy_bonus).into());
         }
         if !(self.cost_credit >= 0.0 && self.cost_credit.is_finite()) {
-            return Err(format!("`neural.cost_credit`: {} must be >= 0", self.cost_credit));
+            return Err(format!("`neural.cost_credit`: {} must be >= 0", self.cost_credit).into());
         }
         if !(self.cost_credit_gamma >= 0.0 && self.cost_credit_gamma < 1.0) {
             return Err(format!(
                 "`neural.cost_credit_gamma`: {} is outside [0, 1)",
                 self.cost_credit_gamma
-            ));
+            )
+            .into());
         }
         if !(self.cost_gate >= 0.0 && self.cost_gate.is_finite()) {
-            return Err(format!("`neural.cost_gate`: {} must be >= 0", self.cost_gate));
+            return Err(format!("`neural.cost_gate`: {} must be >= 0", self.cost_gate).into());
         }
         check_range("neural.cost_gate_steps", self.cost_gate_steps, 1, 100_000_000)?;
         if !(self.cost_gate_lr > 0.0 && self.cost_gate_lr.is_finite()) {
-            return Err(format!("`neural.cost_gate_lr`: {} must be > 0", self.cost_gate_lr));
+            return Err(format!("`neural.cost_gate_lr`: {} must be > 0", self.cost_gate_lr).into());
         }
         if self.cost_gate > 0.0 && (self.projection == Projection::Dual || self.actor_components < 2) {
             return Err(

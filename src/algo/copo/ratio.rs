@@ -48,27 +48,28 @@ pub fn defaults(p: Preset) -> Value {
 }
 
 impl RatioConfig {
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), crate::algo::config::ConfigError> {
         check_range("neural.ratio.steps", self.steps, 1, 100_000_000)?;
         check_range("neural.ratio.hidden", self.hidden, 1, 8192)?;
         check_range("neural.ratio.batch_size", self.batch_size, 1, 1 << 16)?;
         check_range("neural.ratio.samples", self.samples, 1, 64)?;
         if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(format!("`neural.ratio.lr`: {} must be > 0", self.lr));
+            return Err(format!("`neural.ratio.lr`: {} must be > 0", self.lr).into());
         }
         if !(self.norm_weight > 0.0 && self.norm_weight.is_finite()) {
-            return Err(format!("`neural.ratio.norm_weight`: {} must be > 0", self.norm_weight));
+            return Err(format!("`neural.ratio.norm_weight`: {} must be > 0", self.norm_weight).into());
         }
         if let Some(z) = self.zeta_lr_scale
             && !(z > 0.0 && z.is_finite())
         {
-            return Err(format!("`neural.ratio.zeta_lr_scale`: {z} must be > 0 (or null)"));
+            return Err(format!("`neural.ratio.zeta_lr_scale`: {z} must be > 0 (or null)").into());
         }
         if !(self.max_ratio >= 0.0 && self.max_ratio.is_finite()) {
             return Err(format!(
                 "`neural.ratio.max_ratio`: {} must be >= 0 (0 = no clip)",
                 self.max_ratio
-            ));
+            )
+            .into());
         }
         Ok(())
     }

@@ -64,13 +64,14 @@ pub fn defaults(p: Preset) -> Value {
 }
 
 impl ServedEstimateConfig {
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), crate::algo::config::ConfigError> {
         check_range("neural.served_estimate.replicates", self.replicates, 2, 64)?;
         if !(self.sweeps >= 1.0 && self.sweeps <= 100.0) {
             return Err(format!(
                 "`neural.served_estimate.sweeps`: {} is outside [1, 100] (rounds per step of the horizon)",
                 self.sweeps
-            ));
+            )
+            .into());
         }
         check_range(
             "neural.served_estimate.steps_per_round",
@@ -81,7 +82,7 @@ impl ServedEstimateConfig {
         check_range("neural.served_estimate.batch_size", self.batch_size, 2, 1 << 16)?;
         check_range("neural.served_estimate.samples", self.samples, 1, 64)?;
         if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(format!("`neural.served_estimate.lr`: {} must be > 0", self.lr));
+            return Err(format!("`neural.served_estimate.lr`: {} must be > 0", self.lr).into());
         }
         Ok(())
     }

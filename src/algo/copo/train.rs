@@ -146,11 +146,11 @@ pub enum Method {
 impl CopoConfig {
     /// The `copo` job's config: the episode projection's keys are refused with the algorithm
     /// that has them.
-    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+    pub fn parse(v: &Value) -> Result<(Self, Value), crate::algo::config::ConfigError> {
         Self::parse_as(v, Method::Copo)
     }
 
-    pub fn parse_as(v: &Value, method: Method) -> Result<(Self, Value), String> {
+    pub fn parse_as(v: &Value, method: Method) -> Result<(Self, Value), crate::algo::config::ConfigError> {
         let (c, mut echo): (CopoConfig, Value) = match method {
             Method::Copo => resolve(v, defaults)?,
             Method::EpisodeBc => resolve(v, |p| {
@@ -164,7 +164,7 @@ impl CopoConfig {
                 if let Some((k, value)) = c.neural.episode_key_in_use() {
                     return Err(format!(
                         "`neural.{k}`: {value} belongs to the episode projection, which is its own algorithm since 2026-12-24: submit this config with algorithm `episode-bc` (docs/algorithms/episode-bc.md); `copo` is the paper's dual"
-                    ));
+                    ).into());
                 }
                 // Keys given at their COPO values are accepted (an older job's resolved config)
                 // and not echoed: they are not COPO's.
@@ -199,7 +199,7 @@ impl CopoConfig {
             ("lr_policy", c.lr_policy),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be > 0"));
+                return Err(format!("`{k}`: {v} must be > 0").into());
             }
         }
         for (k, v) in [
@@ -207,14 +207,14 @@ impl CopoConfig {
             ("feasibility_tolerance_relative", c.feasibility_tolerance_relative),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be >= 0"));
+                return Err(format!("`{k}`: {v} must be >= 0").into());
             }
         }
         if !(c.confidence > 0.0 && c.confidence < 1.0) {
-            return Err(format!("`confidence`: {} is outside (0, 1)", c.confidence));
+            return Err(format!("`confidence`: {} is outside (0, 1)", c.confidence).into());
         }
         if !(0.0..=1.0).contains(&c.lr_floor) {
-            return Err(format!("`lr_floor`: {} is outside [0, 1]", c.lr_floor));
+            return Err(format!("`lr_floor`: {} is outside [0, 1]", c.lr_floor).into());
         }
         if c.distance == DistanceChoice::Wasserstein && c.solver == Solver::Learned {
             return Err(

@@ -103,7 +103,7 @@ fn defaults(p: Preset) -> Value {
 }
 
 impl FisorConfig {
-    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+    pub fn parse(v: &Value) -> Result<(Self, Value), crate::algo::config::ConfigError> {
         let (c, echo): (FisorConfig, Value) = resolve(v, defaults)?;
         check_range("steps", c.steps, 1, 100_000_000)?;
         check_range("critic_hidden", c.critic_hidden, 1, 8192)?;
@@ -120,7 +120,7 @@ impl FisorConfig {
         check_range("checkpoint_every", c.checkpoint_every, 1, u64::MAX)?;
         check_range("report_every", c.report_every, 1, u64::MAX)?;
         if c.actor.time_dim % 2 != 0 {
-            return Err(format!("`actor.time_dim`: {} must be even", c.actor.time_dim));
+            return Err(format!("`actor.time_dim`: {} must be even", c.actor.time_dim).into());
         }
         for (k, v, lo, hi) in [
             ("lr", c.lr, 0.0, 1.0),
@@ -132,7 +132,7 @@ impl FisorConfig {
             ("actor.dropout", c.actor.dropout, 0.0, 0.99),
         ] {
             if !((lo..hi).contains(&v) || (k == "actor.dropout" && v == 0.0)) {
-                return Err(format!("`{k}`: {v} is outside [{lo}, {hi})"));
+                return Err(format!("`{k}`: {v} is outside [{lo}, {hi})").into());
             }
         }
         for (k, v) in [
@@ -143,7 +143,7 @@ impl FisorConfig {
             ("cost_scale", c.cost_scale),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be a positive number"));
+                return Err(format!("`{k}`: {v} must be a positive number").into());
             }
         }
         Ok((c, echo))

@@ -294,7 +294,7 @@ fn defaults(p: Preset) -> Value {
 }
 
 impl SdqcConfig {
-    pub fn parse(v: &Value) -> Result<(Self, Value), String> {
+    pub fn parse(v: &Value) -> Result<(Self, Value), crate::algo::config::ConfigError> {
         let (c, echo): (SdqcConfig, Value) = resolve(v, defaults)?;
         check_range("phase1.steps", c.phase1.steps, 1, 100_000_000)?;
         check_range("phase2.steps", c.phase2.steps, 1, 100_000_000)?;
@@ -315,7 +315,7 @@ impl SdqcConfig {
         check_range("report_every", c.report_every, 1, u64::MAX)?;
         for (k, n) in [("phase1.net", &c.phase1.net), ("phase3.net", &c.phase3.net)] {
             if n.hidden == 0 || n.time_dim < 2 || n.time_dim % 2 != 0 || n.cond_dim == 0 {
-                return Err(format!("`{k}`: hidden and cond_dim must be > 0 and time_dim even"));
+                return Err(format!("`{k}`: hidden and cond_dim must be > 0 and time_dim even").into());
             }
         }
         let e = &c.phase2.encoder;
@@ -328,11 +328,11 @@ impl SdqcConfig {
             ("phase3.actor_tau", c.phase3.actor_tau),
         ] {
             if !(0.0..1.0).contains(&v) {
-                return Err(format!("`{k}`: {v} is outside [0, 1)"));
+                return Err(format!("`{k}`: {v} is outside [0, 1)").into());
             }
         }
         if !(0.5..1.0).contains(&c.expectile) {
-            return Err(format!("`expectile`: {} is outside [0.5, 1)", c.expectile));
+            return Err(format!("`expectile`: {} is outside [0.5, 1)", c.expectile).into());
         }
         for (k, v) in [
             ("phase2.eta", c.phase2.eta),
@@ -346,7 +346,7 @@ impl SdqcConfig {
             ("phase3.cost_weight_clip", c.phase3.cost_weight_clip),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be a positive number"));
+                return Err(format!("`{k}`: {v} must be a positive number").into());
             }
         }
         // ι = 0 is a legitimate ablation (plain behaviour cloning); a negative ι would invert the
@@ -358,7 +358,7 @@ impl SdqcConfig {
             ("phase3.iota_h", c.phase3.iota_h),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(format!("`{k}`: {v} must be a finite number >= 0"));
+                return Err(format!("`{k}`: {v} must be a finite number >= 0").into());
             }
         }
         Ok((c, echo))
@@ -371,7 +371,7 @@ mod tests {
     use serde_json::json;
 
     fn refusal(v: serde_json::Value) -> String {
-        SdqcConfig::parse(&v).err().unwrap_or_default()
+        SdqcConfig::parse(&v).err().map(|e| e.to_string()).unwrap_or_default()
     }
 
     #[test]
