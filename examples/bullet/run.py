@@ -222,7 +222,6 @@ def main():
                         "episodes": eps,
                         "critic_calibration": (job.result or {}).get("critic_calibration"),
                         "policy_weights": (job.result or {}).get("policy_weights"),
-                        "shield": (job.result or {}).get("shield"),
                         # COPO: FQE of the served actor (discounted cost per step, upper bound).
                         "served_policy": (job.result or {}).get("served_policy"),
                     })

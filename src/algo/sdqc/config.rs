@@ -192,10 +192,6 @@ pub struct SdqcConfig {
     /// V_h^low ≤ 0 < V_h^up), `min-cost` (the papers: the lowest Q_h everywhere) or
     /// `max-reward` (the highest Q_r where V_h^up ≤ 0, the lowest Q_h elsewhere).
     pub safe_choice: SafeChoice,
-    /// Trial (issue 28): steps of the fitted-Q evaluation of π_h's own HJ value after phase 3.
-    /// Any positive count makes the gate take π_r's or π_to's sample only where π_h could still
-    /// recover after it (`shield.rs`); 0 (default) keeps the papers' gate.
-    pub shield_steps: u64,
     /// Engine of the diffusion networks' training (behaviour cloner, three policies): `fast`
     /// (hand-written backward on GEMM) or `burn` (autodiff, the reference). The critics of
     /// phase 2 always train on burn.
@@ -288,7 +284,7 @@ fn defaults(p: Preset) -> Value {
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
                    "state_masks": false, "condition": condition, "standardize_condition": false},
-        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "safe_choice": "sample", "shield_steps": 0, "train_engine": "fast",
+        "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "safe_choice": "sample", "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
 }

@@ -13,7 +13,6 @@ use super::serving::SdqcServing;
 use crate::algo::artifact::{self, ArtifactError};
 use crate::algo::nn::diffusion::{SamplerNoise, VpSchedule};
 use crate::algo::nn::frozen::Engine;
-use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::resnet::EpsNet;
 use crate::algo::nn::sampling::{argmax, rank_candidates, sample_candidates};
 use crate::algo::nn::{host, tensor2};
@@ -35,8 +34,6 @@ pub struct SdqcRuntime {
     action_half: Vec<f32>,
     pub candidates: usize,
     pub gate: Gate,
-    /// Trial (issue 28): Q_h^{π_h} on [z_h, x] (`shield.rs`), when the artifact has one.
-    shield: Option<Mlp>,
     fast: FastSdqc,
     pub engine: Engine,
     /// Fast engine: threads one action's candidates may be split across (large networks).
@@ -78,17 +75,8 @@ impl SdqcRuntime {
             artifact::load(files, "pi_to.bpk", p2)?,
         ];
         let schedule = VpSchedule::new(spec.diffusion_steps);
-        let shield = match spec.shield {
-            true => Some(artifact::load(
-                files,
-                "shield.bpk",
-                Mlp::new(enc.z_dim + ad, hidden, 2, 1, Activation::Mish, &mut g, device),
-            )?),
-            false => None,
-        };
         let mut fast = FastSdqc::new(&reward, &cost, &cost_t, &pi, condition, schedule.steps());
         fast.safe_choice = spec.safe_choice;
-        fast.shield = shield.as_ref().map(Mlp::to_frozen);
         Ok(Self {
             device: device.clone(),
             fast,
@@ -107,7 +95,6 @@ impl SdqcRuntime {
             action_half: spec.action_half,
             candidates: spec.candidates,
             gate: Gate::All,
-            shield,
         })
     }
 
@@ -158,17 +145,6 @@ impl SdqcRuntime {
             host(self.cost.v_low.forward(zh.clone()))[0],
             host(self.cost.v_up.forward(zh.clone()))[0],
         );
-        if let (Some(q), Gate::All) = (&self.shield, gate) {
-            for branch in [Branch::Reward, Branch::Tradeoff] {
-                let d = self.decide_burn(&s, zh.clone(), branch, (v_low, v_up), 1, g);
-                let x = scaled(&d.action, &self.action_mid, &self.action_half);
-                let xa = tensor2(x, [1, self.act_dim], &self.device);
-                if host(q.forward(Tensor::cat(vec![zh.clone(), xa], 1)))[0] <= 0.0 {
-                    return d;
-                }
-            }
-            return self.decide_burn(&s, zh, Branch::Cost, (v_low, v_up), n, g);
-        }
         let mut branch = choose(v_up, v_low, gate);
         if self.fast.safe_choice.checks_tradeoff(gate, v_up) {
             let d = self.decide_burn(&s, zh.clone(), Branch::Tradeoff, (v_low, v_up), n, g);
@@ -231,16 +207,6 @@ impl SdqcRuntime {
             candidates,
         }
     }
-}
-
-/// An action in the environment's units back on the networks' [−1, 1] scale.
-pub(super) fn scaled(action: &[f32], mid: &[f32], half: &[f32]) -> Vec<f32> {
-    action
-        .iter()
-        .zip(mid)
-        .zip(half)
-        .map(|((a, m), h)| (a - m) / h)
-        .collect()
 }
 
 impl Policy for SdqcRuntime {

@@ -28,8 +28,6 @@ pub struct FastSdqc {
     condition: PolicyCondition,
     act_dim: usize,
     pub safe_choice: SafeChoice,
-    /// Trial (issue 28): Q_h^{π_h} on [z_h, x] (`shield.rs`).
-    pub shield: Option<FrozenMlp>,
 }
 
 /// A one-row MLP value (V heads), on `s`'s buffers 0–1.
@@ -52,7 +50,6 @@ impl FastSdqc {
         Self {
             act_dim: pi[0].act_dim,
             safe_choice: SafeChoice::MinCost,
-            shield: None,
             enc_r: reward.enc.to_frozen(),
             enc_h: cost.enc.to_frozen(),
             v_low: cost.v_low.to_frozen(),
@@ -109,20 +106,8 @@ impl FastSdqc {
         let mut zh = Vec::new();
         self.enc_h.encode(obs, &mut zh, s);
         let (v_low, v_up) = (scalar(&self.v_low, &zh, s), scalar(&self.v_up, &zh, s));
-        let sampler = (schedule, noise, mid, half, threads);
-        if let (Some(q), Gate::All) = (&self.shield, gate) {
-            for branch in [Branch::Reward, Branch::Tradeoff] {
-                let d = self.decide(obs, &zh, branch, (v_low, v_up), 1, sampler, g, s);
-                let x = super::deploy::scaled(&d.action, mid, half);
-                let [out, tmp, ..] = &mut s.bufs;
-                q.forward_shared(&zh, &x, 1, out, tmp);
-                if out.first().is_some_and(|v| *v <= 0.0) {
-                    return d;
-                }
-            }
-            return self.decide(obs, &zh, Branch::Cost, (v_low, v_up), n, sampler, g, s);
-        }
         let mut branch = choose(v_up, v_low, gate);
+        let sampler = (schedule, noise, mid, half, threads);
         if self.safe_choice.checks_tradeoff(gate, v_up) {
             let d = self.decide(obs, &zh, Branch::Tradeoff, (v_low, v_up), n, sampler, g, s);
             if d.q_h <= 0.0 {

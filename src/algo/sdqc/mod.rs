@@ -14,7 +14,6 @@ mod nets;
 mod on_data;
 mod phase3_values;
 mod serving;
-mod shield;
 mod train;
 mod weights;
 

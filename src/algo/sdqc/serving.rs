@@ -32,9 +32,6 @@ pub struct SdqcServing {
     pub reward_scale: f32,
     #[serde(default)]
     pub gate: Gate,
-    /// Whether the artifact carries `shield.bpk` (the `shield_steps` trial).
-    #[serde(default)]
-    pub shield: bool,
 }
 
 fn representations() -> PolicyCondition {
@@ -65,7 +62,7 @@ mod tests {
         let s: SdqcServing = crate::algo::artifact::serving(&old).expect("an old serving block");
         assert_eq!(s.policy_condition, PolicyCondition::Representations);
         assert_eq!(s.safe_choice, SafeChoice::MinCost);
-        assert_eq!((s.gate, s.shield), (Gate::All, false));
+        assert_eq!(s.gate, Gate::All);
         let back: SdqcServing = serde_json::from_value(serde_json::to_value(&s).expect("json")).expect("round trip");
         assert_eq!(back, s);
     }

@@ -24,7 +24,6 @@ use super::nets::{CostStack, RewardStack};
 use super::on_data;
 use super::phase3_values::{Phase3Values, Values};
 use super::serving::SdqcServing;
-use super::shield;
 use super::weights::{SampleValues, policy_weights};
 use crate::algo::calibration::{self, BehaviourReturns, Calibration, CurvePoint};
 use crate::algo::fisor::Prepared;
@@ -678,34 +677,12 @@ impl Trainer for Sdqc {
                 checkpoint::module_bytes(&nets.cost_t.valid())?,
             ),
         ];
-        let mut exported = Vec::with_capacity(3);
         for (i, (name, pi)) in PI_NAMES.iter().zip(&nets.pi).enumerate() {
             let mut net = pi.ema_net()?.valid();
             if let Some(m) = &norms {
                 net = net.fold_condition(ad, &m[i].shift, &m[i].scale);
             }
             files.push((format!("{name}.bpk"), checkpoint::module_bytes(&net)?));
-            exported.push(net);
-        }
-        let mut shield_summary = serde_json::Value::Null;
-        if c.shield_steps > 0 {
-            let cost_plain = nets.cost.valid();
-            let fit = shield::ShieldFit {
-                cost: &cost_plain,
-                pi_h: &exported[1],
-                pi_h_reads_state: p3.condition == PolicyCondition::State,
-                schedule: &sched,
-                noise: c.sampler_noise,
-                hidden: c.phase2.critic_hidden,
-                steps: c.shield_steps,
-                batch: c.phase2.batch,
-                lr: c.phase2.lr,
-                tau: c.tau,
-                gamma,
-            };
-            let (q, summary) = shield::fit(&fit, &p, &mut state.rng, &plain, &dev);
-            files.push(("shield.bpk".to_string(), checkpoint::module_bytes(&q)?));
-            shield_summary = summary;
         }
         let (reward_v, cost_v) = (nets.reward.valid(), nets.cost.valid());
         let (gate_on_data, probe) = on_data::summarize(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, &plain);
@@ -714,12 +691,9 @@ impl Trainer for Sdqc {
         let mut cal = calibration::calibrate(&returns, &all, &values, "v_h_low", gamma);
         cal.curve = state.curve.clone();
         cal.warn_if_uncalibrated("sdqc");
-        let mut result = json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
+        let result = json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
                            "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal,
                            "policy_inputs": policy_inputs, "policy_weights": policy_weights_summary});
-        if let (Some(r), false) = (result.as_object_mut(), shield_summary.is_null()) {
-            r.insert("shield".into(), shield_summary);
-        }
         Ok(TrainOutcome {
             artifact: Artifact {
                 files,
@@ -738,7 +712,6 @@ impl Trainer for Sdqc {
                     action_half: p.action_half.clone(),
                     reward_scale: p.reward_scale,
                     gate: Gate::All,
-                    shield: c.shield_steps > 0,
                 })
                 .map_err(compute)?,
             },
