@@ -224,7 +224,8 @@ pub fn run(
         Some(bytes) => {
             let (st, blobs) = checkpoint::decode::<State>(&bytes)?;
             let get = |name: &str, s: Shape| {
-                QNet::new(s, checkpoint::f32s(checkpoint::blob(&blobs, name)?, name)?).map_err(TrainError::Checkpoint)
+                QNet::new(s, checkpoint::f32s(checkpoint::blob(&blobs, name)?, name)?)
+                    .map_err(|e| TrainError::Checkpoint(e.to_string()))
             };
             let members = (0..st.round)
                 .map(|k| get(&format!("member_{k}"), shape))
@@ -257,7 +258,9 @@ pub fn run(
             },
         ),
     };
-    let fresh = |s: Shape, stream: u64| QNet::fresh(s, derive(seed, stream), &device).map_err(TrainError::Compute);
+    let fresh = |s: Shape, stream: u64| {
+        QNet::fresh(s, derive(seed, stream), &device).map_err(|e| TrainError::Compute(e.to_string()))
+    };
     if c.support_threshold > 0.0 {
         let b = match behavior.take() {
             Some(b) => b,
@@ -367,7 +370,7 @@ pub fn run(
     let k = st.rates.len() as f64;
     let (r_avg, c_avg) = mean_rates(&st.rates);
     let record = |q: &QNet| -> Result<Vec<u8>, TrainError> {
-        checkpoint::module_bytes(&q.to_module(&device).map_err(TrainError::Compute)?)
+        checkpoint::module_bytes(&q.to_module(&device).map_err(|e| TrainError::Compute(e.to_string()))?)
     };
     let mut files = Vec::with_capacity(nets.members.len() + 1);
     for (i, m) in nets.members.iter().enumerate() {

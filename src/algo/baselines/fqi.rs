@@ -14,6 +14,7 @@
 use rand::RngExt;
 
 use crate::algo::Stop;
+use crate::algo::nn::fasttrain::LayoutError;
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
 use crate::algo::nn::fasttrain::mlp::{MlpLayout, MlpWork};
@@ -88,29 +89,29 @@ pub struct QNet {
 const CHUNK: usize = 4096;
 
 impl QNet {
-    pub fn new(shape: Shape, params: Vec<f32>) -> Result<Self, String> {
+    pub fn new(shape: Shape, params: Vec<f32>) -> Result<Self, LayoutError> {
         let mut dims = vec![shape.input];
         dims.extend(std::iter::repeat_n(shape.hidden, shape.layers));
         dims.push(shape.heads * shape.actions);
         let (mut at, mut sizes) = (0, Vec::new());
         let layout = MlpLayout::new(&dims, false, &mut at, &mut sizes);
         if at != params.len() {
-            return Err(format!(
-                "Q network: {} parameters for a shape that has {at}",
-                params.len()
-            ));
+            return Err(LayoutError::ParamCount {
+                got: params.len(),
+                expected: at,
+            });
         }
         Ok(Self { shape, layout, params })
     }
 
     /// Freshly initialized (PyTorch's default init, from `seed`).
-    pub fn fresh(shape: Shape, seed: u64, device: &burn::tensor::Device) -> Result<Self, String> {
+    pub fn fresh(shape: Shape, seed: u64, device: &burn::tensor::Device) -> Result<Self, LayoutError> {
         let (params, _) = flatten(&shape.module(seed, device));
         Self::new(shape, params)
     }
 
     /// The network as a burn module (for records).
-    pub fn to_module(&self, device: &burn::tensor::Device) -> Result<Mlp, String> {
+    pub fn to_module(&self, device: &burn::tensor::Device) -> Result<Mlp, LayoutError> {
         unflatten(self.shape.module(0, device), &self.params)
     }
 

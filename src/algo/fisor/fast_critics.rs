@@ -11,6 +11,7 @@
 
 use super::nets::Critics;
 use crate::algo::iql::{CostEnsemble, hj_target};
+use crate::algo::nn::fasttrain::LayoutError;
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::ema;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
@@ -70,7 +71,7 @@ impl FastCritics {
         target: &Critics,
         (obs, act, hidden, layers): (usize, usize, usize, usize),
         mish: bool,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, LayoutError> {
         let (mut at, mut sizes) = (0, Vec::new());
         let dims = |input: usize| {
             let mut d = vec![input];
@@ -85,10 +86,11 @@ impl FastCritics {
         let (p, psizes) = flatten(critics);
         let (t, _) = flatten(target);
         if psizes != sizes || t.len() != at {
-            return Err(format!(
-                "FISOR critics: {} parameters do not have the fast path's layout ({at})",
-                p.len()
-            ));
+            return Err(LayoutError::Layout {
+                what: "FISOR critics",
+                got: psizes,
+                expected: sizes,
+            });
         }
         Ok(Self {
             nets,
@@ -107,7 +109,7 @@ impl FastCritics {
     }
 
     /// The current parameters and target written into burn modules of the same shape.
-    pub fn write(&self, critics: Critics, target: Critics) -> Result<(Critics, Critics), String> {
+    pub fn write(&self, critics: Critics, target: Critics) -> Result<(Critics, Critics), LayoutError> {
         Ok((unflatten(critics, &self.p)?, unflatten(target, &self.target)?))
     }
 

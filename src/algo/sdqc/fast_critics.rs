@@ -7,6 +7,7 @@
 use super::contrastive::{Neighbourhood, neighbourhood, q_grid_input};
 use super::nets::{CostStack, RewardStack};
 use crate::algo::iql::{CostEnsemble, hj_target};
+use crate::algo::nn::fasttrain::LayoutError;
 use crate::algo::nn::fasttrain::adam::Adam;
 use crate::algo::nn::fasttrain::flat::{flatten, unflatten};
 use crate::algo::nn::fasttrain::mlp::{MlpLayout, MlpWork};
@@ -136,13 +137,14 @@ impl FastStack {
         (p, sizes): (Vec<f32>, Vec<usize>),
         target: Vec<f32>,
         (obs, act, enc_h, z, ch): (usize, usize, usize, usize, usize),
-    ) -> Result<Self, String> {
+    ) -> Result<Self, LayoutError> {
         let l = Layout::new(kind, obs, act, enc_h, z, ch);
         if sizes != l.sizes || target.len() != l.total {
-            return Err(format!(
-                "critic stack layout {sizes:?} differs from the fast engine's {:?}",
-                l.sizes
-            ));
+            return Err(LayoutError::Layout {
+                what: "critic stack",
+                got: sizes,
+                expected: l.sizes.clone(),
+            });
         }
         Ok(Self {
             kind,
@@ -170,7 +172,7 @@ impl FastStack {
         online: &RewardStack,
         target: &RewardStack,
         dims: (usize, usize, usize, usize, usize),
-    ) -> Result<Self, String> {
+    ) -> Result<Self, LayoutError> {
         Self::build(Kind::Reward, flatten(online), flatten(target).0, dims)
     }
 
@@ -178,15 +180,19 @@ impl FastStack {
         online: &CostStack,
         target: &CostStack,
         dims: (usize, usize, usize, usize, usize),
-    ) -> Result<Self, String> {
+    ) -> Result<Self, LayoutError> {
         Self::build(Kind::Cost, flatten(online), flatten(target).0, dims)
     }
 
-    pub fn write_reward(&self, online: RewardStack, target: RewardStack) -> Result<(RewardStack, RewardStack), String> {
+    pub fn write_reward(
+        &self,
+        online: RewardStack,
+        target: RewardStack,
+    ) -> Result<(RewardStack, RewardStack), LayoutError> {
         Ok((unflatten(online, &self.p)?, unflatten(target, &self.target)?))
     }
 
-    pub fn write_cost(&self, online: CostStack, target: CostStack) -> Result<(CostStack, CostStack), String> {
+    pub fn write_cost(&self, online: CostStack, target: CostStack) -> Result<(CostStack, CostStack), LayoutError> {
         Ok((unflatten(online, &self.p)?, unflatten(target, &self.target)?))
     }
 

@@ -55,21 +55,18 @@ impl Adam {
     }
 
     /// The state written by [`Adam::to_bytes`] for `n` parameters.
-    pub fn from_bytes(b: &[u8], n: usize) -> Result<Self, String> {
+    pub fn from_bytes(b: &[u8], n: usize) -> Result<Self, super::LayoutError> {
         if b.len() < 16 || &b[..8] != MAGIC {
-            return Err(
-                "optimizer state was not written by the fast training engine (a checkpoint of \
-                        `train_engine: \"burn\"`? resume with the engine the job started with)"
-                    .into(),
-            );
+            return Err(super::LayoutError::ForeignOptimizerState);
         }
         let word = |i: usize| u32::from_le_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
         let (time, len) = (word(8), word(12) as usize);
         if len != n || b.len() != 16 + 8 * n {
-            return Err(format!(
-                "optimizer state holds {len} parameters ({} bytes); the network has {n}",
-                b.len()
-            ));
+            return Err(super::LayoutError::OptimizerSize {
+                got: len,
+                bytes: b.len(),
+                expected: n,
+            });
         }
         let vals: Vec<f32> = b[16..]
             .chunks_exact(4)

@@ -90,19 +90,25 @@ impl EpsLayout {
     }
 
     /// Errors unless `sizes` (from `flat::flatten` of an `EpsNet`) is this layout's order.
-    pub fn check(&self, sizes: &[usize]) -> Result<(), String> {
+    pub fn check(&self, sizes: &[usize]) -> Result<(), super::LayoutError> {
         if sizes == self.sizes {
             Ok(())
         } else {
-            Err(format!(
-                "EpsNet parameter layout {sizes:?} differs from the fast engine's {:?}",
-                self.sizes
-            ))
+            Err(super::LayoutError::Layout {
+                what: "EpsNet",
+                got: sizes.to_vec(),
+                expected: self.sizes.clone(),
+            })
         }
     }
 
     /// The layout of `net` (whose shape the caller knows), verified against the module.
-    pub fn of(net: &EpsNet, act: usize, cond_in: usize, s: &EpsNetShape) -> Result<(Self, Vec<f32>), String> {
+    pub fn of(
+        net: &EpsNet,
+        act: usize,
+        cond_in: usize,
+        s: &EpsNetShape,
+    ) -> Result<(Self, Vec<f32>), super::LayoutError> {
         let l = Self::new(act, cond_in, s);
         let (flat, sizes) = super::flat::flatten(net);
         l.check(&sizes)?;

@@ -55,13 +55,12 @@ impl ModuleMapper for Write<'_> {
 
 /// `m` with its parameters replaced, in visit order, by `flat` (which must hold exactly as
 /// many values as `m` has parameters).
-pub fn unflatten<M: Module>(m: M, flat: &[f32]) -> Result<M, String> {
+pub fn unflatten<M: Module>(m: M, flat: &[f32]) -> Result<M, super::LayoutError> {
     if m.num_params() != flat.len() {
-        return Err(format!(
-            "flat parameters: {} values for a module with {}",
-            flat.len(),
-            m.num_params()
-        ));
+        return Err(super::LayoutError::ParamCount {
+            got: flat.len(),
+            expected: m.num_params(),
+        });
     }
     Ok(m.map(&mut Write { flat, at: 0 }))
 }

@@ -15,6 +15,26 @@ pub mod flat;
 pub mod learner;
 pub mod mlp;
 
+/// The fast engines' flat parameters (or their optimizer state) do not match the burn module
+/// they are read from or written to: a checkpoint from another engine or shape.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LayoutError {
+    #[error("flat parameters: {got} values for a module with {expected}")]
+    ParamCount { got: usize, expected: usize },
+    #[error("{what} parameter layout {got:?} differs from the fast engine's {expected:?}")]
+    Layout {
+        what: &'static str,
+        got: Vec<usize>,
+        expected: Vec<usize>,
+    },
+    #[error(
+        "optimizer state was not written by the fast training engine (a checkpoint of `train_engine: \"burn\"`? resume with the engine the job started with)"
+    )]
+    ForeignOptimizerState,
+    #[error("optimizer state holds {got} parameters ({bytes} bytes); the network has {expected}")]
+    OptimizerSize { got: usize, bytes: usize, expected: usize },
+}
+
 /// Which implementation trains the diffusion policies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
