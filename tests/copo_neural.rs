@@ -870,7 +870,7 @@ fn staged_copo_resumes_inside_every_stage_to_the_same_result() {
         if phase == "weighted-projection" {
             assert_eq!(cut.unwrap()["neural"]["steps"], 29);
         } else {
-            let e = cut.unwrap_err();
+            let e = cut.unwrap_err().to_string();
             assert!(e.contains("only `weighted-projection` checkpoints"), "{e}");
         }
     }

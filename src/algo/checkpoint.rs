@@ -117,13 +117,8 @@ pub fn named_record(
     files: &[(String, Vec<u8>)],
     name: &str,
     template: crate::algo::nn::mlp::Mlp,
-) -> Result<crate::algo::nn::mlp::Mlp, String> {
-    let bytes = files
-        .iter()
-        .find(|f| f.0 == name)
-        .map(|f| f.1.as_slice())
-        .ok_or(format!("missing {name}"))?;
-    load_module(template, bytes).map_err(|e| format!("{name}: {e}"))
+) -> Result<crate::algo::nn::mlp::Mlp, crate::algo::artifact::ArtifactError> {
+    crate::algo::artifact::load(files, name, template)
 }
 
 #[cfg(test)]

@@ -33,6 +33,36 @@ pub fn validate(algorithm: &str, config: &Value) -> Result<Value, ConfigError> {
     }
 }
 
+/// Why a checkpoint cannot be served as a policy.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CutError {
+    #[error("a checkpoint at step 0 holds an untrained policy")]
+    Untrained,
+    #[error(
+        "this checkpoint is from a margin re-solve (the projection at a tightened budget, mid-solve); only the first solve's `projection` checkpoints, or the job's policy, can be evaluated"
+    )]
+    MarginResolve,
+    /// A phase whose checkpoints hold no complete policy.
+    #[error("this checkpoint is from {what} `{phase}` {kind}{holds}")]
+    NoPolicy {
+        phase: String,
+        what: &'static str,
+        kind: &'static str,
+        holds: String,
+    },
+    #[error("checkpoint step {step} is not inside {phase} ({before} take {steps} steps)")]
+    OutsidePhase {
+        step: u64,
+        phase: &'static str,
+        before: &'static str,
+        steps: u64,
+    },
+    #[error("`{0}` is not a COPO checkpoint phase")]
+    UnknownPhase(String),
+    #[error("`{0}` checkpoints cannot be evaluated")]
+    NotEvaluable(String),
+}
+
 /// The evaluation job (no dataset; rolls a served policy out on a built-in environment).
 pub const EVAL: &str = "eval";
 
@@ -43,7 +73,7 @@ pub const CHECKPOINT_PREFIX: &str = "ckpt_";
 /// resumed from that checkpoint builds the artifact the job would have produced had it ended
 /// there — through the same code as a finished job, without training further. Refused where a
 /// checkpoint holds no complete policy.
-pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step: u64) -> Result<Value, String> {
+pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step: u64) -> Result<Value, CutError> {
     let mut c = config.clone();
     let set = |c: &mut Value, path: &[&str], v: u64| {
         let mut node = c;
@@ -53,7 +83,7 @@ pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step
         node[path[path.len() - 1]] = Value::from(v);
     };
     if step == 0 {
-        return Err("a checkpoint at step 0 holds an untrained policy".into());
+        return Err(CutError::Untrained);
     }
     match algorithm {
         "bc-all" | "bc-safe" | "fisor" => set(&mut c, &["steps"], step),
@@ -63,9 +93,7 @@ pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step
             // Tabular and neural COPO count their own steps; only one of them runs. The staged
             // continuous run (Algorithm 1 stages A–C) numbers its checkpoints job-wide.
             if phase == super::copo::train::PHASE_MARGIN {
-                return Err(
-                    "this checkpoint is from a margin re-solve (the projection at a tightened budget, mid-solve); only the first solve's `projection` checkpoints, or the job's policy, can be evaluated".into(),
-                );
+                return Err(CutError::MarginResolve);
             }
             let own = if phase == "projection" {
                 step
@@ -77,18 +105,27 @@ pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step
         }
         "sdqc" => {
             if phase != "policies" {
-                return Err(format!(
-                    "this checkpoint is from SDQC's `{phase}` phase; only `policies` (phase 3) checkpoints hold the three policies"
-                ));
+                return Err(CutError::NoPolicy {
+                    phase: phase.to_string(),
+                    what: "SDQC's",
+                    kind: "phase",
+                    holds: "; only `policies` (phase 3) checkpoints hold the three policies".into(),
+                });
             }
             let n = |k: &str| config.pointer(k).and_then(Value::as_u64).unwrap_or(0);
             let before = n("/phase1/steps") + n("/phase2/steps");
-            let in_phase = step.checked_sub(before).filter(|s| *s > 0).ok_or_else(|| {
-                format!("checkpoint step {step} is not inside phase 3 (phases 1–2 take {before} steps)")
-            })?;
+            let in_phase = step
+                .checked_sub(before)
+                .filter(|s| *s > 0)
+                .ok_or(CutError::OutsidePhase {
+                    step,
+                    phase: "phase 3",
+                    before: "phases 1–2",
+                    steps: before,
+                })?;
             set(&mut c, &["phase3", "steps"], in_phase);
         }
-        other => return Err(format!("`{other}` checkpoints cannot be evaluated")),
+        other => return Err(CutError::NotEvaluable(other.to_string())),
     }
     Ok(c)
 }

@@ -24,24 +24,25 @@ pub enum ActionGrid {
 }
 
 impl ActionGrid {
-    pub fn for_space(space: &Space, levels: usize) -> Result<Self, String> {
+    pub fn for_space(space: &Space, levels: usize) -> Result<Self, crate::algo::config::ConfigError> {
         match space {
             Space::Discrete { n } => {
                 let n = *n as usize;
                 if n == 0 || n > MAX_ACTIONS {
-                    return Err(format!("{n} discrete actions: BPLC handles 1..={MAX_ACTIONS}"));
+                    return Err(format!("{n} discrete actions: BPLC handles 1..={MAX_ACTIONS}").into());
                 }
                 Ok(Self::Discrete { n })
             }
             Space::Box { low, high } => {
                 if levels < 2 {
-                    return Err(format!("`action_levels`: {levels} must be at least 2"));
+                    return Err(format!("`action_levels`: {levels} must be at least 2").into());
                 }
                 for (k, (l, h)) in low.iter().zip(high).enumerate() {
                     if !(l.is_finite() && h.is_finite() && h > l) {
                         return Err(format!(
                             "action dimension {k}: bounds [{l}, {h}] must be finite to discretize the actions"
-                        ));
+                        )
+                        .into());
                     }
                 }
                 let n = (levels as f64).powi(low.len() as i32);
@@ -49,7 +50,7 @@ impl ActionGrid {
                     return Err(format!(
                         "{levels} levels over {} action dimensions make {n} actions; BPLC handles 1..={MAX_ACTIONS} (lower `action_levels`)",
                         low.len()
-                    ));
+                    ).into());
                 }
                 Ok(Self::Box {
                     levels,
@@ -142,13 +143,18 @@ mod tests {
             low: vec![-1.0; 9],
             high: vec![1.0; 9],
         };
-        let e = ActionGrid::for_space(&wide, 3).unwrap_err();
+        let e = ActionGrid::for_space(&wide, 3).unwrap_err().to_string();
         assert!(e.contains("19683 actions"), "{e}");
         let open = Space::Box {
             low: vec![f64::NEG_INFINITY],
             high: vec![1.0],
         };
-        assert!(ActionGrid::for_space(&open, 3).unwrap_err().contains("dimension 0"));
+        assert!(
+            ActionGrid::for_space(&open, 3)
+                .unwrap_err()
+                .to_string()
+                .contains("dimension 0")
+        );
         assert!(
             ActionGrid::for_space(
                 &Space::Box {

@@ -203,7 +203,7 @@ pub fn run(
     d: &Dataset,
     ctx: &mut dyn TrainContext,
 ) -> Result<TrainOutcome, TrainError> {
-    let grid = ActionGrid::for_space(&d.action_space, c.action_levels).map_err(TrainError::Config)?;
+    let grid = ActionGrid::for_space(&d.action_space, c.action_levels)?;
     let beta = data::budget(d, g.budget, g.episode_cost_limit)?;
     let (mut p, enc) = prepare(d, &grid)?;
     let device = ctx.device();

@@ -8,7 +8,7 @@ use serde_json::{Value, json};
 
 use super::dualdice::neural::{Estimator, Learner, Settings, Transition};
 use super::neural::{Prepared, cadence, sample};
-use crate::algo::config::{Preset, check_range};
+use crate::algo::config::{ConfigError, Preset, check_range};
 use crate::algo::nn::mlp::Mlp;
 use crate::algo::nn::{host, normal, tensor2};
 use crate::algo::{Stop, TrainContext, TrainError};
@@ -75,7 +75,7 @@ impl RatioConfig {
     }
 
     /// The estimator for discount `gamma`, or why the chosen one cannot run there.
-    pub fn estimator_for(&self, gamma: f64) -> Result<Estimator, String> {
+    pub fn estimator_for(&self, gamma: f64) -> Result<Estimator, ConfigError> {
         match self.estimator {
             None if gamma < 1.0 => Ok(Estimator::DualDice),
             None => Ok(Estimator::NormalizedDice),
@@ -125,7 +125,7 @@ pub(super) fn train(
     pi_r: &Mlp,
     ctx: &mut dyn TrainContext,
 ) -> Result<(Vec<f32>, Value), TrainError> {
-    let estimator = c.estimator_for(gamma).map_err(TrainError::Config)?;
+    let estimator = c.estimator_for(gamma)?;
     let (od, ad, k) = (p.od, p.ad, c.samples);
     let n = p.c.len();
     let plain = ctx.device();

@@ -14,6 +14,7 @@ use super::neural::{self, Objective, Outcome, Prepared};
 use super::{algae, ratio};
 use crate::algo::checkpoint;
 use crate::algo::nn::mlp::{Activation, Mlp};
+use crate::algo::registry::CutError;
 use crate::algo::{Progress, Stop, TrainContext, TrainError};
 use crate::rng::{derive, rng};
 
@@ -197,19 +198,29 @@ pub(super) fn run(
 }
 
 /// The projection's own step at a checkpoint of the staged run, if the checkpoint holds a policy.
-pub fn projection_step(config: &Value, phase: &str, step: u64) -> Result<u64, String> {
+pub fn projection_step(config: &Value, phase: &str, step: u64) -> Result<u64, CutError> {
     let n = |k: &str| config.pointer(k).and_then(Value::as_u64).unwrap_or(0);
     match phase {
-        PHASE_REWARD_POLICY | PHASE_RATIO => Err(format!(
-            "this checkpoint is from COPO's `{phase}` stage (Algorithm 1 stage {}); only `{PHASE_PROJECTION}` checkpoints hold a COPO policy",
-            if phase == PHASE_RATIO { "B" } else { "A" }
-        )),
+        PHASE_REWARD_POLICY | PHASE_RATIO => Err(CutError::NoPolicy {
+            phase: phase.to_string(),
+            what: "COPO's",
+            kind: "stage",
+            holds: format!(
+                " (Algorithm 1 stage {}); only `{PHASE_PROJECTION}` checkpoints hold a COPO policy",
+                if phase == PHASE_RATIO { "B" } else { "A" }
+            ),
+        }),
         PHASE_PROJECTION => {
             let before = n("/neural/reward_policy/steps") + n("/neural/ratio/steps");
-            step.checked_sub(before).filter(|s| *s > 0).ok_or_else(|| {
-                format!("checkpoint step {step} is not inside the projection (stages A–B take {before} steps)")
-            })
+            step.checked_sub(before)
+                .filter(|s| *s > 0)
+                .ok_or(CutError::OutsidePhase {
+                    step,
+                    phase: "the projection",
+                    before: "stages A–B",
+                    steps: before,
+                })
         }
-        other => Err(format!("`{other}` is not a COPO checkpoint phase")),
+        other => Err(CutError::UnknownPhase(other.to_string())),
     }
 }
