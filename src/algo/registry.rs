@@ -63,6 +63,19 @@ pub enum CutError {
     NotEvaluable(String),
 }
 
+impl CutError {
+    /// The checkpoint's step counted from the start of `phase`, which the `earlier` phases'
+    /// `before` steps precede; a step not inside it is refused.
+    pub fn step_within(step: u64, before: u64, phase: &'static str, earlier: &'static str) -> Result<u64, Self> {
+        step.checked_sub(before).filter(|s| *s > 0).ok_or(Self::OutsidePhase {
+            step,
+            phase,
+            before: earlier,
+            steps: before,
+        })
+    }
+}
+
 /// The evaluation job (no dataset; rolls a served policy out on a built-in environment).
 pub const EVAL: &str = "eval";
 
@@ -114,15 +127,7 @@ pub fn truncate_at_checkpoint(algorithm: &str, config: &Value, phase: &str, step
             }
             let n = |k: &str| config.pointer(k).and_then(Value::as_u64).unwrap_or(0);
             let before = n("/phase1/steps") + n("/phase2/steps");
-            let in_phase = step
-                .checked_sub(before)
-                .filter(|s| *s > 0)
-                .ok_or(CutError::OutsidePhase {
-                    step,
-                    phase: "phase 3",
-                    before: "phases 1–2",
-                    steps: before,
-                })?;
+            let in_phase = CutError::step_within(step, before, "phase 3", "phases 1–2")?;
             set(&mut c, &["phase3", "steps"], in_phase);
         }
         other => return Err(CutError::NotEvaluable(other.to_string())),

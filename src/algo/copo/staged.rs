@@ -212,14 +212,7 @@ pub fn projection_step(config: &Value, phase: &str, step: u64) -> Result<u64, Cu
         }),
         PHASE_PROJECTION => {
             let before = n("/neural/reward_policy/steps") + n("/neural/ratio/steps");
-            step.checked_sub(before)
-                .filter(|s| *s > 0)
-                .ok_or(CutError::OutsidePhase {
-                    step,
-                    phase: "the projection",
-                    before: "stages A–B",
-                    steps: before,
-                })
+            CutError::step_within(step, before, "the projection", "stages A–B")
         }
         other => Err(CutError::UnknownPhase(other.to_string())),
     }
