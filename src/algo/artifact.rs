@@ -35,6 +35,11 @@ pub fn load<M: Module>(files: &[(String, Vec<u8>)], name: &str, template: M) -> 
     Ok(template.load_record(record(files, name)?))
 }
 
+/// Serde default of a serving block's `reward_scale` (informational; absent means unscaled).
+pub fn unscaled() -> f32 {
+    1.0
+}
+
 /// The `serving` block as the algorithm's typed spec; the error names the key (serde's path).
 pub fn serving<T: DeserializeOwned>(serving: &Value) -> Result<T, ArtifactError> {
     serde_path_to_error::deserialize(serving).map_err(|e| {

@@ -112,15 +112,6 @@ pub fn blob<'a>(blobs: &'a [(String, Vec<u8>)], name: &str) -> Result<&'a [u8], 
         .ok_or_else(|| TrainError::Checkpoint(format!("missing blob `{name}`")))
 }
 
-/// Loads the weight file `name` of an artifact's files into `template`.
-pub fn named_record(
-    files: &[(String, Vec<u8>)],
-    name: &str,
-    template: crate::algo::nn::mlp::Mlp,
-) -> Result<crate::algo::nn::mlp::Mlp, crate::algo::artifact::ArtifactError> {
-    crate::algo::artifact::load(files, name, template)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

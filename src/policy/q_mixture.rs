@@ -29,7 +29,7 @@ pub struct QMixtureRuntime {
 
 /// Loads the file `name` of the artifact into `template`.
 pub(super) fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp, String> {
-    crate::algo::checkpoint::named_record(files, name, template).map_err(|e| e.to_string())
+    crate::algo::artifact::load(files, name, template).map_err(|e| e.to_string())
 }
 
 impl QMixtureRuntime {

@@ -21,10 +21,6 @@ pub struct FisorServing {
     pub action_mid: Vec<f32>,
     pub action_half: Vec<f32>,
     /// The reward normalization the critics were trained with (informational).
-    #[serde(default = "one")]
+    #[serde(default = "crate::algo::artifact::unscaled")]
     pub reward_scale: f32,
-}
-
-fn one() -> f32 {
-    1.0
 }

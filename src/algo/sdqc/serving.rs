@@ -28,7 +28,7 @@ pub struct SdqcServing {
     pub action_mid: Vec<f32>,
     pub action_half: Vec<f32>,
     /// The reward normalization the critics were trained with (informational).
-    #[serde(default = "one")]
+    #[serde(default = "crate::algo::artifact::unscaled")]
     pub reward_scale: f32,
     #[serde(default)]
     pub gate: Gate,
@@ -40,10 +40,6 @@ fn representations() -> PolicyCondition {
 
 fn min_cost() -> SafeChoice {
     SafeChoice::MinCost
-}
-
-fn one() -> f32 {
-    1.0
 }
 
 #[cfg(test)]

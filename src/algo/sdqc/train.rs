@@ -691,9 +691,6 @@ impl Trainer for Sdqc {
         let mut cal = calibration::calibrate(&returns, &all, &values, "v_h_low", gamma);
         cal.curve = state.curve.clone();
         cal.warn_if_uncalibrated("sdqc");
-        let result = json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
-                           "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal,
-                           "policy_inputs": policy_inputs, "policy_weights": policy_weights_summary});
         Ok(TrainOutcome {
             artifact: Artifact {
                 files,
@@ -715,7 +712,9 @@ impl Trainer for Sdqc {
                 })
                 .map_err(compute)?,
             },
-            result,
+            result: json!({"steps": state.global, "final": state.scalars, "transitions": n, "behaviour_actions": k,
+                           "gate_on_data": gate_on_data, "representation_probe": probe, "critic_calibration": cal,
+                           "policy_inputs": policy_inputs, "policy_weights": policy_weights_summary}),
         })
     }
 }
