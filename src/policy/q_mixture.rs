@@ -8,13 +8,16 @@
 //! (argmax over the actions the behaviour classifier deems supported), as it was fitted.
 
 use burn::tensor::Device;
+use serde_json::Value;
 
+use crate::algo::artifact::{self, ArtifactError};
 use crate::algo::baselines::action_grid::ActionGrid;
 use crate::algo::baselines::bc::Encoding;
+use crate::algo::baselines::bplc_neural::QMixtureServing;
 use crate::algo::baselines::fqi::{Shape, argmax, argmax_allowed, support_of};
+use crate::algo::copo::serving::PolicyMode;
 use crate::algo::nn::mlp::Mlp;
 use crate::algo::nn::{host, tensor2};
-use crate::policy::artifact::Manifest;
 use crate::rng::derive;
 
 pub struct QMixtureRuntime {
@@ -28,42 +31,28 @@ pub struct QMixtureRuntime {
 }
 
 /// Loads the file `name` of the artifact into `template`.
-pub(super) fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp, String> {
-    crate::algo::artifact::load(files, name, template).map_err(|e| e.to_string())
+fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp, ArtifactError> {
+    artifact::load(files, name, template)
 }
 
 impl QMixtureRuntime {
-    pub fn load(m: &Manifest, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, String> {
-        let q = &m.serving["q_mixture"];
-        let encoding: Encoding =
-            serde_json::from_value(m.serving["encoding"].clone()).map_err(|e| format!("serving.encoding: {e}"))?;
-        let grid: ActionGrid =
-            serde_json::from_value(q["grid"].clone()).map_err(|e| format!("serving.q_mixture.grid: {e}"))?;
-        let get = |k: &str| {
-            q[k].as_u64()
-                .map(|v| v as usize)
-                .ok_or(format!("serving.q_mixture.{k} missing"))
-        };
+    pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, ArtifactError> {
+        let spec: QMixtureServing = artifact::serving(serving)?;
+        let QMixtureServing {
+            q_mixture: q, encoding, ..
+        } = spec;
         let shape = Shape {
             input: encoding.input_dim(),
-            hidden: get("hidden")?,
-            layers: get("layers")?,
-            actions: grid.len(),
+            hidden: q.hidden,
+            layers: q.layers,
+            actions: q.grid.len(),
             heads: 1,
         };
-        let n = get("members")?;
+        let n = q.members;
         if n == 0 {
-            return Err("serving.q_mixture.members is 0".into());
+            return Err(ArtifactError::Serving("`q_mixture.members`: 0 members".into()));
         }
-        let deterministic = match q["mode"].as_str() {
-            Some("deterministic") => true,
-            Some("stochastic") => false,
-            other => {
-                return Err(format!(
-                    "serving.q_mixture.mode: {other:?} is not stochastic|deterministic"
-                ));
-            }
-        };
+        let deterministic = q.mode == PolicyMode::Deterministic;
         let members = if deterministic {
             vec![]
         } else {
@@ -76,7 +65,7 @@ impl QMixtureRuntime {
         } else {
             None
         };
-        let tau = q["support_threshold"].as_f64().unwrap_or(0.0);
+        let tau = q.support_threshold;
         let support = if tau > 0.0 {
             Some((record(files, "behavior.bpk", shape.module(0, device))?, tau))
         } else {
@@ -87,7 +76,7 @@ impl QMixtureRuntime {
             members,
             deterministic,
             encoding,
-            grid,
+            grid: q.grid,
             support,
         })
     }

@@ -9,6 +9,10 @@ use burn::tensor::Device;
 use super::artifact::{self, Manifest};
 pub use crate::algo::baselines::mlp_policy::BcRuntime;
 use crate::algo::baselines::mlp_policy::draw_index;
+use serde_json::Value;
+
+use crate::algo::artifact::ArtifactError;
+use crate::algo::copo::serving::{PolicyMode, TabularServing, TabularSpec};
 use crate::algo::fisor::FisorRuntime;
 use crate::algo::nn::frozen::Engine;
 use crate::algo::sdqc::SdqcRuntime;
@@ -21,8 +25,15 @@ use crate::rng::rng;
 pub enum PolicyError {
     #[error(transparent)]
     Artifact(#[from] artifact::ArtifactError),
-    #[error("policy {id}: {problem}")]
-    Load { id: String, problem: String },
+    /// The manifest's serving block or a weight file does not make the algorithm's runtime.
+    #[error("policy {id}: {source}")]
+    Load {
+        id: String,
+        #[source]
+        source: crate::algo::artifact::ArtifactError,
+    },
+    #[error("policy {id}: algorithm `{algorithm}` cannot be served")]
+    Unservable { id: String, algorithm: String },
     #[error("observation: {0}")]
     Observation(String),
 }
@@ -36,26 +47,30 @@ pub struct TabularRuntime {
 }
 
 impl TabularRuntime {
-    fn load(m: &Manifest, files: &[(String, Vec<u8>)]) -> Result<Self, String> {
-        let t = &m.serving["tabular"];
-        let states = t["states"].as_u64().ok_or("serving.tabular.states missing")? as usize;
-        let actions = t["actions"].as_u64().ok_or("serving.tabular.actions missing")? as usize;
+    fn load(serving: &Value, files: &[(String, Vec<u8>)]) -> Result<Self, ArtifactError> {
+        let spec: TabularServing = crate::algo::artifact::serving(serving)?;
+        let TabularSpec { states, actions, mode } = spec.tabular;
+        const TABLE: &str = "policy.json";
         let bytes = files
             .iter()
-            .find(|f| f.0 == "policy.json")
+            .find(|f| f.0 == TABLE)
             .map(|f| &f.1)
-            .ok_or("missing policy.json")?;
-        let policy: Vec<f64> = serde_json::from_slice(bytes).map_err(|e| format!("policy.json: {e}"))?;
+            .ok_or_else(|| ArtifactError::MissingFile(TABLE.into()))?;
+        let table = |problem: String| ArtifactError::Record {
+            file: TABLE.into(),
+            problem,
+        };
+        let policy: Vec<f64> = serde_json::from_slice(bytes).map_err(|e| table(e.to_string()))?;
         if policy.len() != states * actions || actions == 0 {
-            return Err(format!(
-                "policy.json has {} entries, expected {states} states × {actions} actions",
+            return Err(table(format!(
+                "{} entries, expected {states} states × {actions} actions",
                 policy.len()
-            ));
+            )));
         }
         Ok(Self {
             actions,
             policy,
-            deterministic: t["mode"] == "deterministic",
+            deterministic: mode == PolicyMode::Deterministic,
         })
     }
 
@@ -130,31 +145,33 @@ impl LoadedPolicy {
     /// Loads and verifies an artifact directory.
     pub fn load_dir(dir: &Path, device: &Device) -> Result<Self, PolicyError> {
         let (manifest, files) = artifact::read_dir(dir)?;
-        let load_err = |problem: String| PolicyError::Load {
+        let load_err = |source| PolicyError::Load {
             id: manifest.id.clone(),
-            problem,
+            source,
         };
+        let (serving, id) = (&manifest.serving, &manifest.id);
         let runtime = match manifest.algorithm.as_str() {
             "bc-all" | "bc-safe" => Runtime::Bc(Box::new(
-                BcRuntime::from_serving(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
+                BcRuntime::from_serving(serving, &files, device).map_err(load_err)?,
             )),
-            "bplc" if manifest.serving.get("q_mixture").is_some() => Runtime::QMixture(Box::new(
-                QMixtureRuntime::load(&manifest, &files, device).map_err(load_err)?,
+            "bplc" if serving.get("q_mixture").is_some() => Runtime::QMixture(Box::new(
+                QMixtureRuntime::load(serving, &files, device).map_err(load_err)?,
             )),
-            "copo" | "bplc" if manifest.serving.get("tabular").is_some() => {
-                Runtime::Tabular(Box::new(TabularRuntime::load(&manifest, &files).map_err(load_err)?))
+            "copo" | "bplc" if serving.get("tabular").is_some() => {
+                Runtime::Tabular(Box::new(TabularRuntime::load(serving, &files).map_err(load_err)?))
             }
             // Neural COPO and episode-bc: an actor network served like a BC one.
             "copo" | "episode-bc" => Runtime::Bc(Box::new(
-                BcRuntime::from_serving(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
+                BcRuntime::from_serving(serving, &files, device).map_err(load_err)?,
             )),
-            "fisor" => Runtime::Fisor(Box::new(
-                FisorRuntime::load(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
-            )),
-            "sdqc" => Runtime::Sdqc(Box::new(
-                SdqcRuntime::load(&manifest.serving, &files, device).map_err(|e| load_err(e.to_string()))?,
-            )),
-            other => return Err(load_err(format!("algorithm `{other}` cannot be served"))),
+            "fisor" => Runtime::Fisor(Box::new(FisorRuntime::load(serving, &files, device).map_err(load_err)?)),
+            "sdqc" => Runtime::Sdqc(Box::new(SdqcRuntime::load(serving, &files, device).map_err(load_err)?)),
+            other => {
+                return Err(PolicyError::Unservable {
+                    id: id.clone(),
+                    algorithm: other.to_string(),
+                });
+            }
         };
         Ok(Self { manifest, runtime })
     }

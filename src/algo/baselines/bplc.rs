@@ -19,6 +19,7 @@ use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range, resolve};
 use crate::algo::copo::data;
 use crate::algo::copo::exact::policy_from_occupancy;
+use crate::algo::copo::serving::{TabularServing, TabularSpec};
 use crate::algo::copo::train::{PolicyMode, gridworld_exact};
 use crate::algo::{Artifact, Progress, TrainContext, TrainError, TrainOutcome, Trainer};
 use crate::dataset::{Dataset, Space};
@@ -227,10 +228,16 @@ impl Trainer for Bplc {
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![("policy.json".into(), table)],
-                serving: json!({
-                    "tabular": {"states": ns, "actions": na, "mode": c.policy_mode},
-                    "cost_estimate": est.cost,
-                }),
+                serving: serde_json::to_value(TabularServing {
+                    tabular: TabularSpec {
+                        states: ns,
+                        actions: na,
+                        mode: c.policy_mode,
+                    },
+                    cost_estimate: Some(est.cost),
+                    cost_upper_bound: None,
+                })
+                .map_err(|e| TrainError::Compute(e.to_string()))?,
             },
             result,
         })

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use super::action_grid::ActionGrid;
-use super::bc::encoding_for;
+use super::bc::{Encoding, encoding_for};
 use super::bplc::{duality_gap, eg_step, mean_rates};
 use super::fqi::{self, FitConfig, Next, QNet, Shape, Transitions};
 use crate::algo::checkpoint;
@@ -405,21 +405,46 @@ pub fn run(
     Ok(TrainOutcome {
         artifact: Artifact {
             files,
-            serving: json!({
-                "q_mixture": {
-                    "members": nets.members.len(),
-                    "hidden": c.hidden,
-                    "layers": c.layers,
-                    "mode": g.policy_mode,
-                    "grid": grid,
-                    "support_threshold": c.support_threshold,
+            serving: serde_json::to_value(QMixtureServing {
+                q_mixture: QMixtureSpec {
+                    members: nets.members.len(),
+                    hidden: c.hidden,
+                    layers: c.layers,
+                    mode: g.policy_mode,
+                    grid: grid.clone(),
+                    support_threshold: c.support_threshold,
                 },
-                "encoding": enc,
-                "cost_estimate": estimate,
-            }),
+                encoding: enc.clone(),
+                cost_estimate: Some(estimate),
+            })
+            .map_err(|e| TrainError::Compute(e.to_string()))?,
         },
         result,
     })
+}
+
+/// The `serving` block of a neural BPLC policy: the member Q networks (`member_NNN.bpk`), the
+/// best response to the averaged λ (`deterministic.bpk`) and, with a support rule, the
+/// behaviour classifier (`behavior.bpk`), all on one action grid.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QMixtureServing {
+    pub q_mixture: QMixtureSpec,
+    pub encoding: Encoding,
+    /// The job's estimate of the served policy's average cost per step (informational).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cost_estimate: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QMixtureSpec {
+    pub members: usize,
+    pub hidden: usize,
+    pub layers: usize,
+    pub mode: PolicyMode,
+    pub grid: ActionGrid,
+    /// The support rule's threshold; 0 (or absent) means none.
+    #[serde(default)]
+    pub support_threshold: f64,
 }
 
 /// FQI on (r − λ·c)/(1 + λ) in normalized units (so that |reward| ≤ 1 per step), into `q`.

@@ -12,6 +12,7 @@ pub mod metric;
 pub mod neural;
 pub mod ratio;
 pub mod served;
+pub mod serving;
 pub mod staged;
 pub mod tabular;
 pub mod train;

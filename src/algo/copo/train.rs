@@ -14,6 +14,8 @@ use super::data::{self, Empirical};
 use super::exact::{self, ExactDistance};
 use super::metric::{GroundMetric, pair_metric};
 use super::neural::{self, NeuralConfig};
+pub use super::serving::PolicyMode;
+use super::serving::{TabularServing, TabularSpec};
 use super::tabular::{Distance, Hyper, Problem, Sample, State, draw, lr_schedule};
 use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range, deep_merge, resolve};
@@ -49,15 +51,6 @@ pub enum EntropyBase {
     Counting,
     /// Relative to the dataset distribution d^D (estimable from samples).
     Data,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum PolicyMode {
-    /// Sample from π(·|s) with the request's seed (what achieves the projected cost).
-    Stochastic,
-    /// argmax_a π(a|s).
-    Deterministic,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -777,11 +770,16 @@ impl Trainer for Copo {
         Ok(TrainOutcome {
             artifact: Artifact {
                 files: vec![("policy.json".into(), table)],
-                serving: json!({
-                    "tabular": {"states": ns, "actions": na, "mode": c.policy_mode},
-                    "cost_estimate": est.cost,
-                    "cost_upper_bound": bound.upper,
-                }),
+                serving: serde_json::to_value(TabularServing {
+                    tabular: TabularSpec {
+                        states: ns,
+                        actions: na,
+                        mode: c.policy_mode,
+                    },
+                    cost_estimate: Some(est.cost),
+                    cost_upper_bound: Some(bound.upper),
+                })
+                .map_err(|e| TrainError::Compute(e.to_string()))?,
             },
             result,
         })
