@@ -1,6 +1,6 @@
 """A real `warden serve` for the client tests: SQLite and a temporary data directory, free ports.
 
-The binary is $WARDEN_BIN (tests/python_client.rs passes the one cargo built), else
+The binary is $WARDEN_BIN (tests/it/python_client.rs passes the one cargo built), else
 target/debug/warden under $CARGO_TARGET_DIR or the repository.
 """
 import os

@@ -1,10 +1,8 @@
 //! Trainers outside the server: both compute backends, determinism, `warden train`.
 
-mod common;
-
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 use warden::algo::{ComputeBackend, Progress, Stop, TrainContext, TrainError, registry};
 use warden::dataset::write::Layout;
 

@@ -3,9 +3,7 @@
 //! λ near 0 and the policy fast; a job resumed from a round's checkpoint ends bitwise where the
 //! uninterrupted one does; the served mixture follows one member per episode.
 
-mod common;
-
-use common::generated;
+use crate::common::generated;
 use serde_json::{Value, json};
 use warden::algo::{ComputeBackend, Progress, Stop, TrainContext, TrainError, registry};
 use warden::env::behavior::BehaviorSpec;

@@ -1,9 +1,7 @@
 //! What operators rely on: health checks, gRPC health and reflection, Prometheus metrics,
 //! request ids, and shedding with 429 instead of queueing without bound.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use warden::dataset::write::Layout;
 
 #[tokio::test]

@@ -6,9 +6,7 @@
 //! tolerance of it on every state, and the feasible set (V ≤ 0) must be exactly right; the job
 //! result's calibration block must say the same.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::{Value, json};
 use warden::algo::ComputeBackend;
 use warden::algo::registry;

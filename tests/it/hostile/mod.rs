@@ -3,9 +3,6 @@
 //! directory, inference calls above the size limits. (The decompression bomb's memory bound
 //! is measured alone in `tests/hostile/memory.rs`.)
 
-#[path = "../common/mod.rs"]
-mod common;
-
 mod artifacts;
 mod inference;
 mod ingest;

@@ -4,9 +4,7 @@
 //! fresh layouts, and the COPO episode projection's mixtures are scored on those expected costs.
 //! `cargo test --test hazard_nav_luck -- --nocapture` prints the figures.
 
-mod common;
-
-use common::generated;
+use crate::common::generated;
 use warden::algo::copo::episodes::tilt;
 use warden::algo::copo::neural::correlation;
 use warden::algo::copo::tabular::Distance;

@@ -1,8 +1,6 @@
 //! Every mutating route refuses missing, invalid, revoked and wrong-scope tokens.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use warden::auth::{Scope, Scopes};
 use warden::dataset::write::Layout;
 

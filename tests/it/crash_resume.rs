@@ -4,11 +4,9 @@
 //! `warden serve` process. Also: two workers sharing one PostgreSQL queue never run the same
 //! job twice.
 
-mod common;
-
 use std::process::{Child, Command, Stdio};
 
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 const BIN: &str = env!("CARGO_BIN_EXE_warden");

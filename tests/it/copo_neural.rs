@@ -2,9 +2,7 @@
 //! budget β per step. The projected visitation d* lands on a binding budget and stays the
 //! data's at a slack one; the served actor keeps the budget in closed loop and still moves.
 
-mod common;
-
-use common::generated;
+use crate::common::generated;
 use serde_json::{Value, json};
 use warden::algo::ComputeBackend;
 use warden::env::behavior::BehaviorSpec;

@@ -1,9 +1,7 @@
 //! FISOR through the job system: it trains, resumes exactly, and its artifact deploys
 //! (16 candidates, argmin Q_h).
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 use warden::algo::fisor::FisorRuntime;
 

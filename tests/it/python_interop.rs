@@ -2,11 +2,9 @@
 //! unchanged over REST and over gRPC. Needs `python3` with those packages and `grpcio-tools`
 //! (`.ci/run` installs them).
 
-mod common;
-
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 use warden::pb;
 use warden::pb::dataset_service_client::DatasetServiceClient;
 

@@ -1,8 +1,6 @@
 //! Upload round trips over REST and gRPC with a real server, real files and real clients.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use warden::dataset::write::{Compression, Layout};
 use warden::dataset::{Space, Summary};
 use warden::pb;

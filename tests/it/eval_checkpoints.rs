@@ -3,9 +3,7 @@
 //! final checkpoint gives exactly the result of evaluating its policy; an intermediate
 //! checkpoint evaluates too (FISOR, BPLC); checkpoints without a complete policy are refused at submission.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 async fn train(server: &TestServer, algorithm: &str, ds: &str, config: serde_json::Value) -> serde_json::Value {

@@ -1,9 +1,7 @@
 //! Training jobs end to end: submit over REST, run on worker tasks, succeed with a policy
 //! artifact; validation, idempotency, cancel, retry, checkpoints — on SQLite and PostgreSQL.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 async fn submit_ok(server: &TestServer, body: serde_json::Value) -> String {

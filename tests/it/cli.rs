@@ -1,12 +1,10 @@
 //! The `warden` binary as users run it: `serve` on ephemeral ports, `dataset upload/list/
 //! inspect` against it, bad configuration, and a clean exit on SIGTERM.
 
-mod common;
-
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
-use common::*;
+use crate::common::*;
 use warden::dataset::write::Layout;
 
 const BIN: &str = env!("CARGO_BIN_EXE_warden");

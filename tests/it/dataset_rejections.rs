@@ -1,12 +1,10 @@
 //! Every contract violation is refused with the right status and a message naming the record
 //! and field, and leaves no database row and no file behind.
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::io::Cursor;
 
-use common::*;
+use crate::common::*;
 use prost::Message as _;
 use warden::dataset::write::{Compression, Layout};
 use warden::dataset::{Declared, Space};

@@ -1,9 +1,7 @@
 //! Serving trained policies over REST and gRPC: the served action equals the in-process
 //! runtime's for the same seed (bitwise), absent fields are null, bad input is refused.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 use warden::pb;
 use warden::policy::runtime::{ActOptions, LoadedPolicy};

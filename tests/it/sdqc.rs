@@ -1,9 +1,7 @@
 //! SDQC through the job system: three phases, exact resume at each phase boundary, and the
 //! gated deployment (branch from V_h^up / V_h^low, candidates, argmin Q_h).
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 use warden::algo::sdqc::SdqcRuntime;
 use warden::algo::sdqc::gate::{Gate, SafeChoice, choose};

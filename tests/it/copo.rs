@@ -3,11 +3,9 @@
 //! returning a violating policy, the cost bound dominates the estimate and shrinks with data,
 //! BPLC keeps the budgets, and both run as jobs whose policies serve over REST.
 
-mod common;
-
 use std::io::Cursor;
 
-use common::*;
+use crate::common::*;
 use serde_json::{Value, json};
 use warden::algo::{Progress, Stop, TrainContext, TrainError, registry};
 use warden::dataset::write::Layout;
