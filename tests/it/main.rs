@@ -18,6 +18,7 @@ mod crash_resume;
 mod dataset_rejections;
 mod dataset_upload;
 mod demo;
+mod earlier_artifacts;
 mod environments;
 mod eval_checkpoints;
 mod fast_inference;
