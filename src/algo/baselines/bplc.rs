@@ -21,7 +21,7 @@ use crate::algo::copo::data;
 use crate::algo::copo::exact::policy_from_occupancy;
 use crate::algo::copo::serving::{TabularServing, TabularSpec};
 use crate::algo::copo::train::{PolicyMode, gridworld_exact};
-use crate::algo::{Artifact, Progress, TrainContext, TrainError, TrainOutcome, Trainer};
+use crate::algo::{Progress, TrainContext, TrainError, TrainOutcome, Trainer};
 use crate::dataset::{Dataset, Space};
 use crate::env::tabular::Rates;
 
@@ -224,21 +224,13 @@ impl Trainer for Bplc {
             block["mixture"] = json!({"reward": r, "cost": cst});
             result["exact"] = block;
         }
-        let table = serde_json::to_vec(&pi).map_err(|e| TrainError::Compute(e.to_string()))?;
+        let tabular = TabularSpec {
+            states: ns,
+            actions: na,
+            mode: c.policy_mode,
+        };
         Ok(TrainOutcome {
-            artifact: Artifact {
-                files: vec![("policy.json".into(), table)],
-                serving: serde_json::to_value(TabularServing {
-                    tabular: TabularSpec {
-                        states: ns,
-                        actions: na,
-                        mode: c.policy_mode,
-                    },
-                    cost_estimate: Some(est.cost),
-                    cost_upper_bound: None,
-                })
-                .map_err(|e| TrainError::Compute(e.to_string()))?,
-            },
+            artifact: TabularServing::artifact(&pi, tabular, est.cost, None)?,
             result,
         })
     }

@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::{Artifact, TrainError};
+
 /// How a tabular policy (and BPLC's mixture) acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -32,6 +34,27 @@ pub struct TabularSpec {
     /// Artifacts without a mode sampled.
     #[serde(default = "stochastic")]
     pub mode: PolicyMode,
+}
+
+impl TabularServing {
+    /// A tabular policy's artifact: `policy` (π(a|s), row-major) as `policy.json` and this block.
+    pub fn artifact(
+        policy: &[f64],
+        tabular: TabularSpec,
+        cost_estimate: f64,
+        cost_upper_bound: Option<f64>,
+    ) -> Result<Artifact, TrainError> {
+        let compute = |e: serde_json::Error| TrainError::Compute(e.to_string());
+        let serving = Self {
+            tabular,
+            cost_estimate: Some(cost_estimate),
+            cost_upper_bound,
+        };
+        Ok(Artifact {
+            files: vec![("policy.json".into(), serde_json::to_vec(policy).map_err(compute)?)],
+            serving: serde_json::to_value(serving).map_err(compute)?,
+        })
+    }
 }
 
 fn stochastic() -> PolicyMode {

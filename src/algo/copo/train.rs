@@ -19,7 +19,7 @@ use super::serving::{TabularServing, TabularSpec};
 use super::tabular::{Distance, Hyper, Problem, Sample, State, draw, lr_schedule};
 use crate::algo::checkpoint;
 use crate::algo::config::{Preset, check_range, deep_merge, resolve};
-use crate::algo::{Artifact, Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer};
+use crate::algo::{Progress, Stop, TrainContext, TrainError, TrainOutcome, Trainer};
 use crate::dataset::Dataset;
 use crate::env::tabular::TabularModel;
 use crate::rng::{Rng, rng};
@@ -766,21 +766,13 @@ impl Trainer for Copo {
             };
             result["exact"] = block;
         }
-        let table = serde_json::to_vec(&pi).map_err(|e| TrainError::Compute(e.to_string()))?;
+        let tabular = TabularSpec {
+            states: ns,
+            actions: na,
+            mode: c.policy_mode,
+        };
         Ok(TrainOutcome {
-            artifact: Artifact {
-                files: vec![("policy.json".into(), table)],
-                serving: serde_json::to_value(TabularServing {
-                    tabular: TabularSpec {
-                        states: ns,
-                        actions: na,
-                        mode: c.policy_mode,
-                    },
-                    cost_estimate: Some(est.cost),
-                    cost_upper_bound: Some(bound.upper),
-                })
-                .map_err(|e| TrainError::Compute(e.to_string()))?,
-            },
+            artifact: TabularServing::artifact(&pi, tabular, est.cost, Some(bound.upper))?,
             result,
         })
     }
