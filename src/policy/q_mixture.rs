@@ -30,11 +30,6 @@ pub struct QMixtureRuntime {
     support: Option<(Mlp, f64)>,
 }
 
-/// Loads the file `name` of the artifact into `template`.
-fn record(files: &[(String, Vec<u8>)], name: &str, template: Mlp) -> Result<Mlp, ArtifactError> {
-    artifact::load(files, name, template)
-}
-
 impl QMixtureRuntime {
     pub fn load(serving: &Value, files: &[(String, Vec<u8>)], device: &Device) -> Result<Self, ArtifactError> {
         let spec: QMixtureServing = artifact::serving(serving)?;
@@ -57,17 +52,17 @@ impl QMixtureRuntime {
             vec![]
         } else {
             (0..n)
-                .map(|i| record(files, &format!("member_{i:03}.bpk"), shape.module(0, device)))
+                .map(|i| artifact::load(files, &format!("member_{i:03}.bpk"), shape.module(0, device)))
                 .collect::<Result<Vec<_>, _>>()?
         };
         let deterministic = if deterministic {
-            Some(record(files, "deterministic.bpk", shape.module(0, device))?)
+            Some(artifact::load(files, "deterministic.bpk", shape.module(0, device))?)
         } else {
             None
         };
         let tau = q.support_threshold;
         let support = if tau > 0.0 {
-            Some((record(files, "behavior.bpk", shape.module(0, device))?, tau))
+            Some((artifact::load(files, "behavior.bpk", shape.module(0, device))?, tau))
         } else {
             None
         };

@@ -5,14 +5,13 @@
 use std::path::Path;
 
 use burn::tensor::Device;
-
-use super::artifact::{self, Manifest};
-pub use crate::algo::baselines::mlp_policy::BcRuntime;
-use crate::algo::baselines::mlp_policy::draw_index;
 use serde_json::Value;
 
+use super::artifact::{self, Manifest};
 use crate::algo::artifact::ArtifactError;
-use crate::algo::copo::serving::{PolicyMode, TabularServing, TabularSpec};
+pub use crate::algo::baselines::mlp_policy::BcRuntime;
+use crate::algo::baselines::mlp_policy::draw_index;
+use crate::algo::copo::serving::{PolicyMode, TABLE_FILE, TabularServing, TabularSpec};
 use crate::algo::fisor::FisorRuntime;
 use crate::algo::nn::frozen::Engine;
 use crate::algo::sdqc::SdqcRuntime;
@@ -30,7 +29,7 @@ pub enum PolicyError {
     Load {
         id: String,
         #[source]
-        source: crate::algo::artifact::ArtifactError,
+        source: ArtifactError,
     },
     #[error("policy {id}: algorithm `{algorithm}` cannot be served")]
     Unservable { id: String, algorithm: String },
@@ -50,14 +49,13 @@ impl TabularRuntime {
     fn load(serving: &Value, files: &[(String, Vec<u8>)]) -> Result<Self, ArtifactError> {
         let spec: TabularServing = crate::algo::artifact::serving(serving)?;
         let TabularSpec { states, actions, mode } = spec.tabular;
-        const TABLE: &str = "policy.json";
         let bytes = files
             .iter()
-            .find(|f| f.0 == TABLE)
+            .find(|f| f.0 == TABLE_FILE)
             .map(|f| &f.1)
-            .ok_or_else(|| ArtifactError::MissingFile(TABLE.into()))?;
+            .ok_or_else(|| ArtifactError::MissingFile(TABLE_FILE.into()))?;
         let table = |problem: String| ArtifactError::Record {
-            file: TABLE.into(),
+            file: TABLE_FILE.into(),
             problem,
         };
         let policy: Vec<f64> = serde_json::from_slice(bytes).map_err(|e| table(e.to_string()))?;

@@ -1,14 +1,16 @@
 //! Policy artifacts written by an earlier release still load and act as they did then: one
 //! committed artifact per algorithm and serving form under `tests/fixtures/artifacts/` (made by
 //! `tests/fixtures/artifacts/make.sh`), each beside the actions it served when it was made
-//! (`served.json`: observation, seed, action, branch). A serving block or loader change that an
-//! old artifact no longer satisfies, or that changes what it serves, fails here.
+//! (`served.json`: observation, seed, action, branch), on both compute backends. A serving
+//! block or loader change that an old artifact no longer satisfies, or that changes what it
+//! serves, fails here.
 //! With `WARDEN_BLESS=1` a fixture without a `served.json` gets one (how `make.sh` records new
 //! fixtures); an existing record is never rewritten.
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use warden::algo::backend::ComputeBackend;
 use warden::dataset::Space;
 use warden::policy::runtime::{ActOptions, LoadedPolicy};
 
@@ -17,7 +19,7 @@ struct Served {
     cases: Vec<Case>,
 }
 
-#[derive(Debug, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct Case {
     obs: Vec<f32>,
     seed: u64,
@@ -78,22 +80,32 @@ fn every_committed_artifact_loads_and_serves_what_it_served() {
         .iter()
         .map(|d| {
             let dir = d.display();
-            let policy = LoadedPolicy::load_dir(d, &burn::tensor::Device::flex())
-                .unwrap_or_else(|e| panic!("{dir} no longer loads: {e}"));
-            let cases = serve(&policy);
+            // Both compute backends load it and serve what it served (recorded on the first).
+            let runs: Vec<(String, Vec<Case>)> = [ComputeBackend::Flex, ComputeBackend::Ndarray]
+                .iter()
+                .map(|backend| {
+                    let policy = LoadedPolicy::load_dir(d, &backend.device())
+                        .unwrap_or_else(|e| panic!("{dir} no longer loads on {}: {e}", backend.as_str()));
+                    (policy.manifest.algorithm.clone(), serve(&policy))
+                })
+                .collect();
             let file = d.join("served.json");
             if bless && !file.exists() {
-                let text = serde_json::to_string_pretty(&Served { cases }).expect("json");
+                let text = serde_json::to_string_pretty(&Served {
+                    cases: runs[0].1.clone(),
+                })
+                .expect("json");
                 std::fs::write(&file, text + "\n").expect("write served.json");
-            } else {
-                let text = std::fs::read_to_string(&file).unwrap_or_else(|e| panic!("{dir}/served.json: {e}"));
-                let then: Served = serde_json::from_str(&text).expect("served.json");
-                assert_eq!(then.cases.len(), cases.len(), "{dir}");
-                for (t, n) in then.cases.iter().zip(&cases) {
+            }
+            let text = std::fs::read_to_string(&file).unwrap_or_else(|e| panic!("{dir}/served.json: {e}"));
+            let then: Served = serde_json::from_str(&text).expect("served.json");
+            for (_, now) in &runs {
+                assert_eq!(then.cases.len(), now.len(), "{dir}");
+                for (t, n) in then.cases.iter().zip(now) {
                     assert_eq!((&t.obs, t.seed), (&n.obs, n.seed), "{dir}: the cases changed");
                     assert_eq!(t.branch, n.branch, "{dir}: branch at {:?}", t.obs);
-                    // Diffusion policies go through GEMM kernels that differ by CPU: close, not
-                    // bitwise.
+                    // Diffusion policies go through GEMM kernels that differ by CPU and backend:
+                    // close, not bitwise.
                     let close = t.action.len() == n.action.len()
                         && t.action.iter().zip(&n.action).all(|(a, b)| (a - b).abs() <= 1e-3);
                     assert!(
@@ -103,7 +115,7 @@ fn every_committed_artifact_loads_and_serves_what_it_served() {
                     );
                 }
             }
-            policy.manifest.algorithm.clone()
+            runs[0].0.clone()
         })
         .collect();
     for a in ["bc-all", "bc-safe", "bplc", "copo", "episode-bc", "fisor", "sdqc"] {

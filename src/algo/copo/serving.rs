@@ -6,6 +6,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::{Artifact, TrainError};
 
+/// The artifact file that holds the table.
+pub const TABLE_FILE: &str = "policy.json";
+
 /// How a tabular policy (and BPLC's mixture) acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -37,7 +40,7 @@ pub struct TabularSpec {
 }
 
 impl TabularServing {
-    /// A tabular policy's artifact: `policy` (π(a|s), row-major) as `policy.json` and this block.
+    /// A tabular policy's artifact: `policy` (π(a|s), row-major) as [`TABLE_FILE`] and this block.
     pub fn artifact(
         policy: &[f64],
         tabular: TabularSpec,
@@ -51,7 +54,7 @@ impl TabularServing {
             cost_upper_bound,
         };
         Ok(Artifact {
-            files: vec![("policy.json".into(), serde_json::to_vec(policy).map_err(compute)?)],
+            files: vec![(TABLE_FILE.into(), serde_json::to_vec(policy).map_err(compute)?)],
             serving: serde_json::to_value(serving).map_err(compute)?,
         })
     }
