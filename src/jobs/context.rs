@@ -181,10 +181,19 @@ impl TrainContext for JobContext {
             return;
         }
         self.last_flush = Some(now);
-        let progress = serde_json::json!({
-            "phase": p.phase, "step": p.step, "total": p.total, "scalars": p.scalars,
-            "steps_per_sec": rate, "eta_secs": eta,
-        });
+        let progress = crate::service::jobs::ProgressReport {
+            phase: p.phase.clone(),
+            step: p.step,
+            total: p.total,
+            scalars: p
+                .scalars
+                .iter()
+                .map(|(k, v)| (k.clone(), v.is_finite().then_some(*v)))
+                .collect(),
+            steps_per_sec: rate,
+            eta_secs: eta,
+        };
+        let progress = serde_json::to_string(&progress).unwrap_or_default();
         let ms = now_ms();
         let mut rows: Vec<MetricRow> = p
             .scalars
@@ -210,7 +219,7 @@ impl TrainContext for JobContext {
         let db = &self.warden.db;
         let res = self
             .rt
-            .block_on(db.record_progress(&self.claim, &progress.to_string(), &rows, ms, &now_rfc3339()));
+            .block_on(db.record_progress(&self.claim, &progress, &rows, ms, &now_rfc3339()));
         match res {
             Ok(true) => {}
             Ok(false) => {

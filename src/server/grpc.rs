@@ -15,6 +15,8 @@ use crate::pb::dataset_service_server::DatasetService;
 use crate::service::{DatasetRecord, Warden};
 use crate::telemetry::{RequestTimer, trace_context};
 
+use super::grpc_records::{branch_pb, job_pb, json_value, state_filter};
+
 pub struct DatasetApi {
     pub warden: Arc<Warden>,
 }
@@ -209,24 +211,6 @@ pub struct JobApi {
     pub warden: Arc<Warden>,
 }
 
-fn job_pb(j: &crate::service::jobs::JobRecord, created: bool) -> pb::Job {
-    pb::Job {
-        id: j.id.clone(),
-        algorithm: j.algorithm.clone(),
-        dataset: j.dataset.clone(),
-        state: j.state.clone(),
-        attempts: j.attempts,
-        max_attempts: j.max_attempts,
-        error: j.error.clone(),
-        policy: j.policy.clone(),
-        progress_json: serde_json::to_string(&j.progress).unwrap_or_default(),
-        result_json: serde_json::to_string(&j.result).unwrap_or_default(),
-        config_json: j.config.to_string(),
-        created,
-        json: serde_json::to_string(j).unwrap_or_default(),
-    }
-}
-
 type JobEventStream = std::pin::Pin<Box<dyn futures_util::Stream<Item = Result<pb::JobEvent, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -275,7 +259,7 @@ impl pb::job_service_server::JobService for JobApi {
             let (jobs, next) = self
                 .warden
                 .list_jobs(
-                    nonempty(r.state),
+                    state_filter(r.job_state).map(str::to_string).or(nonempty(r.state)),
                     nonempty(r.algorithm),
                     (r.limit > 0).then_some(r.limit),
                     nonempty(r.cursor),
@@ -315,14 +299,18 @@ impl pb::job_service_server::JobService for JobApi {
                 Ok(WatchItem::Event(e)) => Ok(pb::JobEvent {
                     id: e.id,
                     kind: e.kind,
+                    data: serde_json::from_str(&e.data).ok().map(|v| json_value(&v)),
                     data_json: e.data,
                     at: e.at,
+                    job: None,
                 }),
                 Ok(WatchItem::End(j)) => Ok(pb::JobEvent {
                     id: 0,
                     kind: "end".into(),
                     data_json: serde_json::to_string(&j).unwrap_or_default(),
                     at: crate::store::now_rfc3339(),
+                    data: None,
+                    job: Some(job_pb(&j, false)),
                 }),
                 Err(e) => Err(Status::from(e)),
             });
@@ -351,6 +339,7 @@ fn act_reply(s: &crate::service::policies::Served) -> pb::ActReply {
     pb::ActReply {
         action: o.action.clone(),
         branch: o.branch.map_or("NONE", |b| b.as_str()).to_string(),
+        gate_branch: branch_pb(o.branch).into(),
         v_h_low: o.v_h_low,
         v_h_up: o.v_h_up,
         q_h: o.q_h,

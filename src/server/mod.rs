@@ -1,6 +1,7 @@
 //! Composition root: binds the REST and gRPC listeners, runs them, shuts down gracefully.
 
 pub mod grpc;
+mod grpc_records;
 mod http;
 pub mod rest;
 mod tls;

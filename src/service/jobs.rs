@@ -31,6 +31,20 @@ pub struct JobSubmission {
     pub idempotency_key: Option<String>,
 }
 
+/// A job's latest progress report, as stored in its record's `progress` (written by the job
+/// runner, read back by the gRPC API's typed `JobProgress`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProgressReport {
+    pub phase: String,
+    pub step: u64,
+    pub total: u64,
+    /// Losses and other scalars; a value that is not finite is stored as null.
+    pub scalars: BTreeMap<String, Option<f64>>,
+    /// Steps per second over the current attempt's reports of this phase (0 before the second).
+    pub steps_per_sec: f64,
+    pub eta_secs: Option<f64>,
+}
+
 /// A job as the API reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct JobRecord {

@@ -296,6 +296,22 @@ async fn grpc_job_service_submits_and_watches_to_the_end() {
     let job = client.submit(req).await.unwrap().into_inner();
     assert!(job.created);
     assert_eq!(job.state, "queued");
+    assert_eq!(job.job_state(), pb::JobState::Queued);
+    assert_eq!(job.seed, 1);
+    // The config as a Struct, defaults filled in, the same as config_json.
+    let config = job.config.as_ref().expect("a typed config");
+    assert_eq!(
+        config.fields["steps"].kind,
+        Some(prost_types::value::Kind::NumberValue(120.0))
+    );
+    assert_eq!(
+        config.fields.len(),
+        serde_json::from_str::<serde_json::Value>(&job.config_json)
+            .unwrap()
+            .as_object()
+            .unwrap()
+            .len()
+    );
     let mut req = tonic::Request::new(pb::WatchJobRequest {
         id: job.id.clone(),
         after_event: 0,
@@ -304,14 +320,33 @@ async fn grpc_job_service_submits_and_watches_to_the_end() {
     let mut stream = client.watch_job(req).await.unwrap().into_inner();
     let mut kinds = Vec::new();
     let mut end = None;
+    let mut typed_end = None;
+    let mut progress_data = 0;
     while let Some(ev) = stream.message().await.unwrap() {
         if ev.kind == "end" {
             end = Some(ev.data_json.clone());
+            typed_end = ev.job.clone();
+        } else if ev.kind == "progress" && ev.data.is_some() {
+            progress_data += 1;
         }
         kinds.push(ev.kind);
     }
     let end: serde_json::Value = serde_json::from_str(&end.expect("an end message")).unwrap();
     assert_eq!(end["state"], "succeeded");
+    assert!(progress_data > 0, "progress events carry their data typed");
+    let typed_end = typed_end.expect("the end event's typed record");
+    assert_eq!(typed_end.job_state(), pb::JobState::Succeeded);
+    let progress = typed_end.progress.as_ref().expect("typed progress");
+    assert_eq!(progress.step, end["progress"]["step"].as_u64().unwrap());
+    assert_eq!(progress.step, progress.total);
+    let loss = &typed_end.result.as_ref().expect("a typed result").fields["final_loss"];
+    assert_eq!(
+        loss.kind,
+        Some(prost_types::value::Kind::NumberValue(
+            end["result"]["final_loss"].as_f64().unwrap()
+        ))
+    );
+    assert!(typed_end.finished_at.is_some() && typed_end.policy.is_some());
     assert!(kinds.contains(&"progress".to_string()) && kinds.contains(&"checkpoint".to_string()));
     // Discrete gridworld actions: BC trains a classifier, so the loss is a cross-entropy.
     assert!(end["result"]["final_loss"].as_f64().unwrap() > 0.0);
@@ -320,9 +355,20 @@ async fn grpc_job_service_submits_and_watches_to_the_end() {
         algorithm: String::new(),
         limit: 0,
         cursor: String::new(),
+        job_state: 0,
     });
     req.metadata_mut().insert("authorization", auth.clone());
     assert_eq!(client.list(req).await.unwrap().into_inner().jobs.len(), 1);
+    // The enum filter takes precedence over the string one.
+    for (code, n) in [(pb::JobState::Succeeded, 1), (pb::JobState::Failed, 0)] {
+        let mut req = tonic::Request::new(pb::ListJobsRequest {
+            state: "queued".into(),
+            job_state: code.into(),
+            ..Default::default()
+        });
+        req.metadata_mut().insert("authorization", auth.clone());
+        assert_eq!(client.list(req).await.unwrap().into_inner().jobs.len(), n, "{code:?}");
+    }
     // Write scope is needed to submit.
     let read = server
         .warden()

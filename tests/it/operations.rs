@@ -33,8 +33,14 @@ async fn grpc_health_and_reflection_answer() {
         host: String::new(),
         message_request: Some(MessageRequest::ListServices(String::new())),
     };
+    // The well-known types the job records use resolve too (a client such as grpcurl asks for
+    // each imported file by name).
+    let wkt = tonic_reflection::pb::v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::FileByFilename("google/protobuf/struct.proto".into())),
+    };
     let mut stream = refl
-        .server_reflection_info(futures_util::stream::iter(vec![req]))
+        .server_reflection_info(futures_util::stream::iter(vec![req, wkt]))
         .await
         .unwrap()
         .into_inner();
@@ -44,6 +50,11 @@ async fn grpc_health_and_reflection_answer() {
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
     assert!(names.contains(&"warden.v1.DatasetService".to_string()), "{names:?}");
+    let msg = stream.message().await.unwrap().unwrap();
+    let Some(MessageResponse::FileDescriptorResponse(files)) = msg.message_response else {
+        panic!("struct.proto is not served: {:?}", msg.message_response)
+    };
+    assert!(!files.file_descriptor_proto.is_empty());
 }
 
 #[tokio::test]

@@ -145,6 +145,17 @@ async fn served_actions_match_the_runtime_for_every_algorithm() {
         );
         assert_eq!(reply.v_h_low, expect.v_h_low);
         assert_eq!(reply.q_h, expect.q_h);
+        let branch = match expect.branch.map(|b| b.as_str()) {
+            None => pb::Branch::None,
+            Some("REWARD") => pb::Branch::Reward,
+            Some("TRADEOFF") => pb::Branch::Tradeoff,
+            Some(_) => pb::Branch::Cost,
+        };
+        assert_eq!(
+            (reply.gate_branch(), reply.branch.as_str()),
+            (branch, branch.as_str_name().trim_start_matches("BRANCH_")),
+            "{alg}"
+        );
 
         // An episode over ActStream: one reply per request, in order.
         let steps: Vec<pb::ActRequest> = (0..5u64)

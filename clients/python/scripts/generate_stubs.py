@@ -7,6 +7,7 @@ them into a temporary directory and fails when they differ from the committed on
 after changing anything under proto/ (with the grpcio-tools version pinned in
 tests/interop/requirements.txt).
 """
+import importlib.resources
 import pathlib
 import re
 import sys
@@ -22,7 +23,9 @@ PACKAGE = "warden_client._pb"
 def generate(out: pathlib.Path) -> None:
     protos = sorted(str(p.relative_to(PROTO)) for p in PROTO.rglob("*.proto"))
     with tempfile.TemporaryDirectory() as tmp:
-        rc = protoc.main(["protoc", f"-I{PROTO}", f"--python_out={tmp}", f"--pyi_out={tmp}",
+        # The well-known types (google/protobuf/struct.proto) ship with grpc_tools.
+        wkt = importlib.resources.files("grpc_tools") / "_proto"
+        rc = protoc.main(["protoc", f"-I{PROTO}", f"-I{wkt}", f"--python_out={tmp}", f"--pyi_out={tmp}",
                           f"--grpc_python_out={tmp}", *protos])
         if rc != 0:
             raise SystemExit(f"protoc failed with status {rc}")

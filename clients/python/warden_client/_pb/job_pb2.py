@@ -22,31 +22,40 @@ _runtime_version.ValidateProtobufRuntimeVersion(
 _sym_db = _symbol_database.Default()
 
 
+from google.protobuf import struct_pb2 as google_dot_protobuf_dot_struct__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13warden/v1/job.proto\x12\twarden.v1\"\xda\x01\n\x10SubmitJobRequest\x12\x11\n\talgorithm\x18\x01 \x01(\t\x12\x14\n\x07\x64\x61taset\x18\x02 \x01(\tH\x00\x88\x01\x01\x12\x13\n\x0b\x63onfig_json\x18\x03 \x01(\t\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\x10\n\x08priority\x18\x05 \x01(\x05\x12\x19\n\x0cmax_attempts\x18\x06 \x01(\rH\x01\x88\x01\x01\x12\x1c\n\x0fidempotency_key\x18\x07 \x01(\tH\x02\x88\x01\x01\x42\n\n\x08_datasetB\x0f\n\r_max_attemptsB\x12\n\x10_idempotency_key\"\x1b\n\rGetJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"\x1e\n\x10\x43\x61ncelJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"2\n\x0fWatchJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12\x13\n\x0b\x61\x66ter_event\x18\x02 \x01(\x03\"R\n\x0fListJobsRequest\x12\r\n\x05state\x18\x01 \x01(\t\x12\x11\n\talgorithm\x18\x02 \x01(\t\x12\r\n\x05limit\x18\x03 \x01(\r\x12\x0e\n\x06\x63ursor\x18\x04 \x01(\t\"B\n\rListJobsReply\x12\x1c\n\x04jobs\x18\x01 \x03(\x0b\x32\x0e.warden.v1.Job\x12\x13\n\x0bnext_cursor\x18\x02 \x01(\t\"\x9b\x02\n\x03Job\x12\n\n\x02id\x18\x01 \x01(\t\x12\x11\n\talgorithm\x18\x02 \x01(\t\x12\x14\n\x07\x64\x61taset\x18\x03 \x01(\tH\x00\x88\x01\x01\x12\r\n\x05state\x18\x04 \x01(\t\x12\x10\n\x08\x61ttempts\x18\x05 \x01(\x03\x12\x14\n\x0cmax_attempts\x18\x06 \x01(\x03\x12\x12\n\x05\x65rror\x18\x07 \x01(\tH\x01\x88\x01\x01\x12\x13\n\x06policy\x18\x08 \x01(\tH\x02\x88\x01\x01\x12\x15\n\rprogress_json\x18\t \x01(\t\x12\x13\n\x0bresult_json\x18\n \x01(\t\x12\x13\n\x0b\x63onfig_json\x18\x0b \x01(\t\x12\x0f\n\x07\x63reated\x18\x0c \x01(\x08\x12\x0c\n\x04json\x18\r \x01(\tB\n\n\x08_datasetB\x08\n\x06_errorB\t\n\x07_policy\"C\n\x08JobEvent\x12\n\n\x02id\x18\x01 \x01(\x03\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x11\n\tdata_json\x18\x03 \x01(\t\x12\n\n\x02\x61t\x18\x04 \x01(\t2\xa8\x02\n\nJobService\x12\x35\n\x06Submit\x12\x1b.warden.v1.SubmitJobRequest\x1a\x0e.warden.v1.Job\x12/\n\x03Get\x12\x18.warden.v1.GetJobRequest\x1a\x0e.warden.v1.Job\x12<\n\x04List\x12\x1a.warden.v1.ListJobsRequest\x1a\x18.warden.v1.ListJobsReply\x12\x35\n\x06\x43\x61ncel\x12\x1b.warden.v1.CancelJobRequest\x1a\x0e.warden.v1.Job\x12=\n\x08WatchJob\x12\x1a.warden.v1.WatchJobRequest\x1a\x13.warden.v1.JobEvent0\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13warden/v1/job.proto\x12\twarden.v1\x1a\x1cgoogle/protobuf/struct.proto\"\xda\x01\n\x10SubmitJobRequest\x12\x11\n\talgorithm\x18\x01 \x01(\t\x12\x14\n\x07\x64\x61taset\x18\x02 \x01(\tH\x00\x88\x01\x01\x12\x13\n\x0b\x63onfig_json\x18\x03 \x01(\t\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\x10\n\x08priority\x18\x05 \x01(\x05\x12\x19\n\x0cmax_attempts\x18\x06 \x01(\rH\x01\x88\x01\x01\x12\x1c\n\x0fidempotency_key\x18\x07 \x01(\tH\x02\x88\x01\x01\x42\n\n\x08_datasetB\x0f\n\r_max_attemptsB\x12\n\x10_idempotency_key\"\x1b\n\rGetJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"\x1e\n\x10\x43\x61ncelJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"2\n\x0fWatchJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12\x13\n\x0b\x61\x66ter_event\x18\x02 \x01(\x03\"z\n\x0fListJobsRequest\x12\r\n\x05state\x18\x01 \x01(\t\x12\x11\n\talgorithm\x18\x02 \x01(\t\x12\r\n\x05limit\x18\x03 \x01(\r\x12\x0e\n\x06\x63ursor\x18\x04 \x01(\t\x12&\n\tjob_state\x18\x05 \x01(\x0e\x32\x13.warden.v1.JobState\"B\n\rListJobsReply\x12\x1c\n\x04jobs\x18\x01 \x03(\x0b\x32\x0e.warden.v1.Job\x12\x13\n\x0bnext_cursor\x18\x02 \x01(\t\"\xb1\x05\n\x03Job\x12\n\n\x02id\x18\x01 \x01(\t\x12\x11\n\talgorithm\x18\x02 \x01(\t\x12\x14\n\x07\x64\x61taset\x18\x03 \x01(\tH\x00\x88\x01\x01\x12\r\n\x05state\x18\x04 \x01(\t\x12\x10\n\x08\x61ttempts\x18\x05 \x01(\x03\x12\x14\n\x0cmax_attempts\x18\x06 \x01(\x03\x12\x12\n\x05\x65rror\x18\x07 \x01(\tH\x01\x88\x01\x01\x12\x13\n\x06policy\x18\x08 \x01(\tH\x02\x88\x01\x01\x12\x15\n\rprogress_json\x18\t \x01(\t\x12\x13\n\x0bresult_json\x18\n \x01(\t\x12\x13\n\x0b\x63onfig_json\x18\x0b \x01(\t\x12\x0f\n\x07\x63reated\x18\x0c \x01(\x08\x12\x0c\n\x04json\x18\r \x01(\t\x12&\n\tjob_state\x18\x0e \x01(\x0e\x32\x13.warden.v1.JobState\x12(\n\x08progress\x18\x0f \x01(\x0b\x32\x16.warden.v1.JobProgress\x12\'\n\x06result\x18\x10 \x01(\x0b\x32\x17.google.protobuf.Struct\x12\'\n\x06\x63onfig\x18\x11 \x01(\x0b\x32\x17.google.protobuf.Struct\x12\x0c\n\x04seed\x18\x12 \x01(\x04\x12\x10\n\x08priority\x18\x13 \x01(\x03\x12\x1c\n\x0fidempotency_key\x18\x14 \x01(\tH\x03\x88\x01\x01\x12\x18\n\x10\x63\x61ncel_requested\x18\x15 \x01(\x08\x12\x13\n\x06worker\x18\x16 \x01(\tH\x04\x88\x01\x01\x12\x12\n\ncreated_at\x18\x17 \x01(\t\x12\x17\n\nstarted_at\x18\x18 \x01(\tH\x05\x88\x01\x01\x12\x18\n\x0b\x66inished_at\x18\x19 \x01(\tH\x06\x88\x01\x01\x42\n\n\x08_datasetB\x08\n\x06_errorB\t\n\x07_policyB\x12\n\x10_idempotency_keyB\t\n\x07_workerB\r\n\x0b_started_atB\x0e\n\x0c_finished_at\"\xda\x01\n\x0bJobProgress\x12\r\n\x05phase\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x04\x12\r\n\x05total\x18\x03 \x01(\x04\x12\x34\n\x07scalars\x18\x04 \x03(\x0b\x32#.warden.v1.JobProgress.ScalarsEntry\x12\x15\n\rsteps_per_sec\x18\x05 \x01(\x01\x12\x15\n\x08\x65ta_secs\x18\x06 \x01(\x01H\x00\x88\x01\x01\x1a.\n\x0cScalarsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x42\x0b\n\t_eta_secs\"\x86\x01\n\x08JobEvent\x12\n\n\x02id\x18\x01 \x01(\x03\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x11\n\tdata_json\x18\x03 \x01(\t\x12\n\n\x02\x61t\x18\x04 \x01(\t\x12$\n\x04\x64\x61ta\x18\x05 \x01(\x0b\x32\x16.google.protobuf.Value\x12\x1b\n\x03job\x18\x06 \x01(\x0b\x32\x0e.warden.v1.Job*\x9a\x01\n\x08JobState\x12\x19\n\x15JOB_STATE_UNSPECIFIED\x10\x00\x12\x14\n\x10JOB_STATE_QUEUED\x10\x01\x12\x15\n\x11JOB_STATE_RUNNING\x10\x02\x12\x17\n\x13JOB_STATE_SUCCEEDED\x10\x03\x12\x14\n\x10JOB_STATE_FAILED\x10\x04\x12\x17\n\x13JOB_STATE_CANCELLED\x10\x05\x32\xa8\x02\n\nJobService\x12\x35\n\x06Submit\x12\x1b.warden.v1.SubmitJobRequest\x1a\x0e.warden.v1.Job\x12/\n\x03Get\x12\x18.warden.v1.GetJobRequest\x1a\x0e.warden.v1.Job\x12<\n\x04List\x12\x1a.warden.v1.ListJobsRequest\x1a\x18.warden.v1.ListJobsReply\x12\x35\n\x06\x43\x61ncel\x12\x1b.warden.v1.CancelJobRequest\x1a\x0e.warden.v1.Job\x12=\n\x08WatchJob\x12\x1a.warden.v1.WatchJobRequest\x1a\x13.warden.v1.JobEvent0\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'warden_client._pb.job_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_SUBMITJOBREQUEST']._serialized_start=35
-  _globals['_SUBMITJOBREQUEST']._serialized_end=253
-  _globals['_GETJOBREQUEST']._serialized_start=255
-  _globals['_GETJOBREQUEST']._serialized_end=282
-  _globals['_CANCELJOBREQUEST']._serialized_start=284
-  _globals['_CANCELJOBREQUEST']._serialized_end=314
-  _globals['_WATCHJOBREQUEST']._serialized_start=316
-  _globals['_WATCHJOBREQUEST']._serialized_end=366
-  _globals['_LISTJOBSREQUEST']._serialized_start=368
-  _globals['_LISTJOBSREQUEST']._serialized_end=450
-  _globals['_LISTJOBSREPLY']._serialized_start=452
-  _globals['_LISTJOBSREPLY']._serialized_end=518
-  _globals['_JOB']._serialized_start=521
-  _globals['_JOB']._serialized_end=804
-  _globals['_JOBEVENT']._serialized_start=806
-  _globals['_JOBEVENT']._serialized_end=873
-  _globals['_JOBSERVICE']._serialized_start=876
-  _globals['_JOBSERVICE']._serialized_end=1172
+  _globals['_JOBPROGRESS_SCALARSENTRY']._loaded_options = None
+  _globals['_JOBPROGRESS_SCALARSENTRY']._serialized_options = b'8\001'
+  _globals['_JOBSTATE']._serialized_start=1641
+  _globals['_JOBSTATE']._serialized_end=1795
+  _globals['_SUBMITJOBREQUEST']._serialized_start=65
+  _globals['_SUBMITJOBREQUEST']._serialized_end=283
+  _globals['_GETJOBREQUEST']._serialized_start=285
+  _globals['_GETJOBREQUEST']._serialized_end=312
+  _globals['_CANCELJOBREQUEST']._serialized_start=314
+  _globals['_CANCELJOBREQUEST']._serialized_end=344
+  _globals['_WATCHJOBREQUEST']._serialized_start=346
+  _globals['_WATCHJOBREQUEST']._serialized_end=396
+  _globals['_LISTJOBSREQUEST']._serialized_start=398
+  _globals['_LISTJOBSREQUEST']._serialized_end=520
+  _globals['_LISTJOBSREPLY']._serialized_start=522
+  _globals['_LISTJOBSREPLY']._serialized_end=588
+  _globals['_JOB']._serialized_start=591
+  _globals['_JOB']._serialized_end=1280
+  _globals['_JOBPROGRESS']._serialized_start=1283
+  _globals['_JOBPROGRESS']._serialized_end=1501
+  _globals['_JOBPROGRESS_SCALARSENTRY']._serialized_start=1442
+  _globals['_JOBPROGRESS_SCALARSENTRY']._serialized_end=1488
+  _globals['_JOBEVENT']._serialized_start=1504
+  _globals['_JOBEVENT']._serialized_end=1638
+  _globals['_JOBSERVICE']._serialized_start=1798
+  _globals['_JOBSERVICE']._serialized_end=2094
 # @@protoc_insertion_point(module_scope)

@@ -24,13 +24,15 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16warden/v1/policy.proto\x12\twarden.v1\"\x87\x01\n\nActOptions\x12\x11\n\x04seed\x18\x01 \x01(\x04H\x00\x88\x01\x01\x12\x17\n\ncandidates\x18\x02 \x01(\rH\x01\x88\x01\x01\x12\x11\n\x04gate\x18\x03 \x01(\tH\x02\x88\x01\x01\x12\x19\n\x11return_candidates\x18\x04 \x01(\x08\x42\x07\n\x05_seedB\r\n\x0b_candidatesB\x07\n\x05_gate\"Y\n\nActRequest\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12\x13\n\x0bobservation\x18\x02 \x03(\x02\x12&\n\x07options\x18\x03 \x01(\x0b\x32\x15.warden.v1.ActOptions\"(\n\tCandidate\x12\x0e\n\x06\x61\x63tion\x18\x01 \x03(\x02\x12\x0b\n\x03q_h\x18\x02 \x01(\x02\"\xe2\x01\n\x08\x41\x63tReply\x12\x0e\n\x06\x61\x63tion\x18\x01 \x03(\x02\x12\x0e\n\x06\x62ranch\x18\x02 \x01(\t\x12\x14\n\x07v_h_low\x18\x03 \x01(\x02H\x00\x88\x01\x01\x12\x13\n\x06v_h_up\x18\x04 \x01(\x02H\x01\x88\x01\x01\x12\x10\n\x03q_h\x18\x05 \x01(\x02H\x02\x88\x01\x01\x12\x0e\n\x06policy\x18\x06 \x01(\t\x12\x12\n\nlatency_us\x18\x07 \x01(\x04\x12\x0c\n\x04seed\x18\x08 \x01(\x04\x12(\n\ncandidates\x18\t \x03(\x0b\x32\x14.warden.v1.CandidateB\n\n\x08_v_h_lowB\t\n\x07_v_h_upB\x06\n\x04_q_h\"\x1d\n\x0bObservation\x12\x0e\n\x06values\x18\x01 \x03(\x02\"w\n\x0f\x41\x63tBatchRequest\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12,\n\x0cobservations\x18\x02 \x03(\x0b\x32\x16.warden.v1.Observation\x12&\n\x07options\x18\x03 \x01(\x0b\x32\x15.warden.v1.ActOptions\"5\n\rActBatchReply\x12$\n\x07replies\x18\x01 \x03(\x0b\x32\x13.warden.v1.ActReply2\xc1\x01\n\rPolicyService\x12\x31\n\x03\x41\x63t\x12\x15.warden.v1.ActRequest\x1a\x13.warden.v1.ActReply\x12@\n\x08\x41\x63tBatch\x12\x1a.warden.v1.ActBatchRequest\x1a\x18.warden.v1.ActBatchReply\x12;\n\tActStream\x12\x15.warden.v1.ActRequest\x1a\x13.warden.v1.ActReply(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16warden/v1/policy.proto\x12\twarden.v1\"\x87\x01\n\nActOptions\x12\x11\n\x04seed\x18\x01 \x01(\x04H\x00\x88\x01\x01\x12\x17\n\ncandidates\x18\x02 \x01(\rH\x01\x88\x01\x01\x12\x11\n\x04gate\x18\x03 \x01(\tH\x02\x88\x01\x01\x12\x19\n\x11return_candidates\x18\x04 \x01(\x08\x42\x07\n\x05_seedB\r\n\x0b_candidatesB\x07\n\x05_gate\"Y\n\nActRequest\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12\x13\n\x0bobservation\x18\x02 \x03(\x02\x12&\n\x07options\x18\x03 \x01(\x0b\x32\x15.warden.v1.ActOptions\"(\n\tCandidate\x12\x0e\n\x06\x61\x63tion\x18\x01 \x03(\x02\x12\x0b\n\x03q_h\x18\x02 \x01(\x02\"\x8a\x02\n\x08\x41\x63tReply\x12\x0e\n\x06\x61\x63tion\x18\x01 \x03(\x02\x12\x0e\n\x06\x62ranch\x18\x02 \x01(\t\x12\x14\n\x07v_h_low\x18\x03 \x01(\x02H\x00\x88\x01\x01\x12\x13\n\x06v_h_up\x18\x04 \x01(\x02H\x01\x88\x01\x01\x12\x10\n\x03q_h\x18\x05 \x01(\x02H\x02\x88\x01\x01\x12\x0e\n\x06policy\x18\x06 \x01(\t\x12\x12\n\nlatency_us\x18\x07 \x01(\x04\x12\x0c\n\x04seed\x18\x08 \x01(\x04\x12(\n\ncandidates\x18\t \x03(\x0b\x32\x14.warden.v1.Candidate\x12&\n\x0bgate_branch\x18\n \x01(\x0e\x32\x11.warden.v1.BranchB\n\n\x08_v_h_lowB\t\n\x07_v_h_upB\x06\n\x04_q_h\"\x1d\n\x0bObservation\x12\x0e\n\x06values\x18\x01 \x03(\x02\"w\n\x0f\x41\x63tBatchRequest\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12,\n\x0cobservations\x18\x02 \x03(\x0b\x32\x16.warden.v1.Observation\x12&\n\x07options\x18\x03 \x01(\x0b\x32\x15.warden.v1.ActOptions\"5\n\rActBatchReply\x12$\n\x07replies\x18\x01 \x03(\x0b\x32\x13.warden.v1.ActReply*j\n\x06\x42ranch\x12\x16\n\x12\x42RANCH_UNSPECIFIED\x10\x00\x12\x0f\n\x0b\x42RANCH_NONE\x10\x01\x12\x11\n\rBRANCH_REWARD\x10\x02\x12\x13\n\x0f\x42RANCH_TRADEOFF\x10\x03\x12\x0f\n\x0b\x42RANCH_COST\x10\x04\x32\xc1\x01\n\rPolicyService\x12\x31\n\x03\x41\x63t\x12\x15.warden.v1.ActRequest\x1a\x13.warden.v1.ActReply\x12@\n\x08\x41\x63tBatch\x12\x1a.warden.v1.ActBatchRequest\x1a\x18.warden.v1.ActBatchReply\x12;\n\tActStream\x12\x15.warden.v1.ActRequest\x1a\x13.warden.v1.ActReply(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'warden_client._pb.policy_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_BRANCH']._serialized_start=784
+  _globals['_BRANCH']._serialized_end=890
   _globals['_ACTOPTIONS']._serialized_start=38
   _globals['_ACTOPTIONS']._serialized_end=173
   _globals['_ACTREQUEST']._serialized_start=175
@@ -38,13 +40,13 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_CANDIDATE']._serialized_start=266
   _globals['_CANDIDATE']._serialized_end=306
   _globals['_ACTREPLY']._serialized_start=309
-  _globals['_ACTREPLY']._serialized_end=535
-  _globals['_OBSERVATION']._serialized_start=537
-  _globals['_OBSERVATION']._serialized_end=566
-  _globals['_ACTBATCHREQUEST']._serialized_start=568
-  _globals['_ACTBATCHREQUEST']._serialized_end=687
-  _globals['_ACTBATCHREPLY']._serialized_start=689
-  _globals['_ACTBATCHREPLY']._serialized_end=742
-  _globals['_POLICYSERVICE']._serialized_start=745
-  _globals['_POLICYSERVICE']._serialized_end=938
+  _globals['_ACTREPLY']._serialized_end=575
+  _globals['_OBSERVATION']._serialized_start=577
+  _globals['_OBSERVATION']._serialized_end=606
+  _globals['_ACTBATCHREQUEST']._serialized_start=608
+  _globals['_ACTBATCHREQUEST']._serialized_end=727
+  _globals['_ACTBATCHREPLY']._serialized_start=729
+  _globals['_ACTBATCHREPLY']._serialized_end=782
+  _globals['_POLICYSERVICE']._serialized_start=893
+  _globals['_POLICYSERVICE']._serialized_end=1086
 # @@protoc_insertion_point(module_scope)

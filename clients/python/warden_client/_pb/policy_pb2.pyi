@@ -1,10 +1,24 @@
 from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
+
+class Branch(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    BRANCH_UNSPECIFIED: _ClassVar[Branch]
+    BRANCH_NONE: _ClassVar[Branch]
+    BRANCH_REWARD: _ClassVar[Branch]
+    BRANCH_TRADEOFF: _ClassVar[Branch]
+    BRANCH_COST: _ClassVar[Branch]
+BRANCH_UNSPECIFIED: Branch
+BRANCH_NONE: Branch
+BRANCH_REWARD: Branch
+BRANCH_TRADEOFF: Branch
+BRANCH_COST: Branch
 
 class ActOptions(_message.Message):
     __slots__ = ("seed", "candidates", "gate", "return_candidates")
@@ -37,7 +51,7 @@ class Candidate(_message.Message):
     def __init__(self, action: _Optional[_Iterable[float]] = ..., q_h: _Optional[float] = ...) -> None: ...
 
 class ActReply(_message.Message):
-    __slots__ = ("action", "branch", "v_h_low", "v_h_up", "q_h", "policy", "latency_us", "seed", "candidates")
+    __slots__ = ("action", "branch", "v_h_low", "v_h_up", "q_h", "policy", "latency_us", "seed", "candidates", "gate_branch")
     ACTION_FIELD_NUMBER: _ClassVar[int]
     BRANCH_FIELD_NUMBER: _ClassVar[int]
     V_H_LOW_FIELD_NUMBER: _ClassVar[int]
@@ -47,6 +61,7 @@ class ActReply(_message.Message):
     LATENCY_US_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    GATE_BRANCH_FIELD_NUMBER: _ClassVar[int]
     action: _containers.RepeatedScalarFieldContainer[float]
     branch: str
     v_h_low: float
@@ -56,7 +71,8 @@ class ActReply(_message.Message):
     latency_us: int
     seed: int
     candidates: _containers.RepeatedCompositeFieldContainer[Candidate]
-    def __init__(self, action: _Optional[_Iterable[float]] = ..., branch: _Optional[str] = ..., v_h_low: _Optional[float] = ..., v_h_up: _Optional[float] = ..., q_h: _Optional[float] = ..., policy: _Optional[str] = ..., latency_us: _Optional[int] = ..., seed: _Optional[int] = ..., candidates: _Optional[_Iterable[_Union[Candidate, _Mapping]]] = ...) -> None: ...
+    gate_branch: Branch
+    def __init__(self, action: _Optional[_Iterable[float]] = ..., branch: _Optional[str] = ..., v_h_low: _Optional[float] = ..., v_h_up: _Optional[float] = ..., q_h: _Optional[float] = ..., policy: _Optional[str] = ..., latency_us: _Optional[int] = ..., seed: _Optional[int] = ..., candidates: _Optional[_Iterable[_Union[Candidate, _Mapping]]] = ..., gate_branch: _Optional[_Union[Branch, str]] = ...) -> None: ...
 
 class Observation(_message.Message):
     __slots__ = ("values",)
