@@ -3,7 +3,7 @@ use sqlx::Row;
 use super::Db;
 use crate::store::StoreError;
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct AliasMove {
     pub name: String,
     pub policy_id: String,
@@ -67,21 +67,11 @@ impl Db {
 
     /// Every move of an alias, newest first.
     pub async fn alias_history(&self, name: &str) -> Result<Vec<AliasMove>, StoreError> {
-        let rows =
-            sqlx::query("SELECT name, policy_id, previous, at FROM alias_history WHERE name = $1 ORDER BY id DESC")
-                .bind(name)
-                .fetch_all(&self.pool)
-                .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(AliasMove {
-                    name: r.try_get("name")?,
-                    policy_id: r.try_get("policy_id")?,
-                    previous: r.try_get("previous")?,
-                    at: r.try_get("at")?,
-                })
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(Into::into)
+        Ok(sqlx::query_as::<_, AliasMove>(
+            "SELECT name, policy_id, previous, at FROM alias_history WHERE name = $1 ORDER BY id DESC",
+        )
+        .bind(name)
+        .fetch_all(&self.pool)
+        .await?)
     }
 }

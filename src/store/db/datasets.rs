@@ -1,34 +1,22 @@
 use sqlx::Row;
-use sqlx::any::AnyRow;
 
 use super::{Db, is_unique_violation};
 use crate::store::StoreError;
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, sqlx::FromRow)]
 pub struct DatasetRow {
     pub id: String,
     pub name: String,
     pub sha256: String,
     pub content_hash: String,
+    #[sqlx(try_from = "i64")]
     pub size_bytes: u64,
+    #[sqlx(try_from = "i64")]
     pub transitions: u64,
+    #[sqlx(try_from = "i64")]
     pub episodes: u64,
     pub record: String,
     pub created_at: String,
-}
-
-fn row(r: &AnyRow) -> Result<DatasetRow, sqlx::Error> {
-    Ok(DatasetRow {
-        id: r.try_get("id")?,
-        name: r.try_get("name")?,
-        sha256: r.try_get("sha256")?,
-        content_hash: r.try_get("content_hash")?,
-        size_bytes: r.try_get::<i64, _>("size_bytes")? as u64,
-        transitions: r.try_get::<i64, _>("transitions")? as u64,
-        episodes: r.try_get::<i64, _>("episodes")? as u64,
-        record: r.try_get("record")?,
-        created_at: r.try_get("created_at")?,
-    })
 }
 
 macro_rules! select_datasets {
@@ -66,29 +54,29 @@ impl Db {
     }
 
     pub async fn dataset(&self, id: &str) -> Result<Option<DatasetRow>, StoreError> {
-        let r = sqlx::query(select_datasets!("WHERE id = $1"))
+        let r = sqlx::query_as::<_, DatasetRow>(select_datasets!("WHERE id = $1"))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;
-        Ok(r.as_ref().map(row).transpose()?)
+        Ok(r)
     }
 
     pub async fn dataset_by_content(&self, content_hash: &str) -> Result<Option<DatasetRow>, StoreError> {
-        let r = sqlx::query(select_datasets!("WHERE content_hash = $1"))
+        let r = sqlx::query_as::<_, DatasetRow>(select_datasets!("WHERE content_hash = $1"))
             .bind(content_hash)
             .fetch_optional(&self.pool)
             .await?;
-        Ok(r.as_ref().map(row).transpose()?)
+        Ok(r)
     }
 
     /// One page of datasets in creation order, after `cursor` (an id).
     pub async fn datasets(&self, cursor: Option<&str>, limit: u32) -> Result<Vec<DatasetRow>, StoreError> {
-        let rows = sqlx::query(select_datasets!("WHERE id > $1 ORDER BY id LIMIT $2"))
+        let rows = sqlx::query_as::<_, DatasetRow>(select_datasets!("WHERE id > $1 ORDER BY id LIMIT $2"))
             .bind(cursor.unwrap_or(""))
             .bind(i64::from(limit))
             .fetch_all(&self.pool)
             .await?;
-        Ok(rows.iter().map(row).collect::<Result<_, _>>()?)
+        Ok(rows)
     }
 
     pub async fn dataset_ids(&self) -> Result<Vec<String>, StoreError> {

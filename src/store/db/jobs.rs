@@ -65,6 +65,8 @@ macro_rules! job_cols {
     };
 }
 
+// JobRow and CheckpointRow are read by hand: their flags are INTEGER columns, which the Any
+// driver decodes only as i64 (never as bool), and FromRow has no per-field conversion for that.
 fn job(r: &AnyRow) -> Result<JobRow, sqlx::Error> {
     Ok(JobRow {
         id: r.try_get("id")?,
@@ -101,7 +103,7 @@ pub struct JobFilter {
     pub limit: u32,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct EventRow {
     pub id: i64,
     pub job_id: String,
@@ -110,7 +112,7 @@ pub struct EventRow {
     pub data: String,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct MetricRow {
     pub phase: String,
     pub step: i64,
@@ -132,7 +134,7 @@ pub struct CheckpointRow {
     pub created_at: String,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct PolicyRow {
     pub id: String,
     pub job_id: Option<String>,
@@ -152,17 +154,6 @@ fn checkpoint(r: &AnyRow) -> Result<CheckpointRow, sqlx::Error> {
         sha256: r.try_get("sha256")?,
         size_bytes: r.try_get("size_bytes")?,
         is_final: r.try_get::<i64, _>("is_final")? != 0,
-        created_at: r.try_get("created_at")?,
-    })
-}
-
-fn policy(r: &AnyRow) -> Result<PolicyRow, sqlx::Error> {
-    Ok(PolicyRow {
-        id: r.try_get("id")?,
-        job_id: r.try_get("job_id")?,
-        algorithm: r.try_get("algorithm")?,
-        dataset_id: r.try_get("dataset_id")?,
-        manifest: r.try_get("manifest")?,
         created_at: r.try_get("created_at")?,
     })
 }
@@ -496,26 +487,14 @@ impl Db {
 
     /// At most [`EVENT_PAGE`] events after `after` (callers page on).
     pub async fn events_after(&self, job_id: &str, after: i64) -> Result<Vec<EventRow>, StoreError> {
-        let rows = sqlx::query(
+        Ok(sqlx::query_as::<_, EventRow>(
             "SELECT id, job_id, at, kind, data FROM job_events WHERE job_id = $1 AND id > $2 ORDER BY id LIMIT $3",
         )
         .bind(job_id)
         .bind(after)
         .bind(EVENT_PAGE)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(EventRow {
-                    id: r.try_get("id")?,
-                    job_id: r.try_get("job_id")?,
-                    at: r.try_get("at")?,
-                    kind: r.try_get("kind")?,
-                    data: r.try_get("data")?,
-                })
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(Into::into)
+        .await?)
     }
 
     /// A progress report under `claim`, in one transaction: the job's progress, its metric
@@ -561,24 +540,12 @@ impl Db {
     }
 
     pub async fn metrics(&self, job_id: &str) -> Result<Vec<MetricRow>, StoreError> {
-        let rows = sqlx::query(
+        Ok(sqlx::query_as::<_, MetricRow>(
             "SELECT phase, step, name, value, at_ms FROM job_metrics WHERE job_id = $1 ORDER BY name, step",
         )
         .bind(job_id)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(MetricRow {
-                    phase: r.try_get("phase")?,
-                    step: r.try_get("step")?,
-                    name: r.try_get("name")?,
-                    value: r.try_get("value")?,
-                    at_ms: r.try_get("at_ms")?,
-                })
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(Into::into)
+        .await?)
     }
 
     /// Registers a checkpoint under `claim`; `false` (nothing written) when it is not held.
@@ -638,23 +605,24 @@ impl Db {
     }
 
     pub async fn policy(&self, id: &str) -> Result<Option<PolicyRow>, StoreError> {
-        let r =
-            sqlx::query("SELECT id, job_id, algorithm, dataset_id, manifest, created_at FROM policies WHERE id = $1")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?;
-        Ok(r.as_ref().map(policy).transpose()?)
+        let r = sqlx::query_as::<_, PolicyRow>(
+            "SELECT id, job_id, algorithm, dataset_id, manifest, created_at FROM policies WHERE id = $1",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(r)
     }
 
     pub async fn policies(&self, cursor: Option<&str>, limit: u32) -> Result<Vec<PolicyRow>, StoreError> {
-        let rows = sqlx::query(
+        let rows = sqlx::query_as::<_, PolicyRow>(
             "SELECT id, job_id, algorithm, dataset_id, manifest, created_at FROM policies WHERE id > $1 ORDER BY id LIMIT $2",
         )
         .bind(cursor.unwrap_or(""))
         .bind(i64::from(limit))
         .fetch_all(&self.pool)
         .await?;
-        Ok(rows.iter().map(policy).collect::<Result<_, _>>()?)
+        Ok(rows)
     }
 }
 

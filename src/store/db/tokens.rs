@@ -1,26 +1,15 @@
 use sqlx::Row;
-use sqlx::any::AnyRow;
 
 use super::Db;
 use crate::store::StoreError;
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, sqlx::FromRow)]
 pub struct TokenRow {
     pub id: String,
     pub name: String,
     pub scopes: String,
     pub created_at: String,
     pub revoked_at: Option<String>,
-}
-
-fn row(r: &AnyRow) -> Result<TokenRow, sqlx::Error> {
-    Ok(TokenRow {
-        id: r.try_get("id")?,
-        name: r.try_get("name")?,
-        scopes: r.try_get("scopes")?,
-        created_at: r.try_get("created_at")?,
-        revoked_at: r.try_get("revoked_at")?,
-    })
 }
 
 impl Db {
@@ -45,20 +34,21 @@ impl Db {
 
     /// The live (not revoked) token with this secret hash.
     pub async fn token_by_hash(&self, secret_hash: &str) -> Result<Option<TokenRow>, StoreError> {
-        let r = sqlx::query(
+        let r = sqlx::query_as::<_, TokenRow>(
             "SELECT id, name, scopes, created_at, revoked_at FROM tokens WHERE secret_hash = $1 AND revoked_at IS NULL",
         )
         .bind(secret_hash)
         .fetch_optional(&self.pool)
         .await?;
-        Ok(r.as_ref().map(row).transpose()?)
+        Ok(r)
     }
 
     pub async fn tokens(&self) -> Result<Vec<TokenRow>, StoreError> {
-        let rows = sqlx::query("SELECT id, name, scopes, created_at, revoked_at FROM tokens ORDER BY id")
-            .fetch_all(&self.pool)
-            .await?;
-        Ok(rows.iter().map(row).collect::<Result<_, _>>()?)
+        let rows =
+            sqlx::query_as::<_, TokenRow>("SELECT id, name, scopes, created_at, revoked_at FROM tokens ORDER BY id")
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(rows)
     }
 
     /// Revokes a token; `Ok(false)` when no live token has this id.
