@@ -314,26 +314,108 @@ impl Trainer for Sdqc {
         let c = &self.config;
         let p = Prepared::new(d, "sdqc", c.cost_scale as f32, c.normalize_rewards)?;
         let plain = ctx.device();
-        let dev = plain.clone().autodiff();
-        let (od, ad, n) = (p.obs_dim, p.act_dim, p.len());
-        let enc = c.phase2.encoder.shape(od);
-        let (zd, k) = (enc.z_dim, c.phase1.behaviour_actions);
+        let run = Run {
+            sdqc: self,
+            c,
+            dev: plain.clone().autodiff(),
+            plain,
+            enc: c.phase2.encoder.shape(p.obs_dim),
+            vp: ContinuousVp::default(),
+            sched: VpSchedule::new(c.diffusion_steps),
+            returns: BehaviourReturns::new(d, &p.h, &p.rewards, &p.masks, c.gamma),
+            p,
+        };
         let mut g = rng(self.seed);
+        let mut nets = run.build(&mut g)?;
+        let mut state = State {
+            phase: 1,
+            step: 0,
+            global: 0,
+            rng: g,
+            scalars: BTreeMap::new(),
+            curve: Vec::new(),
+        };
+        if let Some(bytes) = ctx.load_checkpoint()? {
+            let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
+            nets = nets.restore(&blobs)?;
+            state = s;
+        }
+        let mut bufs = Buffers::default();
+        run.behaviour_cloner(ctx, &mut nets, &mut state, &mut bufs)?;
+        run.behaviour_actions(ctx, &mut nets, &mut state)?;
+        let mut nets = run.critics(ctx, nets, &mut state, &mut bufs)?;
+        let fitted = run.policies(ctx, &mut nets, &mut state, &mut bufs)?;
+        state.phase = 4;
+        ctx.save_checkpoint("policies", state.global, nets.encode(&state)?, true)?;
+        run.outcome(&nets, &state, fitted)
+    }
+}
+
+/// One training run's fixed inputs, shared by its phase functions.
+struct Run<'a> {
+    sdqc: &'a Sdqc,
+    c: &'a SdqcConfig,
+    p: Prepared,
+    /// The plain compute device (no-grad forwards) and its autodiff twin (training).
+    plain: Device,
+    dev: Device,
+    enc: EncoderShape,
+    vp: ContinuousVp,
+    sched: VpSchedule,
+    /// The behaviour's Monte-Carlo returns (the critics' calibration).
+    returns: BehaviourReturns,
+}
+
+/// Minibatch buffers reused from step to step.
+#[derive(Default)]
+struct Buffers {
+    s: Vec<f32>,
+    a: Vec<f32>,
+    s2: Vec<f32>,
+    beh: Vec<f32>,
+}
+
+/// Phase 3's inputs, computed once for the whole dataset.
+struct FrozenInputs {
+    table: Values,
+    /// The observations as the policies that read them see them.
+    cond_obs: Vec<f32>,
+    norms: Option<[condition::Affine; 3]>,
+    policy_inputs: serde_json::Value,
+}
+
+/// What phase 3 hands to the artifact: the conditioning maps folded into the exported
+/// policies (when standardized) and the result's `policy_inputs` / `policy_weights`.
+struct Phase3Summary {
+    norms: Option<[condition::Affine; 3]>,
+    policy_inputs: serde_json::Value,
+    policy_weights: serde_json::Value,
+}
+
+impl Run<'_> {
+    fn dims(&self) -> (usize, usize, usize) {
+        (self.p.obs_dim, self.p.act_dim, self.p.len())
+    }
+
+    /// Every network, initialised in a fixed order from the job's generator.
+    fn build(&self, g: &mut Rng) -> Result<Nets, TrainError> {
+        let (c, enc, dev) = (self.c, &self.enc, &self.dev);
+        let (od, ad, _) = self.dims();
         let eng = c.train_engine;
         let bc = EpsLearner::new(
             eng,
-            EpsNet::new(ad, od, &c.phase1.net, &mut g, &dev),
+            EpsNet::new(ad, od, &c.phase1.net, g, dev),
             (ad, od),
             &c.phase1.net,
             false,
         )?;
-        let reward = RewardStack::new(od, ad, &enc, c.phase2.critic_hidden, &mut g, &dev);
-        let cost = CostStack::new(od, ad, &enc, c.phase2.critic_hidden, &mut g, &dev);
+        let reward = RewardStack::new(od, ad, enc, c.phase2.critic_hidden, g, dev);
+        let cost = CostStack::new(od, ad, enc, c.phase2.critic_hidden, g, dev);
         let pi_nets = c
             .phase3
             .condition
-            .dims(od, zd)
-            .map(|cd| (cd, EpsNet::new(ad, cd, &c.phase3.net, &mut g, &dev)));
+            .dims(od, enc.z_dim)
+            .map(|cd| (cd, EpsNet::new(ad, cd, &c.phase3.net, g, dev)));
         let adam = || AdamConfig::new().init();
         let [p0, p1, p2] = pi_nets.map(|(cd, net)| EpsLearner::new(eng, net, (ad, cd), &c.phase3.net, true));
         let mut nets = Nets {
@@ -349,43 +431,38 @@ impl Trainer for Sdqc {
             fast: None,
         };
         if eng == TrainEngine::Fast && enc.kind == EncoderKind::Mlp {
-            let dims = (od, ad, enc.hidden, zd, c.phase2.critic_hidden);
+            let dims = (od, ad, enc.hidden, enc.z_dim, c.phase2.critic_hidden);
             nets.fast = Some((
                 FastStack::reward(&nets.reward, &nets.reward_t, dims).map_err(compute)?,
                 FastStack::cost(&nets.cost, &nets.cost_t, dims).map_err(compute)?,
             ));
         }
-        let mut state = State {
-            phase: 1,
-            step: 0,
-            global: 0,
-            rng: g,
-            scalars: BTreeMap::new(),
-            curve: Vec::new(),
-        };
-        if let Some(bytes) = ctx.load_checkpoint()? {
-            let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
-            nets = nets.restore(&blobs)?;
-            state = s;
-        }
-        let vp = ContinuousVp::default();
-        let (mut s_buf, mut a_buf, mut s2_buf, mut beh_buf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let sched = VpSchedule::new(c.diffusion_steps);
+        Ok(nets)
+    }
 
-        // Phase 1a: the behaviour cloner (continuous-time ε-prediction).
+    /// Phase 1a: the behaviour cloner (continuous-time ε-prediction).
+    fn behaviour_cloner(
+        &self,
+        ctx: &mut dyn TrainContext,
+        nets: &mut Nets,
+        state: &mut State,
+        bufs: &mut Buffers,
+    ) -> Result<(), TrainError> {
+        let (c, p, vp, dev) = (self.c, &self.p, &self.vp, &self.dev);
+        let (od, ad, n) = self.dims();
         let mut bc_masks = HostMasks::default();
         while state.phase == 1 && state.step < c.phase1.steps {
-            self.stop_or_fail(ctx, &nets, &state)?;
+            self.sdqc.stop_or_fail(ctx, nets, state)?;
             let g = &mut state.rng;
             let bs = c.phase1.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            Prepared::gather(&p.observations, od, &idx, &mut s_buf);
-            Prepared::gather(&p.actions, ad, &idx, &mut a_buf);
+            Prepared::gather(&p.observations, od, &idx, &mut bufs.s);
+            Prepared::gather(&p.actions, ad, &idx, &mut bufs.a);
             let ts: Vec<f64> = (0..bs).map(|_| g.random_range(T_MIN..T_MAX)).collect();
             let zeta = normal(bs * ad, g);
             let noisy: Vec<f32> = (0..bs * ad)
                 .map(|i| {
-                    (vp.alpha(ts[i / ad]) * f64::from(a_buf[i]) + vp.sigma(ts[i / ad]) * f64::from(zeta[i])) as f32
+                    (vp.alpha(ts[i / ad]) * f64::from(bufs.a[i]) + vp.sigma(ts[i / ad]) * f64::from(zeta[i])) as f32
                 })
                 .collect();
             let t: Vec<f32> = ts.iter().map(|v| *v as f32).collect();
@@ -394,16 +471,30 @@ impl Trainer for Sdqc {
             let batch = EpsBatch {
                 rows: bs,
                 noisy: &noisy,
-                cond: &s_buf,
+                cond: &bufs.s,
                 t: &t,
                 target: &zeta,
                 weights: None,
                 masks,
             };
-            let l = nets.bc.step(c.phase1.lr, batch, &dev)?;
-            self.after_step(ctx, &nets, &mut state, c.phase1.steps, &[("bc_loss", l)])?;
+            let l = nets.bc.step(c.phase1.lr, batch, dev)?;
+            self.sdqc
+                .after_step(ctx, nets, state, c.phase1.steps, &[("bc_loss", l)])?;
         }
-        // Phase 1b: K in-support actions per dataset state with DPM-Solver, in chunks.
+        Ok(())
+    }
+
+    /// Phase 1b: K in-support actions per dataset state with DPM-Solver, in chunks; the
+    /// checkpoint at its end holds them.
+    fn behaviour_actions(
+        &self,
+        ctx: &mut dyn TrainContext,
+        nets: &mut Nets,
+        state: &mut State,
+    ) -> Result<(), TrainError> {
+        let (c, p, vp, plain) = (self.c, &self.p, &self.vp, &self.plain);
+        let (od, ad, n) = self.dims();
+        let (eng, k) = (c.train_engine, c.phase1.behaviour_actions);
         if state.phase == 1 {
             // The burn engine samples with the module; the fast one on its flat parameters.
             let bc_burn = match eng {
@@ -414,7 +505,7 @@ impl Trainer for Sdqc {
             let chunk = c.phase1.chunk;
             let mut start = 0;
             while start < n {
-                self.stop_or_fail(ctx, &nets, &state)?;
+                self.sdqc.stop_or_fail(ctx, nets, state)?;
                 let end = (start + chunk).min(n);
                 let rows = (end - start) * k;
                 let mut s_rep: Vec<f32> = Vec::with_capacity(rows * od);
@@ -425,18 +516,18 @@ impl Trainer for Sdqc {
                 }
                 let mut x = normal(rows * ad, &mut state.rng);
                 if let Some(bc) = &bc_burn {
-                    let s = tensor2(s_rep, [rows, od], &plain);
-                    dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
+                    let s = tensor2(s_rep, [rows, od], plain);
+                    dpm_solver(vp, &mut x, c.phase1.solver_steps, |xs, t| {
                         host(bc.forward(
-                            tensor2(xs.to_vec(), [rows, ad], &plain),
+                            tensor2(xs.to_vec(), [rows, ad], plain),
                             s.clone(),
-                            tensor2(vec![t as f32; rows], [rows, 1], &plain),
+                            tensor2(vec![t as f32; rows], [rows, 1], plain),
                             &None,
                         ))
                     });
                 } else {
                     let learner = &mut nets.bc;
-                    dpm_solver(&vp, &mut x, c.phase1.solver_steps, |xs, t| {
+                    dpm_solver(vp, &mut x, c.phase1.solver_steps, |xs, t| {
                         let tv = vec![t as f32; rows];
                         learner
                             .eval_host(xs, &s_rep, &tv, rows)
@@ -456,39 +547,57 @@ impl Trainer for Sdqc {
             nets.beh = beh;
             state.phase = 2;
             state.step = 0;
-            ctx.save_checkpoint("behaviour", state.global, nets.encode(&state)?, false)?;
+            ctx.save_checkpoint("behaviour", state.global, nets.encode(state)?, false)?;
         }
 
-        // Phase 2: both stacks, one step each per iteration.
+        Ok(())
+    }
+
+    fn critic_hyper(&self) -> Hyper {
+        let (c, p2) = (self.c, &self.c.phase2);
+        Hyper {
+            gamma: c.gamma,
+            expectile: c.expectile,
+            k: c.phase1.behaviour_actions,
+            subset: p2.subset,
+            eta: p2.eta,
+            nu: p2.nu,
+            delta: p2.delta,
+            lr: p2.lr,
+            tau: c.tau,
+            cost_ensemble: p2.cost_ensemble,
+        }
+    }
+
+    /// Phase 2: both stacks, one step each per iteration; the calibration curve on the way.
+    /// Takes the networks by value: the burn engine's optimizer step consumes the modules.
+    fn critics(
+        &self,
+        ctx: &mut dyn TrainContext,
+        mut nets: Nets,
+        state: &mut State,
+        bufs: &mut Buffers,
+    ) -> Result<Nets, TrainError> {
+        let (c, p, enc, dev, plain) = (self.c, &self.p, &self.enc, &self.dev, &self.plain);
+        let (od, ad, n) = self.dims();
+        let k = c.phase1.behaviour_actions;
+        let returns = &self.returns;
         let p2 = &c.phase2;
         let gamma = c.gamma;
-        let returns = BehaviourReturns::new(d, &p.h, &p.rewards, &p.masks, gamma);
         let cal_rows = calibration::curve_rows(n);
+        let hp = self.critic_hyper();
         while state.phase == 2 && state.step < p2.steps {
-            self.stop_or_fail(ctx, &nets, &state)?;
+            self.sdqc.stop_or_fail(ctx, &nets, state)?;
             let g = &mut state.rng;
             let bs = p2.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
             let anchors: Vec<usize> = sample(g, p2.subset, p2.anchors).into_vec();
-            let m = p2.subset;
-            let hp = Hyper {
-                gamma,
-                expectile: c.expectile,
-                k,
-                subset: m,
-                eta: p2.eta,
-                nu: p2.nu,
-                delta: p2.delta,
-                lr: p2.lr,
-                tau: c.tau,
-                cost_ensemble: p2.cost_ensemble,
-            };
             let (pr, pc): ([f64; 3], [f64; 4]) = if let Some((fr, fc)) = &mut nets.fast {
-                let (s_h, s2_h, a_h) = (&mut s_buf, &mut s2_buf, &mut a_buf);
+                let (s_h, s2_h, a_h) = (&mut bufs.s, &mut bufs.s2, &mut bufs.a);
                 Prepared::gather(&p.observations, od, &idx, s_h);
                 Prepared::gather(&p.next_observations, od, &idx, s2_h);
                 Prepared::gather(&p.actions, ad, &idx, a_h);
-                Prepared::gather(&nets.beh, k * ad, &idx, &mut beh_buf);
+                Prepared::gather(&nets.beh, k * ad, &idx, &mut bufs.beh);
                 let col = |v: &[f32]| idx.iter().map(|&i| v[i]).collect::<Vec<f32>>();
                 let (r, h, mask) = (col(&p.rewards), col(&p.h), col(&p.masks));
                 let cb = CriticBatch {
@@ -498,7 +607,7 @@ impl Trainer for Sdqc {
                     a: a_h,
                     signal: &r,
                     mask: &mask,
-                    beh: &beh_buf,
+                    beh: &bufs.beh,
                     anchors: &anchors,
                 };
                 // The stacks share nothing but the batch: one update each, concurrently.
@@ -506,8 +615,8 @@ impl Trainer for Sdqc {
                 let (pr, pc) = rayon::join(|| fr.step(&cb, &hp), || fc.step(&cc, &hp));
                 ([pr[0], pr[1], pr[2]], [pc[0], pc[1], pc[2], pc[3]])
             } else {
-                let b = batch(&p, &nets.beh, k, &idx, &dev, &plain);
-                let (attn_r, attn_c) = (attn_mask(&enc, bs, od, g, &dev), attn_mask(&enc, bs, od, g, &dev));
+                let b = batch(p, &nets.beh, k, &idx, dev, plain);
+                let (attn_r, attn_c) = (attn_mask(enc, bs, od, g, dev), attn_mask(enc, bs, od, g, dev));
                 let sb = |signal: &Tensor<2>, attn| StackBatch {
                     s: b.s.clone(),
                     a: b.a.clone(),
@@ -520,11 +629,11 @@ impl Trainer for Sdqc {
                     anchors: &anchors,
                     attn,
                 };
-                let (loss, pr) = reward_loss(&nets.reward, &nets.reward_t, sb(&b.r, attn_r), &hp, &dev, &plain);
+                let (loss, pr) = reward_loss(&nets.reward, &nets.reward_t, sb(&b.r, attn_r), &hp, dev, plain);
                 let grads = GradientsParams::from_grads(loss.backward(), &nets.reward);
                 nets.reward = nets.reward_opt.step(p2.lr, nets.reward, grads);
                 nets.reward_t = ema::update(nets.reward_t, &nets.reward.valid(), c.tau);
-                let (loss, pc) = cost_loss(&nets.cost, &nets.cost_t, sb(&b.h, attn_c), &hp, &dev, &plain);
+                let (loss, pc) = cost_loss(&nets.cost, &nets.cost_t, sb(&b.h, attn_c), &hp, dev, plain);
                 let grads = GradientsParams::from_grads(loss.backward(), &nets.cost);
                 nets.cost = nets.cost_opt.step(p2.lr, nets.cost, grads);
                 nets.cost_t = ema::update(nets.cost_t, &nets.cost.valid(), c.tau);
@@ -532,7 +641,7 @@ impl Trainer for Sdqc {
             };
             if calibration::is_curve_step(state.step + 1, p2.steps) {
                 let point = nets
-                    .calibration(&p, &returns, &cal_rows, gamma, &plain)?
+                    .calibration(p, returns, &cal_rows, gamma, plain)?
                     .point(state.step + 1);
                 state.curve.push(point);
             }
@@ -547,7 +656,7 @@ impl Trainer for Sdqc {
             ];
             let latest = state.curve.last().map(CurvePoint::scalars).unwrap_or_default();
             sc.extend(latest.iter().map(|(k, v)| (k.as_str(), *v)));
-            self.after_step(ctx, &nets, &mut state, p2.steps, &sc)?;
+            self.sdqc.after_step(ctx, &nets, state, p2.steps, &sc)?;
         }
         // From here on the stacks are read through the burn modules.
         let (r, rt, cs, ct) = nets.stacks()?;
@@ -555,21 +664,28 @@ impl Trainer for Sdqc {
         if state.phase == 2 {
             state.phase = 3;
             state.step = 0;
-            ctx.save_checkpoint("critics", state.global, nets.encode(&state)?, false)?;
+            ctx.save_checkpoint("critics", state.global, nets.encode(state)?, false)?;
         }
 
-        // Phase 3: three weighted diffusion policies on the frozen phase-2 networks.
+        Ok(nets)
+    }
+
+    /// The frozen phase-2 values of every dataset state and the policies' conditioning
+    /// (standardized when configured): what phase 3 gathers its minibatches from.
+    fn frozen_inputs(&self, nets: &Nets) -> FrozenInputs {
+        let (c, p, plain) = (self.c, &self.p, &self.plain);
+        let (od, _, n) = self.dims();
         let p3 = &c.phase3;
         // The phase-2 networks are frozen now: plain-device copies for no-grad forwards.
         let values = Phase3Values::new(
-            eng == TrainEngine::Fast,
+            c.train_engine == TrainEngine::Fast,
             (&nets.reward, &nets.cost),
             (&nets.reward_t, &nets.cost_t),
-            &plain,
+            plain,
         );
         let mut table = values.eval_all(&p.observations, &p.actions, n);
         // Conditioning standardized for training, folded back into the exported networks.
-        let fitted = condition::fit(p3.condition, &table.zr, &table.zh, zd, &p.observations, od);
+        let fitted = condition::fit(p3.condition, &table.zr, &table.zh, self.enc.z_dim, &p.observations, od);
         let policy_inputs = condition::summary(&fitted, p3.standardize_condition);
         let norms = p3.standardize_condition.then_some(fitted);
         let mut cond_obs = p.observations.clone();
@@ -581,6 +697,32 @@ impl Trainer for Sdqc {
                 r.apply(&mut cond_obs);
             }
         }
+        FrozenInputs {
+            table,
+            cond_obs,
+            norms,
+            policy_inputs,
+        }
+    }
+
+    /// Phase 3: the three weighted diffusion policies on the frozen phase-2 networks.
+    fn policies(
+        &self,
+        ctx: &mut dyn TrainContext,
+        nets: &mut Nets,
+        state: &mut State,
+        bufs: &mut Buffers,
+    ) -> Result<Phase3Summary, TrainError> {
+        let (c, p, sched, dev) = (self.c, &self.p, &self.sched, &self.dev);
+        let (od, ad, n) = self.dims();
+        let (eng, zd) = (c.train_engine, self.enc.z_dim);
+        let p3 = &c.phase3;
+        let FrozenInputs {
+            table,
+            cond_obs,
+            norms,
+            policy_inputs,
+        } = self.frozen_inputs(nets);
         let sample_values = |i: usize| SampleValues {
             q_r: table.q_r[i],
             v_r: table.v_r[i],
@@ -591,12 +733,12 @@ impl Trainer for Sdqc {
         let policy_weights_summary = json!({"pi_r": wr, "pi_h": wh, "pi_to": wto});
         let mut pi_masks: [HostMasks; 3] = Default::default();
         while state.phase == 3 && state.step < p3.steps {
-            self.stop_or_fail(ctx, &nets, &state)?;
+            self.sdqc.stop_or_fail(ctx, nets, state)?;
             let g = &mut state.rng;
             let bs = p3.batch;
             let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-            Prepared::gather(&cond_obs, od, &idx, &mut s_buf);
-            Prepared::gather(&p.actions, ad, &idx, &mut a_buf);
+            Prepared::gather(&cond_obs, od, &idx, &mut bufs.s);
+            Prepared::gather(&p.actions, ad, &idx, &mut bufs.a);
             let Values { zr, zh, .. } = table.gather(&idx);
             let mut w = [Vec::with_capacity(bs), Vec::with_capacity(bs), Vec::with_capacity(bs)];
             for &i in &idx {
@@ -610,10 +752,10 @@ impl Trainer for Sdqc {
                     concat_rows(&zr, zd, &zh, zd, bs, &mut both);
                     [&zr, &zh, &both]
                 }
-                PolicyCondition::State => [&s_buf; 3],
+                PolicyCondition::State => [&bufs.s; 3],
                 PolicyCondition::StateForReward => {
-                    concat_rows(&s_buf, od, &zh, zd, bs, &mut both);
-                    [&s_buf, &zh, &both]
+                    concat_rows(&bufs.s, od, &zh, zd, bs, &mut both);
+                    [&bufs.s, &zh, &both]
                 }
             };
             let kk = state.step.min(p3.lr_decay_steps) as f64 / p3.lr_decay_steps.max(1) as f64;
@@ -625,7 +767,7 @@ impl Trainer for Sdqc {
                 let zeta = normal(bs * ad, g);
                 let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..sched.steps())).collect();
                 let mut noisy = Vec::new();
-                sched.noise(&a_buf, &zeta, &j, ad, &mut noisy);
+                sched.noise(&bufs.a, &zeta, &j, ad, &mut noisy);
                 let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
                 let m = masks.draw(p3.net.blocks, bs, p3.net.hidden, p3.net.dropout, g);
                 draws.push((zeta, noisy, t, m));
@@ -646,7 +788,7 @@ impl Trainer for Sdqc {
                     w,
                 })
                 .collect();
-            let run = |u: PolicyUpdate<'_>| u.run(lr, p3.actor_tau, &dev);
+            let run = |u: PolicyUpdate<'_>| u.run(lr, p3.actor_tau, dev);
             let losses: Vec<f64> = if eng == TrainEngine::Fast {
                 updates.into_par_iter().map(run).collect::<Result<_, _>>()?
             } else {
@@ -657,11 +799,25 @@ impl Trainer for Sdqc {
                 ("pi_h_loss", losses[1]),
                 ("pi_to_loss", losses[2]),
             ];
-            self.after_step(ctx, &nets, &mut state, p3.steps, &sc)?;
+            self.sdqc.after_step(ctx, nets, state, p3.steps, &sc)?;
         }
-        state.phase = 4;
-        ctx.save_checkpoint("policies", state.global, nets.encode(&state)?, true)?;
+        Ok(Phase3Summary {
+            norms,
+            policy_inputs,
+            policy_weights: policy_weights_summary,
+        })
+    }
 
+    /// The artifact (networks and serving block) and the job's result.
+    fn outcome(&self, nets: &Nets, state: &State, fitted: Phase3Summary) -> Result<TrainOutcome, TrainError> {
+        let (c, p, enc, plain, returns) = (self.c, &self.p, self.enc, &self.plain, &self.returns);
+        let (od, ad, n) = self.dims();
+        let (gamma, k) = (c.gamma, c.phase1.behaviour_actions);
+        let Phase3Summary {
+            norms,
+            policy_inputs,
+            policy_weights: policy_weights_summary,
+        } = fitted;
         let mut files = vec![
             (
                 "reward.bpk".to_string(),
@@ -685,10 +841,10 @@ impl Trainer for Sdqc {
             files.push((format!("{name}.bpk"), checkpoint::module_bytes(&net)?));
         }
         let (reward_v, cost_v) = (nets.reward.valid(), nets.cost.valid());
-        let (gate_on_data, probe) = on_data::summarize(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, &plain);
+        let (gate_on_data, probe) = on_data::summarize(&reward_v, &cost_v, &p.observations, od, &p.actions, ad, plain);
         let all: Vec<usize> = (0..n).collect();
-        let values = on_data::critic_values(&reward_v, &cost_v, &p, &all, &plain);
-        let mut cal = calibration::calibrate(&returns, &all, &values, "v_h_low", gamma);
+        let values = on_data::critic_values(&reward_v, &cost_v, p, &all, plain);
+        let mut cal = calibration::calibrate(returns, &all, &values, "v_h_low", gamma);
         cal.curve = state.curve.clone();
         cal.warn_if_uncalibrated("sdqc");
         Ok(TrainOutcome {
