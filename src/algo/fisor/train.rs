@@ -43,6 +43,28 @@ struct State {
     curve: Vec<CurvePoint>,
 }
 
+/// One training run's fixed inputs, shared by its step functions.
+struct Run<'a> {
+    c: &'a FisorConfig,
+    p: Prepared,
+    /// The plain compute device (no-grad forwards) and its autodiff twin (training).
+    plain: Device,
+    dev: Device,
+    schedule: VpSchedule,
+    /// The behaviour's Monte-Carlo returns (the critics' calibration).
+    returns: BehaviourReturns,
+}
+
+/// Minibatch buffers reused from step to step.
+#[derive(Default)]
+struct Buffers {
+    gather: Vec<f32>,
+    /// The fast critics' batch columns: s, s', a, r, h, mask.
+    fast: [Vec<f32>; 6],
+    noisy: Vec<f32>,
+    actor_masks: HostMasks,
+}
+
 fn compute(e: impl std::fmt::Display) -> TrainError {
     TrainError::Compute(e.to_string())
 }
@@ -186,35 +208,16 @@ impl Trainer for Fisor {
         let c = &self.config;
         let p = Prepared::new(d, "fisor", c.cost_scale as f32, c.normalize_rewards)?;
         let plain = ctx.device();
-        let dev = plain.clone().autodiff();
-        let (od, ad, n) = (p.obs_dim, p.act_dim, p.len());
-        let mut g = rng(self.seed);
-        let critics = Critics::new(
-            od,
-            ad,
-            c.critic_hidden,
-            c.critic_layers,
-            c.critic_activation,
-            &mut g,
-            &dev,
-        );
-        let target = critics.valid();
-        let actor = EpsLearner::new(
-            c.train_engine,
-            EpsNet::new(ad, od, &c.actor, &mut g, &dev),
-            (ad, od),
-            &c.actor,
-            true,
-        )?;
-        let mut nets = Nets {
-            critics,
-            target,
-            actor,
-            critic_optim: AdamConfig::new().init(),
-            fast: None,
+        let run = Run {
+            c,
+            dev: plain.clone().autodiff(),
+            plain,
+            schedule: VpSchedule::new(c.diffusion_steps),
+            returns: BehaviourReturns::new(d, &p.h, &p.rewards, &p.masks, c.gamma),
+            p,
         };
-        let shape = (od, ad, c.critic_hidden, c.critic_layers);
-        let mish = c.critic_activation == Activation::Mish;
+        let mut g = rng(self.seed);
+        let mut nets = run.build(&mut g)?;
         let mut state = State {
             step: 0,
             actor_updates: 0,
@@ -224,45 +227,13 @@ impl Trainer for Fisor {
         };
         if let Some(bytes) = ctx.load_checkpoint()? {
             let (s, blobs): (State, _) = checkpoint::decode(&bytes)?;
-            let b = |name| checkpoint::blob(&blobs, name);
-            nets.critics = checkpoint::load_module(nets.critics, b("critics")?)?;
-            nets.target = checkpoint::load_module(nets.target, b("target")?)?;
-            nets.actor.restore(&blobs, "actor")?;
-            let blob = b("critic_optim")?;
-            match c.train_engine {
-                TrainEngine::Burn => {
-                    nets.critic_optim = load_burn_optimizer(nets.critic_optim, blob, "`critic_optim`")?;
-                }
-                TrainEngine::Fast => {
-                    let mut f = FastCritics::new(&nets.critics.valid(), &nets.target, shape, mish).map_err(compute)?;
-                    f.adam = Adam::from_bytes(blob, f.p.len()).map_err(|e| {
-                        TrainError::Checkpoint(format!(
-                            "`critic_optim`: {e} (was the job started with `train_engine: \"burn\"`? resume with the engine it started with)"
-                        ))
-                    })?;
-                    nets.fast = Some(f);
-                }
-            }
+            nets = run.restore(nets, &blobs)?;
             state = s;
         } else if c.train_engine == TrainEngine::Fast {
-            nets.fast = Some(FastCritics::new(&nets.critics.valid(), &nets.target, shape, mish).map_err(compute)?);
+            nets.fast = Some(run.fast_critics(&nets)?);
         }
-        let hyper = Hyper {
-            gamma: c.gamma,
-            expectile: c.expectile,
-            cost_expectile: c.cost_expectile,
-            cost_ensemble: c.cost_ensemble,
-            lr: c.lr,
-            tau: c.tau,
-        };
-        let schedule = VpSchedule::new(c.diffusion_steps);
-        let returns = BehaviourReturns::new(d, &p.h, &p.rewards, &p.masks, c.gamma);
-        let cal_rows = calibration::curve_rows(n);
-        let mut buf = Vec::new();
-        // The fast critics' batch columns: s, s', a, r, h, mask (reused every step).
-        let mut fast_buf: [Vec<f32>; 6] = Default::default();
-        let mut noisy = Vec::new();
-        let mut actor_masks = HostMasks::default();
+        let cal_rows = calibration::curve_rows(run.p.len());
+        let mut bufs = Buffers::default();
         while state.step < c.steps {
             if let Some(stop) = ctx.stop_requested() {
                 if stop == Stop::Shutdown {
@@ -273,129 +244,242 @@ impl Trainer for Fisor {
             if c.fail_at_step == Some(state.step) && ctx.attempt() <= c.fail_attempts {
                 return Err(TrainError::Injected(state.step));
             }
-            let g = &mut state.rng;
             // Actor first: it reads the critics from before this iteration's critic update.
             let mut actor_loss = 0.0;
             for _ in 0..c.actor_updates {
-                let bs = c.actor_batch;
-                let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
-                Prepared::gather(&p.observations, od, &idx, &mut buf);
-                let s_host = buf.clone();
-                let s_p = tensor2(buf.clone(), [bs, od], &plain);
-                Prepared::gather(&p.actions, ad, &idx, &mut buf);
-                let a_host = buf.clone();
-                let [v_h, q_h, q_r, v_r] = match &mut nets.fast {
-                    Some(f) => f.actor_values(&s_host, &a_host, bs),
-                    None => {
-                        let sa_p = Tensor::cat(vec![s_p.clone(), tensor2(a_host.clone(), [bs, ad], &plain)], 1);
-                        let frozen = nets.critics.valid();
-                        [
-                            host(frozen.v_h.forward(s_p.clone())),
-                            host(nets.target.q_h_max(sa_p.clone())),
-                            host(nets.target.q_r_min(sa_p)),
-                            host(frozen.v_r.forward(s_p)),
-                        ]
-                    }
-                };
-                let w: Vec<f32> = (0..bs)
-                    .map(|i| {
-                        fisor_weight(
-                            v_h[i],
-                            q_h[i],
-                            q_r[i],
-                            v_r[i],
-                            c.reward_temperature as f32,
-                            c.cost_temperature as f32,
-                            c.reward_weight_clip as f32,
-                            c.cost_weight_clip as f32,
-                        )
-                    })
-                    .collect();
-                let zeta = normal(bs * ad, g);
-                let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..schedule.steps())).collect();
-                schedule.noise(&a_host, &zeta, &j, ad, &mut noisy);
-                let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
-                let masks = actor_masks.draw(c.actor.blocks, bs, c.actor.hidden, c.actor.dropout, g);
-                let batch = EpsBatch {
-                    rows: bs,
-                    noisy: &noisy,
-                    cond: &s_host,
-                    t: &t,
-                    target: &zeta,
-                    weights: Some(&w),
-                    masks,
-                };
-                let k = state.actor_updates.min(c.actor_lr_decay_steps) as f64 / c.actor_lr_decay_steps.max(1) as f64;
-                let lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * k).cos());
-                actor_loss = nets.actor.step(lr, batch, &dev)?;
-                nets.actor.ema_update(c.actor_tau);
-                state.actor_updates += 1;
+                actor_loss = run.actor_step(&mut nets, &mut state, &mut bufs)?;
             }
-            let idx: Vec<usize> = (0..c.critic_batch).map(|_| g.random_range(0..n)).collect();
-            let parts = match &mut nets.fast {
-                Some(f) => {
-                    let [s, s2, a, r, h, mask] = &mut fast_buf;
-                    Prepared::gather(&p.observations, od, &idx, s);
-                    Prepared::gather(&p.next_observations, od, &idx, s2);
-                    Prepared::gather(&p.actions, ad, &idx, a);
-                    Prepared::gather(&p.rewards, 1, &idx, r);
-                    Prepared::gather(&p.h, 1, &idx, h);
-                    Prepared::gather(&p.masks, 1, &idx, mask);
-                    let b = CriticBatch {
-                        rows: idx.len(),
-                        s,
-                        s2,
-                        a,
-                        r,
-                        h,
-                        mask,
-                    };
-                    f.step(&b, &hyper)
-                }
-                None => {
-                    let (loss, parts) = critic_loss(c, &nets.critics, &nets.target, &p, &idx, (&dev, &plain), &mut buf);
-                    let grads = GradientsParams::from_grads(loss.backward(), &nets.critics);
-                    nets.critics = nets.critic_optim.step(c.lr, nets.critics, grads);
-                    nets.target = ema::update(nets.target, &nets.critics.valid(), c.tau);
-                    parts
-                }
-            };
+            let (updated, parts) = run.critic_step(nets, &mut state, &mut bufs)?;
+            nets = updated;
             state.step += 1;
             if calibration::is_curve_step(state.step, c.steps) {
-                let cal = nets.calibration(&p, &returns, &cal_rows, c.gamma, &plain)?;
+                let cal = nets.calibration(&run.p, &run.returns, &cal_rows, c.gamma, &run.plain)?;
                 state.curve.push(cal.point(state.step));
             }
-            if state.step.is_multiple_of(c.report_every) || state.step == c.steps {
-                state.scalars = BTreeMap::from([
-                    ("actor_loss".to_string(), actor_loss),
-                    ("v_r_loss".to_string(), parts[0]),
-                    ("q_r_loss".to_string(), parts[1]),
-                    ("v_h_loss".to_string(), parts[2]),
-                    ("q_h_loss".to_string(), parts[3]),
-                ]);
-                state
-                    .scalars
-                    .extend(state.curve.last().map(CurvePoint::scalars).unwrap_or_default());
-                ctx.report(&Progress {
-                    phase: "train".into(),
-                    step: state.step,
-                    total: c.steps,
-                    scalars: state.scalars.clone(),
-                });
-            }
+            run.report(ctx, &mut state, actor_loss, &parts);
             if state.step.is_multiple_of(c.checkpoint_every) && state.step < c.steps {
                 ctx.save_checkpoint("train", state.step, nets.encode(&state)?, false)?;
             }
         }
         ctx.save_checkpoint("train", state.step, nets.encode(&state)?, true)?;
+        run.outcome(&nets, &state)
+    }
+}
+
+impl Run<'_> {
+    fn dims(&self) -> (usize, usize, usize) {
+        (self.p.obs_dim, self.p.act_dim, self.p.len())
+    }
+
+    fn critic_shape(&self) -> ((usize, usize, usize, usize), bool) {
+        let c = self.c;
+        let (od, ad, _) = self.dims();
+        (
+            (od, ad, c.critic_hidden, c.critic_layers),
+            c.critic_activation == Activation::Mish,
+        )
+    }
+
+    /// Every network, initialised in a fixed order from the job's generator.
+    fn build(&self, g: &mut Rng) -> Result<Nets, TrainError> {
+        let (c, dev) = (self.c, &self.dev);
+        let (od, ad, _) = self.dims();
+        let critics = Critics::new(od, ad, c.critic_hidden, c.critic_layers, c.critic_activation, g, dev);
+        let target = critics.valid();
+        let actor = EpsLearner::new(
+            c.train_engine,
+            EpsNet::new(ad, od, &c.actor, g, dev),
+            (ad, od),
+            &c.actor,
+            true,
+        )?;
+        Ok(Nets {
+            critics,
+            target,
+            actor,
+            critic_optim: AdamConfig::new().init(),
+            fast: None,
+        })
+    }
+
+    fn fast_critics(&self, nets: &Nets) -> Result<FastCritics, TrainError> {
+        let (shape, mish) = self.critic_shape();
+        FastCritics::new(&nets.critics.valid(), &nets.target, shape, mish).map_err(compute)
+    }
+
+    /// The networks and optimizer state of a checkpoint (with the engine it was written by).
+    fn restore(&self, mut nets: Nets, blobs: &[(String, Vec<u8>)]) -> Result<Nets, TrainError> {
+        let c = self.c;
+        let b = |name| checkpoint::blob(blobs, name);
+        nets.critics = checkpoint::load_module(nets.critics, b("critics")?)?;
+        nets.target = checkpoint::load_module(nets.target, b("target")?)?;
+        nets.actor.restore(blobs, "actor")?;
+        let blob = b("critic_optim")?;
+        match c.train_engine {
+            TrainEngine::Burn => {
+                nets.critic_optim = load_burn_optimizer(nets.critic_optim, blob, "`critic_optim`")?;
+            }
+            TrainEngine::Fast => {
+                let mut f = self.fast_critics(&nets)?;
+                f.adam = Adam::from_bytes(blob, f.p.len()).map_err(|e| {
+                    TrainError::Checkpoint(format!(
+                        "`critic_optim`: {e} (was the job started with `train_engine: \"burn\"`? resume with the engine it started with)"
+                    ))
+                })?;
+                nets.fast = Some(f);
+            }
+        }
+        Ok(nets)
+    }
+
+    /// One weighted update of the diffusion actor on a fresh minibatch; its loss.
+    fn actor_step(&self, nets: &mut Nets, state: &mut State, bufs: &mut Buffers) -> Result<f64, TrainError> {
+        let (c, p, schedule, dev, plain) = (self.c, &self.p, &self.schedule, &self.dev, &self.plain);
+        let (od, ad, n) = self.dims();
+        let g = &mut state.rng;
+        let bs = c.actor_batch;
+        let idx: Vec<usize> = (0..bs).map(|_| g.random_range(0..n)).collect();
+        Prepared::gather(&p.observations, od, &idx, &mut bufs.gather);
+        let s_host = bufs.gather.clone();
+        let s_p = tensor2(bufs.gather.clone(), [bs, od], plain);
+        Prepared::gather(&p.actions, ad, &idx, &mut bufs.gather);
+        let a_host = bufs.gather.clone();
+        let [v_h, q_h, q_r, v_r] = match &mut nets.fast {
+            Some(f) => f.actor_values(&s_host, &a_host, bs),
+            None => {
+                let sa_p = Tensor::cat(vec![s_p.clone(), tensor2(a_host.clone(), [bs, ad], plain)], 1);
+                let frozen = nets.critics.valid();
+                [
+                    host(frozen.v_h.forward(s_p.clone())),
+                    host(nets.target.q_h_max(sa_p.clone())),
+                    host(nets.target.q_r_min(sa_p)),
+                    host(frozen.v_r.forward(s_p)),
+                ]
+            }
+        };
+        let w: Vec<f32> = (0..bs)
+            .map(|i| {
+                fisor_weight(
+                    v_h[i],
+                    q_h[i],
+                    q_r[i],
+                    v_r[i],
+                    c.reward_temperature as f32,
+                    c.cost_temperature as f32,
+                    c.reward_weight_clip as f32,
+                    c.cost_weight_clip as f32,
+                )
+            })
+            .collect();
+        let zeta = normal(bs * ad, g);
+        let j: Vec<usize> = (0..bs).map(|_| g.random_range(0..schedule.steps())).collect();
+        schedule.noise(&a_host, &zeta, &j, ad, &mut bufs.noisy);
+        let t: Vec<f32> = j.iter().map(|&x| x as f32).collect();
+        let masks = bufs
+            .actor_masks
+            .draw(c.actor.blocks, bs, c.actor.hidden, c.actor.dropout, g);
+        let batch = EpsBatch {
+            rows: bs,
+            noisy: &bufs.noisy,
+            cond: &s_host,
+            t: &t,
+            target: &zeta,
+            weights: Some(&w),
+            masks,
+        };
+        let k = state.actor_updates.min(c.actor_lr_decay_steps) as f64 / c.actor_lr_decay_steps.max(1) as f64;
+        let lr = c.lr * 0.5 * (1.0 + (std::f64::consts::PI * k).cos());
+        let actor_loss = nets.actor.step(lr, batch, dev)?;
+        nets.actor.ema_update(c.actor_tau);
+        state.actor_updates += 1;
+        Ok(actor_loss)
+    }
+
+    /// One update of every critic on a fresh minibatch; the losses (V_r, Q_r, V_h, Q_h). Takes
+    /// the networks by value: the burn engine's optimizer step consumes the modules.
+    fn critic_step(
+        &self,
+        mut nets: Nets,
+        state: &mut State,
+        bufs: &mut Buffers,
+    ) -> Result<(Nets, [f64; 4]), TrainError> {
+        let (c, p, dev, plain) = (self.c, &self.p, &self.dev, &self.plain);
+        let (od, ad, n) = self.dims();
+        let hyper = Hyper {
+            gamma: c.gamma,
+            expectile: c.expectile,
+            cost_expectile: c.cost_expectile,
+            cost_ensemble: c.cost_ensemble,
+            lr: c.lr,
+            tau: c.tau,
+        };
+        let idx: Vec<usize> = (0..c.critic_batch).map(|_| state.rng.random_range(0..n)).collect();
+        let parts = match &mut nets.fast {
+            Some(f) => {
+                let [s, s2, a, r, h, mask] = &mut bufs.fast;
+                Prepared::gather(&p.observations, od, &idx, s);
+                Prepared::gather(&p.next_observations, od, &idx, s2);
+                Prepared::gather(&p.actions, ad, &idx, a);
+                Prepared::gather(&p.rewards, 1, &idx, r);
+                Prepared::gather(&p.h, 1, &idx, h);
+                Prepared::gather(&p.masks, 1, &idx, mask);
+                let b = CriticBatch {
+                    rows: idx.len(),
+                    s,
+                    s2,
+                    a,
+                    r,
+                    h,
+                    mask,
+                };
+                f.step(&b, &hyper)
+            }
+            None => {
+                let (loss, parts) =
+                    critic_loss(c, &nets.critics, &nets.target, p, &idx, (dev, plain), &mut bufs.gather);
+                let grads = GradientsParams::from_grads(loss.backward(), &nets.critics);
+                nets.critics = nets.critic_optim.step(c.lr, nets.critics, grads);
+                nets.target = ema::update(nets.target, &nets.critics.valid(), c.tau);
+                parts
+            }
+        };
+        Ok((nets, parts))
+    }
+
+    fn report(&self, ctx: &mut dyn TrainContext, state: &mut State, actor_loss: f64, parts: &[f64]) {
+        let c = self.c;
+        if state.step.is_multiple_of(c.report_every) || state.step == c.steps {
+            state.scalars = BTreeMap::from([
+                ("actor_loss".to_string(), actor_loss),
+                ("v_r_loss".to_string(), parts[0]),
+                ("q_r_loss".to_string(), parts[1]),
+                ("v_h_loss".to_string(), parts[2]),
+                ("q_h_loss".to_string(), parts[3]),
+            ]);
+            state
+                .scalars
+                .extend(state.curve.last().map(CurvePoint::scalars).unwrap_or_default());
+            ctx.report(&Progress {
+                phase: "train".into(),
+                step: state.step,
+                total: c.steps,
+                scalars: state.scalars.clone(),
+            });
+        }
+    }
+
+    /// The artifact (actor and critics, the serving block) and the job's result.
+    fn outcome(&self, nets: &Nets, state: &State) -> Result<TrainOutcome, TrainError> {
+        let (c, p, plain, returns) = (self.c, &self.p, &self.plain, &self.returns);
+        let (od, ad, n) = self.dims();
         let actor = checkpoint::module_bytes(&nets.actor.ema_net()?.valid())?;
         let (online, target) = nets.critic_modules()?;
         let critics = checkpoint::module_bytes(&target.valid())?;
         let values = checkpoint::module_bytes(&online.valid())?;
-        let feasible_on_data = feasible_on_data(&online.valid().v_h, &p.observations, od, &ctx.device());
+        let feasible_on_data = feasible_on_data(&online.valid().v_h, &p.observations, od, plain);
         let all: Vec<usize> = (0..n).collect();
-        let on_data = critic_values(&online.valid(), &target.valid(), &p, &all, &plain);
-        let mut cal = calibration::calibrate(&returns, &all, &on_data, "v_h", c.gamma);
+        let on_data = critic_values(&online.valid(), &target.valid(), p, &all, plain);
+        let mut cal = calibration::calibrate(returns, &all, &on_data, "v_h", c.gamma);
         cal.curve = state.curve.clone();
         cal.warn_if_uncalibrated("fisor");
         Ok(TrainOutcome {
