@@ -7,7 +7,7 @@ use serde_json::Value;
 
 use super::bc::Encoding;
 use super::fqi::argmax;
-use super::mlp_serving::{GaussianMode, MlpServing, Squash};
+use super::mlp_serving::{GaussianMode, GaussianSpec, MlpServing, Squash};
 use crate::algo::artifact::{self, ArtifactError};
 use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, component_log_densities};
 use crate::algo::nn::mlp::{Activation, Mlp};
@@ -23,23 +23,23 @@ pub struct BcRuntime {
     device: Device,
     net: Mlp,
     encoding: Encoding,
-    gaussian: Option<Gaussian>,
+    gaussian: Option<GaussianSpec>,
     /// A mixture actor's cost gate: η_g and Q̂_c(s, a) (`copo::episodes::fit_cost_gate`).
     cost_gate: Option<(f64, Mlp)>,
 }
 
-#[derive(Debug, Clone, Copy)]
-struct Gaussian {
-    stochastic: bool,
-    log_std_min: f32,
-    log_std_max: f32,
-    /// u → the box by clipping (a clipped-Gaussian actor) instead of tanh.
-    clip: bool,
-    /// Mixture components (1 = one Gaussian; see `copo::neural::actor_outputs` for the layout).
-    components: usize,
-}
+// What the runtime reads from the serving block's Gaussian head (the spec is the one type the
+// trainer writes and the runtime loads).
+impl GaussianSpec {
+    fn stochastic(&self) -> bool {
+        self.mode == GaussianMode::Stochastic
+    }
 
-impl Gaussian {
+    /// u → the box by clipping (a clipped-Gaussian actor) instead of tanh.
+    fn clip(&self) -> bool {
+        self.squash == Squash::Clip
+    }
+
     /// The (μ, raw log σ) the action is drawn from: the one Gaussian's, or a mixture's
     /// component — in deterministic mode the one whose mean the mixture makes most likely (the
     /// behaviour the data weights most at this state, where the mixture's mean would average
@@ -61,7 +61,7 @@ impl Gaussian {
             return (&v[..ad], &v[ad..2 * ad]);
         }
         let cost = |j: usize| costs.map_or(0.0, |c| c[j]);
-        let pick = if self.stochastic {
+        let pick = if self.stochastic() {
             use rand::RngExt;
             let logits: Vec<f64> = (0..k).map(|j| f64::from(v[j]) - cost(j)).collect();
             let top = logits.iter().fold(f64::NEG_INFINITY, |m, x| m.max(*x));
@@ -92,13 +92,7 @@ impl BcRuntime {
                     g.components
                 ));
             }
-            Some(g) => Some(Gaussian {
-                stochastic: g.mode == GaussianMode::Stochastic,
-                log_std_min: g.log_std_min,
-                log_std_max: g.log_std_max,
-                clip: g.squash == Squash::Clip,
-                components: g.components,
-            }),
+            g => g,
         };
         let encoding = spec.encoding;
         if gaussian.is_some() && !matches!(encoding.action_space, Space::Box { .. }) {
@@ -151,7 +145,7 @@ impl BcRuntime {
     /// Whether `act` samples (a stochastic Gaussian actor) rather than returning one action
     /// per observation.
     pub fn is_stochastic(&self) -> bool {
-        self.gaussian.is_some_and(|g| g.stochastic)
+        self.gaussian.is_some_and(|g| g.stochastic())
     }
 
     pub fn act(&self, obs: &[f32], g: &mut crate::rng::Rng) -> Vec<f32> {
@@ -173,14 +167,14 @@ impl BcRuntime {
                     xs.extend(
                         v[k + j * ad..k + (j + 1) * ad]
                             .iter()
-                            .map(|m| if gs.clip { m.clamp(-1.0, 1.0) } else { m.tanh() }),
+                            .map(|m| if gs.clip() { m.clamp(-1.0, 1.0) } else { m.tanh() }),
                     );
                 }
                 let qs = host(q.forward(tensor2(xs, [k, x.len() + ad], &self.device)));
                 qs.iter().map(|q| eta * f64::from(*q)).collect::<Vec<f64>>()
             });
             let (mu, raw) = gs.component(&v, ad, costs.as_deref(), g);
-            let eps = if gs.stochastic {
+            let eps = if gs.stochastic() {
                 crate::algo::nn::normal(ad, g)
             } else {
                 vec![0.0; ad]
@@ -191,7 +185,7 @@ impl BcRuntime {
                     mu[k] + log_std.exp() * eps[k]
                 })
                 .collect();
-            if gs.clip {
+            if gs.clip() {
                 return self.encoding.from_unit_box(&u);
             }
             out = tensor2(u, [1, ad], &self.device);
