@@ -1,11 +1,12 @@
 //! The service's records as protobuf messages: jobs with typed fields beside their JSON
 //! strings, JSON objects as `google.protobuf.Struct`, and the closed sets as enums.
 
+use serde::Deserialize;
 use serde_json::Value;
 
 use crate::algo::sdqc::gate::Branch;
 use crate::pb;
-use crate::service::jobs::{JobRecord, ProgressReport};
+use crate::service::jobs::{JobRecord, ProgressReport, STATES};
 
 pub(super) fn job_pb(j: &JobRecord, created: bool) -> pb::Job {
     pb::Job {
@@ -37,30 +38,21 @@ pub(super) fn job_pb(j: &JobRecord, created: bool) -> pb::Job {
     }
 }
 
-const STATES: [(&str, pb::JobState); 5] = [
-    ("queued", pb::JobState::Queued),
-    ("running", pb::JobState::Running),
-    ("succeeded", pb::JobState::Succeeded),
-    ("failed", pb::JobState::Failed),
-    ("cancelled", pb::JobState::Cancelled),
-];
-
+/// The enum of a stored state (`service::jobs::STATES`); unknown ones are unspecified.
 pub(super) fn job_state(state: &str) -> pb::JobState {
-    STATES
-        .iter()
-        .find(|(s, _)| *s == state)
-        .map_or(pb::JobState::Unspecified, |(_, e)| *e)
+    pb::JobState::from_str_name(&format!("JOB_STATE_{}", state.to_ascii_uppercase()))
+        .unwrap_or(pb::JobState::Unspecified)
 }
 
 /// The state filter a `ListJobsRequest.job_state` asks for (None: any state).
 pub(super) fn state_filter(code: i32) -> Option<&'static str> {
     let code = pb::JobState::try_from(code).ok()?;
-    STATES.iter().find(|(_, e)| *e == code).map(|(s, _)| *s)
+    STATES.iter().copied().find(|s| job_state(s) == code)
 }
 
 /// The stored progress as a typed message; None when it does not have the report's shape.
 fn progress_pb(v: &Value) -> Option<pb::JobProgress> {
-    let p: ProgressReport = serde_json::from_value(v.clone()).ok()?;
+    let p = ProgressReport::deserialize(v).ok()?;
     Some(pb::JobProgress {
         phase: p.phase,
         step: p.step,
@@ -131,7 +123,15 @@ mod tests {
 
     #[test]
     fn states_round_trip_and_unknown_ones_are_unspecified() {
-        for (s, e) in STATES {
+        let expected = [
+            ("queued", pb::JobState::Queued),
+            ("running", pb::JobState::Running),
+            ("succeeded", pb::JobState::Succeeded),
+            ("failed", pb::JobState::Failed),
+            ("cancelled", pb::JobState::Cancelled),
+        ];
+        assert_eq!(expected.map(|(s, _)| s), STATES);
+        for (s, e) in expected {
             assert_eq!(job_state(s), e);
             assert_eq!(state_filter(e.into()), Some(s));
         }

@@ -51,6 +51,8 @@ struct Run<'a> {
     plain: Device,
     dev: Device,
     schedule: VpSchedule,
+    /// The fast critics' hyperparameters.
+    hyper: Hyper,
     /// The behaviour's Monte-Carlo returns (the critics' calibration).
     returns: BehaviourReturns,
 }
@@ -213,6 +215,14 @@ impl Trainer for Fisor {
             dev: plain.clone().autodiff(),
             plain,
             schedule: VpSchedule::new(c.diffusion_steps),
+            hyper: Hyper {
+                gamma: c.gamma,
+                expectile: c.expectile,
+                cost_expectile: c.cost_expectile,
+                cost_ensemble: c.cost_ensemble,
+                lr: c.lr,
+                tau: c.tau,
+            },
             returns: BehaviourReturns::new(d, &p.h, &p.rewards, &p.masks, c.gamma),
             p,
         };
@@ -271,15 +281,6 @@ impl Run<'_> {
         (self.p.obs_dim, self.p.act_dim, self.p.len())
     }
 
-    fn critic_shape(&self) -> ((usize, usize, usize, usize), bool) {
-        let c = self.c;
-        let (od, ad, _) = self.dims();
-        (
-            (od, ad, c.critic_hidden, c.critic_layers),
-            c.critic_activation == Activation::Mish,
-        )
-    }
-
     /// Every network, initialised in a fixed order from the job's generator.
     fn build(&self, g: &mut Rng) -> Result<Nets, TrainError> {
         let (c, dev) = (self.c, &self.dev);
@@ -303,7 +304,10 @@ impl Run<'_> {
     }
 
     fn fast_critics(&self, nets: &Nets) -> Result<FastCritics, TrainError> {
-        let (shape, mish) = self.critic_shape();
+        let c = self.c;
+        let (od, ad, _) = self.dims();
+        let shape = (od, ad, c.critic_hidden, c.critic_layers);
+        let mish = c.critic_activation == Activation::Mish;
         FastCritics::new(&nets.critics.valid(), &nets.target, shape, mish).map_err(compute)
     }
 
@@ -405,14 +409,6 @@ impl Run<'_> {
     ) -> Result<(Nets, [f64; 4]), TrainError> {
         let (c, p, dev, plain) = (self.c, &self.p, &self.dev, &self.plain);
         let (od, ad, n) = self.dims();
-        let hyper = Hyper {
-            gamma: c.gamma,
-            expectile: c.expectile,
-            cost_expectile: c.cost_expectile,
-            cost_ensemble: c.cost_ensemble,
-            lr: c.lr,
-            tau: c.tau,
-        };
         let idx: Vec<usize> = (0..c.critic_batch).map(|_| state.rng.random_range(0..n)).collect();
         let parts = match &mut nets.fast {
             Some(f) => {
@@ -432,7 +428,7 @@ impl Run<'_> {
                     h,
                     mask,
                 };
-                f.step(&b, &hyper)
+                f.step(&b, &self.hyper)
             }
             None => {
                 let (loss, parts) =

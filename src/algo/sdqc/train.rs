@@ -316,7 +316,6 @@ impl Trainer for Sdqc {
         let plain = ctx.device();
         let run = Run {
             sdqc: self,
-            c,
             dev: plain.clone().autodiff(),
             plain,
             enc: c.phase2.encoder.shape(p.obs_dim),
@@ -354,7 +353,6 @@ impl Trainer for Sdqc {
 /// One training run's fixed inputs, shared by its phase functions.
 struct Run<'a> {
     sdqc: &'a Sdqc,
-    c: &'a SdqcConfig,
     p: Prepared,
     /// The plain compute device (no-grad forwards) and its autodiff twin (training).
     plain: Device,
@@ -393,13 +391,17 @@ struct Phase3Summary {
 }
 
 impl Run<'_> {
+    fn c(&self) -> &SdqcConfig {
+        &self.sdqc.config
+    }
+
     fn dims(&self) -> (usize, usize, usize) {
         (self.p.obs_dim, self.p.act_dim, self.p.len())
     }
 
     /// Every network, initialised in a fixed order from the job's generator.
     fn build(&self, g: &mut Rng) -> Result<Nets, TrainError> {
-        let (c, enc, dev) = (self.c, &self.enc, &self.dev);
+        let (c, enc, dev) = (self.c(), &self.enc, &self.dev);
         let (od, ad, _) = self.dims();
         let eng = c.train_engine;
         let bc = EpsLearner::new(
@@ -448,7 +450,7 @@ impl Run<'_> {
         state: &mut State,
         bufs: &mut Buffers,
     ) -> Result<(), TrainError> {
-        let (c, p, vp, dev) = (self.c, &self.p, &self.vp, &self.dev);
+        let (c, p, vp, dev) = (self.c(), &self.p, &self.vp, &self.dev);
         let (od, ad, n) = self.dims();
         let mut bc_masks = HostMasks::default();
         while state.phase == 1 && state.step < c.phase1.steps {
@@ -492,7 +494,7 @@ impl Run<'_> {
         nets: &mut Nets,
         state: &mut State,
     ) -> Result<(), TrainError> {
-        let (c, p, vp, plain) = (self.c, &self.p, &self.vp, &self.plain);
+        let (c, p, vp, plain) = (self.c(), &self.p, &self.vp, &self.plain);
         let (od, ad, n) = self.dims();
         let (eng, k) = (c.train_engine, c.phase1.behaviour_actions);
         if state.phase == 1 {
@@ -554,7 +556,7 @@ impl Run<'_> {
     }
 
     fn critic_hyper(&self) -> Hyper {
-        let (c, p2) = (self.c, &self.c.phase2);
+        let (c, p2) = (self.c(), &self.c().phase2);
         Hyper {
             gamma: c.gamma,
             expectile: c.expectile,
@@ -578,7 +580,7 @@ impl Run<'_> {
         state: &mut State,
         bufs: &mut Buffers,
     ) -> Result<Nets, TrainError> {
-        let (c, p, enc, dev, plain) = (self.c, &self.p, &self.enc, &self.dev, &self.plain);
+        let (c, p, enc, dev, plain) = (self.c(), &self.p, &self.enc, &self.dev, &self.plain);
         let (od, ad, n) = self.dims();
         let k = c.phase1.behaviour_actions;
         let returns = &self.returns;
@@ -673,7 +675,7 @@ impl Run<'_> {
     /// The frozen phase-2 values of every dataset state and the policies' conditioning
     /// (standardized when configured): what phase 3 gathers its minibatches from.
     fn frozen_inputs(&self, nets: &Nets) -> FrozenInputs {
-        let (c, p, plain) = (self.c, &self.p, &self.plain);
+        let (c, p, plain) = (self.c(), &self.p, &self.plain);
         let (od, _, n) = self.dims();
         let p3 = &c.phase3;
         // The phase-2 networks are frozen now: plain-device copies for no-grad forwards.
@@ -713,7 +715,7 @@ impl Run<'_> {
         state: &mut State,
         bufs: &mut Buffers,
     ) -> Result<Phase3Summary, TrainError> {
-        let (c, p, sched, dev) = (self.c, &self.p, &self.sched, &self.dev);
+        let (c, p, sched, dev) = (self.c(), &self.p, &self.sched, &self.dev);
         let (od, ad, n) = self.dims();
         let (eng, zd) = (c.train_engine, self.enc.z_dim);
         let p3 = &c.phase3;
@@ -810,7 +812,7 @@ impl Run<'_> {
 
     /// The artifact (networks and serving block) and the job's result.
     fn outcome(&self, nets: &Nets, state: &State, fitted: Phase3Summary) -> Result<TrainOutcome, TrainError> {
-        let (c, p, enc, plain, returns) = (self.c, &self.p, self.enc, &self.plain, &self.returns);
+        let (c, p, enc, plain, returns) = (self.c(), &self.p, self.enc, &self.plain, &self.returns);
         let (od, ad, n) = self.dims();
         let (gamma, k) = (c.gamma, c.phase1.behaviour_actions);
         let Phase3Summary {
