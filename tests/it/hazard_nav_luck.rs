@@ -6,8 +6,8 @@
 
 use crate::common::generated;
 use warden::algo::copo::episodes::tilt;
-use warden::algo::copo::neural::correlation;
 use warden::algo::copo::tabular::Distance;
+use warden::algo::stats::correlation;
 use warden::env::behavior::{BehaviorSpec, EpisodeBehavior, policy_for};
 use warden::env::eval::rollout;
 use warden::env::{Params, make};

@@ -9,7 +9,7 @@ use super::bc::Encoding;
 use super::fqi::argmax;
 use super::mlp_serving::{GaussianMode, GaussianSpec, MlpServing, Squash};
 use crate::algo::artifact::{self, ArtifactError};
-use crate::algo::copo::neural::{MAX_COMPONENTS, actor_outputs, component_log_densities};
+use crate::algo::nn::gaussian_actor::{MAX_COMPONENTS, actor_outputs, component_log_densities};
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::{host, tensor2};
 use crate::dataset::Space;

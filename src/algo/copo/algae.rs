@@ -24,10 +24,11 @@ use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use super::neural::{Batch, Prepared, cadence, draw, sample};
+use super::prepared::{Batch, Prepared, cadence, draw};
 use crate::algo::config::{Preset, check_range};
 use crate::algo::nn::ema;
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
+use crate::algo::nn::gaussian_actor::sample;
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::{Stop, TrainContext, TrainError, checkpoint};
 use crate::rng::{Rng, rng};

@@ -37,15 +37,14 @@ use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::neural::{
-    ActorDistribution, NeuralConfig, Objective, Outcome, Prepared, actor_artifact, actor_outputs, cadence, compute,
-    fit_loss, heads, mass_figures, sample,
-};
+use super::neural::{ActorDistribution, NeuralConfig, Objective, Outcome, actor_artifact, compute, fit_loss};
+use super::prepared::{Prepared, cadence, mass_figures};
 use super::tabular::Distance;
 use crate::algo::baselines::mlp_serving::CostGateSpec;
 use crate::algo::checkpoint;
 use crate::algo::config::deep_merge;
 use crate::algo::nn::fasttrain::learner::load_burn_optimizer;
+use crate::algo::nn::gaussian_actor::{actor_outputs, heads, sample};
 use crate::algo::nn::mlp::{Activation, Mlp};
 use crate::algo::nn::{normal, tensor2};
 use crate::algo::{Stop, TrainContext, TrainError};
@@ -235,9 +234,9 @@ pub(super) fn cost_credit(p: &Prepared, gamma: f64, eta: f64) -> (Vec<f64>, f64)
 
 /// Ĉ_t per transition (see `cost_credit`).
 fn cost_ahead(p: &Prepared, gamma: f64) -> Vec<f64> {
-    let g = super::neural::cost_to_go(p, gamma);
+    let g = super::prepared::cost_to_go(p, gamma);
     // Discount mass of the same windows.
-    let span = super::neural::discounted_to_go(p, gamma, |_| 1.0);
+    let span = super::prepared::discounted_to_go(p, gamma, |_| 1.0);
     // In units of the data's mean cost per step, so one η means the same on data whose costs
     // differ in scale (no costs at all: no credit).
     let mean = p.c.iter().map(|c| f64::from(*c)).sum::<f64>() / p.c.len().max(1) as f64;
@@ -527,7 +526,7 @@ mod tests {
                 _ => 0.0,
             };
         }
-        let p = super::super::neural::prepare(&d).unwrap();
+        let p = super::super::prepared::prepare(&d).unwrap();
         let (gamma, eta) = (0.5, 2.0);
         let (f, low) = cost_credit(&p, gamma, eta);
         // Ĉ is counted in the data's mean cost per step: 2 costs over 12 steps.

@@ -10,6 +10,8 @@ pub mod episodes;
 pub mod exact;
 pub mod metric;
 pub mod neural;
+pub mod neural_config;
+pub mod prepared;
 pub mod ratio;
 pub mod served;
 pub mod serving;

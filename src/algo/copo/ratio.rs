@@ -7,8 +7,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use super::dualdice::neural::{Estimator, Learner, Settings, Transition};
-use super::neural::{Prepared, cadence, sample};
+use super::prepared::{Prepared, cadence};
 use crate::algo::config::{ConfigError, Preset, check_range};
+use crate::algo::nn::gaussian_actor::sample;
 use crate::algo::nn::mlp::Mlp;
 use crate::algo::nn::{host, normal, tensor2};
 use crate::algo::{Stop, TrainContext, TrainError};

@@ -24,7 +24,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use super::neural::Prepared;
+use super::prepared::Prepared;
 use crate::algo::baselines::mlp_policy::BcRuntime;
 use crate::algo::config::{Preset, check_range};
 use crate::algo::nn::fasttrain::adam::Adam;
@@ -413,19 +413,30 @@ impl Time {
 }
 
 /// FQE of the actor in `artifact` on the job's dataset: the block `result.served_policy`.
+/// How an estimate is made: its own keys, the actor's (width, depth) for its network, and the
+/// bound's confidence level.
+pub struct Settings<'a> {
+    pub config: &'a ServedEstimateConfig,
+    pub net: (usize, usize),
+    pub confidence: f64,
+}
+
 pub(super) fn estimate(
     artifact: &Artifact,
     d: &Dataset,
     p: &Prepared,
-    c: &super::neural::NeuralConfig,
-    confidence: f64,
+    settings: Settings<'_>,
     seed: u64,
     ctx: &mut dyn TrainContext,
 ) -> Result<Estimate, TrainError> {
     let plain = burn::tensor::Device::flex();
     let actor = BcRuntime::from_serving(&artifact.serving, &artifact.files, &plain)
         .map_err(|e| TrainError::Compute(format!("the served actor could not be loaded for its estimate: {e}")))?;
-    let e = &c.served_estimate;
+    let Settings {
+        config: e,
+        net,
+        confidence,
+    } = settings;
     let time = Time::of(d);
     let inputs = served_inputs(&actor, d, p, &time, e.samples, derive(seed ^ STREAM, u64::MAX));
     let mask: Vec<f32> = (0..d.len())
@@ -440,16 +451,7 @@ pub(super) fn estimate(
         mask: &mask,
         horizon: time.horizon as f32,
     };
-    let mut est = fit(
-        &inputs,
-        &rewards,
-        &episodes_of(p),
-        e,
-        (c.hidden, c.layers),
-        confidence,
-        seed,
-        ctx,
-    )?;
+    let mut est = fit(&inputs, &rewards, &episodes_of(p), e, net, confidence, seed, ctx)?;
     // The reward head was fitted on r ÷ max|r|.
     est.reward_estimate *= p.r_scale;
     for r in &mut est.replicates {

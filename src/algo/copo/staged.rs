@@ -10,7 +10,8 @@
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use super::neural::{self, Objective, Outcome, Prepared};
+use super::neural::{self, Objective, Outcome, Projection};
+use super::prepared::Prepared;
 use super::{algae, ratio};
 use crate::algo::checkpoint;
 use crate::algo::nn::mlp::{Activation, Mlp};
@@ -108,6 +109,23 @@ fn policy_shell(c: &algae::AlgaeConfig, p: &Prepared, dev: &burn::tensor::Device
     Mlp::new(p.od, c.hidden, c.layers, 2 * p.ad, Activation::Relu, &mut rng(0), dev)
 }
 
+/// Stage C on `p` (w_R from `p.w_r`, ≡ 1 when absent): the paper's dual, or the episode
+/// projection of `episode-bc`.
+pub(super) fn project(
+    c: &neural::NeuralConfig,
+    o: &Objective,
+    seed: u64,
+    policy_stochastic: bool,
+    budget_source: &str,
+    p: &Prepared,
+    ctx: &mut dyn TrainContext,
+) -> Result<Outcome, TrainError> {
+    match c.projection {
+        Projection::Dual => neural::train(c, o, seed, policy_stochastic, budget_source, p, ctx),
+        Projection::Episodes => super::episodes::train(c, o, seed, policy_stochastic, budget_source, p, ctx),
+    }
+}
+
 /// Runs stages A–C on `p` (whose `w_r` this fills) and returns stage C's outcome with the
 /// earlier stages' summaries in its result.
 pub(super) fn run(
@@ -190,7 +208,7 @@ pub(super) fn run(
         resume: take(Stage::Projection, &mut inner),
         outer: ctx,
     };
-    let mut out = neural::train(c, o, seed, policy_stochastic, budget_source, p, &mut sc)?;
+    let mut out = project(c, o, seed, policy_stochastic, budget_source, p, &mut sc)?;
     for (k, v) in &carry.summaries {
         out.result[k.as_str()] = v.clone();
     }

@@ -622,16 +622,27 @@ impl Copo {
             confidence: c.confidence,
         };
         let stochastic = c.policy_mode == PolicyMode::Stochastic;
-        let mut p = neural::prepare(d)?;
+        let mut p = super::prepared::prepare(d)?;
         let out = if c.reward_optimal_data {
-            neural::train(&c.neural, &objective, self.seed, stochastic, budget.source, &p, ctx)?
+            super::staged::project(&c.neural, &objective, self.seed, stochastic, budget.source, &p, ctx)?
         } else {
             super::staged::run(&c.neural, &objective, self.seed, stochastic, budget.source, &mut p, ctx)?
         };
         let mut result = out.result;
         // Feasibility is the served actor's, by FQE on the same data: d* is what the dual
         // projected, not what the extracted actor does.
-        let served = super::served::estimate(&out.artifact, d, &p, &c.neural, c.confidence, self.seed, ctx)?;
+        let served = super::served::estimate(
+            &out.artifact,
+            d,
+            &p,
+            super::served::Settings {
+                config: &c.neural.served_estimate,
+                net: (c.neural.hidden, c.neural.layers),
+                confidence: c.confidence,
+            },
+            self.seed,
+            ctx,
+        )?;
         result["served_policy"] = served.to_json();
         let allowed = c.cost_allowed(budget.beta);
         let feasible = served.cost_upper_bound <= allowed;

@@ -8,6 +8,7 @@ pub mod encoder;
 pub mod fasttrain;
 pub mod fourier;
 pub mod frozen;
+pub mod gaussian_actor;
 pub mod mlp;
 pub mod probe;
 pub mod resnet;
