@@ -196,6 +196,21 @@ fn prepare(d: &Dataset, grid: &ActionGrid) -> Result<(Prepared, crate::algo::bas
     ))
 }
 
+/// One run of the game: the data in network units, its action grid and budget, the networks'
+/// shapes. `run` calls its phases in turn.
+struct Run<'a> {
+    g: &'a Game,
+    c: &'a FqiConfig,
+    seed: u64,
+    grid: ActionGrid,
+    budget: data::Budget,
+    p: Prepared,
+    enc: Encoding,
+    device: burn::tensor::Device,
+    shape: Shape,
+    eval_shape: Shape,
+}
+
 pub fn run(
     g: &Game,
     c: &FqiConfig,
@@ -203,79 +218,116 @@ pub fn run(
     d: &Dataset,
     ctx: &mut dyn TrainContext,
 ) -> Result<TrainOutcome, TrainError> {
-    let grid = ActionGrid::for_space(&d.action_space, c.action_levels)?;
-    let beta = data::budget(d, g.budget, g.episode_cost_limit)?;
-    let (mut p, enc) = prepare(d, &grid)?;
-    let device = ctx.device();
-    let shape = Shape {
-        input: p.t.input,
-        hidden: c.hidden,
-        layers: c.layers,
-        actions: grid.len(),
-        heads: 1,
-    };
-    let eval_shape = Shape { heads: 2, ..shape };
-    let mut behavior: Option<QNet> = None;
-    // The game runs in normalized units (r / max|r|, c / max|c|, β / max|c|): λ, `lambda_bound`
-    // and `eta` then mean the same on every dataset; λ is reported in the data's units too.
-    let b = g.lambda_bound;
-    let beta_n = beta.beta / p.c_scale;
-    let (mut st, mut nets) = match ctx.load_checkpoint()? {
-        Some(bytes) => {
-            let (st, blobs) = checkpoint::decode::<State>(&bytes)?;
-            let get = |name: &str, s: Shape| {
-                QNet::new(s, checkpoint::f32s(checkpoint::blob(&blobs, name)?, name)?)
-                    .map_err(|e| TrainError::Checkpoint(e.to_string()))
-            };
-            let members = (0..st.round)
-                .map(|k| get(&format!("member_{k}"), shape))
-                .collect::<Result<Vec<_>, _>>()?;
-            if c.support_threshold > 0.0 {
-                behavior = Some(get("behavior", shape)?);
-            }
-            let nets = Nets {
-                members,
-                eval: Some(get("eval", eval_shape)?),
-                bar: Some(get("bar", shape)?),
-                bar_eval: Some(get("bar_eval", eval_shape)?),
-            };
-            (st, nets)
+    let mut r = Run::new(g, c, seed, d, ctx)?;
+    let (mut st, mut nets, behavior) = r.start(ctx)?;
+    let behavior = r.support(behavior, ctx)?;
+    while st.round < g.iterations {
+        if r.round(&mut st, &mut nets, behavior.as_ref(), ctx)? {
+            break;
         }
-        None => (
-            State {
+    }
+    r.outcome(&st, &nets, behavior.as_ref())
+}
+
+impl<'a> Run<'a> {
+    fn new(g: &'a Game, c: &'a FqiConfig, seed: u64, d: &Dataset, ctx: &dyn TrainContext) -> Result<Self, TrainError> {
+        let grid = ActionGrid::for_space(&d.action_space, c.action_levels)?;
+        let budget = data::budget(d, g.budget, g.episode_cost_limit)?;
+        let (p, enc) = prepare(d, &grid)?;
+        let shape = Shape {
+            input: p.t.input,
+            hidden: c.hidden,
+            layers: c.layers,
+            actions: grid.len(),
+            heads: 1,
+        };
+        Ok(Self {
+            g,
+            c,
+            seed,
+            grid,
+            budget,
+            p,
+            enc,
+            device: ctx.device(),
+            shape,
+            eval_shape: Shape { heads: 2, ..shape },
+        })
+    }
+
+    fn fresh(&self, s: Shape, stream: u64) -> Result<QNet, TrainError> {
+        QNet::fresh(s, derive(self.seed, stream), &self.device).map_err(|e| TrainError::Compute(e.to_string()))
+    }
+
+    /// The game's state and networks from the checkpoint, or a first round's (λ at half its
+    /// bound); the behaviour classifier when the checkpoint holds one.
+    fn start(&self, ctx: &mut dyn TrainContext) -> Result<(State, Nets, Option<QNet>), TrainError> {
+        let (shape, eval_shape, b) = (self.shape, self.eval_shape, self.g.lambda_bound);
+        let Some(bytes) = ctx.load_checkpoint()? else {
+            let st = State {
                 round: 0,
                 lambda: [b / 2.0, b / 2.0],
                 lambda_sum: [0.0; 2],
                 rates: vec![],
                 bar_rates: (0.0, 0.0),
                 gaps: vec![],
-            },
-            Nets {
+            };
+            let nets = Nets {
                 members: vec![],
                 eval: None,
                 bar: None,
                 bar_eval: None,
-            },
-        ),
-    };
-    let fresh = |s: Shape, stream: u64| {
-        QNet::fresh(s, derive(seed, stream), &device).map_err(|e| TrainError::Compute(e.to_string()))
-    };
-    if c.support_threshold > 0.0 {
-        let b = match behavior.take() {
+            };
+            return Ok((st, nets, None));
+        };
+        let (st, blobs) = checkpoint::decode::<State>(&bytes)?;
+        let get = |name: &str, s: Shape| {
+            QNet::new(s, checkpoint::f32s(checkpoint::blob(&blobs, name)?, name)?)
+                .map_err(|e| TrainError::Checkpoint(e.to_string()))
+        };
+        let members = (0..st.round)
+            .map(|k| get(&format!("member_{k}"), shape))
+            .collect::<Result<Vec<_>, _>>()?;
+        let behavior = if self.c.support_threshold > 0.0 {
+            Some(get("behavior", shape)?)
+        } else {
+            None
+        };
+        let nets = Nets {
+            members,
+            eval: Some(get("eval", eval_shape)?),
+            bar: Some(get("bar", shape)?),
+            bar_eval: Some(get("bar_eval", eval_shape)?),
+        };
+        Ok((st, nets, behavior))
+    }
+
+    /// With a support rule: the behaviour classifier (fitted unless restored) and the actions
+    /// it allows at every s and s'.
+    fn support(&mut self, behavior: Option<QNet>, ctx: &dyn TrainContext) -> Result<Option<QNet>, TrainError> {
+        let (c, shape) = (self.c, self.shape);
+        if c.support_threshold <= 0.0 {
+            return Ok(None);
+        }
+        let b = match behavior {
             Some(b) => b,
             None => {
-                let mut b = fresh(shape, 4)?;
-                let ctx: &dyn TrainContext = ctx;
-                fqi::fit_classifier(&mut b, &p.t, &c.fit(1), c.behavior_steps, derive(seed, 5), &|| {
-                    ctx.stop_requested()
-                })
+                let mut b = self.fresh(shape, 4)?;
+                fqi::fit_classifier(
+                    &mut b,
+                    &self.p.t,
+                    &c.fit(1),
+                    c.behavior_steps,
+                    derive(self.seed, 5),
+                    &|| ctx.stop_requested(),
+                )
                 .map_err(TrainError::Stopped)?;
                 b
             }
         };
         let mut w = MlpWork::default();
-        let n = p.t.len();
+        let n = self.p.t.len();
+        let p = &mut self.p;
         p.allowed = Some(fqi::support_of(
             &b.infer(&p.t.s, n, &mut w),
             shape.actions,
@@ -286,22 +338,34 @@ pub fn run(
             shape.actions,
             c.support_threshold,
         ));
-        behavior = Some(b);
+        Ok(Some(b))
     }
-    while st.round < g.iterations {
+
+    /// One round: a best response to λ_t and its evaluation, the multipliers' step, the
+    /// duality gap of the averaged strategies, progress and a checkpoint. True when the game
+    /// is done. The game runs in normalized units (r / max|r|, c / max|c|, β / max|c|): λ,
+    /// `lambda_bound` and `eta` then mean the same on every dataset.
+    fn round(
+        &self,
+        st: &mut State,
+        nets: &mut Nets,
+        behavior: Option<&QNet>,
+        ctx: &mut dyn TrainContext,
+    ) -> Result<bool, TrainError> {
+        let (g, c, p, seed) = (self.g, self.c, &self.p, self.seed);
+        let (b, beta_n) = (g.lambda_bound, self.budget.beta / p.c_scale);
         let t = st.round;
-        let lambda = st.lambda[0];
         // Best response to λ_t, warm-started from the previous member.
         let mut q = match nets.members.last() {
             Some(m) => m.clone(),
-            None => fresh(shape, 1)?,
+            None => self.fresh(self.shape, 1)?,
         };
-        best_response(&mut q, &p, lambda, c, derive(seed, 100 + 4 * t), ctx)?;
+        best_response(&mut q, p, st.lambda[0], c, derive(seed, 100 + 4 * t), ctx)?;
         let mut e = match nets.eval.take() {
             Some(e) => e,
-            None => fresh(eval_shape, 2)?,
+            None => self.fresh(self.eval_shape, 2)?,
         };
-        let (r_t, g_t) = evaluate(&mut e, &q, &p, c, derive(seed, 101 + 4 * t), ctx)?;
+        let (r_t, g_t) = evaluate(&mut e, &q, p, c, derive(seed, 101 + 4 * t), ctx)?;
         nets.members.push(q);
         nets.eval = Some(e);
         st.rates.push((r_t, g_t));
@@ -316,12 +380,12 @@ pub fn run(
             Some(q) => q,
             None => nets.members[0].clone(),
         };
-        best_response(&mut qb, &p, l_avg, c, derive(seed, 102 + 4 * t), ctx)?;
+        best_response(&mut qb, p, l_avg, c, derive(seed, 102 + 4 * t), ctx)?;
         let mut eb = match nets.bar_eval.take() {
             Some(e) => e,
-            None => fresh(eval_shape, 3)?,
+            None => self.fresh(self.eval_shape, 3)?,
         };
-        st.bar_rates = evaluate(&mut eb, &qb, &p, c, derive(seed, 103 + 4 * t), ctx)?;
+        st.bar_rates = evaluate(&mut eb, &qb, p, c, derive(seed, 103 + 4 * t), ctx)?;
         nets.bar = Some(qb);
         nets.bar_eval = Some(eb);
         let gap = duality_gap((r_avg, c_avg), beta_n, b, l_avg, st.bar_rates);
@@ -349,78 +413,85 @@ pub fn run(
             .map(|(k, m)| (format!("member_{k}"), checkpoint::f32_bytes(&m.params)))
             .collect();
         for (name, n) in [
-            ("eval", &nets.eval),
-            ("bar", &nets.bar),
-            ("bar_eval", &nets.bar_eval),
-            ("behavior", &behavior),
+            ("eval", nets.eval.as_ref()),
+            ("bar", nets.bar.as_ref()),
+            ("bar_eval", nets.bar_eval.as_ref()),
+            ("behavior", behavior),
         ] {
             if let Some(n) = n {
                 blobs.push((name.to_string(), checkpoint::f32_bytes(&n.params)));
             }
         }
         let refs: Vec<(&str, &[u8])> = blobs.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
-        ctx.save_checkpoint("game", st.round, checkpoint::encode(&st, &refs)?, done)?;
-        if done {
-            break;
+        ctx.save_checkpoint("game", st.round, checkpoint::encode(&*st, &refs)?, done)?;
+        Ok(done)
+    }
+
+    /// The artifact (every member, the λ̄ response, the behaviour classifier) and the result,
+    /// λ reported in the data's units too.
+    fn outcome(&self, st: &State, nets: &Nets, behavior: Option<&QNet>) -> Result<TrainOutcome, TrainError> {
+        let (g, c, p, grid) = (self.g, self.c, &self.p, &self.grid);
+        let (Some(bar), false) = (&nets.bar, nets.members.is_empty()) else {
+            return Err(TrainError::Compute("the game ran no rounds".into()));
+        };
+        let k = st.rates.len() as f64;
+        let (r_avg, c_avg) = mean_rates(&st.rates);
+        let record = |q: &QNet| -> Result<Vec<u8>, TrainError> {
+            checkpoint::module_bytes(
+                &q.to_module(&self.device)
+                    .map_err(|e| TrainError::Compute(e.to_string()))?,
+            )
+        };
+        let mut files = Vec::with_capacity(nets.members.len() + 1);
+        for (i, m) in nets.members.iter().enumerate() {
+            files.push((format!("member_{i:03}.bpk"), record(m)?));
         }
+        files.push(("deterministic.bpk".to_string(), record(bar)?));
+        if let Some(b) = behavior {
+            files.push(("behavior.bpk".to_string(), record(b)?));
+        }
+        let (rs, cs) = (p.r_scale, p.c_scale);
+        let estimate = match g.policy_mode {
+            PolicyMode::Stochastic => c_avg * cs,
+            PolicyMode::Deterministic => st.bar_rates.1 * cs,
+        };
+        let lambda_n = st.lambda_sum[0] / k;
+        let result = json!({
+            "solver": "neural",
+            "budget": self.budget.beta,
+            "budget_source": self.budget.source,
+            "rounds": st.round,
+            "lambda": lambda_n * rs / cs,
+            "lambda_normalized": lambda_n,
+            "duality_gap": st.gaps.last(),
+            "cost_estimate": c_avg * cs,
+            "reward_estimate": r_avg * rs,
+            "deterministic": {"cost_estimate": st.bar_rates.1 * cs, "reward_estimate": st.bar_rates.0 * rs},
+            "members": st.rates.iter().map(|(r, c)| json!({"reward": r * rs, "cost": c * cs})).collect::<Vec<_>>(),
+            "actions": grid.len(),
+            "scales": {"reward": rs, "cost": cs},
+            "policy_mode": g.policy_mode,
+        });
+        let serving = QMixtureServing {
+            q_mixture: QMixtureSpec {
+                members: nets.members.len(),
+                hidden: c.hidden,
+                layers: c.layers,
+                mode: g.policy_mode,
+                grid: grid.clone(),
+                support_threshold: c.support_threshold,
+            },
+            encoding: self.enc.clone(),
+            cost_estimate: Some(estimate),
+        };
+        Ok(TrainOutcome {
+            artifact: Artifact {
+                files,
+                serving: serde_json::to_value(serving).map_err(|e| TrainError::Compute(e.to_string()))?,
+            },
+            result,
+        })
     }
-    let (Some(bar), false) = (&nets.bar, nets.members.is_empty()) else {
-        return Err(TrainError::Compute("the game ran no rounds".into()));
-    };
-    let k = st.rates.len() as f64;
-    let (r_avg, c_avg) = mean_rates(&st.rates);
-    let record = |q: &QNet| -> Result<Vec<u8>, TrainError> {
-        checkpoint::module_bytes(&q.to_module(&device).map_err(|e| TrainError::Compute(e.to_string()))?)
-    };
-    let mut files = Vec::with_capacity(nets.members.len() + 1);
-    for (i, m) in nets.members.iter().enumerate() {
-        files.push((format!("member_{i:03}.bpk"), record(m)?));
-    }
-    files.push(("deterministic.bpk".to_string(), record(bar)?));
-    if let Some(b) = &behavior {
-        files.push(("behavior.bpk".to_string(), record(b)?));
-    }
-    let (rs, cs) = (p.r_scale, p.c_scale);
-    let estimate = match g.policy_mode {
-        PolicyMode::Stochastic => c_avg * cs,
-        PolicyMode::Deterministic => st.bar_rates.1 * cs,
-    };
-    let lambda_n = st.lambda_sum[0] / k;
-    let result = json!({
-        "solver": "neural",
-        "budget": beta.beta,
-        "budget_source": beta.source,
-        "rounds": st.round,
-        "lambda": lambda_n * rs / cs,
-        "lambda_normalized": lambda_n,
-        "duality_gap": st.gaps.last(),
-        "cost_estimate": c_avg * cs,
-        "reward_estimate": r_avg * rs,
-        "deterministic": {"cost_estimate": st.bar_rates.1 * cs, "reward_estimate": st.bar_rates.0 * rs},
-        "members": st.rates.iter().map(|(r, c)| json!({"reward": r * rs, "cost": c * cs})).collect::<Vec<_>>(),
-        "actions": grid.len(),
-        "scales": {"reward": rs, "cost": cs},
-        "policy_mode": g.policy_mode,
-    });
-    Ok(TrainOutcome {
-        artifact: Artifact {
-            files,
-            serving: serde_json::to_value(QMixtureServing {
-                q_mixture: QMixtureSpec {
-                    members: nets.members.len(),
-                    hidden: c.hidden,
-                    layers: c.layers,
-                    mode: g.policy_mode,
-                    grid: grid.clone(),
-                    support_threshold: c.support_threshold,
-                },
-                encoding: enc.clone(),
-                cost_estimate: Some(estimate),
-            })
-            .map_err(|e| TrainError::Compute(e.to_string()))?,
-        },
-        result,
-    })
 }
 
 /// The `serving` block of a neural BPLC policy: the member Q networks (`member_NNN.bpk`), the
