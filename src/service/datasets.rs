@@ -108,6 +108,41 @@ impl DatasetRecord {
     }
 }
 
+/// An upload on disk: the scratch file, its SHA-256 and size.
+struct Received {
+    tmp: tempfile::NamedTempFile,
+    sha256: String,
+    size: u64,
+}
+
+impl DatasetRecord {
+    /// A new record for an upload and what its decoding found.
+    fn new(id: String, name: &str, received: &Received, inspection: Inspection) -> Self {
+        DatasetRecord {
+            id,
+            name: name.to_string(),
+            sha256: received.sha256.clone(),
+            content_hash: inspection.content_hash,
+            size_bytes: received.size,
+            transitions: inspection.transitions,
+            episodes: inspection.episodes,
+            observation_space: inspection.observation_space,
+            action_space: inspection.action_space,
+            episode_return: inspection.episode_return,
+            episode_cost: inspection.episode_cost,
+            episode_length: inspection.episode_length,
+            cost_threshold: inspection.cost_threshold,
+            over_threshold_fraction: inspection.over_threshold_fraction,
+            reward_min: inspection.reward_min,
+            reward_max: inspection.reward_max,
+            reward_range_derived: inspection.reward_range_derived,
+            env: inspection.env,
+            ignored_topics: inspection.ignored_topics,
+            created_at: now_rfc3339(),
+        }
+    }
+}
+
 fn record_of(row: &DatasetRow) -> Result<DatasetRecord, ApiError> {
     serde_json::from_str(&row.record)
         .map_err(|e| ApiError::internal(format!("stored record of {} is unreadable: {e}", row.id)))
@@ -204,6 +239,26 @@ impl Warden {
                 ),
             )
         })?;
+        let received = self.receive_to_file(body).await?;
+        tracing::Span::current().record("bytes", received.size);
+        let (decoded, inspection) = self.decode_upload(&received.tmp).await?;
+        tracing::Span::current().record("transitions", inspection.transitions);
+        let record = DatasetRecord::new(new_id("ds_"), name, &received, inspection);
+        if let Some(existing) = self.db.dataset_by_content(&record.content_hash).await? {
+            let existing = same_metadata(record_of(&existing)?, &record)?;
+            tracing::info!(dataset_id = %existing.id, "upload matches an existing dataset");
+            return Ok((existing, false));
+        }
+        self.store_new(record, received, decoded.dataset).await
+    }
+
+    /// The body into a scratch file, hashed as it arrives; refused as soon as it exceeds
+    /// `datasets.max_upload_bytes` or its first bytes are not MCAP's magic.
+    async fn receive_to_file<S, E>(&self, body: S) -> Result<Received, ApiError>
+    where
+        S: Stream<Item = Result<Bytes, E>>,
+        E: Into<ApiError>,
+    {
         let limit = self.config.datasets.max_upload_bytes;
         let tmp = self.blobs.upload_file()?;
         let std_file = tmp
@@ -247,18 +302,21 @@ impl Warden {
             .sync_all()
             .await
             .map_err(|e| ApiError::internal(e.to_string()))?;
-        drop(file);
-        drop(receiving);
-        let sha256 = hex::encode(hasher.finalize());
-        tracing::Span::current().record("bytes", size);
+        Ok(Received {
+            tmp,
+            sha256: hex::encode(hasher.finalize()),
+            size,
+        })
+    }
 
-        // Decoding, hashing and the statistics are CPU work over every column: keep them off
-        // the async runtime.
+    /// Decoding, hashing and the statistics are CPU work over every column: on a blocking
+    /// thread, off the async runtime.
+    async fn decode_upload(&self, tmp: &tempfile::NamedTempFile) -> Result<(dataset::Decoded, Inspection), ApiError> {
         let topic = self.config.datasets.transitions_topic.clone();
         let limits = self.config.datasets.decode_limits();
         let path = tmp.path().to_path_buf();
         let decoding = tracing::info_span!("dataset.decode");
-        let (decoded, inspection) = tokio::task::spawn_blocking(move || {
+        tokio::task::spawn_blocking(move || {
             decoding.in_scope(|| {
                 let decoded = inspect_file(&path, &topic, &limits)?;
                 let inspection = Inspection::of(&decoded);
@@ -266,55 +324,33 @@ impl Warden {
             })
         })
         .await
-        .map_err(|e| ApiError::internal(format!("decoder task failed: {e}")))??;
-        let content_hash = inspection.content_hash.clone();
-        tracing::Span::current().record("transitions", inspection.transitions);
+        .map_err(|e| ApiError::internal(format!("decoder task failed: {e}")))?
+    }
 
-        let id = new_id("ds_");
-        let record = DatasetRecord {
-            id: id.clone(),
-            name: name.to_string(),
-            sha256: sha256.clone(),
-            content_hash: content_hash.clone(),
-            size_bytes: size,
-            transitions: inspection.transitions,
-            episodes: inspection.episodes,
-            observation_space: inspection.observation_space,
-            action_space: inspection.action_space,
-            episode_return: inspection.episode_return,
-            episode_cost: inspection.episode_cost,
-            episode_length: inspection.episode_length,
-            cost_threshold: inspection.cost_threshold,
-            over_threshold_fraction: inspection.over_threshold_fraction,
-            reward_min: inspection.reward_min,
-            reward_max: inspection.reward_max,
-            reward_range_derived: inspection.reward_range_derived,
-            env: inspection.env,
-            ignored_topics: inspection.ignored_topics,
-            created_at: now_rfc3339(),
-        };
-        if let Some(existing) = self.db.dataset_by_content(&content_hash).await? {
-            let existing = same_metadata(record_of(&existing)?, &record)?;
-            tracing::info!(dataset_id = %existing.id, "upload matches an existing dataset");
-            return Ok((existing, false));
-        }
+    /// Writes the columns and then the row; a concurrent upload of the same content that won
+    /// the race keeps its record (ours is removed), and a failed insert leaves no columns.
+    async fn store_new(
+        &self,
+        record: DatasetRecord,
+        received: Received,
+        dataset: Dataset,
+    ) -> Result<(DatasetRecord, bool), ApiError> {
+        let id = record.id.clone();
         let row = DatasetRow {
             id: id.clone(),
-            name: name.to_string(),
-            sha256,
-            content_hash: content_hash.clone(),
-            size_bytes: size,
+            name: record.name.clone(),
+            sha256: record.sha256.clone(),
+            content_hash: record.content_hash.clone(),
+            size_bytes: record.size_bytes,
             transitions: record.transitions,
             episodes: record.episodes,
             record: serde_json::to_string(&record).map_err(|e| ApiError::internal(e.to_string()))?,
             created_at: record.created_at.clone(),
         };
-
         let blobs = self.blobs.clone();
         let commit_id = id.clone();
-        let tmp_path = tmp.into_temp_path();
+        let tmp_path = received.tmp.into_temp_path();
         // The columns are written from the decoded dataset itself (no serialized copy in memory).
-        let dataset = decoded.dataset;
         let storing = tracing::info_span!("dataset.store", dataset_id = %id);
         let written = storing.clone();
         tokio::task::spawn_blocking(move || {
@@ -329,7 +365,6 @@ impl Warden {
                 Ok((record, true))
             }
             Ok(false) => {
-                // A concurrent upload of the same content won the race: keep theirs.
                 let blobs = self.blobs.clone();
                 let dup = id.clone();
                 tokio::task::spawn_blocking(move || blobs.remove_dataset(&dup))
@@ -337,7 +372,7 @@ impl Warden {
                     .map_err(|e| ApiError::internal(e.to_string()))??;
                 let existing = self
                     .db
-                    .dataset_by_content(&content_hash)
+                    .dataset_by_content(&record.content_hash)
                     .await?
                     .ok_or_else(|| ApiError::internal("dataset vanished after a duplicate insert"))?;
                 Ok((same_metadata(record_of(&existing)?, &record)?, false))
