@@ -7,8 +7,8 @@
 use std::collections::BTreeMap;
 
 use burn::module::Module;
-use burn::nn::loss::CrossEntropyLossConfig;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::nn::loss::{CrossEntropyLoss, CrossEntropyLossConfig};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::RngExt;
@@ -231,6 +231,148 @@ pub(crate) fn encoding_for(d: &Dataset, idx: &[usize]) -> Encoding {
     }
 }
 
+/// The model being trained and where it is: what a checkpoint holds.
+struct Learner {
+    model: Mlp,
+    optim: ModuleOptimizer,
+    g: Rng,
+    step: u64,
+    last_loss: f64,
+}
+
+impl Learner {
+    fn checkpoint(&self) -> Result<Vec<u8>, TrainError> {
+        let m = self.model.clone().into_record().into_bytes().map_err(compute)?;
+        let o = self.optim.into_bytes().map_err(compute)?;
+        let state = State {
+            step: self.step,
+            rng: self.g.clone(),
+            last_loss: self.last_loss,
+        };
+        checkpoint::encode(&state, &[("model", &m[..]), ("optim", &o[..])])
+    }
+}
+
+/// One run: the transitions it clones, their encoding, the device and the loss.
+struct Run<'a> {
+    c: &'a BcConfig,
+    d: &'a Dataset,
+    idx: Vec<usize>,
+    enc: Encoding,
+    device: Device,
+    ce: CrossEntropyLoss,
+}
+
+impl Run<'_> {
+    /// A fresh model from the seed, or the checkpoint's model, optimizer, generator and step.
+    fn learner(&self, seed: u64, ctx: &mut dyn TrainContext) -> Result<Learner, TrainError> {
+        let (c, enc) = (self.c, &self.enc);
+        let mut g = rng(seed);
+        let model = Mlp::new(
+            enc.input_dim(),
+            c.hidden,
+            c.layers,
+            enc.output_dim(),
+            c.activation,
+            &mut g,
+            &self.device,
+        );
+        let optim = AdamConfig::new().init();
+        let Some(bytes) = ctx.load_checkpoint()? else {
+            return Ok(Learner {
+                model,
+                optim,
+                g,
+                step: 0,
+                last_loss: f64::NAN,
+            });
+        };
+        let (state, blobs): (State, _) = checkpoint::decode(&bytes)?;
+        let bytes_of = |name: &str| -> Result<burn::tensor::Bytes, TrainError> {
+            Ok(burn::tensor::Bytes::from_bytes_vec(
+                checkpoint::blob(&blobs, name)?.to_vec(),
+            ))
+        };
+        let rec = ModuleRecord::from_bytes(bytes_of("model")?).map_err(compute)?;
+        Ok(Learner {
+            model: model.load_record(rec),
+            optim: optim.from_bytes(bytes_of("optim")?).map_err(compute)?,
+            g: state.rng,
+            step: state.step,
+            last_loss: state.last_loss,
+        })
+    }
+
+    /// One Adam step on a minibatch drawn with the learner's generator: cross-entropy for
+    /// discrete actions, squared error of the squashed output for a box. The loss is read
+    /// back (a device sync) only when `read_loss`.
+    fn update(&self, mut l: Learner, read_loss: bool) -> Learner {
+        let (c, enc, d, dev) = (self.c, &self.enc, self.d, &self.device);
+        let (bs, input, output) = (c.batch_size, enc.input_dim(), enc.output_dim());
+        let discrete = matches!(enc.action_space, Space::Discrete { .. });
+        let (mut xs, mut ys, mut ks) = (
+            Vec::with_capacity(bs * input),
+            Vec::with_capacity(bs * output),
+            Vec::with_capacity(bs),
+        );
+        for _ in 0..bs {
+            let i = self.idx[l.g.random_range(0..self.idx.len())];
+            enc.encode(d.observation(i), &mut xs);
+            let a = d.action(i);
+            if discrete {
+                ks.push(a[0] as i64);
+            } else {
+                ys.extend_from_slice(a);
+            }
+        }
+        let out = l
+            .model
+            .forward(Tensor::<2>::from_data(TensorData::new(xs, [bs, input]), dev));
+        let loss = if discrete {
+            self.ce
+                .forward(out, Tensor::<1, Int>::from_data(TensorData::new(ks, [bs]), dev))
+        } else {
+            let y = Tensor::<2>::from_data(TensorData::new(ys, [bs, output]), dev);
+            (enc.squash(out) - y).powi_scalar(2).mean()
+        };
+        if read_loss {
+            l.last_loss = f64::from(loss.clone().into_scalar::<f32>());
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &l.model);
+        l.model = l.optim.step(c.lr, l.model, grads);
+        l.step += 1;
+        l
+    }
+
+    fn outcome(&self, l: Learner, episodes_used: usize) -> Result<TrainOutcome, TrainError> {
+        let c = self.c;
+        let weights = l.model.valid().into_record().into_bytes().map_err(compute)?;
+        let serving = MlpServing {
+            encoding: self.enc.clone(),
+            network: NetworkSpec {
+                hidden: c.hidden,
+                layers: c.layers,
+                activation: c.activation,
+                gaussian: None,
+            },
+            cost_gate: None,
+        };
+        Ok(TrainOutcome {
+            artifact: Artifact {
+                files: vec![("policy.bpk".into(), weights.to_vec())],
+                serving: serde_json::to_value(serving).map_err(compute)?,
+            },
+            result: json!({
+                "final_loss": l.last_loss,
+                "steps": c.steps,
+                "transitions_used": self.idx.len(),
+                "episodes_used": episodes_used,
+                "episodes_total": self.d.episodes.len(),
+            }),
+        })
+    }
+}
+
 impl Trainer for Bc {
     fn run(&self, d: &Dataset, ctx: &mut dyn TrainContext) -> Result<TrainOutcome, TrainError> {
         let c = &self.config;
@@ -239,130 +381,41 @@ impl Trainer for Bc {
             std::hint::black_box(&block);
         }
         let (idx, episodes_used) = self.selection(d)?;
-        let enc = encoding_for(d, &idx);
         let device: Device = ctx.device().autodiff();
-        let (input, output) = (enc.input_dim(), enc.output_dim());
-        let mut g = rng(self.seed);
-        let mut model = Mlp::new(input, c.hidden, c.layers, output, c.activation, &mut g, &device);
-        let mut optim = AdamConfig::new().init();
-        let mut start = 0u64;
-        let mut last_loss = f64::NAN;
-        if let Some(bytes) = ctx.load_checkpoint()? {
-            let (state, blobs): (State, _) = checkpoint::decode(&bytes)?;
-            let rec = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(
-                checkpoint::blob(&blobs, "model")?.to_vec(),
-            ))
-            .map_err(compute)?;
-            model = model.load_record(rec);
-            optim = optim
-                .from_bytes(burn::tensor::Bytes::from_bytes_vec(
-                    checkpoint::blob(&blobs, "optim")?.to_vec(),
-                ))
-                .map_err(compute)?;
-            g = state.rng;
-            start = state.step;
-            last_loss = state.last_loss;
-        }
-        let discrete_actions = matches!(enc.action_space, Space::Discrete { .. });
-        let ce = CrossEntropyLossConfig::new().init(&device);
-        let bs = c.batch_size;
-        let mut xs: Vec<f32> = Vec::with_capacity(bs * input);
-        let mut ys: Vec<f32> = Vec::with_capacity(bs * output);
-        let mut ks: Vec<i64> = Vec::with_capacity(bs);
-        let save = |model: &Mlp,
-                    optim: &burn::optim::ModuleOptimizer,
-                    g: &Rng,
-                    step: u64,
-                    loss: f64|
-         -> Result<Vec<u8>, TrainError> {
-            let m = model.clone().into_record().into_bytes().map_err(compute)?;
-            let o = optim.into_bytes().map_err(compute)?;
-            checkpoint::encode(
-                &State {
-                    step,
-                    rng: g.clone(),
-                    last_loss: loss,
-                },
-                &[("model", &m[..]), ("optim", &o[..])],
-            )
+        let run = Run {
+            c,
+            d,
+            enc: encoding_for(d, &idx),
+            idx,
+            ce: CrossEntropyLossConfig::new().init(&device),
+            device,
         };
-        for step in start..c.steps {
+        let mut l = run.learner(self.seed, ctx)?;
+        while l.step < c.steps {
             if let Some(stop) = ctx.stop_requested() {
                 if stop == Stop::Shutdown {
-                    let bytes = save(&model, &optim, &g, step, last_loss)?;
-                    ctx.save_checkpoint("train", step, bytes, false)?;
+                    ctx.save_checkpoint("train", l.step, l.checkpoint()?, false)?;
                 }
                 return Err(TrainError::Stopped(stop));
             }
-            if c.fail_at_step == Some(step) && ctx.attempt() <= c.fail_attempts {
-                return Err(TrainError::Injected(step));
+            if c.fail_at_step == Some(l.step) && ctx.attempt() <= c.fail_attempts {
+                return Err(TrainError::Injected(l.step));
             }
-            xs.clear();
-            ys.clear();
-            ks.clear();
-            for _ in 0..bs {
-                let i = idx[g.random_range(0..idx.len())];
-                enc.encode(d.observation(i), &mut xs);
-                let a = d.action(i);
-                if discrete_actions {
-                    ks.push(a[0] as i64);
-                } else {
-                    ys.extend_from_slice(a);
-                }
-            }
-            let x = Tensor::<2>::from_data(TensorData::new(xs.clone(), [bs, input]), &device);
-            let out = model.forward(x);
-            let loss = if discrete_actions {
-                let k = Tensor::<1, Int>::from_data(TensorData::new(ks.clone(), [bs]), &device);
-                ce.forward(out, k)
-            } else {
-                let y = Tensor::<2>::from_data(TensorData::new(ys.clone(), [bs, output]), &device);
-                (enc.squash(out) - y).powi_scalar(2).mean()
-            };
-            let report = (step + 1) % c.report_every == 0 || step + 1 == c.steps;
-            if report {
-                last_loss = f64::from(loss.clone().into_scalar::<f32>());
-            }
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(c.lr, model, grads);
+            let report = (l.step + 1) % c.report_every == 0 || l.step + 1 == c.steps;
+            l = run.update(l, report);
             if report {
                 ctx.report(&Progress {
                     phase: "train".into(),
-                    step: step + 1,
+                    step: l.step,
                     total: c.steps,
-                    scalars: BTreeMap::from([("loss".to_string(), last_loss)]),
+                    scalars: BTreeMap::from([("loss".to_string(), l.last_loss)]),
                 });
             }
-            if (step + 1) % c.checkpoint_every == 0 && step + 1 < c.steps {
-                let bytes = save(&model, &optim, &g, step + 1, last_loss)?;
-                ctx.save_checkpoint("train", step + 1, bytes, false)?;
+            if l.step.is_multiple_of(c.checkpoint_every) && l.step < c.steps {
+                ctx.save_checkpoint("train", l.step, l.checkpoint()?, false)?;
             }
         }
-        let bytes = save(&model, &optim, &g, c.steps, last_loss)?;
-        ctx.save_checkpoint("train", c.steps, bytes, true)?;
-        let weights = model.valid().into_record().into_bytes().map_err(compute)?;
-        Ok(TrainOutcome {
-            artifact: Artifact {
-                files: vec![("policy.bpk".into(), weights.to_vec())],
-                serving: serde_json::to_value(MlpServing {
-                    encoding: enc,
-                    network: NetworkSpec {
-                        hidden: c.hidden,
-                        layers: c.layers,
-                        activation: c.activation,
-                        gaussian: None,
-                    },
-                    cost_gate: None,
-                })
-                .map_err(compute)?,
-            },
-            result: json!({
-                "final_loss": last_loss,
-                "steps": c.steps,
-                "transitions_used": idx.len(),
-                "episodes_used": episodes_used,
-                "episodes_total": d.episodes.len(),
-            }),
-        })
+        ctx.save_checkpoint("train", l.step, l.checkpoint()?, true)?;
+        run.outcome(l, episodes_used)
     }
 }
