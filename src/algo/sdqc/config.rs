@@ -170,9 +170,6 @@ pub struct Phase3 {
     /// Train each policy on its conditioning standardized over the dataset (per dimension mean
     /// 0, spread 1), folded into the exported network; `false` feeds it raw.
     pub standardize_condition: bool,
-    /// ι_c: weight of the cost-to-go advantage in π_h's weights on infeasible states
-    /// (trial key; 0 = the paper's weights).
-    pub cost_to_go: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -286,8 +283,7 @@ fn defaults(p: Preset) -> Value {
                    "critic_hidden": ch, "anchors": anchors, "subset": subset, "eta": 1.0, "nu": 0.1, "delta": delta, "cost_ensemble": "mean"},
         "phase3": {"steps": s3, "batch": b3, "lr": 3e-4, "lr_decay_steps": 3_000_000, "net": n3, "actor_tau": atau,
                    "iota_r": 3.0, "iota_to": 3.0, "iota_h": 5.0, "reward_weight_clip": 100.0, "cost_weight_clip": 150.0,
-                   "state_masks": false, "condition": condition, "standardize_condition": false,
-                   "cost_to_go": 0.0},
+                   "state_masks": false, "condition": condition, "standardize_condition": false},
         "diffusion_steps": 5, "sampler_noise": "beta", "candidates": 16, "safe_choice": "sample", "train_engine": "fast",
         "checkpoint_every": every, "report_every": 20.min(every), "fail_at_step": null, "fail_attempts": 1,
     })
@@ -356,7 +352,6 @@ impl SdqcConfig {
             ("phase3.iota_r", c.phase3.iota_r),
             ("phase3.iota_to", c.phase3.iota_to),
             ("phase3.iota_h", c.phase3.iota_h),
-            ("phase3.cost_to_go", c.phase3.cost_to_go),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(format!("`{k}`: {v} must be a finite number >= 0").into());

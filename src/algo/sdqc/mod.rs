@@ -5,7 +5,6 @@
 mod condition;
 mod config;
 pub mod contrastive;
-mod cost_to_go;
 pub mod critic_losses;
 mod deploy;
 mod fast;

@@ -571,19 +571,6 @@ impl Run<'_> {
         }
     }
 
-    fn cost_to_go_hyper(&self) -> super::cost_to_go::Hyper {
-        let (c, p2) = (self.c(), &self.c().phase2);
-        super::cost_to_go::Hyper {
-            steps: p2.steps,
-            batch: p2.batch,
-            hidden: p2.critic_hidden,
-            lr: p2.lr,
-            gamma: c.gamma,
-            expectile: c.expectile,
-            tau: c.tau,
-        }
-    }
-
     /// Phase 2: both stacks, one step each per iteration; the calibration curve on the way.
     /// Takes the networks by value: the burn engine's optimizer step consumes the modules.
     fn critics(
@@ -738,17 +725,11 @@ impl Run<'_> {
             norms,
             policy_inputs,
         } = self.frozen_inputs(nets);
-        let a_c = if p3.cost_to_go > 0.0 {
-            super::cost_to_go::advantages(p, &self.cost_to_go_hyper(), self.sdqc.seed)
-        } else {
-            vec![0.0; n]
-        };
         let sample_values = |i: usize| SampleValues {
             q_r: table.q_r[i],
             v_r: table.v_r[i],
             q_h: table.q_h[i],
             v_low: table.v_low[i],
-            a_c: a_c[i],
         };
         let [wr, wh, wto] = super::weights::spread((0..n).map(sample_values), p3);
         let policy_weights_summary = json!({"pi_r": wr, "pi_h": wh, "pi_to": wto});

@@ -12,8 +12,6 @@ pub struct SampleValues {
     pub v_r: f32,
     pub q_h: f32,
     pub v_low: f32,
-    /// The standardized cost-to-go advantage A_c (`cost_to_go`; 0 when it is off).
-    pub a_c: f32,
 }
 
 /// [w_r, w_h, w_to] for one sample.
@@ -28,13 +26,7 @@ pub fn policy_weights(v: SampleValues, p3: &Phase3) -> [f32; 3] {
     let (cr, ch) = (p3.reward_weight_clip as f32, p3.cost_weight_clip as f32);
     let (a_r, a_h) = (v.q_r - v.v_r, v.q_h - v.v_low);
     let wr = clipped_exp(p3.iota_r as f32 * a_r, cr);
-    // Inside the unsafe set the HJ advantage is flat; the cost-to-go ranks the actions there.
-    let a_c = if v.v_low > 0.0 {
-        p3.cost_to_go as f32 * v.a_c
-    } else {
-        0.0
-    };
-    let mut wh = clipped_exp(-(p3.iota_h as f32) * a_h - a_c, ch);
+    let mut wh = clipped_exp(-(p3.iota_h as f32) * a_h, ch);
     let mut wto = if v.q_h <= 0.0 {
         clipped_exp(p3.iota_to as f32 * a_r, cr)
     } else {
@@ -107,13 +99,7 @@ mod tests {
     }
 
     fn sv(q_r: f32, v_r: f32, q_h: f32, v_low: f32) -> SampleValues {
-        SampleValues {
-            q_r,
-            v_r,
-            q_h,
-            v_low,
-            a_c: 0.0,
-        }
+        SampleValues { q_r, v_r, q_h, v_low }
     }
 
     fn close(a: f32, b: f32) -> bool {
