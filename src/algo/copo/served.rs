@@ -412,7 +412,6 @@ impl Time {
     }
 }
 
-/// FQE of the actor in `artifact` on the job's dataset: the block `result.served_policy`.
 /// How an estimate is made: its own keys, the actor's (width, depth) for its network, and the
 /// bound's confidence level.
 pub struct Settings<'a> {
@@ -421,6 +420,7 @@ pub struct Settings<'a> {
     pub confidence: f64,
 }
 
+/// FQE of the actor in `artifact` on the job's dataset: the block `result.served_policy`.
 pub(super) fn estimate(
     artifact: &Artifact,
     d: &Dataset,
